@@ -1,0 +1,251 @@
+"""Sufficient statistics of a feature cache.
+
+Every routing action of a candidate is a convex combination
+``lam = (1 - sum W, W)`` of its K+1 unit features (index 0 = Raw). Its
+retrieval score (paper Eq. 7-10) is
+
+.. math::
+
+    \\cos(F_c, T) = \\frac{a_c^\\top \\lambda}{\\sqrt{\\lambda^\\top G_c \\lambda}},
+    \\qquad G_c = V_c V_c^\\top,\\quad a_c = V_c \\hat T,
+
+with :math:`V_c` the (K+1) x D matrix of unit features. So the
+(K+1) x (K+1) Gram ``G`` per candidate (it depends only on the image) and
+the K+1 dot products ``a`` per (sample, candidate) pair are all the oracle
+needs: no D-dimensional work after this reduction.
+
+Statistics file (HDF5, written by :func:`write_stats`): root attributes
+``format = "qmsr-stats"``, ``version = 1``, ``experts``, ``cache`` (absolute
+path of the cache it was reduced from, where the unit Raw and text features
+for the router stay reachable); datasets ``stats/gram`` float64
+[n_candidates, K+1, K+1], ``stats/a`` float64 [n_pairs, K+1], and copies of
+the cache's index datasets (``images/candidate_offsets``, ``samples/image``,
+``samples/query``, ``samples/iou_offsets``, ``samples/iou``,
+``samples/split``, ``samples/source``, ``queries/label``).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tempfile
+from dataclasses import dataclass, field
+
+import h5py
+import numpy as np
+
+from qmsr_oracle._cache import CacheError, open_cache
+from qmsr_oracle._progress import progress_bar
+
+__all__ = ["Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows"]
+
+STATS_FORMAT = "qmsr-stats"
+STATS_VERSION = 1
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    """l2-normalise the last axis in float64 (rows are known to be non-zero)."""
+    x = np.asarray(x, dtype=np.float64)
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+@dataclass(frozen=True, eq=False)
+class Stats:
+    """Sufficient statistics of every sample of a cache (float64).
+
+    Attributes
+    ----------
+    experts : tuple of str
+        The cache's K expert names, in its order.
+    gram : ndarray [n_candidates, K+1, K+1]
+        Gram matrix of each candidate's unit (Raw, expert...) features.
+    a : ndarray [n_pairs, K+1]
+        Dots of each pair's unit features with its sample's unit text feature.
+    candidate_offsets, sample_image, sample_query, iou_offsets, iou, split,
+    source, query_labels
+        The cache's index datasets (see ``docs/cache-format.md``).
+    cache_path : pathlib.Path or None
+        The cache the statistics were reduced from (for features).
+    """
+
+    experts: tuple[str, ...]
+    gram: np.ndarray
+    a: np.ndarray
+    candidate_offsets: np.ndarray
+    sample_image: np.ndarray
+    sample_query: np.ndarray
+    iou_offsets: np.ndarray
+    iou: np.ndarray
+    split: np.ndarray
+    source: np.ndarray
+    query_labels: np.ndarray
+    cache_path: pathlib.Path | None = None
+    _pair_candidate: list = field(default_factory=list, repr=False)
+
+    @property
+    def K(self) -> int:
+        return len(self.experts)
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.sample_image.shape[0])
+
+    @property
+    def pair_candidate(self) -> np.ndarray:
+        """Candidate row (into ``gram``) of every pair, int64 [n_pairs]."""
+        if not self._pair_candidate:
+            counts = np.diff(self.iou_offsets)
+            start = self.candidate_offsets[self.sample_image]
+            shift = np.repeat(start - self.iou_offsets[:-1], counts)
+            self._pair_candidate.append(np.arange(self.iou.shape[0], dtype=np.int64) + shift)
+        return self._pair_candidate[0]
+
+    def select(self, split: str) -> np.ndarray:
+        """Sample rows of ``split`` (``"all"`` for every sample)."""
+        if split == "all":
+            return np.arange(self.n_samples, dtype=np.int64)
+        return np.flatnonzero(self.split == split).astype(np.int64)
+
+    def pairs_of(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pair rows of ``samples`` (concatenated in sample order) and their offsets."""
+        samples = np.asarray(samples, dtype=np.int64)
+        counts = self.iou_offsets[samples + 1] - self.iou_offsets[samples]
+        offsets = np.zeros(samples.shape[0] + 1, dtype=np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        starts = np.repeat(self.iou_offsets[samples] - offsets[:-1], counts)
+        rows = np.arange(offsets[-1], dtype=np.int64) + starts
+        return rows, offsets
+
+
+def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) -> Stats:
+    """Reduce a v1 cache to its sufficient statistics, streaming over images.
+
+    Memory is bounded by ``max_candidates`` feature rows (in float64) at a
+    time. An image shared by several queries is reduced once (its Gram), and
+    its dot products with all its queries' texts come from one product.
+    """
+    with open_cache(path) as cache:
+        K, n_pairs = cache.K, cache.n_pairs
+        gram = np.empty((cache.n_candidates, K + 1, K + 1), dtype=np.float64)
+        a = np.empty((n_pairs, K + 1), dtype=np.float64)
+        by_image = np.argsort(cache.sample_image, kind="stable")
+        image_sorted = cache.sample_image[by_image]
+        chunks = list(cache.iter_image_chunks(max_candidates=max_candidates))
+        bar = progress_bar(total=cache.n_candidates, desc="reduce", unit="cand", enable=progress)
+        for i0, i1 in chunks:
+            c0, c1 = int(cache.candidate_offsets[i0]), int(cache.candidate_offsets[i1])
+            raw, experts = cache.read_candidates(c0, c1)
+            v = np.empty((c1 - c0, K + 1, cache.D), dtype=np.float64)
+            v[:, 0] = raw
+            v[:, 1:] = experts
+            del raw, experts
+            v /= np.linalg.norm(v, axis=-1, keepdims=True)
+            gram[c0:c1] = v @ v.transpose(0, 2, 1)
+            lo, hi = np.searchsorted(image_sorted, [i0, i1])
+            samples = by_image[lo:hi]
+            if samples.size:
+                queries = np.unique(cache.sample_query[samples])
+                text = unit_rows(cache.read_text(queries))
+                qpos = np.searchsorted(queries, cache.sample_query[samples])
+                for s, qi in zip(samples, qpos):
+                    img = cache.sample_image[s]
+                    r0 = cache.candidate_offsets[img] - c0
+                    r1 = cache.candidate_offsets[img + 1] - c0
+                    a[cache.iou_offsets[s]:cache.iou_offsets[s + 1]] = v[r0:r1] @ text[qi]
+            bar.update(c1 - c0)
+        bar.close()
+        return Stats(
+            experts=tuple(cache.experts),
+            gram=gram,
+            a=a,
+            candidate_offsets=cache.candidate_offsets.copy(),
+            sample_image=cache.sample_image.copy(),
+            sample_query=cache.sample_query.copy(),
+            iou_offsets=cache.iou_offsets.copy(),
+            iou=cache.iou.copy(),
+            split=cache.split.copy(),
+            source=cache.source.copy(),
+            query_labels=cache.query_labels.copy(),
+            cache_path=pathlib.Path(path).resolve(),
+        )
+
+
+_INDEX = {
+    "images/candidate_offsets": "candidate_offsets",
+    "samples/image": "sample_image",
+    "samples/query": "sample_query",
+    "samples/iou_offsets": "iou_offsets",
+    "samples/iou": "iou",
+}
+_STRINGS = {"samples/split": "split", "samples/source": "source", "queries/label": "query_labels"}
+
+
+def write_stats(stats: Stats, out) -> pathlib.Path:
+    """Write ``stats`` to ``out`` atomically (temporary file, then rename)."""
+    out = pathlib.Path(out)
+    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent or ".")
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = STATS_FORMAT
+            f.attrs["version"] = STATS_VERSION
+            f.attrs["experts"] = np.array(stats.experts, dtype=h5py.string_dtype())
+            f.attrs["cache"] = str(stats.cache_path) if stats.cache_path else ""
+            f.create_dataset("stats/gram", data=stats.gram, chunks=True, compression="gzip", compression_opts=1)
+            f.create_dataset("stats/a", data=stats.a, chunks=True, compression="gzip", compression_opts=1)
+            for name, attr in _INDEX.items():
+                f.create_dataset(name, data=getattr(stats, attr))
+            for name, attr in _STRINGS.items():
+                f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=object), dtype=h5py.string_dtype())
+        os.replace(tmp, out)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
+    return out
+
+
+def read_stats(path) -> Stats:
+    """Read a statistics file written by :func:`write_stats`."""
+    path = pathlib.Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != STATS_FORMAT:
+                raise CacheError("not a qmsr-stats file", path=path, dataset="format")
+            if int(f.attrs.get("version", -1)) != STATS_VERSION:
+                raise CacheError(f"unsupported version {f.attrs.get('version')!r} (expected 1)", path=path, dataset="version")
+            experts = tuple(str(e) for e in f.attrs["experts"])
+            kw = {attr: f[name][()] for name, attr in _INDEX.items()}
+            for name, attr in _STRINGS.items():
+                kw[attr] = np.array([s.decode() if isinstance(s, bytes) else str(s) for s in f[name][()]], dtype=object)
+            gram, a = f["stats/gram"][()], f["stats/a"][()]
+            cache = str(f.attrs.get("cache", ""))
+    except CacheError:
+        raise
+    except (OSError, KeyError, ValueError) as exc:
+        raise CacheError(f"unreadable statistics file ({type(exc).__name__}: {exc})".replace("\n", " "), path=path) from None
+    expected = (kw["candidate_offsets"][-1], len(experts) + 1, len(experts) + 1)
+    if gram.shape != expected:
+        raise CacheError(f"shape {gram.shape} does not match the index datasets {expected}", path=path, dataset="stats/gram")
+    if a.shape != (kw["iou"].shape[0], len(experts) + 1):
+        raise CacheError(f"shape {a.shape} does not match `samples/iou`", path=path, dataset="stats/a")
+    return Stats(experts=experts, gram=gram, a=a, cache_path=pathlib.Path(cache) if cache else None, **kw)
+
+
+def file_format(path) -> str:
+    """The ``format`` attribute of an HDF5 file (``""`` if absent)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise CacheError("no such file", path=path)
+    try:
+        with h5py.File(path, "r") as f:
+            fmt = f.attrs.get("format", "")
+    except OSError:
+        raise CacheError("not an HDF5 file or truncated", path=path) from None
+    return fmt.decode() if isinstance(fmt, bytes) else str(fmt)
+
+
+def load_stats(path, *, progress: bool = False) -> Stats:
+    """Statistics of ``path``: read a statistics file, or reduce a cache."""
+    if file_format(path) == STATS_FORMAT:
+        return read_stats(path)
+    return reduce_cache(path, progress=progress)

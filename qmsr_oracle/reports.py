@@ -1,0 +1,202 @@
+"""Reports: Table 1 baselines and Table 4 gain coverage (Markdown, JSON, PNG).
+
+* :func:`baselines_report` — the paper's Table 1 rows that need no routing:
+  Raw, every fixed expert, Uniform (N@5, N@10, Top1, R@1, R@3).
+* :func:`coverage_report` — the paper's Table 4 (Raw, Raw + Single Expert,
+  Raw + all experts, gain coverage
+  ``(single - raw) / (unrestricted - raw)``, Eq. 17) for each solver,
+  the per-sample distribution of NDCG@10 per space (PNG), and the
+  breakdown per source data set.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import time
+
+import numpy as np
+
+from qmsr_oracle._stats import load_stats
+from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
+from qmsr_oracle.spaces import parse_space
+
+__all__ = ["baselines_report", "coverage_report", "gain_coverage"]
+
+METRIC_KEYS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
+METRIC_HEAD = ("N@5", "N@10", "Top1", "R@1", "R@3")
+
+
+def _f(x, nd=4):
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def _clean(x):
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return None if math.isnan(float(x)) else float(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def gain_coverage(raw: float, single: float, unrestricted: float) -> float:
+    """Share of the unrestricted gain over Raw that the single space keeps (paper Eq. 17).
+
+    >>> round(gain_coverage(0.46548, 0.74982, 0.75482), 3)
+    0.983
+    """
+    gain = unrestricted - raw
+    return float("nan") if gain <= 0 else (single - raw) / gain
+
+
+def _write(out_dir: pathlib.Path, stem: str, md: str, data: dict) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md_path, js_path = out_dir / f"{stem}.md", out_dir / f"{stem}.json"
+    md_path.write_text(md)
+    js_path.write_text(json.dumps(_clean(data), indent=2) + "\n")
+    return {"markdown": md_path, "json": js_path}
+
+
+def baselines_report(cache, out_dir, *, split="test", n_jobs=1, progress=False) -> dict:
+    """Write ``baselines.md`` / ``baselines.json`` (Table 1's fixed rows)."""
+    stats = load_stats(cache, progress=progress)
+    names = ["raw"] + [f"fixed:{e}" for e in stats.experts] + ["uniform"]
+    rows = []
+    for name in names:
+        run = solve_space(stats, parse_space(name, stats.experts), split=split)
+        rows.append({"space": name, "metrics": dict(run.summary.metrics),
+                     "n_samples": run.summary.n_samples, "n_scored": run.summary.n_scored})
+    raw10 = rows[0]["metrics"]["ndcg@10"]
+    lines = [f"# Baselines (Table 1 rows), split `{split}`", "",
+             f"Cache: `{cache}`; {rows[0]['n_samples']} samples, {rows[0]['n_scored']} scored.", "",
+             "| Method | " + " | ".join(METRIC_HEAD) + " | N@10 vs Raw |",
+             "|---|" + "---|" * (len(METRIC_HEAD) + 1)]
+    for r in rows:
+        m = r["metrics"]
+        label = {"raw": "Raw", "uniform": f"Uniform-{stats.K}"}.get(r["space"], r["space"].removeprefix("fixed:"))
+        rel = (m["ndcg@10"] / raw10 - 1) * 100 if raw10 else float("nan")
+        lines.append(f"| {label} | " + " | ".join(_f(m[k]) for k in METRIC_KEYS) + f" | {rel:+.2f}% |")
+    fixed = rows[1:-1]
+    best = max(fixed, key=lambda r: r["metrics"]["ndcg@10"])
+    lines += ["", f"Best fixed expert: {best['space'].removeprefix('fixed:')} "
+              f"({_f(best['metrics']['ndcg@10'])} NDCG@10)."]
+    data = {"split": split, "cache": str(cache), "rows": rows, "best_fixed": best["space"]}
+    return _write(pathlib.Path(out_dir), "baselines", "\n".join(lines) + "\n", data)
+
+
+def _by_source(values: np.ndarray, sources: np.ndarray) -> dict:
+    out = {}
+    for src in sorted(set(sources.tolist())):
+        v = values[(sources == src) & np.isfinite(values)]
+        out[src or "(none)"] = float(v.mean()) if v.size else float("nan")
+    return out
+
+
+def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, progress=False) -> dict:
+    """Write ``coverage.md`` / ``coverage.json`` / ``coverage.png`` (Table 4)."""
+    if isinstance(solvers, str):
+        solvers = [s.strip() for s in solvers.split(",") if s.strip()]
+    stats = load_stats(cache, progress=progress)
+    out_dir = pathlib.Path(out_dir)
+    raw = solve_space(stats, parse_space("raw", stats.experts), split=split)
+    sources = stats.source[raw.samples]
+    columns, per_sample, runs = {}, {"Raw": raw.ndcg}, {}
+    for solver in solvers:
+        col = {}
+        for space in ("single", "unrestricted"):
+            t0 = time.perf_counter()
+            run = solve_space(stats, parse_space(space, stats.experts), solver=solver, split=split,
+                              n_jobs=n_jobs, progress=progress)
+            runs[(solver, space)] = run
+            col[space] = {"ndcg@10": run.summary.metrics["ndcg@10"], "bound@10": run.mean_bound,
+                          "n_tight": run.n_tight, "n_degenerate": run.n_degenerate,
+                          "seconds": time.perf_counter() - t0, "by_source": _by_source(run.ndcg, sources)}
+            per_sample[f"{space} ({solver})"] = run.ndcg
+        r = raw.summary.metrics["ndcg@10"]
+        col["coverage"] = gain_coverage(r, col["single"]["ndcg@10"], col["unrestricted"]["ndcg@10"])
+        columns[solver] = col
+    if "exact" in columns and "surrogate" in columns:
+        for space in ("single", "unrestricted"):
+            ex, su = runs[("exact", space)], runs[("surrogate", space)]
+            gap = ex.bound - su.ndcg
+            ok = np.isfinite(gap)
+            columns["surrogate"][space]["gap_mean"] = float(gap[ok].mean()) if ok.any() else float("nan")
+            columns["surrogate"][space]["share_optimal"] = float(np.mean(gap[ok] <= 1e-9)) if ok.any() else float("nan")
+            per_sample[f"gap {space}"] = gap
+    raw10 = raw.summary.metrics["ndcg@10"]
+    lines = [f"# Gain coverage (Table 4), split `{split}`", "",
+             f"Cache: `{cache}`; {raw.summary.n_samples} samples, {raw.summary.n_scored} scored. "
+             f"Realised NDCG@10 re-scored from the statistics; exact values are certified optima "
+             f"(separation tolerance {SEPARATION_TOL:g}).", "",
+             "| Action space | " + " | ".join(f"NDCG@10 ({s})" for s in solvers) + " | "
+             + " | ".join(f"Gain coverage ({s})" for s in solvers) + " |",
+             "|---|" + "---|" * (2 * len(solvers))]
+    lines.append("| Raw | " + " | ".join(_f(raw10) for _ in solvers) + " | " + " | ".join("—" for _ in solvers) + " |")
+    for space, label in (("single", "Raw + Single Expert"), ("unrestricted", f"Raw + {stats.K} Experts")):
+        vals = [_f(columns[s][space]["ndcg@10"]) for s in solvers]
+        covs = [f"{columns[s]['coverage'] * 100:.1f}%" if space == "single" else "100%" for s in solvers]
+        lines.append(f"| {label} | " + " | ".join(vals) + " | " + " | ".join(covs) + " |")
+    for s in solvers:
+        if s == "exact":
+            c = columns[s]
+            lines += ["", f"Exact: certified optimum single {_f(c['single']['bound@10'])}, unrestricted "
+                      f"{_f(c['unrestricted']['bound@10'])}; samples with separations below {SEPARATION_TOL:g}: "
+                      f"{c['single']['n_tight']} (single), {c['unrestricted']['n_tight']} (unrestricted)."]
+        if s == "surrogate" and "exact" in columns:
+            c = columns[s]
+            lines += ["", "Surrogate optimality gap to the exact bound: "
+                      + "; ".join(f"{sp}: mean {_f(c[sp]['gap_mean'])}, optimal on {c[sp]['share_optimal'] * 100:.1f}% of samples"
+                                  for sp in ("single", "unrestricted"))]
+    lines += ["", "## Per source", "", "| Source | Raw | " + " | ".join(f"{sp} ({s})" for s in solvers for sp in ("single", "unrestricted")) + " |",
+              "|---|---|" + "---|" * (2 * len(solvers))]
+    raw_src = _by_source(raw.ndcg, sources)
+    for src, v in raw_src.items():
+        cells = [_f(columns[s][sp]["by_source"][src]) for s in solvers for sp in ("single", "unrestricted")]
+        lines.append(f"| {src} | {_f(v)} | " + " | ".join(cells) + " |")
+    png = out_dir / "coverage.png"
+    _plot(per_sample, png)
+    lines += ["", f"![per-sample NDCG@10]({png.name})"]
+    data = {"split": split, "cache": str(cache), "raw": {"ndcg@10": raw10, "by_source": raw_src},
+            "solvers": columns, "n_samples": raw.summary.n_samples, "n_scored": raw.summary.n_scored}
+    paths = _write(out_dir, "coverage", "\n".join(lines) + "\n", data)
+    paths["png"] = png
+    return paths
+
+
+def _plot(per_sample: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gaps = {k: v for k, v in per_sample.items() if k.startswith("gap")}
+    dists = {k: v for k, v in per_sample.items() if not k.startswith("gap")}
+    n = 2 if gaps else 1
+    fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 4.2), squeeze=False)
+    ax = axes[0, 0]
+    for name, v in dists.items():
+        v = np.sort(v[np.isfinite(v)])
+        if v.size:
+            ax.plot(v, np.arange(1, v.size + 1) / v.size, label=f"{name} (mean {v.mean():.3f})")
+    ax.set_xlabel("per-sample NDCG@10")
+    ax.set_ylabel("share of scored samples ≤ x")
+    ax.set_title("Distribution of NDCG@10 per action space")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if gaps:
+        ax = axes[0, 1]
+        for name, v in gaps.items():
+            v = v[np.isfinite(v)]
+            ax.hist(v, bins=40, alpha=0.6, label=name)
+        ax.set_xlabel("exact bound − surrogate NDCG@10")
+        ax.set_ylabel("samples")
+        ax.set_title("Surrogate optimality gap")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

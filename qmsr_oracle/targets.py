@@ -1,0 +1,169 @@
+"""Targets files: the realised oracle weights, as distillation targets.
+
+File layout (HDF5), a contract users' scripts rely on:
+
+* root attributes ``format = "qmsr-targets"``, ``version = 1``, ``space``,
+  ``solver``, ``experts`` (all K names of the cache, in its order),
+  ``allowed`` (the names the space could use), plus the optional
+  ``split``, ``cache``, ``separation_tol``, ``n_tight``;
+* ``samples/index`` int64 [n]: rows of the cache's samples;
+* ``samples/ndcg@10`` float64 [n]: realised NDCG@10 (NaN where unscored);
+* ``samples/bound@10`` float64 [n]: certified optimum (exact solver only);
+* ``pairs/offsets`` int64 [n+1]; ``pairs/weights`` float64 [n_pairs, K]
+  (W*, each row in the capped simplex); ``pairs/rho`` float64 [n_pairs]
+  (row sums); ``pairs/q`` float32 [n_pairs, K] (W*/rho*, zeros where
+  rho* = 0); ``pairs/score`` float64 [n_pairs] (cos of the fused feature
+  with the text). Pairs follow each sample's rows of ``samples/iou``.
+
+The distillation targets of the paper (Eq. 11) are ``rho*`` and ``q*``.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tempfile
+from dataclasses import dataclass
+
+import h5py
+import numpy as np
+
+__all__ = ["Targets", "targets_of_run", "write_targets", "read_targets", "distillation_targets", "TARGETS_FORMAT"]
+
+TARGETS_FORMAT = "qmsr-targets"
+
+
+@dataclass(frozen=True, eq=False)
+class Targets:
+    """The fields of a targets file (see the module docstring)."""
+
+    space: str
+    solver: str
+    experts: tuple[str, ...]
+    allowed: tuple[str, ...]
+    index: np.ndarray
+    ndcg: np.ndarray
+    bound: np.ndarray | None
+    offsets: np.ndarray
+    weights: np.ndarray
+    rho: np.ndarray
+    q: np.ndarray
+    score: np.ndarray
+    attrs: dict
+
+
+def _q_of(weights: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    q = np.zeros(weights.shape, dtype=np.float32)
+    on = rho > 0
+    q[on] = (weights[on] / rho[on, None]).astype(np.float32)
+    return q
+
+
+def targets_of_run(run, *, cache_path=None) -> Targets:
+    """Targets of an :class:`~qmsr_oracle.oracle.OracleRun`."""
+    from qmsr_oracle.oracle import SEPARATION_TOL
+
+    rho = run.weights.sum(axis=1)
+    attrs = {"split": run.split, "separation_tol": SEPARATION_TOL, "n_tight": run.n_tight,
+             "n_degenerate": run.n_degenerate, "cache": str(cache_path or "")}
+    return Targets(space=run.space.label, solver=run.solver, experts=tuple(run.space.experts),
+                   allowed=tuple(run.space.allowed), index=run.samples, ndcg=run.ndcg,
+                   bound=run.bound, offsets=run.pair_offsets, weights=run.weights, rho=rho,
+                   q=_q_of(run.weights, rho), score=run.scores, attrs=attrs)
+
+
+def _atomic_h5(out: pathlib.Path):
+    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
+    os.close(fd)
+    return pathlib.Path(tmp)
+
+
+def write_targets(targets: Targets, out) -> pathlib.Path:
+    """Write ``targets`` to ``out``, replacing it atomically."""
+    out = pathlib.Path(out)
+    tmp = _atomic_h5(out.resolve())
+    s = h5py.string_dtype()
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = TARGETS_FORMAT
+            f.attrs["version"] = 1
+            f.attrs["space"] = targets.space
+            f.attrs["solver"] = targets.solver
+            f.attrs["experts"] = np.array(targets.experts, dtype=s)
+            f.attrs["allowed"] = np.array(targets.allowed, dtype=s)
+            for key, value in targets.attrs.items():
+                f.attrs[key] = value
+            f["samples/index"] = np.asarray(targets.index, dtype=np.int64)
+            f["samples/ndcg@10"] = np.asarray(targets.ndcg, dtype=np.float64)
+            if targets.bound is not None:
+                f["samples/bound@10"] = np.asarray(targets.bound, dtype=np.float64)
+            f["pairs/offsets"] = np.asarray(targets.offsets, dtype=np.int64)
+            f["pairs/weights"] = np.asarray(targets.weights, dtype=np.float64)
+            f["pairs/rho"] = np.asarray(targets.rho, dtype=np.float64)
+            f["pairs/q"] = np.asarray(targets.q, dtype=np.float32)
+            f["pairs/score"] = np.asarray(targets.score, dtype=np.float64)
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return out
+
+
+def _strings(values) -> tuple[str, ...]:
+    return tuple(v.decode() if isinstance(v, bytes) else str(v) for v in np.atleast_1d(values))
+
+
+def read_targets(path) -> Targets:
+    """Read a targets file; a malformed one raises ``ValueError`` naming the dataset."""
+    path = pathlib.Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except (OSError, FileNotFoundError):
+        raise ValueError(f"`{path}`: not a readable HDF5 targets file") from None
+    with f:
+        if f.attrs.get("format") != TARGETS_FORMAT:
+            raise ValueError(f"`{path}`: attribute `format` is not `{TARGETS_FORMAT}`")
+        need = ["samples/index", "samples/ndcg@10", "pairs/offsets", "pairs/weights", "pairs/rho", "pairs/q", "pairs/score"]
+        for name in need:
+            if name not in f:
+                raise ValueError(f"`{path}`: missing dataset `{name}`")
+        for name in ("space", "solver", "experts", "allowed"):
+            if name not in f.attrs:
+                raise ValueError(f"`{path}`: missing attribute `{name}`")
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()
+                 if k not in ("format", "version", "space", "solver", "experts", "allowed")}
+        return Targets(space=str(f.attrs["space"]), solver=str(f.attrs["solver"]),
+                       experts=_strings(f.attrs["experts"]), allowed=_strings(f.attrs["allowed"]) if len(np.atleast_1d(f.attrs["allowed"])) else (),
+                       index=f["samples/index"][()], ndcg=f["samples/ndcg@10"][()],
+                       bound=f["samples/bound@10"][()] if "samples/bound@10" in f else None,
+                       offsets=f["pairs/offsets"][()], weights=f["pairs/weights"][()],
+                       rho=f["pairs/rho"][()], q=f["pairs/q"][()], score=f["pairs/score"][()], attrs=attrs)
+
+
+def distillation_targets(cache, *, space, solver="exact", experts=None, split="train", n_jobs=1, progress=False, **options) -> Targets:
+    """Oracle distillation targets (rho*, q* = W*/rho*, paper Eq. 11) of a cache.
+
+    Parameters
+    ----------
+    cache : path or Stats
+        A v1 cache, a statistics file, or statistics already loaded.
+    space : str
+        ``"single"`` or ``"unrestricted"`` (any registered space works).
+    solver : {"exact", "surrogate"}
+    experts : sequence of str, optional
+        Allowed expert subset.
+    split : {"train", "val", "test", "all"}
+
+    Returns
+    -------
+    Targets
+        The same fields as a targets file written by ``qmsr-oracle solve --out``.
+    """
+    from qmsr_oracle._stats import Stats, load_stats
+    from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle.spaces import parse_space
+
+    stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
+    sp = parse_space(space, stats.experts, experts=experts)
+    run = solve_space(stats, sp, solver=solver, split=split, n_jobs=n_jobs, progress=progress, **options)
+    return targets_of_run(run, cache_path=stats.cache_path)

@@ -1,0 +1,177 @@
+"""Independent re-scoring of a targets file from a cache's features.
+
+``qmsr-oracle verify --cache FILE --targets FILE`` trusts nothing in the
+targets file: it re-scores every pair from the cache's full D-dimensional
+features (not from the statistics the solver used),
+
+.. math::
+
+    F_c = (1 - \\rho_c)\\hat R_c + \\sum_e W_{c,e} \\hat E_{c,e},\\qquad
+    s_c = \\cos(F_c, \\hat T),
+
+and checks feasibility (capped simplex rows; at most one non-zero per row in
+``single``; zero weight for experts the space did not allow), consistency
+(``rho = sum W``, ``q = W / rho``, stored scores) and the stated NDCG@10 per
+sample (and, where present, that it does not exceed the certified bound).
+"""
+
+from __future__ import annotations
+
+import pathlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from qmsr_oracle import metrics
+from qmsr_oracle._cache import open_cache
+from qmsr_oracle.targets import read_targets
+
+__all__ = ["VerifyReport", "verify_targets"]
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """Outcome of :func:`verify_targets`.
+
+    ``ok`` is true iff ``problems`` is empty; ``verdict`` is one line.
+    """
+
+    ok: bool
+    verdict: str
+    problems: list = field(default_factory=list)
+    n_samples: int = 0
+    n_pairs: int = 0
+    max_score_error: float = float("nan")
+    max_ndcg_error: float = float("nan")
+    n_below_bound: int = 0
+
+    def as_dict(self) -> dict:
+        return {"ok": self.ok, "verdict": self.verdict, "problems": list(self.problems),
+                "n_samples": self.n_samples, "n_pairs": self.n_pairs,
+                "max_score_error": self.max_score_error, "max_ndcg_error": self.max_ndcg_error,
+                "n_below_bound": self.n_below_bound}
+
+
+def _first(mask: np.ndarray):
+    idx = np.flatnonzero(mask)
+    return (int(idx[0]), int(idx.size)) if idx.size else (None, 0)
+
+
+def _rescore(cache, index, offsets, weights) -> np.ndarray:
+    """cos(F, T) of every pair from the cache's features, streaming by image."""
+    scores = np.full(weights.shape[0], np.nan)
+    images = cache.sample_image[index]
+    order = np.argsort(images, kind="stable")
+    images_sorted = images[order]
+    for i0, i1 in cache.iter_image_chunks(max_candidates=4096):
+        lo, hi = np.searchsorted(images_sorted, [i0, i1])
+        if lo == hi:
+            continue
+        c0, c1 = int(cache.candidate_offsets[i0]), int(cache.candidate_offsets[i1])
+        raw, experts = cache.read_candidates(c0, c1)
+        v = np.concatenate([raw[:, None, :], experts], axis=1).astype(np.float64)
+        del raw, experts
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        picked = order[lo:hi]
+        queries = np.unique(cache.sample_query[index[picked]])
+        text = cache.read_text(queries).astype(np.float64)
+        text /= np.linalg.norm(text, axis=-1, keepdims=True)
+        for i in picked:
+            s = index[i]
+            img = cache.sample_image[s]
+            r0, r1 = cache.candidate_offsets[img] - c0, cache.candidate_offsets[img + 1] - c0
+            w = weights[offsets[i]:offsets[i + 1]]
+            lam = np.concatenate([(1.0 - w.sum(axis=1))[:, None], w], axis=1)
+            fused = np.einsum("ck,ckd->cd", lam, v[r0:r1])
+            t = text[np.searchsorted(queries, cache.sample_query[s])]
+            scores[offsets[i]:offsets[i + 1]] = fused @ t / np.linalg.norm(fused, axis=1)
+    return scores
+
+
+def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyReport:
+    """Re-score ``targets_path`` from ``cache_path`` and check everything it states.
+
+    Parameters
+    ----------
+    tol : float
+        Absolute tolerance for weights, sums, scores and NDCG@10 (``q`` is
+        float32 and is checked to ``max(tol, 1e-6)``).
+    """
+    t = read_targets(targets_path)
+    problems: list[str] = []
+
+    def bad(mask, what):
+        row, count = _first(mask)
+        if count:
+            problems.append(f"{what} (row {row}; {count} rows)")
+
+    with open_cache(cache_path) as cache:
+        n = t.index.shape[0]
+        if tuple(t.experts) != tuple(cache.experts):
+            problems.append("attribute `experts` differs from the cache's experts")
+        unknown = [e for e in t.allowed if e not in cache.experts]
+        if unknown:
+            problems.append(f"attribute `allowed` names unknown expert `{unknown[0]}`")
+        if t.offsets.shape != (n + 1,) or t.offsets[0] != 0 or np.any(np.diff(t.offsets) < 0) or t.offsets[-1] != t.weights.shape[0]:
+            problems.append("`pairs/offsets` do not tile the pair datasets")
+            return _report(problems, n, t.weights.shape[0])
+        if np.any((t.index < 0) | (t.index >= cache.n_samples)):
+            bad((t.index < 0) | (t.index >= cache.n_samples), "`samples/index` out of range")
+            return _report(problems, n, t.weights.shape[0])
+        counts = cache.iou_offsets[t.index + 1] - cache.iou_offsets[t.index]
+        bad(np.diff(t.offsets) != counts, "`pairs/offsets`: pair count differs from the sample's candidate count")
+        n_pairs, K = t.weights.shape
+        for name, arr, shape in (("pairs/rho", t.rho, (n_pairs,)), ("pairs/q", t.q, (n_pairs, K)),
+                                 ("pairs/score", t.score, (n_pairs,)), ("samples/ndcg@10", t.ndcg, (n,))):
+            if arr.shape != shape:
+                problems.append(f"`{name}` has shape {arr.shape}, expected {shape}")
+        if K != cache.K:
+            problems.append(f"`pairs/weights` has {K} columns, the cache has {cache.K} experts")
+        if problems:
+            return _report(problems, n, n_pairs)
+        w = t.weights
+        bad(~np.all(np.isfinite(w), axis=1), "`pairs/weights`: non-finite weight")
+        bad(np.any(w < -tol, axis=1), "`pairs/weights`: negative weight")
+        bad(w.sum(axis=1) > 1 + tol, "`pairs/weights`: row sum above 1")
+        allowed = np.array([e in t.allowed for e in cache.experts])
+        if not allowed.all():
+            bad(np.any(np.abs(w[:, ~allowed]) > 0, axis=1), "`pairs/weights`: weight on an expert the space did not allow")
+        if t.space.split("[")[0] == "single":
+            bad((np.abs(w) > 0).sum(axis=1) > 1, "`pairs/weights`: more than one expert in a `single` row")
+        rho = w.sum(axis=1)
+        bad(np.abs(t.rho - rho) > tol, "`pairs/rho` differs from the row sum of `pairs/weights`")
+        q_ref = np.zeros_like(w)
+        on = rho > 0
+        q_ref[on] = w[on] / rho[on, None]
+        bad(np.any(np.abs(t.q - q_ref) > max(tol, 1e-6), axis=1), "`pairs/q` differs from W / rho")
+        if problems:
+            return _report(problems, n, n_pairs)
+        scores = _rescore(cache, t.index, t.offsets, w)
+        err = np.abs(scores - t.score)
+        bad(~(err <= tol), "`pairs/score` differs from the score re-computed from the cache's features")
+        iou_rows = np.concatenate([np.arange(cache.iou_offsets[s], cache.iou_offsets[s + 1]) for s in t.index]) if n else np.zeros(0, np.int64)
+        ndcg = metrics.ndcg_at_k(scores, cache.iou[iou_rows], t.offsets, k=10)
+        same_nan = np.isnan(ndcg) == np.isnan(t.ndcg)
+        nerr = np.where(np.isnan(ndcg) & np.isnan(t.ndcg), 0.0, np.abs(ndcg - t.ndcg))
+        bad(~same_nan | ~(nerr <= tol), "`samples/ndcg@10` differs from the NDCG@10 of the re-scored pairs")
+        n_below = 0
+        if t.bound is not None:
+            if t.bound.shape != (n,):
+                problems.append(f"`samples/bound@10` has shape {t.bound.shape}, expected {(n,)}")
+            else:
+                fin = np.isfinite(t.bound) & np.isfinite(ndcg)
+                bad(fin & (ndcg > t.bound + tol), "`samples/ndcg@10` exceeds the certified `samples/bound@10`")
+                n_below = int(np.sum(fin & (ndcg < t.bound - tol)))
+        return _report(problems, n, n_pairs, float(np.nanmax(err)) if err.size else 0.0,
+                       float(np.nanmax(nerr)) if nerr.size else 0.0, n_below)
+
+
+def _report(problems, n, n_pairs, max_err=float("nan"), max_nerr=float("nan"), n_below=0) -> VerifyReport:
+    if problems:
+        verdict = f"verify: FAILED — {len(problems)} problem(s): " + "; ".join(problems)
+    else:
+        verdict = (f"verify: OK — {n} samples, {n_pairs} pairs: feasible, consistent, scores reproduced "
+                   f"(max error {max_err:.1e}) and NDCG@10 reproduced (max error {max_nerr:.1e})"
+                   + (f"; {n_below} samples below their certified bound" if n_below else ""))
+    return VerifyReport(ok=not problems, verdict=verdict, problems=problems, n_samples=n, n_pairs=n_pairs,
+                        max_score_error=max_err, max_ndcg_error=max_nerr, n_below_bound=n_below)
