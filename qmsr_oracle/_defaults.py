@@ -26,7 +26,8 @@ def default_cache(*, progress: bool = True) -> pathlib.Path:
     from qmsr_oracle import synth
 
     home = data_home()
-    path = home / f"{DEFAULT_PRESET}-seed{DEFAULT_SEED}-v{getattr(synth, "GENERATOR_VERSION", 1)}.h5"
+    version = getattr(synth, "GENERATOR_VERSION", 1)
+    path = home / f"{DEFAULT_PRESET}-seed{DEFAULT_SEED}-v{version}.h5"
     if not path.exists():
         home.mkdir(parents=True, exist_ok=True)
         if progress:

@@ -50,7 +50,7 @@ def test_unknown_space_lists_the_registry(capsys, small_cache):
     path, _ = small_cache
     code, out, err = _run(capsys, "solve", "--cache", str(path), "--space", "best", "--quiet")
     assert code == 2 and out == ""
-    assert err.count("\n") == 1 and "fixed:NAME, raw, single, unrestricted, uniform" in err
+    assert err.count("\n") == 1 and "fixed:NAME, raw, single, uniform, unrestricted" in err
 
 
 def test_broken_cache_exits_2_with_one_line(capsys, tmp_path, small_cache):
