@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import pathlib
 import tempfile
+import time
 from dataclasses import dataclass, field
 
 import h5py
@@ -80,6 +81,7 @@ class Stats:
     source: np.ndarray
     query_labels: np.ndarray
     cache_path: pathlib.Path | None = None
+    timings: dict = field(default_factory=dict, repr=False)
     _pair_candidate: list = field(default_factory=list, repr=False)
 
     @property
@@ -132,9 +134,13 @@ def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) ->
         image_sorted = cache.sample_image[by_image]
         chunks = list(cache.iter_image_chunks(max_candidates=max_candidates))
         bar = progress_bar(total=cache.n_candidates, desc="reduce", unit="cand", enable=progress)
+        t_read = 0.0
+        t_start = time.perf_counter()
         for i0, i1 in chunks:
             c0, c1 = int(cache.candidate_offsets[i0]), int(cache.candidate_offsets[i1])
+            t0 = time.perf_counter()
             raw, experts = cache.read_candidates(c0, c1)
+            t_read += time.perf_counter() - t0
             v = np.empty((c1 - c0, K + 1, cache.D), dtype=np.float64)
             v[:, 0] = raw
             v[:, 1:] = experts
@@ -145,7 +151,9 @@ def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) ->
             samples = by_image[lo:hi]
             if samples.size:
                 queries = np.unique(cache.sample_query[samples])
+                t0 = time.perf_counter()
                 text = unit_rows(cache.read_text(queries))
+                t_read += time.perf_counter() - t0
                 qpos = np.searchsorted(queries, cache.sample_query[samples])
                 for s, qi in zip(samples, qpos):
                     img = cache.sample_image[s]
@@ -167,6 +175,7 @@ def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) ->
             source=cache.source.copy(),
             query_labels=cache.query_labels.copy(),
             cache_path=pathlib.Path(path).resolve(),
+            timings={"read": t_read, "reduce": time.perf_counter() - t_start - t_read},
         )
 
 

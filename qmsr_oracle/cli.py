@@ -104,7 +104,8 @@ def cmd_solve(args) -> int:
         options.update(device=args.device)
     run = solve_space(stats, space, solver=args.solver, split=args.split, n_jobs=args.jobs,
                       progress=not args.quiet, rng=args.seed, **options)
-    run.timings["read+reduce"] = t_read
+    run.timings.update(stats.timings)
+    run.timings["load"] = t_read
     if out is not None:
         t0 = time.perf_counter()
         write_targets(targets_of_run(run, cache_path=stats.cache_path), out)
