@@ -525,19 +525,33 @@ class CacheReader:
         if self._file is None:
             raise ValueError(f"the cache reader of `{self.path}` is closed")
 
-    def _features(self, name, ds, start, stop):
-        """Rows ``start:stop`` of a feature dataset as float32, validated."""
+    def _features(self, name, ds, start, stop, dtype=np.float32):
+        """Rows ``start:stop`` of a feature dataset, validated, as ``dtype`` (None: as stored).
+
+        Validation runs on the stored values (float16 has a fast bit test);
+        the conversion uses torch, several times faster than numpy's
+        float16 -> float32 cast.
+        """
         with _reading(self.path, name):
-            x = np.asarray(ds[start:stop], dtype=np.float32)
+            x = ds[start:stop]
+        x = np.asarray(x)
+        if x.dtype not in (np.float16, np.float32):
+            x = x.astype(np.float32)
         bad = _first_bad_vector(x)
         if bad is not None:
             index, reason = bad
             raise _invalid(self.path, reason, dataset=name, row=start + int(index[0]),
                              expert=int(index[1]) if x.ndim == 3 else None)
-        return x
+        if dtype is None or x.dtype == np.dtype(dtype):
+            return x
+        import torch
 
-    def read_candidates(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        return torch.from_numpy(np.ascontiguousarray(x)).to(getattr(torch, np.dtype(dtype).name)).numpy()
+
+    def read_candidates(self, start: int, stop: int, *, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
         """Raw and expert features of candidate rows ``start:stop``, as float32.
+
+        ``dtype=None`` returns them as stored (float16 or float32), validated.
 
         Parameters
         ----------
@@ -560,8 +574,8 @@ class CacheReader:
         """
         self._require_open()
         start, stop = self._range_iv(start, stop)
-        raw = self._features("candidates/raw", self._raw, start, stop)
-        experts = self._features("candidates/experts", self._experts, start, stop)
+        raw = self._features("candidates/raw", self._raw, start, stop, dtype)
+        experts = self._features("candidates/experts", self._experts, start, stop, dtype)
         return raw, experts
 
     def _range_iv(self, start, stop):

@@ -34,11 +34,12 @@ from dataclasses import dataclass, field
 
 import h5py
 import numpy as np
+import torch
 
 from qmsr_oracle._cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
 
-__all__ = ["Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows"]
+__all__ = ["Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "pair_dots"]
 
 STATS_FORMAT = "qmsr-stats"
 STATS_VERSION = 1
@@ -119,6 +120,31 @@ class Stats:
         return rows, offsets
 
 
+def candidate_gram(raw: np.ndarray, experts: np.ndarray):
+    """Gram of each candidate's unit features, from its stored features.
+
+    Computed in float64 from the stored values: the Gram of the raw vectors,
+    then normalised, ``G_ij / (|v_i| |v_j|)`` (no pass over the D-vectors to
+    normalise them). Returns ``(gram ndarray [n, K+1, K+1], v, norm)`` with
+    ``v`` the float64 torch tensor [n, K+1, D] and ``norm`` [n, K+1] for
+    :func:`pair_dots`.
+    """
+    n, D = raw.shape
+    v = torch.empty((n, experts.shape[1] + 1, D), dtype=torch.float64)
+    v[:, 0] = torch.from_numpy(np.ascontiguousarray(raw))
+    v[:, 1:] = torch.from_numpy(np.ascontiguousarray(experts))
+    g = torch.bmm(v, v.transpose(1, 2))
+    norm = torch.sqrt(torch.diagonal(g, dim1=1, dim2=2))
+    g /= norm[:, :, None] * norm[:, None, :]
+    return g.numpy(), v, norm
+
+
+def pair_dots(v, norm, r0: int, r1: int, text_unit) -> np.ndarray:
+    """Dots ``a`` [r1 - r0, K+1] of candidates ``r0:r1`` of ``v`` with a unit text (float64)."""
+    t = text_unit if isinstance(text_unit, torch.Tensor) else torch.from_numpy(np.asarray(text_unit, dtype=np.float64))
+    return ((v[r0:r1] @ t) / norm[r0:r1]).numpy()
+
+
 def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) -> Stats:
     """Reduce a v1 cache to its sufficient statistics, streaming over images.
 
@@ -139,27 +165,23 @@ def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) ->
         for i0, i1 in chunks:
             c0, c1 = int(cache.candidate_offsets[i0]), int(cache.candidate_offsets[i1])
             t0 = time.perf_counter()
-            raw, experts = cache.read_candidates(c0, c1)
+            raw, experts = cache.read_candidates(c0, c1, dtype=None)
             t_read += time.perf_counter() - t0
-            v = np.empty((c1 - c0, K + 1, cache.D), dtype=np.float64)
-            v[:, 0] = raw
-            v[:, 1:] = experts
+            gram[c0:c1], v, norm = candidate_gram(raw, experts)
             del raw, experts
-            v /= np.linalg.norm(v, axis=-1, keepdims=True)
-            gram[c0:c1] = v @ v.transpose(0, 2, 1)
             lo, hi = np.searchsorted(image_sorted, [i0, i1])
             samples = by_image[lo:hi]
             if samples.size:
                 queries = np.unique(cache.sample_query[samples])
                 t0 = time.perf_counter()
-                text = unit_rows(cache.read_text(queries))
+                text = torch.from_numpy(unit_rows(cache.read_text(queries)))
                 t_read += time.perf_counter() - t0
                 qpos = np.searchsorted(queries, cache.sample_query[samples])
                 for s, qi in zip(samples, qpos):
                     img = cache.sample_image[s]
                     r0 = cache.candidate_offsets[img] - c0
                     r1 = cache.candidate_offsets[img + 1] - c0
-                    a[cache.iou_offsets[s]:cache.iou_offsets[s + 1]] = v[r0:r1] @ text[qi]
+                    a[cache.iou_offsets[s]:cache.iou_offsets[s + 1]] = pair_dots(v, norm, r0, r1, text[qi])
             bar.update(c1 - c0)
         bar.close()
         return Stats(

@@ -948,19 +948,18 @@ def count_images(preset, *, seed: int = 0, split_mode: str = "random", splits=No
 
 def _chunk_stats(chunk: SynthChunk):
     """Gram [n_cand, K+1, K+1] and per-pair dots [n_pairs, K+1] of a chunk, as `reduce_cache` computes them."""
+    from qmsr_oracle._stats import candidate_gram, pair_dots, unit_rows
+
     K = chunk.experts.shape[1]
-    v = np.empty((chunk.raw.shape[0], K + 1, chunk.raw.shape[1]), dtype=np.float64)
-    v[:, 0] = chunk.raw
-    v[:, 1:] = chunk.experts
-    v /= np.linalg.norm(v, axis=-1, keepdims=True)
-    gram = v @ v.transpose(0, 2, 1)
-    text = chunk.queries.text.astype(np.float64)
-    text /= np.linalg.norm(text, axis=1, keepdims=True)
+    # the stored dtype first, exactly as the cache holds the features
+    dtype = np.float16 if chunk.raw.dtype == np.float16 else np.float32
+    gram, v, norm = candidate_gram(chunk.raw.astype(dtype, copy=False), chunk.experts.astype(dtype, copy=False))
+    text = unit_rows(chunk.queries.text.astype(dtype, copy=False))
     starts = np.concatenate([[0], np.cumsum(chunk.counts)])
     a = np.empty((chunk.iou.shape[0], K + 1), dtype=np.float64)
     for s in range(chunk.n_samples):
         i = chunk.sample_image[s] - chunk.image_start
-        a[chunk.iou_offsets[s]:chunk.iou_offsets[s + 1]] = v[starts[i]:starts[i + 1]] @ text[chunk.sample_query[s]]
+        a[chunk.iou_offsets[s]:chunk.iou_offsets[s + 1]] = pair_dots(v, norm, starts[i], starts[i + 1], text[chunk.sample_query[s]])
     return gram, a
 
 
