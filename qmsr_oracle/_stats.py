@@ -39,7 +39,7 @@ import torch
 from qmsr_oracle._cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
 
-__all__ = ["Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "pair_dots"]
+__all__ = ["Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "image_dots"]
 
 STATS_FORMAT = "qmsr-stats"
 STATS_VERSION = 1
@@ -127,7 +127,7 @@ def candidate_gram(raw: np.ndarray, experts: np.ndarray):
     then normalised, ``G_ij / (|v_i| |v_j|)`` (no pass over the D-vectors to
     normalise them). Returns ``(gram ndarray [n, K+1, K+1], v, norm)`` with
     ``v`` the float64 torch tensor [n, K+1, D] and ``norm`` [n, K+1] for
-    :func:`pair_dots`.
+    :func:`image_dots`.
     """
     n, D = raw.shape
     v = torch.empty((n, experts.shape[1] + 1, D), dtype=torch.float64)
@@ -139,10 +139,16 @@ def candidate_gram(raw: np.ndarray, experts: np.ndarray):
     return g.numpy(), v, norm
 
 
-def pair_dots(v, norm, r0: int, r1: int, text_unit) -> np.ndarray:
-    """Dots ``a`` [r1 - r0, K+1] of candidates ``r0:r1`` of ``v`` with a unit text (float64)."""
-    t = text_unit if isinstance(text_unit, torch.Tensor) else torch.from_numpy(np.asarray(text_unit, dtype=np.float64))
-    return ((v[r0:r1] @ t) / norm[r0:r1]).numpy()
+def image_dots(v, norm, r0: int, r1: int, text_unit: np.ndarray) -> np.ndarray:
+    """Dots [r1 - r0, K+1, m] of candidates ``r0:r1`` of ``v`` with m unit texts [m, D] (float64).
+
+    One matrix product for all the queries of an image.
+    """
+    vi = v[r0:r1].numpy()
+    n, k1, d = vi.shape
+    text_unit = np.asarray(text_unit, dtype=np.float64)
+    dots = (vi.reshape(n * k1, d) @ text_unit.T).reshape(n, k1, -1)
+    return dots / norm[r0:r1].numpy()[:, :, None]
 
 
 def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) -> Stats:
@@ -174,14 +180,19 @@ def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) ->
             if samples.size:
                 queries = np.unique(cache.sample_query[samples])
                 t0 = time.perf_counter()
-                text = torch.from_numpy(unit_rows(cache.read_text(queries)))
+                text = unit_rows(cache.read_text(queries))
                 t_read += time.perf_counter() - t0
                 qpos = np.searchsorted(queries, cache.sample_query[samples])
-                for s, qi in zip(samples, qpos):
-                    img = cache.sample_image[s]
+                images = cache.sample_image[samples]
+                # samples are sorted by image: one product per image with all its queries
+                cuts = np.flatnonzero(np.diff(images)) + 1
+                for grp in np.split(np.arange(samples.size), cuts):
+                    img = images[grp[0]]
                     r0 = cache.candidate_offsets[img] - c0
                     r1 = cache.candidate_offsets[img + 1] - c0
-                    a[cache.iou_offsets[s]:cache.iou_offsets[s + 1]] = pair_dots(v, norm, r0, r1, text[qi])
+                    dots = image_dots(v, norm, r0, r1, text[qpos[grp]])
+                    for j, s in enumerate(samples[grp]):
+                        a[cache.iou_offsets[s]:cache.iou_offsets[s + 1]] = dots[:, :, j]
             bar.update(c1 - c0)
         bar.close()
         return Stats(

@@ -948,7 +948,7 @@ def count_images(preset, *, seed: int = 0, split_mode: str = "random", splits=No
 
 def _chunk_stats(chunk: SynthChunk):
     """Gram [n_cand, K+1, K+1] and per-pair dots [n_pairs, K+1] of a chunk, as `reduce_cache` computes them."""
-    from qmsr_oracle._stats import candidate_gram, pair_dots, unit_rows
+    from qmsr_oracle._stats import candidate_gram, image_dots, unit_rows
 
     K = chunk.experts.shape[1]
     # the stored dtype first, exactly as the cache holds the features
@@ -957,9 +957,16 @@ def _chunk_stats(chunk: SynthChunk):
     text = unit_rows(chunk.queries.text.astype(dtype, copy=False))
     starts = np.concatenate([[0], np.cumsum(chunk.counts)])
     a = np.empty((chunk.iou.shape[0], K + 1), dtype=np.float64)
-    for s in range(chunk.n_samples):
-        i = chunk.sample_image[s] - chunk.image_start
-        a[chunk.iou_offsets[s]:chunk.iou_offsets[s + 1]] = pair_dots(v, norm, starts[i], starts[i + 1], text[chunk.sample_query[s]])
+    # as reduce_cache does: one product per image with its samples' queries, in sample order
+    by_image = np.argsort(chunk.sample_image, kind="stable")
+    images = chunk.sample_image[by_image]
+    for grp in np.split(by_image, np.flatnonzero(np.diff(images)) + 1):
+        if grp.size == 0:
+            continue
+        i = chunk.sample_image[grp[0]] - chunk.image_start
+        dots = image_dots(v, norm, starts[i], starts[i + 1], text[chunk.sample_query[grp]])
+        for j, s in enumerate(grp):
+            a[chunk.iou_offsets[s]:chunk.iou_offsets[s + 1]] = dots[:, :, j]
     return gram, a
 
 
