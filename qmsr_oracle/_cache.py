@@ -278,7 +278,14 @@ def _as_str(v):
         with contextlib.suppress(UnicodeDecodeError):
             return bytes(v).decode("utf-8")
         return None
-    return str(v) if isinstance(v, str) else None
+    if isinstance(v, str):
+        # h5py decodes invalid UTF-8 with surrogateescape: such a name is not UTF-8
+        try:
+            v.encode("utf-8")
+        except UnicodeEncodeError:
+            return None
+        return v
+    return None
 
 
 def _show(v) -> str:
@@ -499,8 +506,11 @@ class CacheReader:
             self.iou_offsets, self.n_pairs, "the length of `samples/iou`"))
         check("samples/iou_offsets", _first_bad_length(
             np.diff(self.iou_offsets), self.candidate_counts, self.sample_image))
-        self.iou = _read_array(p, "samples/iou", iou, np.float32)
-        check("samples/iou", _first_bad_iou(self.iou))
+        # the range is checked on the stored values: a float64 1 + 2**-30 must not
+        # round into [0, 1] by the cast to float32
+        stored = _read_array(p, "samples/iou", iou, None)
+        check("samples/iou", _first_bad_iou(stored))
+        self.iou = stored if stored.dtype == np.float32 else _read_array(p, "samples/iou", iou, np.float32)
         self.query_labels = _read_strings(p, "queries/label", labels)
         self.image_ids = None if ids is None else _read_strings(p, "images/id", ids)
         self.has_split = split is not None

@@ -195,6 +195,10 @@ def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) ->
                         a[cache.iou_offsets[s]:cache.iou_offsets[s + 1]] = dots[:, :, j]
             bar.update(c1 - c0)
         bar.close()
+        # every text row must be valid, also those no sample uses (the format's rule)
+        unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
+        for r in range(0, unused.size, 4096):
+            cache.read_text(unused[r:r + 4096])
         return Stats(
             experts=tuple(cache.experts),
             gram=gram,
@@ -283,7 +287,12 @@ def file_format(path) -> str:
             fmt = f.attrs.get("format", "")
     except OSError:
         raise CacheError("not an HDF5 file or truncated", path=path) from None
-    return fmt.decode() if isinstance(fmt, bytes) else str(fmt)
+    if isinstance(fmt, (bytes, np.bytes_)):
+        try:
+            return bytes(fmt).decode("utf-8")
+        except UnicodeDecodeError:
+            raise CacheError("attribute is not valid UTF-8", path=path, dataset="format", attribute="format") from None
+    return str(fmt)
 
 
 def load_stats(path, *, progress: bool = False) -> Stats:

@@ -18,7 +18,7 @@ NDCG@10 of the ``raw`` space must match an independent computation.
 The number of cases per kind is printed at the end of the run by the last
 test, on the terminal, also without ``-s``:
 ``fuzz reader: N cases, M kinds (kind: n, ...); byte overwrites: ...``.
-Known gaps of the reader and the CLI are strict xfails in "known gaps" below.
+Gaps it found in the reader and the CLI (now fixed) are the `test_regression_*` tests below.
 
 Bounded time: ``derandomize=True`` (the same examples on every run, no
 example database), a fixed number of examples per kind (`EXAMPLES` for each
@@ -896,7 +896,7 @@ def test_valid_cache_reads_exact_values(variant, spec, chunk, data):
     CASES[f"valid:{variant}"] += 1
 
 
-# ----------------------------------------------------------------------------- known gaps
+# ----------------------------------------------------------------------------- regressions (gaps found by this suite, fixed)
 
 
 def _one_cache(tmp, **overrides):
@@ -907,11 +907,8 @@ def _one_cache(tmp, **overrides):
     return write_file(pathlib.Path(tmp) / "cache.h5", spec, a), a
 
 
-@pytest.mark.xfail(strict=True, reason="reader bug: `samples/iou` stored as float64 is cast to "
-                   "float32 before the [0, 1] check, so 1 + 2**-30 becomes 1.0 and -1e-60 "
-                   "becomes -0.0 and the file is accepted")
 @pytest.mark.parametrize("value", [1 + 2**-30, -1e-60])
-def test_float64_iou_just_outside_unit_interval_is_refused(value):
+def test_regression_float64_iou_just_outside_unit_interval_is_refused(value):
     with tempfile.TemporaryDirectory() as tmp:
         path, a = _one_cache(tmp)
         iou = a["iou"].astype(np.float64)
@@ -921,10 +918,7 @@ def test_float64_iou_just_outside_unit_interval_is_refused(value):
         assert_refused(path, ("samples/iou",), Hit(row=1), chunk=4)
 
 
-@pytest.mark.xfail(strict=True, reason="reader bug: h5py decodes a variable-length `experts` "
-                   "attribute with surrogateescape and `_as_str` accepts the resulting str, so "
-                   "names that are not UTF-8 pass (and `solve --out` later fails on them)")
-def test_experts_attribute_not_utf8_is_refused():
+def test_regression_experts_attribute_not_utf8_is_refused():
     with tempfile.TemporaryDirectory() as tmp:
         path, _ = _one_cache(tmp)
         with h5py.File(path, "r+") as f:
@@ -932,10 +926,7 @@ def test_experts_attribute_not_utf8_is_refused():
         assert_refused(path, ("experts",), Hit(), chunk=4)
 
 
-@pytest.mark.xfail(strict=True, reason="CLI gap (qmsr_oracle/_stats.py reduce_cache): only the "
-                   "text rows some sample uses are read, so a non-finite `queries/text` row no "
-                   "sample uses is never checked and `solve` exits 0")
-def test_unreferenced_text_row_nonfinite_fails_the_cli():
+def test_regression_unreferenced_text_row_nonfinite_fails_the_cli():
     with tempfile.TemporaryDirectory() as tmp:
         path, a = _one_cache(tmp, n_queries=4)
         unused = sorted(set(range(4)) - set(a["sample_query"].tolist()))
@@ -945,10 +936,7 @@ def test_unreferenced_text_row_nonfinite_fails_the_cli():
         assert_refused(path, ("queries/text",), Hit(row=unused[0]), chunk=4)
 
 
-@pytest.mark.xfail(strict=True, reason="CLI gap (qmsr_oracle/_stats.py file_format): a `format` "
-                   "attribute that is not UTF-8 raises UnicodeDecodeError in `fmt.decode()` before "
-                   "the reader runs, so the one line names no attribute")
-def test_format_attribute_not_utf8_names_the_attribute_in_cli():
+def test_regression_format_attribute_not_utf8_names_the_attribute_in_cli():
     with tempfile.TemporaryDirectory() as tmp:
         path, _ = _one_cache(tmp)
         with h5py.File(path, "r+") as f:
