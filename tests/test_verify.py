@@ -1,0 +1,159 @@
+"""`verify` re-scores targets from the cache's features and catches tampering."""
+
+from __future__ import annotations
+
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from qmsr_oracle._stats import reduce_cache
+from qmsr_oracle.cli import main
+from qmsr_oracle.oracle import solve_space
+from qmsr_oracle.spaces import parse_space
+from qmsr_oracle.targets import targets_of_run, write_targets
+from qmsr_oracle.verify import verify_targets
+from tests.cachegen import build_arrays, write_h5_cache
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    d = tmp_path_factory.mktemp("verify")
+    rng = np.random.default_rng(5)
+    arrays = build_arrays(rng, n_images=6, K=3, dim=12, spread=0.5, samples_per_image=2)
+    cache = write_h5_cache(d / "c.h5", arrays, dtype="float16")
+    stats = reduce_cache(cache)
+    out = {}
+    for space in ("single", "unrestricted"):
+        run = solve_space(stats, parse_space(space, stats.experts), split="all")
+        out[space] = write_targets(targets_of_run(run, cache_path=cache), d / f"t-{space}.h5")
+    return cache, out
+
+
+def _tampered(tmp_path, src, edit):
+    dst = tmp_path / "tampered.h5"
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        edit(f)
+    return dst
+
+
+def _moved_row(f):
+    """A pair row with a non-zero weight (so that tampering changes its score)."""
+    w = f["pairs/weights"][()]
+    return int(np.flatnonzero(w.sum(1) > 1e-3)[0])
+
+
+@pytest.mark.parametrize("space", ["single", "unrestricted"])
+def test_untampered_targets_verify(pair, space):
+    cache, targets = pair
+    r = verify_targets(cache, targets[space])
+    assert r.ok, r.verdict
+    assert r.verdict.startswith("verify: OK") and "\n" not in r.verdict
+    assert r.max_score_error < 1e-12
+
+
+def _edit_weight(f):
+    i = _moved_row(f)
+    w = f["pairs/weights"][()]
+    w[i] *= 0.5
+    f["pairs/weights"][...] = w
+
+
+def _edit_rho(f):
+    i = _moved_row(f)
+    rho = f["pairs/rho"][()]
+    rho[i] += 1e-6
+    f["pairs/rho"][...] = rho
+
+
+def _edit_q(f):
+    i = _moved_row(f)
+    q = f["pairs/q"][()]
+    q[i, 0] += 0.01
+    f["pairs/q"][...] = q
+
+
+def _edit_score(f):
+    s = f["pairs/score"][()]
+    s[3] += 1e-7
+    f["pairs/score"][...] = s
+
+
+def _edit_ndcg(f):
+    n = f["samples/ndcg@10"][()]
+    i = int(np.flatnonzero(np.isfinite(n))[0])
+    n[i] -= 1e-6
+    f["samples/ndcg@10"][...] = n
+
+
+def _edit_two_experts(f):
+    w = f["pairs/weights"][()]
+    i = _moved_row(f)
+    w[i] = 0.0
+    w[i, :2] = 0.3
+    f["pairs/weights"][...] = w
+    f["pairs/rho"][i] = w[i].sum()
+    q = f["pairs/q"][()]
+    q[i] = w[i] / w[i].sum()
+    f["pairs/q"][...] = q
+
+
+def _edit_outside_simplex(f):
+    w = f["pairs/weights"][()]
+    w[0] = [0.7, 0.6, 0.0]
+    f["pairs/weights"][...] = w
+
+
+def _edit_bound(f):
+    b = f["samples/bound@10"][()]
+    i = int(np.flatnonzero(np.isfinite(b))[0])
+    b[i] = f["samples/ndcg@10"][i] - 0.01
+    f["samples/bound@10"][...] = b
+
+
+@pytest.mark.parametrize("space, edit, problem", [
+    ("unrestricted", _edit_weight, "`pairs/rho` differs from the row sum of `pairs/weights`"),
+    ("unrestricted", _edit_rho, "`pairs/rho` differs from the row sum of `pairs/weights`"),
+    ("unrestricted", _edit_q, "`pairs/q` differs from W / rho"),
+    ("unrestricted", _edit_score, "`pairs/score` differs from the score re-computed"),
+    ("unrestricted", _edit_ndcg, "`samples/ndcg@10` differs from the NDCG@10 of the re-scored pairs"),
+    ("unrestricted", _edit_outside_simplex, "`pairs/weights`: row sum above 1"),
+    ("unrestricted", _edit_bound, "`samples/ndcg@10` exceeds the certified `samples/bound@10`"),
+    ("single", _edit_two_experts, "`pairs/weights`: more than one expert in a `single` row"),
+])
+def test_each_kind_of_tampering_is_caught(tmp_path, pair, space, edit, problem):
+    cache, targets = pair
+    r = verify_targets(cache, _tampered(tmp_path, targets[space], edit))
+    assert not r.ok
+    assert any(p.startswith(problem) for p in r.problems), r.problems
+    assert r.verdict.startswith("verify: FAILED") and "\n" not in r.verdict
+
+
+def test_consistent_tampering_of_weights_is_caught_by_rescoring(tmp_path, pair):
+    """Weights, rho and q edited consistently: only re-scoring the features can tell."""
+    cache, targets = pair
+
+    def edit(f):
+        i = _moved_row(f)
+        w = f["pairs/weights"][()]
+        w[i] *= 0.5
+        f["pairs/weights"][...] = w
+        f["pairs/rho"][i] = w[i].sum()
+
+    r = verify_targets(cache, _tampered(tmp_path, targets["unrestricted"], edit))
+    assert not r.ok and any(p.startswith("`pairs/score` differs") for p in r.problems), r.problems
+
+
+def test_verify_cli_exit_codes(tmp_path, capsys, pair):
+    cache, targets = pair
+    assert main(["verify", "--cache", str(cache), "--targets", str(targets["single"])]) == 0
+    assert capsys.readouterr().out.startswith("verify: OK")
+    bad = _tampered(tmp_path, targets["single"], _edit_score)
+    assert main(["verify", "--cache", str(cache), "--targets", str(bad)]) == 1
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1 and out.startswith("verify: FAILED")
+    assert main(["verify", "--cache", str(cache), "--targets", str(cache)]) == 2  # not a targets file
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "qmsr-targets" in err
