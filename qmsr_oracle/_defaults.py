@@ -21,8 +21,12 @@ def data_home() -> pathlib.Path:
     return pathlib.Path(home) if home else pathlib.Path.home() / ".cache" / "qmsr-oracle"
 
 
-def default_cache(*, progress: bool = True) -> pathlib.Path:
-    """Path of the default cache, generating it on first use."""
+def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.Path:
+    """Path of the default data, generating it on first use.
+
+    With ``statistics`` (what the oracle commands use), the path of its
+    statistics file, reduced once next to the cache (whose path it records).
+    """
     from qmsr_oracle import synth
 
     home = data_home()
@@ -34,4 +38,11 @@ def default_cache(*, progress: bool = True) -> pathlib.Path:
             print(f"qmsr-oracle: generating the built-in default data (`{DEFAULT_PRESET}` preset, seed {DEFAULT_SEED}) "
                   f"into {path} (once)", file=sys.stderr)
         synth.generate(DEFAULT_PRESET, seed=DEFAULT_SEED, out=path, progress=progress)
-    return path
+    if not statistics:
+        return path
+    stats_path = path.with_name(path.stem + ".stats.h5")
+    if not stats_path.exists():
+        from qmsr_oracle._stats import reduce_cache, write_stats
+
+        write_stats(reduce_cache(path, progress=progress), stats_path)
+    return stats_path
