@@ -980,7 +980,7 @@ def test_zz_case_counts(request, pytestconfig):
     selected = set()
     for item in request.session.items:
         name = getattr(item, "originalname", item.name)
-        if item.module is request.module and name in FUZZ_TESTS:
+        if getattr(item, "module", None) is request.module and name in FUZZ_TESTS:
             callspec = getattr(item, "callspec", None)
             selected.add(FUZZ_TESTS[name](callspec.params if callspec else {}))
     if not selected:
