@@ -29,7 +29,9 @@ from __future__ import annotations
 import os
 import pathlib
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import h5py
@@ -147,16 +149,19 @@ def image_dots(v, norm, r0: int, r1: int, text_unit: np.ndarray) -> np.ndarray:
     vi = v[r0:r1].numpy()
     n, k1, d = vi.shape
     text_unit = np.asarray(text_unit, dtype=np.float64)
-    dots = (vi.reshape(n * k1, d) @ text_unit.T).reshape(n, k1, -1)
+    # explicit m: `-1` cannot be inferred for an image without candidates (n = 0)
+    dots = (vi.reshape(n * k1, d) @ text_unit.T).reshape(n, k1, text_unit.shape[0])
     return dots / norm[r0:r1].numpy()[:, :, None]
 
 
-def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) -> Stats:
+def reduce_cache(path, *, max_candidates: int = 4096, n_jobs: int = 1, progress: bool = False) -> Stats:
     """Reduce a v1 cache to its sufficient statistics, streaming over images.
 
     Memory is bounded by ``max_candidates`` feature rows (in float64) at a
     time. An image shared by several queries is reduced once (its Gram), and
     its dot products with all its queries' texts come from one product.
+    ``n_jobs`` threads reduce chunks in parallel (reads are serialised); each
+    chunk fills its own rows, so the result does not depend on ``n_jobs``.
     """
     with open_cache(path) as cache:
         K, n_pairs = cache.K, cache.n_pairs
@@ -166,22 +171,24 @@ def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) ->
         image_sorted = cache.sample_image[by_image]
         chunks = list(cache.iter_image_chunks(max_candidates=max_candidates))
         bar = progress_bar(total=cache.n_candidates, desc="reduce", unit="cand", enable=progress)
-        t_read = 0.0
         t_start = time.perf_counter()
-        for i0, i1 in chunks:
+        read_lock = threading.Lock()
+
+        def reduce_chunk(bounds):
+            i0, i1 = bounds
             c0, c1 = int(cache.candidate_offsets[i0]), int(cache.candidate_offsets[i1])
             t0 = time.perf_counter()
-            raw, experts = cache.read_candidates(c0, c1, dtype=None)
-            t_read += time.perf_counter() - t0
-            gram[c0:c1], v, norm = candidate_gram(raw, experts)
-            del raw, experts
             lo, hi = np.searchsorted(image_sorted, [i0, i1])
             samples = by_image[lo:hi]
+            queries = np.unique(cache.sample_query[samples])
+            with read_lock:  # HDF5 reads are serialised; the arithmetic below runs in parallel
+                raw, experts = cache.read_candidates(c0, c1, dtype=None)
+                text = cache.read_text(queries) if samples.size else None
+            t_read = time.perf_counter() - t0
+            gram[c0:c1], v, norm = candidate_gram(raw, experts)
+            del raw, experts
             if samples.size:
-                queries = np.unique(cache.sample_query[samples])
-                t0 = time.perf_counter()
-                text = unit_rows(cache.read_text(queries))
-                t_read += time.perf_counter() - t0
+                text = unit_rows(text)
                 qpos = np.searchsorted(queries, cache.sample_query[samples])
                 images = cache.sample_image[samples]
                 # samples are sorted by image: one product per image with all its queries
@@ -193,7 +200,14 @@ def reduce_cache(path, *, max_candidates: int = 4096, progress: bool = False) ->
                     dots = image_dots(v, norm, r0, r1, text[qpos[grp]])
                     for j, s in enumerate(samples[grp]):
                         a[cache.iou_offsets[s]:cache.iou_offsets[s + 1]] = dots[:, :, j]
-            bar.update(c1 - c0)
+            return c1 - c0, t_read
+
+        t_read = 0.0
+        with ThreadPoolExecutor(max_workers=max(1, int(n_jobs))) as pool:
+            # each chunk fills its own rows: the numbers do not depend on n_jobs
+            for n_done, t in pool.map(reduce_chunk, chunks):
+                t_read += t
+                bar.update(n_done)
         bar.close()
         # every text row must be valid, also those no sample uses (the format's rule)
         unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
