@@ -79,6 +79,8 @@ def run_json(run, *, seconds, cache) -> dict:
         out["bound@10"] = run.mean_bound
         out["n_tight"] = run.n_tight
         out["separation_tol"] = SEPARATION_TOL
+        out["n_certified"] = int(np.isfinite(run.bound).sum())
+        out["n_uncertified"] = run.n_uncertified
     out["n_degenerate"] = run.n_degenerate
     out["status"] = run.status
     out["timings"] = {k: round(v, 6) for k, v in run.timings.items()}
@@ -88,7 +90,7 @@ def run_json(run, *, seconds, cache) -> dict:
 
 def cmd_solve(args) -> int:
     from qmsr_oracle._stats import load_stats
-    from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
     from qmsr_oracle.spaces import parse_space
     from qmsr_oracle.targets import targets_of_run, write_targets
 
@@ -120,7 +122,10 @@ def cmd_solve(args) -> int:
         print(f"{'N@5':>8} {'N@10':>8} {'Top1':>8} {'R@1':>8} {'R@3':>8}")
         print(" ".join(f"{_fmt(m[key]):>8}" for key in ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")))
         if run.bound is not None:
-            print(f"certified optimum NDCG@10 {_fmt(run.mean_bound)}; samples with separations < 1e-9: {run.n_tight}")
+            n_cert = int(np.isfinite(run.bound).sum())
+            print(f"certified optimum NDCG@10 {_fmt(run.mean_bound)} (mean over {n_cert} certified samples); "
+                  f"samples with separations < {SEPARATION_TOL:g}: {run.n_tight}"
+                  + (f"; uncertified (search limit): {run.n_uncertified}" if run.n_uncertified else ""))
         if run.n_degenerate:
             print(f"warning: {run.n_degenerate} degenerate samples kept Raw (origin in the hull)")
         if out is not None:

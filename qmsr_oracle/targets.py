@@ -65,7 +65,8 @@ def targets_of_run(run, *, cache_path=None) -> Targets:
 
     rho = run.weights.sum(axis=1)
     attrs = {"split": run.split, "separation_tol": SEPARATION_TOL, "n_tight": run.n_tight,
-             "n_degenerate": run.n_degenerate, "cache": str(cache_path or "")}
+             "n_degenerate": run.n_degenerate, "n_uncertified": getattr(run, "n_uncertified", 0),
+             "cache": str(cache_path or "")}
     return Targets(space=run.space.label, solver=run.solver, experts=tuple(run.space.experts),
                    allowed=tuple(run.space.allowed), index=run.samples, ndcg=run.ndcg,
                    bound=run.bound, offsets=run.pair_offsets, weights=run.weights, rho=rho,
