@@ -19,6 +19,19 @@ GROUP = 512
 
 
 def run_surrogate(space, G, a, iou, offsets, *, rng=None, progress=False, device="cpu", **options):
+    import torch
+
+    threads = torch.get_num_threads()
+    if device == "cpu":
+        # many small element-wise ops: one thread is faster than two on a shared 2-core machine
+        torch.set_num_threads(1)
+    try:
+        return _run(space, G, a, iou, offsets, rng=rng, progress=progress, device=device, **options)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(space, G, a, iou, offsets, *, rng, progress, device, **options):
     n = offsets.size - 1
     K1 = a.shape[1]
     counts = np.diff(offsets)

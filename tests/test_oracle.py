@@ -90,3 +90,22 @@ def test_distillation_targets_library_call(oracle_cache):
     t = distillation_targets(path, space="unrestricted", split="train")
     np.testing.assert_array_equal(t.index, np.flatnonzero(np.asarray(arrays["split"]) == "train"))
     assert t.bound is not None and t.offsets[-1] == t.weights.shape[0] == t.q.shape[0]
+
+
+@pytest.mark.parametrize("space", ["single", "unrestricted"])
+def test_surrogate_run_never_beats_the_certificate_and_writes_targets(tmp_path, oracle_cache, space):
+    path, _, stats = oracle_cache
+    sp = parse_space(space, stats.experts)
+    exact = solve_space(stats, sp, split="all")
+    sur = solve_space(stats, sp, solver="surrogate", split="all", max_iter=40)
+    ok = np.isfinite(exact.bound)
+    assert sur.solver == "surrogate" and sur.bound is None
+    assert np.all(sur.ndcg[ok] <= exact.bound[ok] + 1e-12)
+    raw = solve_space(stats, parse_space("raw", stats.experts), split="all")
+    assert np.all(sur.ndcg[ok] >= raw.ndcg[ok] - 1e-12)  # best iterate kept, never below Raw
+    if space == "single":
+        assert np.all((sur.weights > 0).sum(1) <= 1)
+    out = write_targets(targets_of_run(sur, cache_path=path), tmp_path / "s.h5")
+    t = read_targets(out)
+    assert t.solver == "surrogate" and t.bound is None
+    assert verify_targets(path, out).ok
