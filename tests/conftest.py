@@ -14,3 +14,16 @@ def small_cache(tmp_path):
     rng = np.random.default_rng(20261213)
     arrays = build_arrays(rng)
     return write_h5_cache(tmp_path / "cache.h5", arrays), arrays
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Print the largest deviations the cross-checks recorded (``record_property``)."""
+    lines = []
+    for rep in terminalreporter.stats.get("passed", []):
+        for name, value in getattr(rep, "user_properties", []):
+            shown = f"{value:.3g}" if isinstance(value, float) else str(value)
+            lines.append(f"{rep.nodeid}: {name} = {shown}")
+    if lines:
+        terminalreporter.section("largest deviations from the independent references")
+        for line in lines:
+            terminalreporter.write_line(line)
