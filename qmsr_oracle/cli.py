@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 
+from qmsr_oracle._jsonutil import clean_json
+
 __all__ = ["main", "build_parser"]
 
 EXIT_USAGE = 2
@@ -49,16 +51,6 @@ def _fmt(x) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4f}"
 
 
-def _nan_to_none(x):
-    if isinstance(x, dict):
-        return {k: _nan_to_none(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_nan_to_none(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return None if math.isnan(float(x)) else float(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
 
 
 def run_json(run, *, seconds, cache) -> dict:
@@ -85,7 +77,7 @@ def run_json(run, *, seconds, cache) -> dict:
     out["status"] = run.status
     out["timings"] = {k: round(v, 6) for k, v in run.timings.items()}
     out["cache"] = str(cache)
-    return _nan_to_none(out)
+    return clean_json(out)
 
 
 def cmd_solve(args) -> int:
@@ -182,7 +174,7 @@ def cmd_verify(args) -> int:
     report = verify_targets(args.cache, args.targets, tol=args.tol)
     print(report.verdict)
     if args.json:
-        print(json.dumps(_nan_to_none(report.as_dict())))
+        print(json.dumps(clean_json(report.as_dict())))
     return 0 if report.ok else 1
 
 

@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 
+from qmsr_oracle._jsonutil import clean_json
+
 from qmsr_oracle._stats import load_stats
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
 from qmsr_oracle.spaces import parse_space
@@ -32,16 +34,6 @@ def _f(x, nd=4):
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
 
-def _clean(x):
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return None if math.isnan(float(x)) else float(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
 
 
 def gain_coverage(raw: float, single: float, unrestricted: float) -> float:
@@ -58,7 +50,7 @@ def _write(out_dir: pathlib.Path, stem: str, md: str, data: dict) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     md_path, js_path = out_dir / f"{stem}.md", out_dir / f"{stem}.json"
     md_path.write_text(md)
-    js_path.write_text(json.dumps(_clean(data), indent=2) + "\n")
+    js_path.write_text(json.dumps(clean_json(data), indent=2) + "\n")
     return {"markdown": md_path, "json": js_path}
 
 
