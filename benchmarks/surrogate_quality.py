@@ -20,7 +20,7 @@ import numpy as np
 
 from benchmarks._common import machine, peak_rss_gb
 from benchmarks.oracle_speed import _baseline
-from qmsr_oracle._stats import reduce_cache
+from qmsr_oracle._stats import load_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
 
@@ -46,7 +46,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     cache = pathlib.Path(args.cache)
     rng = np.random.default_rng(args.seed)
-    stats = reduce_cache(cache)
+    stats = load_stats(cache)  # a cache, or its statistics file
+    features = stats.cache_path or cache  # the baseline needs the D-dimensional features
     rows = stats.select(args.split)
     warm = rows[:32]
     for sp in ("single", "unrestricted"):  # warm-up
@@ -91,8 +92,8 @@ def main(argv=None):
                              "ndcg@10": su.summary.metrics["ndcg@10"], "exact": ex.mean_bound})
     scored = [s for s in rows if stats.iou[stats.iou_offsets[s]:stats.iou_offsets[s + 1]].max() > 0]
     bsub = np.sort(rng.choice(scored, size=min(args.baseline_samples, len(scored)), replace=False))
-    _baseline(cache, bsub[:2], steps=5, rng=rng)
-    b_nd, b_s = _baseline(cache, bsub, steps=200, rng=rng)
+    _baseline(features, bsub[:2], steps=5, rng=rng)
+    b_nd, b_s = _baseline(features, bsub, steps=200, rng=rng)
     t0 = time.perf_counter()
     su_b = solve_space(stats, parse_space("unrestricted", stats.experts), solver="surrogate", samples=bsub, rng=args.seed)
     t_sub = (time.perf_counter() - t0) / bsub.size
