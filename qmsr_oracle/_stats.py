@@ -132,9 +132,12 @@ def candidate_gram(raw: np.ndarray, experts: np.ndarray):
     :func:`image_dots`.
     """
     n, D = raw.shape
-    v = torch.empty((n, experts.shape[1] + 1, D), dtype=torch.float64)
-    v[:, 0] = torch.from_numpy(np.ascontiguousarray(raw))
-    v[:, 1:] = torch.from_numpy(np.ascontiguousarray(experts))
+    # numpy's float16/float32 -> float64 fill is the fastest here; torch's
+    # batched product then runs on the same memory (no copy)
+    vn = np.empty((n, experts.shape[1] + 1, D), dtype=np.float64)
+    vn[:, 0] = raw
+    vn[:, 1:] = experts
+    v = torch.from_numpy(vn)
     g = torch.bmm(v, v.transpose(1, 2))
     norm = torch.sqrt(torch.diagonal(g, dim1=1, dim2=2))
     g /= norm[:, :, None] * norm[:, None, :]
