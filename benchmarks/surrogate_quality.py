@@ -73,13 +73,15 @@ def main(argv=None):
             full[f"coverage_{solver}"] = (s - r) / (u - r)
     # ablation on a seeded subsample: gamma, annealing, restarts, iterations
     sub = np.sort(rng.choice(rows, size=min(args.ablation_samples, rows.size), replace=False))
+    # the kernel's defaults: gamma 500, 150 iterations, lr 0.2, no restarts
     settings = [
-        ("gamma 10, 200 it", dict(gamma=10.0, max_iter=200)),
-        ("gamma 50, 200 it (default)", dict()),
-        ("gamma 200, 200 it", dict(gamma=200.0, max_iter=200)),
-        ("anneal 10→200, 200 it", dict(gamma=10.0, gamma_final=200.0, max_iter=200)),
-        ("gamma 50, 50 it", dict(max_iter=50)),
-        ("gamma 50, 200 it, 2 restarts", dict(restarts=2)),
+        ("gamma 10", dict(gamma=10.0)),
+        ("gamma 50", dict(gamma=50.0)),
+        ("gamma 500 (default)", dict()),
+        ("gamma 2000", dict(gamma=2000.0)),
+        ("anneal gamma 50→2000", dict(gamma=50.0, gamma_final=2000.0)),
+        ("gamma 500, 50 iterations", dict(max_iter=50)),
+        ("gamma 500, 2 restarts", dict(restarts=2)),
     ]
     ablation = []
     for sp in ("single", "unrestricted"):
@@ -93,7 +95,7 @@ def main(argv=None):
     scored = [s for s in rows if stats.iou[stats.iou_offsets[s]:stats.iou_offsets[s + 1]].max() > 0]
     bsub = np.sort(rng.choice(scored, size=min(args.baseline_samples, len(scored)), replace=False))
     _baseline(features, bsub[:2], steps=5, rng=rng)
-    b_nd, b_s = _baseline(features, bsub, steps=200, rng=rng)
+    b_nd, b_s = _baseline(features, bsub, steps=150, rng=rng)
     t0 = time.perf_counter()
     su_b = solve_space(stats, parse_space("unrestricted", stats.experts), solver="surrogate", samples=bsub, rng=args.seed)
     t_sub = (time.perf_counter() - t0) / bsub.size
@@ -120,7 +122,7 @@ def main(argv=None):
         print(f"| {a['space']} | {a['setting']} | {a['ndcg@10']:.4f} | {a['ratio_of_means'] * 100:.1f}% | "
               f"{a['share_optimal'] * 100:.1f}% | {a['seconds']:.1f} |")
     b = report["baseline"]
-    print(f"\nplain baseline ({b['n']} samples, 200 Adam steps on D-dim features): {b['seconds_per_sample']:.3f} s/sample, "
+    print(f"\nplain baseline ({b['n']} samples, 150 Adam steps on D-dim features): {b['seconds_per_sample']:.3f} s/sample, "
           f"NDCG@10 {b['ndcg@10']:.4f}; batched surrogate on the same samples {b['batched_surrogate_seconds_per_sample_same_samples'] * 1e3:.1f} ms/sample, "
           f"NDCG@10 {b['batched_surrogate_ndcg@10_same_samples']:.4f}")
 
