@@ -163,15 +163,16 @@ def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyRepo
                 bad(fin & (ndcg > t.bound + tol), "`samples/ndcg@10` exceeds the certified `samples/bound@10`")
                 n_below = int(np.sum(fin & (ndcg < t.bound - tol)))
         return _report(problems, n, n_pairs, float(np.nanmax(err)) if err.size else 0.0,
-                       float(np.nanmax(nerr)) if nerr.size else 0.0, n_below)
+                       float(np.nanmax(nerr)) if nerr.size else 0.0, n_below, tol)
 
 
-def _report(problems, n, n_pairs, max_err=float("nan"), max_nerr=float("nan"), n_below=0) -> VerifyReport:
+def _report(problems, n, n_pairs, max_err=float("nan"), max_nerr=float("nan"), n_below=0, tol=1e-9) -> VerifyReport:
     if problems:
         verdict = f"verify: FAILED — {len(problems)} problem(s): " + "; ".join(problems)
     else:
         verdict = (f"verify: OK — {n} samples, {n_pairs} pairs: feasible, consistent, scores reproduced "
                    f"(max error {max_err:.1e}) and NDCG@10 reproduced (max error {max_nerr:.1e})"
-                   + (f"; {n_below} samples below their certified bound" if n_below else ""))
+                   + (f"; {n_below} samples below their certified bound" if n_below else "")
+                   + f"; tolerance {tol:g}")
     return VerifyReport(ok=not problems, verdict=verdict, problems=problems, n_samples=n, n_pairs=n_pairs,
                         max_score_error=max_err, max_ndcg_error=max_nerr, n_below_bound=n_below)
