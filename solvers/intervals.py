@@ -219,13 +219,7 @@ def _nnls_gram_batch_iv(G, b, allowed, max_iter, tol):
     G, b = _gram_batch(G, b, "b")
     N, n = b.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=False)
-    if max_iter is None:
-        max_iter = 10 * n
-    if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
-        raise ValueError(f"`max_iter` must be a positive integer; found {max_iter!r}")
-    if not (np.isfinite(tol) and tol >= 0):
-        raise ValueError(f"`tol` must be finite and >= 0; found {tol!r}")
-    return G, b, allowed, int(max_iter), float(tol)
+    return G, b, allowed, _check_max_iter(max_iter, n), _check_tol(tol)
 
 
 def _check_tol(tol) -> float:
@@ -234,15 +228,20 @@ def _check_tol(tol) -> float:
     return float(tol)
 
 
-def _hull_intervals_iv(G, a, allowed, tol, max_iter):
-    G, a = _gram_batch(G, a, "a")
-    N, n = a.shape
-    allowed = _allowed_batch(allowed, N, n, raw_required=True)
+def _check_max_iter(max_iter, n) -> int:
+    """``max_iter`` as an int (``None``: 10 n, Lawson-Hanson's usual bound)."""
     if max_iter is None:
         max_iter = 10 * n
     if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
         raise ValueError(f"`max_iter` must be a positive integer; found {max_iter!r}")
-    return G, a, allowed, _check_tol(tol), int(max_iter)
+    return int(max_iter)
+
+
+def _hull_intervals_iv(G, a, allowed, tol, max_iter):
+    G, a = _gram_batch(G, a, "a")
+    N, n = a.shape
+    allowed = _allowed_batch(allowed, N, n, raw_required=True)
+    return G, a, allowed, _check_tol(tol), _check_max_iter(max_iter, n)
 
 
 def _segment_intervals_iv(G, a, allowed, tol):
