@@ -21,28 +21,46 @@ def data_home() -> pathlib.Path:
     return pathlib.Path(home) if home else pathlib.Path.home() / ".cache" / "qmsr-oracle"
 
 
+def _check_home(home: pathlib.Path, path: pathlib.Path) -> None:
+    """Refuse, before generating anything, a home the default data cannot be written to."""
+    from qmsr_oracle._atomic import OutputError, check_out_dir, check_out_file
+
+    try:
+        check_out_dir(home, what="`QMSR_ORACLE_HOME`")
+        if home.exists():
+            check_out_file(path, what="`QMSR_ORACLE_HOME`: the default data")
+    except OutputError as exc:
+        raise OutputError(f"{exc}; set QMSR_ORACLE_HOME to a writable folder or pass --cache") from None
+
+
 def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.Path:
     """Path of the default data, generating it on first use.
 
     With ``statistics`` (what the oracle commands use), the path of its
     statistics file, reduced once next to the cache (whose path it records).
+
+    The one-line notice that the data is being generated is printed on
+    stderr whatever ``progress`` says (it explains a long first run);
+    ``progress`` only switches the bars. A home that cannot be written is
+    refused (:class:`~qmsr_oracle._atomic.OutputError`) before any work.
     """
     from qmsr_oracle import synth
 
     home = data_home()
     version = getattr(synth, "GENERATOR_VERSION", 1)
     path = home / f"{DEFAULT_PRESET}-seed{DEFAULT_SEED}-v{version}.h5"
+    stats_path = path.with_name(path.stem + ".stats.h5")
     if not path.exists():
+        _check_home(home, path)
         home.mkdir(parents=True, exist_ok=True)
-        if progress:
-            print(f"qmsr-oracle: generating the built-in default data (`{DEFAULT_PRESET}` preset, seed {DEFAULT_SEED}) "
-                  f"into {path} (once)", file=sys.stderr)
+        print(f"qmsr-oracle: generating the built-in default data (`{DEFAULT_PRESET}` preset, seed {DEFAULT_SEED}) "
+              f"into {path} (once)", file=sys.stderr)
         synth.generate(DEFAULT_PRESET, seed=DEFAULT_SEED, out=path, progress=progress)
     if not statistics:
         return path
-    stats_path = path.with_name(path.stem + ".stats.h5")
     if not stats_path.exists():
         from qmsr_oracle._stats import reduce_cache, write_stats
 
+        _check_home(home, stats_path)
         write_stats(reduce_cache(path, progress=progress), stats_path)
     return stats_path

@@ -1,4 +1,9 @@
-"""Progress bars on stderr (tqdm), silent when disabled or not a terminal."""
+"""Progress bars on stderr (tqdm), only where someone can watch them.
+
+A bar is drawn only when it is enabled *and* stderr is a terminal (or a
+Jupyter kernel, where tqdm draws a widget). With stderr redirected to a file
+or a pipe, nothing is drawn: no ``\\r`` redraws end up in logs.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +11,21 @@ import sys
 
 from tqdm.auto import tqdm
 
-__all__ = ["progress_bar"]
+__all__ = ["progress_bar", "interactive"]
+
+
+def interactive(stream=None) -> bool:
+    """Whether progress drawn on ``stream`` (default stderr) is seen live."""
+    stream = sys.stderr if stream is None else stream
+    try:
+        if stream.isatty():
+            return True
+    except (AttributeError, ValueError):
+        return False
+    return "ipykernel" in sys.modules
 
 
 def progress_bar(*, total=None, desc="", unit="it", enable=True):
-    """A tqdm bar on stderr; a no-op bar when ``enable`` is false."""
-    return tqdm(total=total, desc=desc, unit=unit, disable=not enable, file=sys.stderr,
+    """A tqdm bar on stderr; a no-op bar when disabled or stderr is not interactive."""
+    return tqdm(total=total, desc=desc, unit=unit, disable=not (enable and interactive()), file=sys.stderr,
                 leave=False, dynamic_ncols=True, mininterval=0.5)

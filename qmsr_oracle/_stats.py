@@ -26,9 +26,7 @@ the cache's index datasets (``images/candidate_offsets``, ``samples/image``,
 
 from __future__ import annotations
 
-import os
 import pathlib
-import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -245,10 +243,10 @@ _STRINGS = {"samples/split": "split", "samples/source": "source", "queries/label
 
 def write_stats(stats: Stats, out) -> pathlib.Path:
     """Write ``stats`` to ``out`` atomically (temporary file, then rename)."""
+    from qmsr_oracle._atomic import atomic_output
+
     out = pathlib.Path(out)
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent or ".")
-    os.close(fd)
-    try:
+    with atomic_output(out) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = STATS_FORMAT
             f.attrs["version"] = STATS_VERSION
@@ -260,10 +258,6 @@ def write_stats(stats: Stats, out) -> pathlib.Path:
                 f.create_dataset(name, data=getattr(stats, attr))
             for name, attr in _STRINGS.items():
                 f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=object), dtype=h5py.string_dtype())
-        os.replace(tmp, out)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
     return out
 
 

@@ -1,8 +1,19 @@
 """The ``qmsr-oracle`` command line.
 
 Subcommands: ``synth``, ``reduce``, ``solve``, ``report baselines``,
-``report coverage``, ``verify``. User errors (bad input, invalid caches)
-print one line on stderr and exit with status 2; never a traceback.
+``report coverage``, ``verify``.
+
+* Every user error (a bad argument, an invalid cache, an output path that
+  cannot be written) prints **one line** on stderr and exits with status 2;
+  never a traceback. Argument errors name the subcommand and its ``--help``
+  instead of printing the usage block.
+* Output paths are checked before any work starts, and nothing is created
+  when a command fails (see :mod:`qmsr_oracle._atomic`).
+* Progress bars are drawn only when stderr is a terminal (``--quiet``: never).
+* A closed stdout (``qmsr-oracle solve ... | head -1``) ends the command
+  quietly with status 141, what a shell reports for a program killed by
+  SIGPIPE (``yes | head -1``); Ctrl-C prints ``interrupted`` on its own line
+  and exits with 130.
 """
 
 from __future__ import annotations
@@ -10,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import pathlib
 import sys
 import time
@@ -21,10 +33,20 @@ from qmsr_oracle._jsonutil import clean_json
 __all__ = ["main", "build_parser"]
 
 EXIT_USAGE = 2
+EXIT_BROKEN_PIPE = 128 + 13  # SIGPIPE, as the shell reports for `yes | head -1`
+EXIT_INTERRUPTED = 130
+SPLITS = ("test", "train", "val", "all")
 
 
 class UserError(ValueError):
     """An error in the command's arguments (printed as one line, exit 2)."""
+
+
+def _progress(args) -> bool:
+    """Progress bars: not with ``--quiet``, and only when stderr is a terminal."""
+    from qmsr_oracle._progress import interactive
+
+    return not getattr(args, "quiet", False) and interactive()
 
 
 def _resolve_input(args) -> pathlib.Path:
@@ -32,25 +54,72 @@ def _resolve_input(args) -> pathlib.Path:
 
     if getattr(args, "cache", None):
         return pathlib.Path(args.cache)
-    return default_cache(progress=not getattr(args, "quiet", False))
+    return default_cache(progress=_progress(args))
 
 
 def _check_out(out, *inputs) -> pathlib.Path | None:
+    """``--out`` as a file: writable, and not one of the inputs (checked before any work)."""
+    from qmsr_oracle._atomic import check_out_file
+
     if out is None:
         return None
-    out = pathlib.Path(out)
+    out = check_out_file(out)
     for inp in inputs:
         if inp is not None and pathlib.Path(inp).exists() and out.exists() and out.resolve() == pathlib.Path(inp).resolve():
             raise UserError(f"`--out` {out} is an input of this command; refusing to overwrite it")
-    if not out.parent.exists():
-        raise UserError(f"`--out`: folder {out.parent} does not exist")
     return out
+
+
+def _check_split(stats, split: str, src) -> None:
+    if stats.select(split).size == 0:
+        raise UserError(f"`--split`: split '{split}' has no samples in {src}")
+
+
+def _check_space_args(args) -> None:
+    """Space name syntax and ``--experts`` combinations, before any data is read."""
+    from qmsr_oracle.spaces import SPACES, space_names
+
+    base, _, arg = args.space.partition(":")
+    if base not in SPACES:
+        raise UserError(f"`--space`: unknown space `{args.space}`; choose one of {', '.join(space_names())}")
+    if args.experts is None:
+        return
+    names = [e.strip() for e in args.experts.split(",") if e.strip()]
+    if not names:
+        raise UserError(f"`--experts`: empty expert list `{args.experts}`; give one or more comma-separated expert names")
+    if base in ("raw", "fixed"):
+        raise UserError(f"`--experts` does not apply to `--space {args.space}` "
+                        f"({'Raw uses no expert' if base == 'raw' else 'it names its one expert'}); "
+                        "it restricts single, unrestricted and uniform")
+
+
+def _check_device(device: str) -> None:
+    """A torch device this machine can use (before any work)."""
+    if device == "cpu":
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise UserError(f"`--device`: `{device}` is not a torch device (cpu, cuda, cuda:1, ...)") from None
+    if dev.type == "cuda":
+        if not torch.backends.cuda.is_built():
+            raise UserError(f"`--device {device}`: this torch build has no CUDA support; use --device cpu "
+                            "or install a CUDA build of torch")
+        if not torch.cuda.is_available():
+            raise UserError(f"`--device {device}`: no CUDA GPU is visible to torch; use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise UserError(f"`--device {device}`: only {torch.cuda.device_count()} CUDA device(s) visible")
+    try:
+        torch.empty(1, device=dev)
+    except Exception as exc:  # noqa: BLE001 - any backend failure is the user's device choice
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"`--device {device}`: cannot use it ({reason})") from None
 
 
 def _fmt(x) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4f}"
-
-
 
 
 def run_json(run, *, seconds, cache) -> dict:
@@ -87,17 +156,21 @@ def cmd_solve(args) -> int:
     from qmsr_oracle.targets import targets_of_run, write_targets
 
     t_start = time.perf_counter()
+    _check_space_args(args)
+    _check_device(args.device)
+    _check_out(args.out, args.cache)
     src = _resolve_input(args)
     out = _check_out(args.out, src)
     t0 = time.perf_counter()
-    stats = load_stats(src, progress=not args.quiet)
+    stats = load_stats(src, progress=_progress(args))
     t_read = time.perf_counter() - t0
+    _check_split(stats, args.split, src)
     space = parse_space(args.space, stats.experts, experts=args.experts)
     options = {}
     if args.solver == "surrogate":
         options.update(device=args.device)
     run = solve_space(stats, space, solver=args.solver, split=args.split, n_jobs=args.jobs,
-                      progress=not args.quiet, rng=args.seed, **options)
+                      progress=_progress(args), rng=args.seed, **options)
     run.timings.update(stats.timings)
     run.timings["load"] = t_read
     if out is not None:
@@ -122,7 +195,7 @@ def cmd_solve(args) -> int:
             print(f"warning: {run.n_degenerate} degenerate samples kept Raw (origin in the hull)")
         if out is not None:
             print(f"targets written to {out}")
-        print(f"{seconds:.2f} s")
+        print(f"solved in {seconds:.2f} s")
     return 0
 
 
@@ -130,10 +203,8 @@ def cmd_reduce(args) -> int:
     from qmsr_oracle._stats import reduce_cache, write_stats
 
     out = _check_out(args.out, args.cache)
-    if out is None:
-        raise UserError("`--out` is required")
     t0 = time.perf_counter()
-    stats = reduce_cache(args.cache, progress=not args.quiet)
+    stats = reduce_cache(args.cache, progress=_progress(args))
     write_stats(stats, out)
     print(f"statistics of {stats.n_samples} samples written to {out} ({time.perf_counter() - t0:.2f} s)", file=sys.stderr)
     return 0
@@ -142,114 +213,242 @@ def cmd_reduce(args) -> int:
 def cmd_synth(args) -> int:
     from qmsr_oracle import synth
 
-    if args.preset not in synth.PRESETS:
-        raise UserError(f"`--preset`: unknown preset `{args.preset}`; choose one of {', '.join(sorted(synth.PRESETS))}")
     out = _check_out(args.out)
     t0 = time.perf_counter()
-    synth.generate(args.preset, seed=args.seed, split_mode=args.split_mode, out=out, progress=not args.quiet)
+    synth.generate(args.preset, seed=args.seed, split_mode=args.split_mode, out=out, progress=_progress(args))
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
     return 0
 
 
 def cmd_report(args) -> int:
     from qmsr_oracle import reports
+    from qmsr_oracle._atomic import check_out_dir
 
-    src = _resolve_input(args)
-    out_dir = pathlib.Path(args.out) if args.out else pathlib.Path("reports")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    kw = dict(n_jobs=args.jobs, progress=not args.quiet, split=args.split)
+    out_dir = check_out_dir(args.out if args.out else "reports")
+    kw = dict(n_jobs=args.jobs, progress=_progress(args), split=args.split)
     if args.which == "baselines":
+        if args.solvers is not None:
+            raise UserError("`--solvers` applies to `report coverage` only")
+        src = _resolve_input(args)
         paths = reports.baselines_report(src, out_dir, **kw)
     else:
-        paths = reports.coverage_report(src, out_dir, solvers=args.solvers, **kw)
+        solvers = reports.solvers_iv("exact" if args.solvers is None else args.solvers)
+        src = _resolve_input(args)
+        paths = reports.coverage_report(src, out_dir, solvers=solvers, **kw)
     md = paths["markdown"]
-    print(pathlib.Path(md).read_text())
+    print(pathlib.Path(md).read_text(), end="")
     print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
     return 0
 
 
+def _recorded_cache(targets) -> str:
+    """The cache path a targets file records (attribute ``cache``; ``""`` if none)."""
+    import h5py
+
+    try:
+        with h5py.File(targets, "r") as f:
+            value = f.attrs.get("cache", "")
+    except OSError:
+        return ""
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _same_file(a, b) -> bool:
+    try:
+        return pathlib.Path(a).resolve() == pathlib.Path(b).resolve()
+    except OSError:
+        return False
+
+
 def cmd_verify(args) -> int:
+    from qmsr_oracle._stats import STATS_FORMAT, file_format
     from qmsr_oracle.verify import verify_targets
 
+    if file_format(args.cache) == STATS_FORMAT:
+        rec = _recorded_cache(args.targets) if pathlib.Path(args.targets).is_file() else ""
+        raise UserError(f"`--cache` {args.cache} is a statistics file: verify re-scores every pair from the "
+                        "cache's full features, which statistics do not hold; pass the feature cache"
+                        + (f" (the targets file records `{rec}`)" if rec else ""))
     report = verify_targets(args.cache, args.targets, tol=args.tol)
-    print(report.verdict)
+    verdict, data = report.verdict, report.as_dict()
+    rec = _recorded_cache(args.targets)
+    if rec:
+        data["targets_cache"] = rec
+        if not report.ok and not _same_file(rec, args.cache):
+            verdict += f"; the targets were computed from `{rec}`, not `{args.cache}`"
+            data["verdict"] = verdict
     if args.json:
-        print(json.dumps(clean_json(report.as_dict())))
+        print(json.dumps(clean_json(data)))
+    elif not args.quiet:
+        print(verdict)
     return 0 if report.ok else 1
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors that name the subcommand (exit 2)."""
+
+    def error(self, message):
+        message = " ".join(str(message).split())
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every option's help ends with its default (or says it is required)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if not action.option_strings or "default" in text or action.default is argparse.SUPPRESS:
+            return text
+        if action.required:
+            return text + " (required)"
+        if isinstance(action, argparse._StoreTrueAction):
+            return text + " (default: off)"
+        if action.default is None:
+            return text
+        return text + " (default: %(default)s)"
+
+
+def _int_at_least(low: int, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer >= {low}; found `{text}`") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer >= {low}; found {value}")
+        return value
+    return parse
+
+
+def _tolerance(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0; found `{text}`") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0; found `{text}`")
+    return value
+
+
+_JOBS = _int_at_least(1, "the number of workers")
+_SEED = _int_at_least(0, "the seed")  # one rule for `solve` and `synth` (numpy seeds are >= 0)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from qmsr_oracle import synth
+    from qmsr_oracle.oracle import SOLVERS
     from qmsr_oracle.spaces import space_names
 
-    p = argparse.ArgumentParser(prog="qmsr-oracle", description="Privileged ranking oracle for QMSR expert routing.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="qmsr-oracle", description="Privileged ranking oracle for QMSR expert routing.",
+                formatter_class=_HelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def common(q, *, cache=True):
-        if cache:
-            q.add_argument("--cache", help="v1 feature cache or statistics file (default: the built-in `small` synthetic data)")
-        q.add_argument("--quiet", action="store_true", help="no progress bars")
+    def parser(name, text, description=None):
+        return sub.add_parser(name, help=text, description=description or text, formatter_class=_HelpFormatter)
 
-    q = sub.add_parser("solve", help="solve the oracle of an action space (or score a fixed one)")
-    common(q)
-    q.add_argument("--space", required=True, help="one of: " + ", ".join(space_names()))
-    q.add_argument("--solver", default="exact", choices=["exact", "surrogate"])
-    q.add_argument("--experts", help="comma-separated subset of experts the space may use")
-    q.add_argument("--split", default="test", choices=["test", "train", "val", "all"])
-    q.add_argument("--out", help="targets file to write (HDF5), replaced atomically")
-    q.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    q.add_argument("--jobs", type=int, default=1, help="parallel workers (results do not depend on it)")
-    q.add_argument("--seed", type=int, default=0, help="seed of the surrogate's restarts")
-    q.add_argument("--device", default="cpu", help="torch device of the surrogate (cpu, cuda)")
+    cache_help = ("v1 feature cache or statistics file (from `reduce`) "
+                  "(default: the built-in `small` synthetic data in $QMSR_ORACLE_HOME, generated on first use)")
+    quiet_help = "no progress bars (bars are drawn only when stderr is a terminal)"
+
+    q = parser("solve", "solve the oracle of an action space (or score a fixed one)")
+    q.add_argument("--cache", help=cache_help)
+    q.add_argument("--space", required=True, help="action space: one of " + ", ".join(space_names()))
+    q.add_argument("--solver", default="exact", choices=sorted(SOLVERS),
+                   help="exact (certified optimum) or surrogate (the paper's LambdaNDCG method)")
+    q.add_argument("--experts", help="comma-separated subset of experts that single, unrestricted or uniform "
+                   "may use; not allowed with raw or fixed:NAME (default: all experts)")
+    q.add_argument("--split", default="test", choices=SPLITS, help="samples to solve (`all`: every sample)")
+    q.add_argument("--out", help="targets file to write (HDF5), replaced atomically (default: none written)")
+    q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table")
+    q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
+    q.add_argument("--seed", type=_SEED, default=0, help="seed (integer >= 0) of the surrogate's restarts")
+    q.add_argument("--device", default="cpu", help="torch device of the surrogate (cpu, cuda, cuda:1)")
+    q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_solve)
 
-    q = sub.add_parser("reduce", help="reduce a cache to its sufficient statistics")
-    q.add_argument("--cache", required=True)
-    q.add_argument("--out", required=True)
-    q.add_argument("--quiet", action="store_true")
+    q = parser("reduce", "reduce a cache to its sufficient statistics",
+               "Reduce a v1 feature cache to its sufficient statistics (Gram matrices and text dots): "
+               "`solve` and `report` accept the result as --cache; `verify` needs the feature cache.")
+    q.add_argument("--cache", required=True, help="v1 feature cache to reduce")
+    q.add_argument("--out", required=True, help="statistics file to write (HDF5), replaced atomically")
+    q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_reduce)
 
-    q = sub.add_parser("synth", help="generate a calibrated synthetic cache")
-    q.add_argument("--preset", required=True)
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--split-mode", default="random", choices=["random", "category-disjoint"])
-    q.add_argument("--out", required=True)
-    q.add_argument("--quiet", action="store_true")
+    q = parser("synth", "generate a calibrated synthetic cache",
+               "Generate a calibrated synthetic v1 cache.\n\npresets:\n" + "\n".join(
+                   f"  {name:<12} {synth.PRESETS[name].description}" for name in sorted(synth.PRESETS)))
+    q.add_argument("--preset", required=True, choices=sorted(synth.PRESETS), metavar="PRESET",
+                   help=f"size preset, one of {', '.join(sorted(synth.PRESETS))} (see above)")
+    q.add_argument("--seed", type=_SEED, default=0, help="seed (integer >= 0) of the generator")
+    q.add_argument("--split-mode", default="random", choices=list(synth.SPLIT_MODES),
+                   help="how samples are assigned to train/val/test")
+    q.add_argument("--out", required=True, help="cache file to write (HDF5), replaced atomically")
+    q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_synth)
 
-    q = sub.add_parser("report", help="write a report (Markdown, JSON, PNG)")
-    q.add_argument("which", choices=["baselines", "coverage"])
-    common(q)
-    q.add_argument("--out", help="output folder (default: reports/)")
-    q.add_argument("--split", default="test", choices=["test", "train", "val", "all"])
-    q.add_argument("--jobs", type=int, default=1)
-    q.add_argument("--solvers", default="exact", help="coverage: comma-separated solvers (exact,surrogate)")
+    q = parser("report", "write a report (Markdown, JSON, PNG)")
+    q.add_argument("which", choices=["baselines", "coverage"],
+                   help="baselines: Table 1 rows (Raw, fixed experts, Uniform); coverage: Table 4 gain coverage")
+    q.add_argument("--cache", help=cache_help)
+    q.add_argument("--out", help="output folder, created when the report is written (default: reports/)")
+    q.add_argument("--split", default="test", choices=SPLITS, help="samples to report on")
+    q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
+    q.add_argument("--solvers", help="coverage only: comma-separated solvers, from "
+                   + ", ".join(sorted(SOLVERS)) + " (default: exact)")
+    q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_report)
 
-    q = sub.add_parser("verify", help="re-score a targets file from the cache and check it")
-    q.add_argument("--cache", required=True)
-    q.add_argument("--targets", required=True)
-    q.add_argument("--tol", type=float, default=1e-9)
-    q.add_argument("--json", action="store_true")
+    q = parser("verify", "re-score a targets file from the cache and check it",
+               "Re-score every pair of a targets file from the cache's full D-dimensional features and check "
+               "feasibility, consistency and the stated NDCG@10. Needs the feature cache (a statistics file "
+               "does not hold the features). Exit status 0: OK, 1: problems found, 2: bad input.")
+    q.add_argument("--cache", required=True, help="the v1 feature cache the targets were computed from")
+    q.add_argument("--targets", required=True, help="targets file written by `solve --out`")
+    q.add_argument("--tol", type=_tolerance, default=1e-9,
+                   help="absolute tolerance (finite, >= 0) for weights, scores and NDCG@10")
+    q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the verdict")
+    q.add_argument("--quiet", action="store_true", help="print nothing; the exit status tells the verdict")
     q.set_defaults(func=cmd_verify)
     return p
 
 
+def _stdout_gone() -> int:
+    """stdout was closed by the reader (`| head`): silence further writes, exit like SIGPIPE."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+    return EXIT_BROKEN_PIPE
+
+
 def main(argv=None) -> int:
+    """Run the command line; returns the exit status (0 ok, 1 verify failed, 2 bad input)."""
+    from qmsr_oracle._atomic import OutputError
     from qmsr_oracle._cache import CacheError
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "jobs", 1) is not None and getattr(args, "jobs", 1) < 1:
-        parser.error("`--jobs` must be >= 1")
     try:
-        return args.func(args)
-    except (CacheError, UserError, ValueError, TypeError, FileNotFoundError) as exc:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except BrokenPipeError:  # `--help | head -1`
+        return _stdout_gone()
+    try:
+        code = args.func(args)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        return _stdout_gone()
+    except (CacheError, UserError, OutputError, ValueError, TypeError, FileNotFoundError) as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"qmsr-oracle: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print("qmsr-oracle: interrupted", file=sys.stderr)
-        return 130
+        from qmsr_oracle._progress import interactive
+
+        # a bar may have left the cursor mid-line on a terminal
+        print(("\n" if interactive() else "") + "qmsr-oracle: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

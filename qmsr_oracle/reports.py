@@ -24,7 +24,7 @@ from qmsr_oracle._stats import load_stats
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
 from qmsr_oracle.spaces import parse_space
 
-__all__ = ["baselines_report", "coverage_report", "gain_coverage"]
+__all__ = ["baselines_report", "coverage_report", "gain_coverage", "solvers_iv"]
 
 METRIC_KEYS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
 METRIC_HEAD = ("N@5", "N@10", "Top1", "R@1", "R@3")
@@ -46,17 +46,58 @@ def gain_coverage(raw: float, single: float, unrestricted: float) -> float:
     return float("nan") if gain <= 0 else (single - raw) / gain
 
 
-def _write(out_dir: pathlib.Path, stem: str, md: str, data: dict) -> dict:
+COVERAGE_DEFINITION = ("Gain coverage (paper Eq. 17) = (single − Raw) / (unrestricted − Raw): the share of "
+                       "the NDCG@10 gain over Raw of the unrestricted space (Raw + all experts) that the single "
+                       "space (Raw + one expert per candidate) keeps; — where Raw already reaches the "
+                       "unrestricted value (no gain to cover).")
+
+
+def solvers_iv(solvers) -> list[str]:
+    """The ``--solvers`` list: comma-separated (or a sequence), known, each once, at least one."""
+    from qmsr_oracle.oracle import SOLVERS
+
+    names = [s.strip() for s in solvers.split(",")] if isinstance(solvers, str) else [str(s).strip() for s in solvers]
+    names = [s for s in names if s]
+    if not names:
+        raise ValueError(f"`--solvers`: empty list {solvers!r}; give one or more of {', '.join(sorted(SOLVERS))}")
+    unknown = [s for s in names if s not in SOLVERS]
+    if unknown:
+        raise ValueError(f"`--solvers`: unknown solver `{unknown[0]}`; choose from {', '.join(sorted(SOLVERS))}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"`--solvers`: `{next(s for s in names if names.count(s) > 1)}` is listed twice")
+    return names
+
+
+def _stats_iv(cache, split, progress):
+    """Statistics of ``cache`` with at least one sample in ``split``."""
+    stats = load_stats(cache, progress=progress)
+    if split not in ("test", "train", "val", "all"):
+        raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
+    if stats.select(split).size == 0:
+        raise ValueError(f"`--split`: split '{split}' has no samples in {cache}")
+    return stats
+
+
+def _write(out_dir: pathlib.Path, stem: str, md: str, data: dict, png=None) -> dict:
+    """Write the report's files (the folder is created only now, after every computation)."""
+    from qmsr_oracle._atomic import atomic_output
+
     out_dir.mkdir(parents=True, exist_ok=True)
-    md_path, js_path = out_dir / f"{stem}.md", out_dir / f"{stem}.json"
-    md_path.write_text(md)
-    js_path.write_text(json.dumps(clean_json(data), indent=2) + "\n")
-    return {"markdown": md_path, "json": js_path}
+    paths = {"markdown": out_dir / f"{stem}.md", "json": out_dir / f"{stem}.json"}
+    with atomic_output(paths["markdown"]) as tmp:
+        tmp.write_text(md)
+    with atomic_output(paths["json"]) as tmp:
+        tmp.write_text(json.dumps(clean_json(data), indent=2) + "\n")
+    if png is not None:
+        paths["png"] = out_dir / f"{stem}.png"
+        with atomic_output(paths["png"]) as tmp:
+            png.savefig(tmp, dpi=110, format="png")
+    return paths
 
 
 def baselines_report(cache, out_dir, *, split="test", n_jobs=1, progress=False) -> dict:
     """Write ``baselines.md`` / ``baselines.json`` (Table 1's fixed rows)."""
-    stats = load_stats(cache, progress=progress)
+    stats = _stats_iv(cache, split, progress)
     names = ["raw"] + [f"fixed:{e}" for e in stats.experts] + ["uniform"]
     rows = []
     for name in names:
@@ -72,7 +113,8 @@ def baselines_report(cache, out_dir, *, split="test", n_jobs=1, progress=False) 
         m = r["metrics"]
         label = {"raw": "Raw", "uniform": f"Uniform-{stats.K}"}.get(r["space"], r["space"].removeprefix("fixed:"))
         rel = (m["ndcg@10"] / raw10 - 1) * 100 if raw10 else float("nan")
-        lines.append(f"| {label} | " + " | ".join(_f(m[k]) for k in METRIC_KEYS) + f" | {rel:+.2f}% |")
+        rel_text = f"{rel:+.2f}%" if math.isfinite(rel) else "—"
+        lines.append(f"| {label} | " + " | ".join(_f(m[k]) for k in METRIC_KEYS) + f" | {rel_text} |")
     fixed = rows[1:-1]
     best = max(fixed, key=lambda r: r["metrics"]["ndcg@10"])
     lines += ["", f"Best fixed expert: {best['space'].removeprefix('fixed:')} "
@@ -91,9 +133,8 @@ def _by_source(values: np.ndarray, sources: np.ndarray) -> dict:
 
 def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, progress=False) -> dict:
     """Write ``coverage.md`` / ``coverage.json`` / ``coverage.png`` (Table 4)."""
-    if isinstance(solvers, str):
-        solvers = [s.strip() for s in solvers.split(",") if s.strip()]
-    stats = load_stats(cache, progress=progress)
+    solvers = solvers_iv(solvers)
+    stats = _stats_iv(cache, split, progress)
     out_dir = pathlib.Path(out_dir)
     raw = solve_space(stats, parse_space("raw", stats.experts), split=split)
     sources = stats.source[raw.samples]
@@ -121,46 +162,83 @@ def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, 
             columns["surrogate"][space]["share_optimal"] = float(np.mean(gap[ok] <= 1e-9)) if ok.any() else float("nan")
             per_sample[f"gap {space}"] = gap
     raw10 = raw.summary.metrics["ndcg@10"]
+    if "exact" in solvers:
+        provenance = (f"Exact values are certified optima (separation tolerance {SEPARATION_TOL:g}); "
+                      "surrogate values are the NDCG@10 its weights realise, lower bounds on the optimum."
+                      if "surrogate" in solvers else
+                      f"Exact values are certified optima (separation tolerance {SEPARATION_TOL:g}).")
+    else:
+        provenance = ("Surrogate values are the NDCG@10 its weights realise: lower bounds on each space's optimum, "
+                      "not certified (run `--solvers exact,surrogate` for the certified values and the gap).")
     lines = [f"# Gain coverage (Table 4), split `{split}`", "",
              f"Cache: `{cache}`; {raw.summary.n_samples} samples, {raw.summary.n_scored} scored. "
-             f"Realised NDCG@10 re-scored from the statistics; exact values are certified optima "
-             f"(separation tolerance {SEPARATION_TOL:g}).", "",
+             f"Realised NDCG@10 re-scored from the statistics. {provenance}", "",
+             COVERAGE_DEFINITION, "",
              "| Action space | " + " | ".join(f"NDCG@10 ({s})" for s in solvers) + " | "
              + " | ".join(f"Gain coverage ({s})" for s in solvers) + " |",
              "|---|" + "---|" * (2 * len(solvers))]
     lines.append("| Raw | " + " | ".join(_f(raw10) for _ in solvers) + " | " + " | ".join("—" for _ in solvers) + " |")
     for space, label in (("single", "Raw + Single Expert"), ("unrestricted", f"Raw + {stats.K} Experts")):
         vals = [_f(columns[s][space]["ndcg@10"]) for s in solvers]
-        covs = [f"{columns[s]['coverage'] * 100:.1f}%" if space == "single" else "100%" for s in solvers]
+        covs = [_coverage_cell(columns[s], space) for s in solvers]
         lines.append(f"| {label} | " + " | ".join(vals) + " | " + " | ".join(covs) + " |")
-    for s in solvers:
-        if s == "exact":
-            c = columns[s]
-            lines += ["", f"Exact: certified optimum single {_f(c['single']['bound@10'])}, unrestricted "
-                      f"{_f(c['unrestricted']['bound@10'])}; samples with separations below {SEPARATION_TOL:g}: "
-                      f"{c['single']['n_tight']} (single), {c['unrestricted']['n_tight']} (unrestricted)."]
-        if s == "surrogate" and "exact" in columns:
-            c = columns[s]
-            lines += ["", "Surrogate optimality gap to the exact bound: "
-                      + "; ".join(f"{sp}: mean {_f(c[sp]['gap_mean'])}, optimal on {c[sp]['share_optimal'] * 100:.1f}% of samples"
-                                  for sp in ("single", "unrestricted"))]
+    lines += _solver_notes(columns, solvers)
     lines += ["", "## Per source", "", "| Source | Raw | " + " | ".join(f"{sp} ({s})" for s in solvers for sp in ("single", "unrestricted")) + " |",
               "|---|---|" + "---|" * (2 * len(solvers))]
     raw_src = _by_source(raw.ndcg, sources)
     for src, v in raw_src.items():
         cells = [_f(columns[s][sp]["by_source"][src]) for s in solvers for sp in ("single", "unrestricted")]
         lines.append(f"| {src} | {_f(v)} | " + " | ".join(cells) + " |")
-    png = out_dir / "coverage.png"
-    _plot(per_sample, png)
-    lines += ["", f"![per-sample NDCG@10]({png.name})"]
+    lines += ["", "![per-sample NDCG@10](coverage.png)"]
     data = {"split": split, "cache": str(cache), "raw": {"ndcg@10": raw10, "by_source": raw_src},
-            "solvers": columns, "n_samples": raw.summary.n_samples, "n_scored": raw.summary.n_scored}
-    paths = _write(out_dir, "coverage", "\n".join(lines) + "\n", data)
-    paths["png"] = png
-    return paths
+            "solvers": columns, "n_samples": raw.summary.n_samples, "n_scored": raw.summary.n_scored,
+            "coverage_definition": COVERAGE_DEFINITION}
+    fig = _figure(per_sample)
+    try:
+        return _write(out_dir, "coverage", "\n".join(lines) + "\n", data, png=fig)
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
 
 
-def _plot(per_sample: dict, path: pathlib.Path) -> None:
+def _coverage_cell(col: dict, space: str) -> str:
+    """Gain coverage of one solver's column: "—" when there is no gain over Raw to cover."""
+    cov = col["coverage"]
+    if isinstance(cov, float) and math.isnan(cov):
+        return "—"
+    return f"{cov * 100:.1f}%" if space == "single" else "100%"
+
+
+def _solver_notes(columns: dict, solvers) -> list[str]:
+    """The paragraphs under the table: certificates, the surrogate's gap and its inversions."""
+    lines = []
+    for s in solvers:
+        c = columns[s]
+        if s == "exact":
+            lines += ["", f"Exact: certified optimum single {_f(c['single']['bound@10'])}, unrestricted "
+                      f"{_f(c['unrestricted']['bound@10'])}; samples with separations below {SEPARATION_TOL:g}: "
+                      f"{c['single']['n_tight']} (single), {c['unrestricted']['n_tight']} (unrestricted)."]
+        if s == "surrogate":
+            single, unres = c["single"]["ndcg@10"], c["unrestricted"]["ndcg@10"]
+            if single > unres:
+                lines += ["", f"Surrogate: its single value ({_f(single)}) exceeds its unrestricted value "
+                          f"({_f(unres)}), so its coverage exceeds 100%. This is the surrogate's optimisation "
+                          "gap: the unrestricted space contains the single one, so its optimum is at least as "
+                          "high; the exact oracle never shows this."]
+            if "gap_mean" in c["single"]:
+                lines += ["", "Surrogate optimality gap to the exact bound: "
+                          + "; ".join(f"{sp}: mean {_f(c[sp]['gap_mean'])}, optimal on "
+                                      f"{_pct(c[sp]['share_optimal'])} of samples" for sp in ("single", "unrestricted"))]
+    return lines
+
+
+def _pct(x) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x * 100:.1f}%"
+
+
+def _figure(per_sample: dict):
+    """Per-sample NDCG@10 distributions (steps) and, with both solvers, the gap histogram (log counts)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -174,7 +252,9 @@ def _plot(per_sample: dict, path: pathlib.Path) -> None:
     for name, v in dists.items():
         v = np.sort(v[np.isfinite(v)])
         if v.size:
-            ax.plot(v, np.arange(1, v.size + 1) / v.size, label=f"{name} (mean {v.mean():.3f})")
+            # empirical CDF: a step function, flat between sample values
+            ax.step(np.concatenate([[v[0]], v]), np.arange(v.size + 1) / v.size, where="post",
+                    label=f"{name} (mean {v.mean():.3f})")
     ax.set_xlabel("per-sample NDCG@10")
     ax.set_ylabel("share of scored samples ≤ x")
     ax.set_title("Distribution of NDCG@10 per action space")
@@ -184,11 +264,11 @@ def _plot(per_sample: dict, path: pathlib.Path) -> None:
         ax = axes[0, 1]
         for name, v in gaps.items():
             v = v[np.isfinite(v)]
-            ax.hist(v, bins=40, alpha=0.6, label=name)
+            ax.hist(v, bins=40, alpha=0.6, label=name, log=True)
+        ax.set_yscale("log")
         ax.set_xlabel("exact bound − surrogate NDCG@10")
-        ax.set_ylabel("samples")
+        ax.set_ylabel("samples (log scale)")
         ax.set_title("Surrogate optimality gap")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig

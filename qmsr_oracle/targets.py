@@ -20,9 +20,7 @@ The distillation targets of the paper (Eq. 11) are ``rho*`` and ``q*``.
 
 from __future__ import annotations
 
-import os
 import pathlib
-import tempfile
 from dataclasses import dataclass
 
 import h5py
@@ -73,18 +71,13 @@ def targets_of_run(run, *, cache_path=None) -> Targets:
                    q=_q_of(run.weights, rho), score=run.scores, attrs=attrs)
 
 
-def _atomic_h5(out: pathlib.Path):
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    return pathlib.Path(tmp)
-
-
 def write_targets(targets: Targets, out) -> pathlib.Path:
     """Write ``targets`` to ``out``, replacing it atomically."""
+    from qmsr_oracle._atomic import atomic_output
+
     out = pathlib.Path(out)
-    tmp = _atomic_h5(out.resolve())
     s = h5py.string_dtype()
-    try:
+    with atomic_output(out) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = TARGETS_FORMAT
             f.attrs["version"] = 1
@@ -103,10 +96,6 @@ def write_targets(targets: Targets, out) -> pathlib.Path:
             f["pairs/rho"] = np.asarray(targets.rho, dtype=np.float64)
             f["pairs/q"] = np.asarray(targets.q, dtype=np.float32)
             f["pairs/score"] = np.asarray(targets.score, dtype=np.float64)
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return out
 
 

@@ -1,0 +1,159 @@
+"""Output files: checked before any work, written atomically, user's permissions.
+
+One place for every file the toolkit writes (caches, statistics, targets,
+reports):
+
+* :func:`check_out_file` / :func:`check_out_dir` check, before any work
+  starts, that an output path can be written: a file path must not be a
+  folder (or a device), its folder must exist and accept new files; a report
+  folder must not be a file, and it or its nearest existing ancestor must
+  accept new files. The check creates nothing that outlives it (a probe file
+  is made and removed at once), so a command that fails later leaves no
+  trace.
+* :func:`atomic_output` yields a temporary name ``.<name>.<random>.tmp``
+  beside the target and renames it over the target once the body succeeds
+  (``os.replace``: readers see the old file or the new one, never half of
+  one). The temporary file is created with mode ``0o666`` masked by the
+  umask, as ``open()`` would create the target itself (``tempfile.mkstemp``
+  would give ``0o600``). On any failure, Ctrl-C included, the temporary file
+  is removed, and an ``OSError`` becomes :class:`OutputError` naming the
+  user's path, never the temporary one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import pathlib
+import re
+import secrets
+
+__all__ = ["OutputError", "check_out_file", "check_out_dir", "atomic_output", "temp_name"]
+
+
+class OutputError(OSError):
+    """An output path that cannot be written (one line, naming the user's path)."""
+
+
+def _reason(exc: BaseException) -> str:
+    """The OS's reason in an ``OSError`` (h5py's messages bury it in a long text)."""
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    if isinstance(exc, OSError) and exc.errno:
+        return os.strerror(exc.errno)
+    text = str(exc)
+    m = re.search(r"errno = (\d+)", text)
+    if m:
+        return os.strerror(int(m.group(1)))
+    m = re.search(r"error message = '([^']*)'", text)
+    if m:
+        return m.group(1)
+    return " ".join(text.split()) or type(exc).__name__
+
+
+def temp_name(out: pathlib.Path) -> pathlib.Path:
+    """A fresh temporary name beside ``out`` (hidden, random, ``.tmp``)."""
+    return out.with_name(f".{out.name}.{secrets.token_hex(6)}.tmp")
+
+
+def _probe(folder: pathlib.Path, *, what: str, user_path) -> None:
+    """Create and remove a file in ``folder``; raise :class:`OutputError` if that fails."""
+    probe = folder / f".qmsr-oracle-probe.{secrets.token_hex(6)}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError as exc:
+        raise OutputError(f"{what} {user_path}: cannot create files in {folder} ({_reason(exc)})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def check_out_file(out, *, what: str = "`--out`") -> pathlib.Path:
+    """Check that the file ``out`` can be written (replaced atomically); create nothing.
+
+    Raises :class:`OutputError` when ``out`` is a folder or not a regular
+    file, when its folder does not exist, or when no file can be created
+    there (read-only file system, permissions, ``/proc``).
+
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     check_out_file(tmp)
+    Traceback (most recent call last):
+    ...
+    qmsr_oracle._atomic.OutputError: `--out` ... is a folder; give a file name
+    """
+    out = pathlib.Path(out)
+    if out.is_dir():
+        raise OutputError(f"{what} {out} is a folder; give a file name")
+    if out.exists() and not out.is_file():
+        raise OutputError(f"{what} {out} is not a regular file")
+    parent = out.parent
+    if not parent.exists():
+        raise OutputError(f"{what} {out}: folder {parent} does not exist")
+    if not parent.is_dir():
+        raise OutputError(f"{what} {out}: {parent} is not a folder")
+    _probe(parent, what=what, user_path=out)
+    return out
+
+
+def check_out_dir(out, *, what: str = "`--out`") -> pathlib.Path:
+    """Check that files can be written into the folder ``out``; create nothing.
+
+    ``out`` may not exist yet: its nearest existing ancestor must then be a
+    folder that accepts new files (the folders are created only when the
+    results are written).
+    """
+    out = pathlib.Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{what} {out} is a file, not a folder")
+    probe = out
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputError(f"{what} {out}: {probe} is not a folder")
+    _probe(probe, what=what, user_path=out)
+    return out
+
+
+@contextlib.contextmanager
+def atomic_output(out):
+    """Yield a temporary path beside ``out``; rename it to ``out`` on success.
+
+    The body writes the temporary path (``h5py.File(tmp, "w")``,
+    ``tmp.write_text(...)``, ``savefig(tmp)``). The file gets the user's
+    umask permissions. Any failure removes the temporary file; an ``OSError``
+    (disk full, permissions, a folder in the way) is raised again as
+    :class:`OutputError` naming ``out``.
+
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     target = pathlib.Path(tmp) / "a.txt"
+    ...     with atomic_output(target) as t:
+    ...         _ = t.write_text("new")
+    ...     target.read_text(), sorted(p.name for p in pathlib.Path(tmp).iterdir())
+    ('new', ['a.txt'])
+    """
+    out = pathlib.Path(out)
+    tmp = temp_name(out)
+    try:
+        # created as open() creates files: 0o666 & ~umask
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        os.close(fd)
+        yield tmp
+        if out.is_dir():
+            raise OutputError(f"{out} is a folder; give a file name")
+        os.replace(tmp, out)
+    except OutputError:
+        tmp.unlink(missing_ok=True)
+        raise
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.errno == errno.EISDIR or out.is_dir():
+            raise OutputError(f"{out} is a folder; give a file name") from None
+        raise OutputError(f"cannot write {out} ({_reason(exc)})") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
