@@ -429,10 +429,15 @@ def main(argv=None) -> int:
     from qmsr_oracle._cache import CacheError
 
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
+        args = build_parser().parse_args(argv)
     except BrokenPipeError:  # `--help | head -1`
         return _stdout_gone()
+    except SystemExit:  # --help (exit 0) or an argument error (exit 2): flush the help text now
+        try:
+            sys.stdout.flush()
+        except BrokenPipeError:
+            return _stdout_gone()
+        raise
     try:
         code = args.func(args)
         sys.stdout.flush()

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
 import re
+import stat
 
 import h5py
 import numpy as np
 import pytest
 from sklearn.metrics import ndcg_score
 
-from qmsr_oracle.cli import main
+from qmsr_oracle._atomic import OutputError, atomic_output, check_out_dir, check_out_file
+from qmsr_oracle.cli import build_parser, main
+from tests.cachegen import build_arrays, write_h5_cache
 
 
 def _run(capsys, *argv):
@@ -92,3 +97,111 @@ def test_jobs_do_not_change_the_numbers(capsys, small_cache):
     one = json.loads(_run(capsys, "solve", "--cache", str(path), "--space", "single", "--json", "--quiet", "--split", "all")[1])
     two = json.loads(_run(capsys, "solve", "--cache", str(path), "--space", "single", "--json", "--quiet", "--split", "all", "--jobs", "2")[1])
     assert one["metrics"] == two["metrics"] and one["bound@10"] == two["bound@10"]
+
+
+def _targets(tmp_path, path, space="single"):
+    out = tmp_path / f"t-{space}.h5"
+    assert main(["solve", "--cache", str(path), "--space", space, "--split", "all", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_verify_json_is_exactly_one_object_and_quiet_prints_nothing(capsys, tmp_path, small_cache):
+    path, _ = small_cache
+    targets = _targets(tmp_path, path)
+    capsys.readouterr()
+    code, out, err = _run(capsys, "verify", "--cache", str(path), "--targets", str(targets), "--json")
+    obj = json.loads(out)  # fails on a verdict line before the object
+    assert code == 0 and err == "" and out.count("\n") == 1
+    assert obj["ok"] is True and obj["verdict"].startswith("verify: OK") and obj["targets_cache"] == str(path)
+    code, out, err = _run(capsys, "verify", "--cache", str(path), "--targets", str(targets), "--quiet")
+    assert (code, out, err) == (0, "", "")
+    code, out, _ = _run(capsys, "verify", "--cache", str(path), "--targets", str(targets))
+    assert code == 0 and out.startswith("verify: OK") and out.count("\n") == 1
+
+
+def test_verify_against_another_cache_names_the_recorded_cache(capsys, tmp_path, small_cache):
+    path, _ = small_cache
+    targets = _targets(tmp_path, path)
+    other = write_h5_cache(tmp_path / "other.h5", build_arrays(np.random.default_rng(3), n_images=4, K=3, dim=16))
+    capsys.readouterr()
+    code, out, err = _run(capsys, "verify", "--cache", str(other), "--targets", str(targets))
+    assert code == 1 and err == "" and out.startswith("verify: FAILED") and out.count("\n") == 1
+    assert f"the targets were computed from `{path}`, not `{other}`" in out
+    code, out, _ = _run(capsys, "verify", "--cache", str(other), "--targets", str(targets), "--quiet")
+    assert (code, out) == (1, "")
+
+
+def test_written_files_get_the_umask_permissions(capsys, tmp_path, small_cache):
+    path, _ = small_cache
+    old = os.umask(0o027)
+    try:
+        stats = tmp_path / "s.h5"
+        assert main(["reduce", "--cache", str(path), "--out", str(stats), "--quiet"]) == 0
+        targets = _targets(tmp_path, stats)
+        assert main(["report", "baselines", "--cache", str(stats), "--out", str(tmp_path / "rr"), "--quiet"]) == 0
+    finally:
+        os.umask(old)
+    for p in (stats, targets, tmp_path / "rr" / "baselines.md", tmp_path / "rr" / "baselines.json"):
+        assert stat.S_IMODE(p.stat().st_mode) == 0o640, p  # 0o666 & ~0o027, not mkstemp's 0o600
+    assert not [p for p in tmp_path.rglob(".*")]  # no temporary or probe file left
+
+
+def test_atomic_output_names_the_users_path_and_leaves_nothing(tmp_path):
+    target = tmp_path / "t.h5"
+    target.write_text("old")
+    with pytest.raises(RuntimeError, match="boom"):
+        with atomic_output(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("boom")
+    assert target.read_text() == "old" and sorted(tmp_path.iterdir()) == [target]
+    (tmp_path / "d").mkdir()
+    with pytest.raises(OutputError, match=re.escape(f"{tmp_path / 'd'} is a folder; give a file name")):
+        with atomic_output(tmp_path / "d") as tmp:
+            tmp.write_text("x")
+    assert sorted(tmp_path.iterdir()) == [tmp_path / "d", target]
+    with pytest.raises(OutputError, match=re.escape(f"`--out` {tmp_path / 'x' / 'y'}: folder {tmp_path / 'x'} does not exist")):
+        check_out_file(tmp_path / "x" / "y")
+    with pytest.raises(OutputError, match=re.escape(f"`--out` {target} is a file, not a folder")):
+        check_out_dir(target)
+    check_out_dir(tmp_path / "new" / "deeper")
+    assert not (tmp_path / "new").exists()  # checking creates nothing
+
+
+def test_report_folder_is_created_only_with_the_results(capsys, tmp_path, small_cache):
+    path, _ = small_cache
+    code, out, err = _run(capsys, "report", "coverage", "--cache", str(path), "--out", str(tmp_path / "a" / "rr"),
+                          "--split", "all", "--quiet")
+    assert code == 0 and out.startswith("# Gain coverage")
+    assert sorted(p.name for p in (tmp_path / "a" / "rr").iterdir()) == ["coverage.json", "coverage.md", "coverage.png"]
+
+
+def _options_of(parser):
+    for action in parser._actions:
+        if action.option_strings and action.dest != "help":
+            yield "/".join(action.option_strings), action
+
+
+def test_every_option_of_every_subcommand_has_help_and_its_default():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    seen = 0
+    for name, sp in sub.choices.items():
+        text = " ".join(sp.format_help().split())
+        for flags, action in _options_of(sp):
+            seen += 1
+            assert action.help, f"{name} {flags} has no description"
+            shown = " ".join(sp._get_formatter()._expand_help(action).split())  # the text --help prints
+            assert "default" in shown or "(required)" in shown, f"{name} {flags}: {shown}"
+            assert shown in text
+    assert seen >= 30
+
+
+def test_synth_help_lists_the_registrys_presets(capsys):
+    from qmsr_oracle import synth
+
+    with pytest.raises(SystemExit) as exc:
+        main(["synth", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for name, preset in synth.PRESETS.items():
+        assert re.search(rf"^  {re.escape(name)}\s+{re.escape(preset.description)}$", out, re.M), name

@@ -44,3 +44,75 @@ def test_coverage_report_numbers_and_plot(tmp_path, small_cache):
     md = paths["markdown"].read_text()
     assert f"{ex['coverage'] * 100:.1f}%" in md
     assert paths["png"].stat().st_size > 1000 and paths["png"].read_bytes()[:4] == b"\x89PNG"
+
+
+# --- report format (issue 8, section 2) ---------------------------------------
+
+
+def test_coverage_report_defines_gain_coverage_and_shows_a_dash_when_raw_is_perfect(tmp_path):
+    from qmsr_oracle.reports import COVERAGE_DEFINITION
+    from tests.cachegen import build_arrays, write_h5_cache
+
+    # one candidate per image, every IoU positive: every ranking is perfect, Raw included
+    arrays = build_arrays(np.random.default_rng(4), n_images=4, K=2, dim=6, counts=[1, 1, 1, 1])
+    arrays["iou"][:] = 0.5
+    path = write_h5_cache(tmp_path / "perfect.h5", arrays)
+    paths = coverage_report(path, tmp_path / "rr", split="all")
+    md = paths["markdown"].read_text()
+    data = json.loads(paths["json"].read_text())
+    assert data["raw"]["ndcg@10"] == 1.0 and data["solvers"]["exact"]["coverage"] is None  # NaN -> null
+    assert COVERAGE_DEFINITION in md and "(single − Raw) / (unrestricted − Raw)" in COVERAGE_DEFINITION
+    assert "nan" not in md.lower()
+    single_row = next(line for line in md.splitlines() if line.startswith("| Raw + Single Expert"))
+    assert single_row.split("|")[-2].strip() == "—"
+
+
+def test_surrogate_alone_is_not_called_certified(tmp_path, small_cache):
+    path, _ = small_cache
+    md = coverage_report(path, tmp_path, split="all", solvers="surrogate")["markdown"].read_text()
+    assert "certified optim" not in md and "Exact" not in md
+    assert "not certified" in md
+
+
+def test_surrogate_single_above_its_unrestricted_is_called_its_optimisation_gap():
+    from qmsr_oracle.reports import _solver_notes
+
+    def col(single, unres):
+        return {"single": {"ndcg@10": single}, "unrestricted": {"ndcg@10": unres}}
+
+    inverted = " ".join(_solver_notes({"surrogate": col(0.81, 0.79)}, ["surrogate"]))
+    assert "surrogate's optimisation gap" in inverted and "0.8100" in inverted and "0.7900" in inverted
+    assert "exact oracle never" in inverted
+    assert _solver_notes({"surrogate": col(0.79, 0.81)}, ["surrogate"]) == []
+
+
+def test_plot_draws_steps_and_a_log_count_gap_histogram():
+    import matplotlib.pyplot as plt
+
+    from qmsr_oracle.reports import _figure
+
+    v = np.array([0.9, 0.2, np.nan, 0.5])
+    fig = _figure({"Raw": v, "gap single": np.array([0.0, 0.0, 0.1, np.nan])})
+    try:
+        dist, hist = fig.axes
+        (line,) = dist.get_lines()
+        assert line.get_drawstyle() == "steps-post"
+        # the empirical CDF of the 3 finite values: 0 before the smallest, k/3 from the k-th on
+        np.testing.assert_array_equal(line.get_xdata(), [0.2, 0.2, 0.5, 0.9])
+        np.testing.assert_array_equal(line.get_ydata(), np.arange(4) / 3)
+        assert hist.get_yscale() == "log" and dist.get_yscale() == "linear"
+    finally:
+        plt.close(fig)
+
+
+def test_report_refuses_an_empty_split_and_empty_solver_list(tmp_path, small_cache):
+    import re
+
+    from tests.cachegen import build_arrays, write_h5_cache
+
+    path = write_h5_cache(tmp_path / "nosplit.h5", build_arrays(np.random.default_rng(1), n_images=3, split=False))
+    with pytest.raises(ValueError, match=re.escape(f"split 'train' has no samples in {path}")):
+        baselines_report(path, tmp_path / "rr", split="train")
+    with pytest.raises(ValueError, match=re.escape("`--solvers`: empty list")):
+        coverage_report(small_cache[0], tmp_path / "rr", solvers=" , ")
+    assert not (tmp_path / "rr").exists()
