@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from benchmarks._common import machine, peak_rss_gb, plain_paper_baseline
-from qmsr_oracle._cache import open_cache
+from qmsr_oracle.cache import open_cache
 from qmsr_oracle._stats import reduce_cache
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
 from qmsr_oracle.spaces import parse_space

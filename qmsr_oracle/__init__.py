@@ -3,7 +3,7 @@
 Public API (everything else is private):
 """
 
-from qmsr_oracle._cache import CacheError, CacheReader, CacheWriter, open_cache, write_cache
+from qmsr_oracle.cache import CacheError, CacheReader, CacheWriter, open_cache, write_cache
 from qmsr_oracle._stats import Stats, load_stats, read_stats, reduce_cache, write_stats
 from qmsr_oracle.oracle import OracleRun, solve_space
 from qmsr_oracle.spaces import SPACES, Space, parse_space

@@ -38,7 +38,7 @@ import h5py
 import numpy as np
 import torch
 
-from qmsr_oracle._cache import CacheError, open_cache
+from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
 
 __all__ = ["Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "image_dots"]

@@ -235,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from qmsr_oracle._cache import CacheError
+    from qmsr_oracle.cache import CacheError
 
     parser = build_parser()
     args = parser.parse_args(argv)

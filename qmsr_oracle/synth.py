@@ -1053,7 +1053,7 @@ def generate(preset, *, seed: int = 0, split_mode: str = "random", out, progress
     pathlib.Path
         The written cache.
     """
-    from qmsr_oracle._cache import CacheWriter
+    from qmsr_oracle.cache import CacheWriter
     from qmsr_oracle._progress import progress_bar
 
     preset, seed, split_mode, _, images_per_chunk = _iter_synth_chunks_iv(

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from qmsr_oracle import metrics
-from qmsr_oracle._cache import open_cache
+from qmsr_oracle.cache import open_cache
 from qmsr_oracle.targets import read_targets
 
 __all__ = ["VerifyReport", "verify_targets"]

@@ -1,4 +1,4 @@
-"""Tests of the v1 feature cache reader and writers (qmsr_oracle/_cache.py).
+"""Tests of the v1 feature cache reader and writers (the package qmsr_oracle/cache/).
 
 Reference layout: `spec_datasets` + `write_spec` below write a cache with plain
 h5py calls, exactly as docs/cache-format.md describes it, independently of our
@@ -14,7 +14,8 @@ import h5py
 import numpy as np
 import pytest
 
-from qmsr_oracle._cache import CacheError, CacheWriter, _first_bad_vector, open_cache, write_cache
+from qmsr_oracle.cache import CacheError, CacheWriter, open_cache, write_cache
+from qmsr_oracle.cache.rules import _first_bad_vector
 
 EXPERTS = ["funie", "ushape", "ucolor"]
 K, D = len(EXPERTS), 8

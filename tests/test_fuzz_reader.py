@@ -1,4 +1,4 @@
-"""Property-based fuzzing of the v1 cache reader (``qmsr_oracle/_cache.py``) and the CLI.
+"""Property-based fuzzing of the v1 cache reader (``qmsr_oracle/cache/``) and the CLI.
 
 Hypothesis builds small valid caches (`specs`: 1--5 images of 1--12
 candidates, K = 1--4 experts, D = 1--8, float16 or float32, optional
@@ -52,7 +52,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from qmsr_oracle._cache import CacheError, open_cache
+from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle.cli import main
 from tests.cachegen import build_arrays, write_h5_cache
 

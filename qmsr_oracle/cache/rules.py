@@ -1,0 +1,99 @@
+"""The rules of the v1 cache format (``docs/cache-format.md``) as pure checks.
+
+Constants of the format and one ``_first_bad_*`` function per rule: each
+takes in-memory arrays and returns ``(row, reason)`` of the first violation,
+or None. The reader turns a violation into a `CacheError` (dataset and row),
+the writers into a `ValueError` naming the argument and row.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["FORMAT", "VERSION", "SPLITS"]
+
+FORMAT = "qmsr-cache"
+VERSION = 1
+SPLITS = ("train", "val", "test")
+
+_FEATURE_DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
+
+
+def _first_bad_vector(x):
+    """``(index, reason)`` of the first non-finite or all-zero vector along the last axis, or None.
+
+    float32 and wider: one pass of max and one of min; NaN propagates through
+    both, +-inf shows in one of them, and a vector is zero iff both are zero.
+    float16 (whose reductions numpy emulates slowly): the largest magnitude bit
+    pattern ``bits & 0x7FFF`` is 0 iff the vector is zero and at least 0x7C00
+    (all-ones exponent) iff some entry is inf or NaN.
+    """
+    if x.dtype == np.float16:
+        top = (x.view(np.uint16) & np.uint16(0x7FFF)).max(axis=-1)
+        bad = (top == 0) | (top >= 0x7C00)
+    else:
+        hi, lo = x.max(axis=-1), x.min(axis=-1)
+        bad = ~(np.isfinite(hi) & np.isfinite(lo) & ((hi != 0) | (lo != 0)))
+    if not bad.any():
+        return None
+    index = np.unravel_index(int(np.argmax(bad)), bad.shape)
+    return index, ("non-finite value" if not np.isfinite(x[index]).all() else "zero vector")
+
+
+def _first_bad_iou(iou):
+    """``(row, reason)`` of the first IoU that is NaN or outside [0, 1], or None."""
+    bad = ~((iou >= 0) & (iou <= 1))
+    if not bad.any():
+        return None
+    row = int(np.argmax(bad))
+    v = float(iou[row])
+    return row, (f"non-finite IoU {v}" if not np.isfinite(v) else f"IoU {v:.6g} is outside [0, 1]")
+
+
+def _first_bad_offset(offsets, total, total_name):
+    """``(row, reason)`` where `offsets` fail to tile ``range(total)``, or None."""
+    if offsets[0] != 0:
+        return 0, f"first offset is {offsets[0]}, expected 0"
+    down = np.flatnonzero(offsets[1:] < offsets[:-1])
+    if down.size:
+        r = int(down[0]) + 1
+        return r, f"offsets decrease ({offsets[r]} after {offsets[r - 1]})"
+    if offsets[-1] != total:
+        return len(offsets) - 1, f"last offset is {offsets[-1]}, expected {total} ({total_name})"
+    return None
+
+
+def _first_out_of_range(index, n, what):
+    bad = (index < 0) | (index >= n)
+    if not bad.any():
+        return None
+    row = int(np.argmax(bad))
+    return row, f"{what} index {index[row]} is out of range [0, {n})"
+
+
+def _first_bad_length(lengths, counts, image):
+    """``(sample, reason)`` of the first sample whose IoU count differs from its image's."""
+    bad = np.flatnonzero(lengths != counts[image])
+    if not bad.size:
+        return None
+    s = int(bad[0])
+    return s, (f"sample {s} has {lengths[s]} IoU values but its image {image[s]} has "
+               f"{counts[image[s]]} candidates")
+
+
+def _first_bad_split(split):
+    bad = ~np.isin(split, SPLITS)
+    if not bad.any():
+        return None
+    row = int(np.argmax(bad))
+    return row, f"split {str(split[row])!r} is not one of 'train', 'val', 'test'"
+
+
+
+
+def _positive_int_iv(name, value):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"`{name}` must be an integer, found {type(value).__name__}")
+    if value < 1:
+        raise ValueError(f"`{name}` must be at least 1, found {value}")
+    return int(value)
