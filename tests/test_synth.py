@@ -10,6 +10,8 @@ import pytest
 from qmsr_oracle import open_cache, parse_space, reduce_cache, solve_space, synth
 from qmsr_oracle.synth import (EXPERTS, HELD_OUT, LABEL_MERGES, LABELS, PRESETS, SOURCE_LABELS, SOURCES, SPLITS,
                                Cell, Preset, generate, iter_synth_chunks, synth_queries, synth_stats)
+from qmsr_oracle.synth.generator import _plan_cell
+from qmsr_oracle.synth.model import _MODEL, _zero_sum
 
 PAPER_EXPERTS = ("FUnIE-GAN", "U-Shape Transformer", "UColor", "Semi-UIR", "PUGAN", "WF-Diff", "WaterMamba",
                  "SS-UIE", "SLURPP")
@@ -83,7 +85,7 @@ def test_the_paper_plan_has_exactly_the_planned_samples():
     # the plan (objects and labels of every image) of all 52,602 samples, without features
     names = np.array(LABELS)
     for cell in PRESETS["paper"].cells:
-        plan = synth._plan_cell(cell, 0, synth._MODEL)
+        plan = _plan_cell(cell, 0, _MODEL)
         labels = np.concatenate(plan.labels)
         assert labels.size == cell.n_samples
         assert np.isin(names[labels], HELD_OUT).sum() == cell.n_held_out
@@ -288,7 +290,7 @@ def test_feature_geometry_is_clip_like(small_test_stats):
 
 def test_zero_sum_is_the_conditional_law_given_a_zero_sum():
     rng = np.random.default_rng(7)
-    y = synth._zero_sum(rng.standard_normal((200_000, len(EXPERTS))), axis=1)
+    y = _zero_sum(rng.standard_normal((200_000, len(EXPERTS))), axis=1)
     np.testing.assert_allclose(y.sum(axis=1), 0.0, atol=1e-12)
     s2 = synth.NOISE ** 2
     # var(x_e | sum x = 0) = s_e^2 (1 - s_e^2 / sum s^2); 200,000 draws: relative error of a
