@@ -12,7 +12,7 @@ space :math:`\\mathcal W` solves
 are its own and the action set is connected, so the scores a candidate can
 reach form an interval ``[lo_c, hi_c]`` (``solvers.intervals``), and the
 oracle is a combinatorial search over the top-10 lists those intervals
-allow (``solvers.exact_ranking``), certified optimal. The optimum is then
+allow (``solvers.topk``), certified optimal. The optimum is then
 realised: target scores with the widest common separation
 (``separation_targets``), Raw kept wherever it already satisfies its
 constraints, and weights hitting each target by bisection along the path from
@@ -44,7 +44,7 @@ import numpy as np
 from qmsr_oracle import metrics
 from qmsr_oracle.spaces import Space
 from qmsr_oracle._progress import progress_bar
-from solvers.exact_ranking import separation_targets, solve_top_k_batch
+from solvers.topk import separation_targets, solve_top_k_batch
 from solvers.intervals import STATUS_OPTIMAL, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_scores
 
@@ -217,7 +217,7 @@ def _inner_intervals(G, a, gain, sample_of, mask, deg):
     scored). A vertex below the interval extends it down for a zero-gain
     candidate (lowering a zero-gain item never lowers DCG), one above extends
     it up for a candidate of its sample's largest gain (raising it never
-    lowers DCG: the exchange argument of ``solvers.exact_ranking``); a target
+    lowers DCG: the exchange argument of ``solvers.topk``); a target
     in the gap is then realised by the vertex itself. Every other vertex
     outside the interval is an isolated point, left to :func:`_best_points`.
 

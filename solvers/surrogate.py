@@ -777,7 +777,7 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     The :math:`|\\Delta\\mathrm{NDCG}|` weights change with the ranking, so the
     loss is not one fixed objective: iterates keep moving between rankings
     and the best one visited is returned. Its NDCG@10 is a lower bound of the
-    exact optimum (:mod:`solvers.exact_ranking` over :mod:`solvers.intervals`).
+    exact optimum (:mod:`solvers.topk` over :mod:`solvers.intervals`).
     On 256 synthetic samples shaped like the paper's cache (~84 candidates,
     K = 9), from Raw 0.323 the defaults reach 0.893 (``unrestricted``) and
     0.888 (``single``) against exact optima 0.919 and 0.915; four restarts

@@ -1,4 +1,4 @@
-"""Tests of :mod:`solvers.exact_ranking`: the exact top-k search and its references.
+"""Tests of :mod:`solvers.topk`: the exact top-k search and its references.
 
 Independent checks, by layer:
 
@@ -27,18 +27,20 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from solvers.exact_ranking import (
-    BRUTE_FORCE_MAX_N,
+from solvers.topk import (
     SeparationResult,
     TopKBatchResult,
     TopKResult,
+    separation_targets,
+    solve_top_k,
+    solve_top_k_batch,
+)
+from solvers.topk.references import (
+    BRUTE_FORCE_MAX_N,
     _permutations,
     _reachable_permutations,
     brute_force_top_k,
     milp_top_k,
-    separation_targets,
-    solve_top_k,
-    solve_top_k_batch,
 )
 
 #: DCG values: a few rounding errors of sums of <= 10 terms <= 1 (see module notes).

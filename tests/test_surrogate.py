@@ -477,7 +477,7 @@ def test_gamma_annealing_schedule(instance):
 
 def _exact_bounds(G, a, y, mask, space):
     intervals = pytest.importorskip("solvers.intervals")
-    exact = pytest.importorskip("solvers.exact_ranking")
+    exact = pytest.importorskip("solvers.topk")
     fn = intervals.hull_intervals if space == "unrestricted" else intervals.segment_intervals
     out = np.full(len(y), np.nan)
     for b in range(len(y)):

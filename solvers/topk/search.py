@@ -1,0 +1,439 @@
+"""The certified top-k search: best DCG@k over the rankings a box of scores allows.
+
+.. math::
+
+    \\max_{t \\in \\prod_i [l_i, h_i]} \\ \\mathrm{DCG@k}(t)
+    = \\max_{a \\in \\mathcal R} \\sum_{p=0}^{m-1} g_{a_p} d_p ,
+    \\qquad m = \\min(k, n),
+
+with :math:`\\mathcal R` the reachable top lists
+(:mod:`solvers.topk.reachability`). :func:`solve_top_k` is a depth-first
+branch and bound over positions on ``int`` bitmasks (:class:`_Search`:
+pruning, bound, memo, exchange, pull-up, zero-gain, obligation and
+canonical-order rules); when interval ends tie it hands over to
+:mod:`solvers.topk.ties`. :func:`solve_top_k_batch` runs it over a ragged
+batch, in parallel with joblib, with the same numbers whatever ``n_jobs``.
+Each rule and why the rules compose: ``docs/exact-oracle.md`` ("Search").
+"""
+
+from __future__ import annotations
+
+import math
+from numbers import Integral
+
+import numpy as np
+
+from solvers._validate import check_int, score_box
+from solvers.dcg import dcg, discounts
+from solvers.topk.bounds import _SAME, _bound, _first
+from solvers.topk.reachability import _chain, _dominance
+from solvers.topk.results import TopKBatchResult, TopKResult
+from solvers.topk.ties import _shrink, _TieSearch
+
+__all__ = ["solve_top_k", "solve_top_k_batch"]
+
+
+#: A move of the list counts as strictly better only above this gain
+#: (rounding of a sum of a few products of numbers <= 1 is far below it).
+_STRICT = 1e-12
+
+
+def _masks_from_bool(rows: np.ndarray) -> list[int]:
+    """Bitmask (Python int, bit j = column j) of each row of a 2-D bool array."""
+    if rows.shape[1] == 0:
+        return [0] * rows.shape[0]
+    if rows.shape[1] <= 62:
+        return (rows.astype(np.int64) @ (np.int64(1) << np.arange(rows.shape[1], dtype=np.int64))).tolist()
+    packed = np.packbits(rows, axis=1, bitorder="little")
+    return [int.from_bytes(r.tobytes(), "little") for r in packed]
+
+
+# --------------------------------------------------------------------------
+# the search
+# --------------------------------------------------------------------------
+
+
+def _solve_one(lo: np.ndarray, hi: np.ndarray, gain: np.ndarray, k: int, max_nodes: int, *, shrink=True):
+    """(status, order, n_nodes) for validated float64 inputs."""
+    n = lo.size
+    m = min(k, n)
+    if m == 0:
+        return "optimal", np.zeros(0, dtype=np.int64), 0
+    lo_sorted = np.sort(lo)
+    right = np.searchsorted(lo_sorted, hi, side="right")
+    # strict dominators (lo_y > hi_x) are at most the dominators, and a
+    # dominator's strict dominators are strict dominators of x: the items
+    # with fewer than m strict dominators hold every candidate and all of
+    # their dominators
+    sup = np.flatnonzero(n - right < m)
+    dom = _dominance(lo[sup], hi[sup])
+    keep = dom.sum(axis=0) < m
+    cand = sup[keep]
+    dom = dom[np.ix_(keep, keep)]
+    # local index = rank by gain (descending, ties by index)
+    rank = np.lexsort((cand, -gain[cand]))
+    cand = cand[rank]
+    dc = dom[np.ix_(rank, rank)]
+    pred = _masks_from_bool(np.ascontiguousarray(dc.T))  # pred[x]: dominators of x
+    gains = gain[cand].tolist()
+    disc = discounts(m).tolist()
+    fill = np.lexsort((cand, -lo[cand])).tolist()  # local indices by (-lo, index)
+    # a tie: some candidate's upper end equals another item's lower end
+    n_equal = right[cand] - np.searchsorted(lo_sorted, hi[cand], side="left")
+    succ = _masks_from_bool(dc)  # succ[y]: items y dominates
+    local, nodes, stopped = _Search(gains, pred, succ, fill, m, disc, max_nodes).run()
+    order = cand[np.asarray(local, dtype=np.int64)].astype(np.int64)
+    if np.any(n_equal - (lo[cand] == hi[cand]) > 0) and _chain(lo, hi, order)[-1] is not None:
+        # ties: the pairwise search solved a relaxation (its value bounds the
+        # optimum) and its list breaks a tight pair
+        ub = math.inf if stopped else dcg(gain, order)
+        incumbent = None
+        if shrink:
+            # a restriction: intervals shrunk by less than any gap forbid
+            # every tight pair; its lists are reachable here
+            _, lower, more = _solve_one(*_shrink(lo, hi), gain, k, max(max_nodes - nodes, 1), shrink=False)
+            nodes += more
+            if dcg(gain, lower) >= ub - _SAME:  # ub is finite: the relaxation was certified
+                return "optimal", lower, nodes
+            where = {int(c): j for j, c in enumerate(cand)}
+            incumbent = [where[int(c)] for c in lower]
+        # search the exact chains
+        tie = _TieSearch(lo, hi, cand, gains, pred, fill, m, disc, max(max_nodes - nodes, 1), ub, incumbent)
+        local, more, stopped = tie.run()
+        nodes += more
+        order = cand[np.asarray(local, dtype=np.int64)].astype(np.int64)
+    return ("node_limit" if stopped else "optimal"), order, nodes
+
+
+class _Search:
+    """Branch and bound without ties: precedence = dominators placed first."""
+
+    def __init__(self, gains, pred, succ, fill, m, disc, max_nodes):
+        self.g, self.pred, self.succ, self.fill = gains, pred, succ, fill
+        self.m, self.disc, self.max_nodes = m, disc, max_nodes
+        self.nc = len(gains)
+        self.full = (1 << self.nc) - 1
+        self.positive = sum(1 << j for j, gj in enumerate(gains) if gj > 0.0)
+
+    def _complete(self, prefix, mask):
+        out = list(prefix)
+        for j in self.fill:
+            if len(out) == self.m:
+                break
+            if not (mask >> j) & 1:
+                out.append(j)
+        return out
+
+    def _greedy(self):
+        """Available item of largest gain at each step (the incumbent)."""
+        g, pred, disc = self.g, self.pred, self.disc
+        mask, val, path = 0, 0.0, []
+        for pos in range(self.m):
+            if not (self.positive & ~mask):
+                break
+            rem = self.full & ~mask
+            r = rem
+            while r:
+                low = r & -r
+                j = low.bit_length() - 1
+                if not pred[j] & rem:
+                    break
+                r ^= low
+            path.append(j)
+            mask |= 1 << j
+            val += g[j] * disc[pos]
+        return val, self._complete(path, mask)
+
+    def run(self):
+        g, pred, succ, disc, m, nc = self.g, self.pred, self.succ, self.disc, self.m, self.nc
+        full, positive, max_nodes = self.full, self.positive, self.max_nodes
+        # zero-gain items dominating no positive item are never branched on
+        relevant = positive | sum(1 << j for j in range(nc) if not (positive >> j) & 1 and succ[j] & positive)
+        # items of strictly larger gain (a prefix of the gain order)
+        higher, start = [0] * nc, 0
+        for j in range(nc):
+            while g[start] > g[j]:
+                start += 1
+            higher[j] = (1 << start) - 1
+        # a positive item that dominates no relevant item can only leave the
+        # list without breaking it: it creates obligations (see the notes)
+        loose = [bool(g[j] > 0.0 and not succ[j] & relevant) for j in range(nc)]
+        all_slots = (1 << m) - 1
+        last_pos = m - 1
+        ddisc = [disc[r] - disc[r + 1] for r in range(m - 1)]
+        best_val, best = -math.inf, None
+        memo: dict[int, float] = {}
+        memo_last: dict[tuple[int, int], float] = {}
+        path = [0] * m
+        where = [0] * nc  # position of each placed item
+        nodes = 0
+        stopped = False
+
+        def dfs(pos, mask, val, pending, owe, avail):
+            nonlocal best_val, best, nodes, stopped
+            nodes += 1
+            if nodes > max_nodes:
+                stopped = True
+                return
+            rem = full & ~mask
+            rem_pos = positive & rem
+            if pos == m or not rem_pos:
+                if val > best_val:
+                    best_val, best = val, self._complete(path[:pos], mask)
+                return
+            if pos:
+                x = path[pos - 1]
+                g_x, x_bit = g[x], 1 << x
+            else:
+                x, g_x, x_bit = nc, -1.0, 0
+            # memo: a set reached before with a strictly better value, or
+            # with as good a value and the same last item (the rules then
+            # treat both alike), has nothing better below it
+            here = memo.get(mask)
+            if here is not None and here > val + _SAME:
+                return
+            key = (mask, x)
+            prev = memo_last.get(key)
+            if prev is not None and prev >= val:
+                return
+            memo_last[key] = val
+            if here is None or val > here:
+                memo[mask] = val
+            top = g[(rem & -rem).bit_length() - 1]
+            children = []
+            q = avail
+            while q:
+                low = q & -q
+                q ^= low
+                j = low.bit_length() - 1
+                pj = pred[j]
+                gj = g[j]
+                if gj > 0.0:
+                    if pending & ~pj:
+                        continue  # a zero placed earlier would sink below j: strictly better
+                    # pull-up: moving j up to position r (after its last dominator)
+                    # changes the value by sum_{r'>=r} (g_j - g_{a_r'}) (d_r' - d_r'+1)
+                    first = 0
+                    d = pj
+                    while d:
+                        lowd = d & -d
+                        d ^= lowd
+                        w = where[lowd.bit_length() - 1] + 1
+                        if w > first:
+                            first = w
+                    acc = 0.0
+                    r = pos - 1
+                    while r >= first:
+                        acc += (gj - g[path[r]]) * ddisc[r]
+                        if acc > _STRICT:
+                            break
+                        r -= 1
+                    if acc > _STRICT or (gj == g_x and j < x and not pj & x_bit):
+                        continue  # (equal gains: adjacent independent items in index order)
+                    owe2 = (owe | (avail & higher[j])) if loose[j] else owe
+                    owe2 &= ~low
+                    if owe2 and owe2.bit_count() > last_pos - pos:
+                        continue  # an item passed over for j could no longer be listed
+                    child = (j, val + gj * disc[pos], 0, owe2)
+                    if gj >= top or pos == last_pos:
+                        children = [child]  # exchange rule: the only branch
+                        break
+                    children.append(child)
+                elif succ[j] & rem_pos:
+                    if (owe and owe.bit_count() > last_pos - pos) or (g_x == 0.0 and j < x and not pj & x_bit):
+                        continue  # (adjacent independent zeros in index order)
+                    children.append((j, val, (pending & ~pj) | low, owe))
+                    if pos == last_pos:
+                        break  # nothing positive fits the last slot: any item ends it
+            # children by decreasing bound: good lists early, and the rest pruned
+            scored = []
+            for c in children:
+                rem2 = rem & ~(1 << c[0])
+                scored.append((_bound(g, pred, disc, pos + 1, rem2, positive & rem2, c[1], all_slots), c))
+            if len(scored) > 1:
+                scored.sort(key=_first, reverse=True)
+            for cb, (j, v2, p2, o2) in scored:
+                if cb <= best_val:
+                    break
+                path[pos] = j
+                where[j] = pos
+                dfs(pos + 1, mask | (1 << j), v2, p2, o2, _unlock(j, avail, rem & ~(1 << j)))
+                if stopped:
+                    return
+
+        relevant_succ = [succ[j] & relevant for j in range(nc)]
+
+        def _unlock(j, avail, rem2):
+            """Available relevant items once ``j`` is placed."""
+            out = avail & ~(1 << j)
+            q = relevant_succ[j] & rem2
+            while q:
+                low = q & -q
+                q ^= low
+                if not pred[low.bit_length() - 1] & rem2:
+                    out |= low
+            return out
+
+        avail0 = sum(1 << j for j in range(nc) if (relevant >> j) & 1 and not pred[j])
+        dfs(0, 0, 0.0, 0, 0, avail0)
+        if best is None:  # stopped before the first leaf
+            best_val, best = self._greedy()
+        return best, nodes, stopped
+
+
+def _solve_top_k_iv(lo, hi, gain, k, max_nodes):
+    lo, hi, gain = score_box(lo, hi, gain)
+    k = check_int(k, "k", low=1)
+    max_nodes = check_int(max_nodes, "max_nodes", low=1)
+    return lo, hi, gain, k, max_nodes
+
+
+def solve_top_k(lo, hi, gain, *, k: int = 10, max_nodes: int = 10_000_000) -> TopKResult:
+    """Best DCG@k over the rankings the score intervals allow (exact).
+
+    .. math::
+
+        \\max_{t_i \\in [l_i, h_i]} \\sum_{p=0}^{\\min(k,n)-1}
+        \\frac{g_{a_p(t)}}{\\log_2(p + 2)},
+
+    with :math:`a(t)` the ranking of ``t`` (descending, ties by index).
+    Branch and bound with pruning, memo and the exchange rules of the
+    module notes; certified optimal unless ``max_nodes`` is reached.
+
+    Parameters
+    ----------
+    lo, hi : array_like, shape (n,)
+        Score interval of each candidate, ``lo <= hi``, finite.
+    gain : array_like, shape (n,)
+        Gains (IoU), ``>= 0``, finite.
+    k : int, default 10
+        Cut-off of DCG@k.
+    max_nodes : int, default 10_000_000
+        Search nodes after which the best list found so far is returned
+        with status ``"node_limit"``.
+
+    Returns
+    -------
+    TopKResult
+        ``status``, ``value`` (DCG@k of ``order``), ``order`` (the top list,
+        length ``min(k, n)``) and ``n_nodes``.
+
+    Examples
+    --------
+    Item 1 (gain 1.0) needs item 0 (gain 0) above it. Greedy by gain puts
+    item 2 (gain 0.6) first and reaches DCG 0.6; the optimum lists item 0
+    then item 1, :math:`1 / \\log_2 3 \\approx 0.631`:
+
+    >>> import numpy as np
+    >>> res = solve_top_k([0.5, 0.0, 0.0], [0.6, 0.4, 0.55], [0.0, 1.0, 0.6], k=2)
+    >>> res.order.tolist(), round(res.value, 4)
+    ([0, 1], 0.6309)
+    """
+    lo, hi, gain, k, max_nodes = _solve_top_k_iv(lo, hi, gain, k, max_nodes)
+    status, order, nodes = _solve_one(lo, hi, gain, k, max_nodes)
+    return TopKResult(status=status, value=dcg(gain, order), order=order, n_nodes=nodes)
+
+
+# --------------------------------------------------------------------------
+# batch
+# --------------------------------------------------------------------------
+
+
+def _solve_chunk(lo, hi, gain, offsets, k, max_nodes):
+    out = []
+    for s in range(offsets.size - 1):
+        r0, r1 = offsets[s], offsets[s + 1]
+        g = gain[r0:r1]
+        status, order, nodes = _solve_one(lo[r0:r1], hi[r0:r1], g, k, max_nodes)
+        out.append((status, dcg(g, order), order, nodes))
+    return out
+
+
+def _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes):
+    lo, hi, gain = score_box(lo, hi, gain)
+    try:
+        off = np.asarray(offsets)
+    except (TypeError, ValueError):
+        raise TypeError(f"`offsets` must be a 1-D integer array; found {type(offsets).__name__}") from None
+    if off.ndim != 1 or off.size == 0 or not np.issubdtype(off.dtype, np.integer):
+        raise ValueError(f"`offsets` must be a non-empty 1-D integer array; found dtype {off.dtype}, shape {off.shape}")
+    off = off.astype(np.int64)
+    if off[0] != 0 or off[-1] != lo.size:
+        raise ValueError(f"`offsets` must start at 0 and end at len(lo) = {lo.size}; found {off[0]} and {off[-1]}")
+    bad = np.flatnonzero(np.diff(off) < 0)
+    if bad.size:
+        raise ValueError(f"`offsets` must be non-decreasing; found {off[bad[0]]} > {off[bad[0] + 1]} at row {bad[0]}")
+    k = check_int(k, "k", low=1)
+    max_nodes = check_int(max_nodes, "max_nodes", low=1)
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, Integral) or n_jobs == 0:
+        raise ValueError(f"`n_jobs` must be a non-zero integer (joblib's convention); found {n_jobs!r}")
+    return lo, hi, gain, off, k, int(n_jobs), max_nodes
+
+
+def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, progress: bool = False,
+                      max_nodes: int = 10_000_000) -> TopKBatchResult:
+    """:func:`solve_top_k` on every sample of a ragged batch.
+
+    Parameters
+    ----------
+    lo, hi, gain : array_like, shape (n_pairs,)
+        Concatenated per-candidate intervals and gains.
+    offsets : array_like of int, shape (n_samples + 1,)
+        Sample ``s`` owns rows ``offsets[s]:offsets[s + 1]``; starts at 0,
+        non-decreasing, ends at ``n_pairs``.
+    k : int, default 10
+    n_jobs : int, default 1
+        joblib workers over contiguous chunks of samples (``-1``: all
+        cores). The result does not depend on it.
+    progress : bool, default False
+        A tqdm bar on stderr (per chunk).
+    max_nodes : int, default 10_000_000
+        Per-sample node limit.
+
+    Returns
+    -------
+    TopKBatchResult
+        Per-sample ``status``, ``value`` and ``n_nodes``; the top lists in
+        ``order`` (local indices) split by ``order_offsets``.
+    """
+    lo, hi, gain, off, k, n_jobs, max_nodes = _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes)
+    n_samples = off.size - 1
+    from tqdm.auto import tqdm
+
+    if n_jobs == 1:
+        bounds = np.linspace(0, n_samples, min(n_samples, 100) + 1).round().astype(np.int64)
+    else:
+        from joblib import cpu_count
+
+        workers = cpu_count() if n_jobs < 0 else n_jobs
+        bounds = np.linspace(0, n_samples, min(n_samples, 8 * workers) + 1).round().astype(np.int64)
+    chunks = []
+    for c0, c1 in zip(bounds[:-1], bounds[1:]):
+        r0, r1 = off[c0], off[c1]
+        chunks.append((lo[r0:r1], hi[r0:r1], gain[r0:r1], off[c0:c1 + 1] - r0))
+    bar = tqdm(total=len(chunks), desc="top-k search", unit="chunk", disable=not progress, leave=False)
+    results = []
+    if n_jobs == 1:
+        for c in chunks:
+            results.append(_solve_chunk(*c, k, max_nodes))
+            bar.update(1)
+    else:
+        from joblib import Parallel, delayed
+
+        par = Parallel(n_jobs=n_jobs, return_as="generator")
+        for res in par(delayed(_solve_chunk)(*c, k, max_nodes) for c in chunks):
+            results.append(res)
+            bar.update(1)
+    bar.close()
+    flat = [r for chunk in results for r in chunk]
+    lengths = np.array([r[2].size for r in flat], dtype=np.int64)
+    order_offsets = np.zeros(n_samples + 1, dtype=np.int64)
+    np.cumsum(lengths, out=order_offsets[1:])
+    order = np.concatenate([r[2] for r in flat]).astype(np.int64) if flat else np.zeros(0, dtype=np.int64)
+    return TopKBatchResult(
+        status=np.array([r[0] for r in flat], dtype="<U10"),
+        value=np.array([r[1] for r in flat], dtype=np.float64),
+        order_offsets=order_offsets,
+        order=order,
+        n_nodes=np.array([r[3] for r in flat], dtype=np.int64),
+    )
