@@ -426,7 +426,7 @@ def _stdout_gone() -> int:
 def main(argv=None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 verify failed, 2 bad input)."""
     from qmsr_oracle._atomic import OutputError
-    from qmsr_oracle._cache import CacheError
+    from qmsr_oracle.cache import CacheError
 
     try:
         args = build_parser().parse_args(argv)
