@@ -29,7 +29,7 @@ import pathlib
 import re
 import secrets
 
-__all__ = ["OutputError", "check_out_file", "check_out_dir", "atomic_output", "temp_name"]
+__all__ = ["OutputError", "check_out_file", "check_out_dir", "atomic_output", "temp_name", "create_h5", "commit"]
 
 
 class OutputError(OSError):
@@ -37,19 +37,17 @@ class OutputError(OSError):
 
 
 def _reason(exc: BaseException) -> str:
-    """The OS's reason in an ``OSError`` (h5py's messages bury it in a long text)."""
-    if isinstance(exc, OSError) and exc.strerror:
-        return exc.strerror
-    if isinstance(exc, OSError) and exc.errno:
-        return os.strerror(exc.errno)
+    """The OS's reason in an ``OSError``, without file names (h5py's messages bury it, and name the temporary file)."""
     text = str(exc)
     m = re.search(r"errno = (\d+)", text)
-    if m:
+    if m and int(m.group(1)):
         return os.strerror(int(m.group(1)))
     m = re.search(r"error message = '([^']*)'", text)
     if m:
         return m.group(1)
-    return " ".join(text.split()) or type(exc).__name__
+    if isinstance(exc, OSError) and exc.errno:
+        return os.strerror(exc.errno)
+    return type(exc).__name__
 
 
 def temp_name(out: pathlib.Path) -> pathlib.Path:
@@ -117,6 +115,34 @@ def check_out_dir(out, *, what: str = "`--out`") -> pathlib.Path:
     return out
 
 
+def _output_error(exc: BaseException, out: pathlib.Path) -> OutputError:
+    if getattr(exc, "errno", None) == errno.EISDIR or out.is_dir():
+        return OutputError(f"{out} is a folder; give a file name")
+    return OutputError(f"cannot write {out} ({_reason(exc)})")
+
+
+def create_h5(tmp: pathlib.Path, out: pathlib.Path):
+    """``h5py.File(tmp, "x")`` (umask permissions); a failure names ``out``, not ``tmp``."""
+    import h5py
+
+    try:
+        return h5py.File(tmp, "x")
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise _output_error(exc, out) from None
+
+
+def commit(tmp: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
+    """Rename the finished ``tmp`` over ``out`` (atomic); a failure names ``out``, not ``tmp``."""
+    if out.is_dir():
+        raise OutputError(f"{out} is a folder; give a file name")
+    try:
+        os.replace(tmp, out)
+    except OSError as exc:
+        raise _output_error(exc, out) from None
+    return out
+
+
 @contextlib.contextmanager
 def atomic_output(out):
     """Yield a temporary path beside ``out``; rename it to ``out`` on success.
@@ -142,17 +168,13 @@ def atomic_output(out):
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         os.close(fd)
         yield tmp
-        if out.is_dir():
-            raise OutputError(f"{out} is a folder; give a file name")
-        os.replace(tmp, out)
+        commit(tmp, out)
     except OutputError:
         tmp.unlink(missing_ok=True)
         raise
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        if exc.errno == errno.EISDIR or out.is_dir():
-            raise OutputError(f"{out} is a folder; give a file name") from None
-        raise OutputError(f"cannot write {out} ({_reason(exc)})") from None
+        raise _output_error(exc, out) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import re
 import stat
 
@@ -205,3 +206,29 @@ def test_synth_help_lists_the_registrys_presets(capsys):
     out = capsys.readouterr().out
     for name, preset in synth.PRESETS.items():
         assert re.search(rf"^  {re.escape(name)}\s+{re.escape(preset.description)}$", out, re.M), name
+
+
+def test_cache_writer_uses_the_same_atomic_write(tmp_path):
+    from qmsr_oracle.cache import CacheWriter
+
+    old = os.umask(0o022)
+    try:
+        with CacheWriter(tmp_path / "c.h5", experts=["a"], dim=3) as w:
+            w.add_images(np.ones((1, 3)), np.ones((1, 1, 3)), [1])
+            w.add_queries(np.ones((1, 3)), ["crab"])
+            w.add_samples([0], [0], [0.5])
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "c.h5").stat().st_mode) == 0o644
+    w = CacheWriter(tmp_path / "d.h5", experts=["a"], dim=3)
+    (tmp_path / "d.h5").mkdir()  # a folder appears where the cache goes while it is written
+    with pytest.raises(OutputError, match=re.escape(f"{tmp_path / 'd.h5'} is a folder; give a file name")):
+        w.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.h5", "d.h5"]  # the temporary file is gone
+    if pathlib.Path("/sys").is_dir():  # read-only even for root on Linux
+        try:
+            CacheWriter("/sys/c.h5", experts=["a"], dim=3).abort()
+        except OutputError as exc:
+            assert str(exc) == "cannot write /sys/c.h5 (Permission denied)"  # the user's path, not the .tmp
+        else:
+            pytest.skip("/sys is writable here")

@@ -9,13 +9,12 @@ checked before anything is written; a bad argument is a `ValueError` or
 from __future__ import annotations
 
 import contextlib
-import os
 import pathlib
-import secrets
 
 import h5py
 import numpy as np
 
+from qmsr_oracle._atomic import commit, create_h5, temp_name
 from qmsr_oracle.cache.errors import _READ_ERRORS
 from qmsr_oracle.cache.rules import (
     _FEATURE_DTYPES, FORMAT, VERSION, _first_bad_iou, _first_bad_length, _first_bad_offset,
@@ -139,8 +138,8 @@ class CacheWriter:
         self._counts = []  # candidate count arrays of the images added so far
         self._n_cand = self._n_pairs = 0
         self._optional = {}  # optional dataset -> whether the first call gave it
-        self._tmp = self.path.with_name(f".{self.path.name}.{secrets.token_hex(6)}.tmp")
-        self._file = h5py.File(self._tmp, "x")
+        self._tmp = temp_name(self.path)
+        self._file = create_h5(self._tmp, self.path)
         try:
             f = self._file
             f.attrs["format"] = FORMAT
@@ -314,7 +313,7 @@ class CacheWriter:
         try:
             self._file.close()
             self._file = None
-            os.replace(self._tmp, self.path)
+            commit(self._tmp, self.path)
         except BaseException:
             self.abort()
             raise
