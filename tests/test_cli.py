@@ -229,6 +229,7 @@ def test_cache_writer_uses_the_same_atomic_write(tmp_path):
         try:
             CacheWriter("/sys/c.h5", experts=["a"], dim=3).abort()
         except OutputError as exc:
-            assert str(exc) == "cannot write /sys/c.h5 (Permission denied)"  # the user's path, not the .tmp
+            # the user's path and the OS's reason, never the temporary file
+            assert re.fullmatch(r"cannot write /sys/c\.h5 \((Permission denied|Read-only file system)\)", str(exc))
         else:
             pytest.skip("/sys is writable here")
