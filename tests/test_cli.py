@@ -8,6 +8,7 @@ import os
 import pathlib
 import re
 import stat
+import sys
 
 import h5py
 import numpy as np
@@ -233,3 +234,17 @@ def test_cache_writer_uses_the_same_atomic_write(tmp_path):
             assert re.fullmatch(r"cannot write /sys/c\.h5 \((Permission denied|Read-only file system)\)", str(exc))
         else:
             pytest.skip("/sys is writable here")
+
+
+def test_ctrl_c_says_interrupted_on_its_own_line_and_exits_130(capsys, monkeypatch, small_cache):
+    import qmsr_oracle.cli as cli
+
+    def interrupted(args):
+        print("partial", end="", file=sys.stderr)  # what a bar may leave on the line
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_solve", interrupted)
+    monkeypatch.setattr("qmsr_oracle._progress.interactive", lambda stream=None: True)
+    code, out, err = _run(capsys, "solve", "--cache", str(small_cache[0]), "--space", "raw")
+    assert code == 130 and out == ""
+    assert err.splitlines() == ["partial", "qmsr-oracle: interrupted"]
