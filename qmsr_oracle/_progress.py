@@ -1,8 +1,10 @@
-"""Progress bars on stderr (tqdm), only where someone can watch them.
+"""Progress bars on stderr (tqdm).
 
-A bar is drawn only when it is enabled *and* stderr is a terminal (or a
-Jupyter kernel, where tqdm draws a widget). With stderr redirected to a file
-or a pipe, nothing is drawn: no ``\\r`` redraws end up in logs.
+The library draws a bar wherever its caller asks (``progress=True``). The
+command line asks only when :func:`interactive` says stderr is watched live
+(a terminal, or a Jupyter kernel where tqdm draws a widget): with stderr
+redirected to a file or a pipe it draws nothing, so no ``\\r`` redraws end
+up in logs.
 """
 
 from __future__ import annotations
@@ -26,6 +28,6 @@ def interactive(stream=None) -> bool:
 
 
 def progress_bar(*, total=None, desc="", unit="it", enable=True):
-    """A tqdm bar on stderr; a no-op bar when disabled or stderr is not interactive."""
-    return tqdm(total=total, desc=desc, unit=unit, disable=not (enable and interactive()), file=sys.stderr,
+    """A tqdm bar on stderr; a no-op bar when ``enable`` is false."""
+    return tqdm(total=total, desc=desc, unit=unit, disable=not enable, file=sys.stderr,
                 leave=False, dynamic_ncols=True, mininterval=0.5)

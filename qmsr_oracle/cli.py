@@ -79,7 +79,7 @@ def _check_space_args(args) -> None:
     """Space name syntax and ``--experts`` combinations, before any data is read."""
     from qmsr_oracle.spaces import SPACES, space_names
 
-    base, _, arg = args.space.partition(":")
+    base = args.space.partition(":")[0]
     if base not in SPACES:
         raise UserError(f"`--space`: unknown space `{args.space}`; choose one of {', '.join(space_names())}")
     if args.experts is None:
