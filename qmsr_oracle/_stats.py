@@ -36,12 +36,12 @@ from dataclasses import dataclass, field
 
 import h5py
 import numpy as np
-import torch
 
 from qmsr_oracle._cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
+from solvers.rowsum import row_dots
 
-__all__ = ["Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "image_dots"]
+__all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "image_dots"]
 
 STATS_FORMAT = "qmsr-stats"
 STATS_VERSION = 1
@@ -50,7 +50,26 @@ STATS_VERSION = 1
 def unit_rows(x: np.ndarray) -> np.ndarray:
     """l2-normalise the last axis in float64 (rows are known to be non-zero)."""
     x = np.asarray(x, dtype=np.float64)
-    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+    return x / np.sqrt(row_dots(x, x))[..., None]
+
+
+def ragged_rows(offsets: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of the ragged groups ``index`` (group i owns ``offsets[i]:offsets[i+1]``).
+
+    Returns ``(rows, sub)``: the groups' rows concatenated in the order of
+    ``index``, and their offsets in that concatenation (``sub[0] = 0``).
+
+    >>> rows, sub = ragged_rows(np.array([0, 2, 2, 5]), np.array([2, 0]))
+    >>> rows.tolist(), sub.tolist()
+    ([2, 3, 4, 0, 1], [0, 3, 5])
+    """
+    offsets = np.asarray(offsets, dtype=np.int64)
+    index = np.asarray(index, dtype=np.int64)
+    counts = offsets[index + 1] - offsets[index]
+    sub = np.zeros(index.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=sub[1:])
+    rows = np.arange(sub[-1], dtype=np.int64) + np.repeat(offsets[index] - sub[:-1], counts)
+    return rows, sub
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,13 +132,7 @@ class Stats:
 
     def pairs_of(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pair rows of ``samples`` (concatenated in sample order) and their offsets."""
-        samples = np.asarray(samples, dtype=np.int64)
-        counts = self.iou_offsets[samples + 1] - self.iou_offsets[samples]
-        offsets = np.zeros(samples.shape[0] + 1, dtype=np.int64)
-        np.cumsum(counts, out=offsets[1:])
-        starts = np.repeat(self.iou_offsets[samples] - offsets[:-1], counts)
-        rows = np.arange(offsets[-1], dtype=np.int64) + starts
-        return rows, offsets
+        return ragged_rows(self.iou_offsets, samples)
 
 
 def candidate_gram(raw: np.ndarray, experts: np.ndarray):
@@ -127,34 +140,39 @@ def candidate_gram(raw: np.ndarray, experts: np.ndarray):
 
     Computed in float64 from the stored values: the Gram of the raw vectors,
     then normalised, ``G_ij / (|v_i| |v_j|)`` (no pass over the D-vectors to
-    normalise them). Returns ``(gram ndarray [n, K+1, K+1], v, norm)`` with
-    ``v`` the float64 torch tensor [n, K+1, D] and ``norm`` [n, K+1] for
-    :func:`image_dots`.
+    normalise them). Every dot product is summed in one fixed order
+    (:func:`solvers.rowsum.row_dots`; products of float16/float32 values are
+    exact in float64), so a candidate's Gram depends on its own features
+    only: bitwise-identical candidates get bitwise-identical Grams, wherever
+    they sit in the cache.
+    Returns ``(gram ndarray [n, K+1, K+1], v, norm)`` with ``v`` the float64
+    features [n, K+1, D] and ``norm`` [n, K+1] for :func:`image_dots`.
     """
     n, D = raw.shape
-    # numpy's float16/float32 -> float64 fill is the fastest here; torch's
-    # batched product then runs on the same memory (no copy)
-    vn = np.empty((n, experts.shape[1] + 1, D), dtype=np.float64)
+    k1 = experts.shape[1] + 1
+    vn = np.empty((n, k1, D), dtype=np.float64)
     vn[:, 0] = raw
     vn[:, 1:] = experts
-    v = torch.from_numpy(vn)
-    g = torch.bmm(v, v.transpose(1, 2))
-    norm = torch.sqrt(torch.diagonal(g, dim1=1, dim2=2))
+    # every (i, j) summed in the same fixed order: G is exactly symmetric
+    g = row_dots(vn[:, :, None, :], vn[:, None, :, :])
+    norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
     g /= norm[:, :, None] * norm[:, None, :]
-    return g.numpy(), v, norm
+    return g, vn, norm
 
 
 def image_dots(v, norm, r0: int, r1: int, text_unit: np.ndarray) -> np.ndarray:
     """Dots [r1 - r0, K+1, m] of candidates ``r0:r1`` of ``v`` with m unit texts [m, D] (float64).
 
-    One matrix product for all the queries of an image.
+    Each dot is summed in one fixed order (:func:`solvers.rowsum.row_dots`):
+    a candidate's value depends only on its features and the text, not on
+    its position among the image's candidates.
     """
-    vi = v[r0:r1].numpy()
-    n, k1, d = vi.shape
+    vi = np.asarray(v[r0:r1])
     text_unit = np.asarray(text_unit, dtype=np.float64)
-    # explicit m: `-1` cannot be inferred for an image without candidates (n = 0)
-    dots = (vi.reshape(n * k1, d) @ text_unit.T).reshape(n, k1, text_unit.shape[0])
-    return dots / norm[r0:r1].numpy()[:, :, None]
+    if vi.shape[0] == 0:  # an image without candidates
+        return np.zeros((0, vi.shape[1], text_unit.shape[0]))
+    dots = row_dots(vi[:, :, None, :], text_unit[None, None, :, :])
+    return dots / np.asarray(norm[r0:r1])[:, :, None]
 
 
 def reduce_cache(path, *, max_candidates: int = 4096, n_jobs: int = 1, progress: bool = False) -> Stats:

@@ -35,41 +35,29 @@ value is a lower bound of the exact optimum.
 
 from __future__ import annotations
 
-import itertools
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from qmsr_oracle import metrics
+from qmsr_oracle._stats import ragged_rows
+from qmsr_oracle.degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.spaces import Space
-from qmsr_oracle._progress import progress_bar
 from solvers.exact_ranking import separation_targets, solve_top_k_batch
 from solvers.intervals import STATUS_OPTIMAL, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_scores
 
-__all__ = ["OracleRun", "SOLVERS", "solve_space", "SEPARATION_TOL", "DEGENERATE_TOL"]
+__all__ = ["OracleRun", "SOLVERS", "solve_space", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
 
 #: Separations below this may not survive re-scoring in floating point.
 SEPARATION_TOL = 1e-9
 
-#: A candidate whose action set comes within this distance of the origin is
-#: *degenerate*. A score computed from the Gram at a fused feature of norm
-#: ``r`` carries an absolute error of about ``2.5e-17 / r**2`` (cancellation
-#: in ``lam @ G @ lam``; measured against float64 features, D = 256:
-#: 2.5e-11 at r = 1e-3, 2.2e-9 at r = 1e-4, 2.4e-7 at r = 1e-5), so away
-#: from this distance every score stays well inside ``verify``'s 1e-9 and
-#: ``SEPARATION_TOL``. With the former 1e-6 a near ``-Raw`` expert failed
-#: ``verify`` (``tests/test_degenerate.py``).
-DEGENERATE_TOL = 1e-3
-
-#: Two DCG@k values closer than this count as equal (sums of at most k
-#: products of numbers <= 1; the search's own ``_SAME``).
-_SAME_VALUE = 1e-13
-
-#: Most combinations of isolated vertex points searched per sample (the
-#: sample is left out beyond it unless the outer check confirms anyway).
-_MAX_COMBOS = 64
+#: A sample is *certified* only when the NDCG@k of its realised weights,
+#: re-scored, is at least its bound minus this. NDCG values lie in [0, 1]
+#: (gains normalised per sample); two computations of the same list agree
+#: to ~1e-15, so 1e-12 admits rounding and nothing else.
+CERTIFY_TOL = 1e-12
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,7 +69,9 @@ class OracleRun:
     status : str
         ``"optimal"`` (exact, every scored sample certified), ``"solved"``
         (surrogate or fixed space), or a warning status: ``"degenerate"``
-        (``n_degenerate > 0``), else ``"uncertified"`` (``n_uncertified > 0``).
+        (``n_degenerate > 0``), else ``"uncertified"`` (``n_uncertified >
+        0``), else ``"bounded"`` (``n_bounded > 0``: realised weights short
+        of a proven optimum).
     space : Space
     solver : str
         ``"exact"``, ``"surrogate"`` or ``"fixed"`` (a fixed space: nothing to solve).
@@ -96,11 +86,13 @@ class OracleRun:
         cos of the fused feature with the text, from the statistics.
     iou : ndarray float32 [n_pairs]
     ndcg : ndarray float64 [n]
-        Realised NDCG@10 of ``scores`` (NaN where unscored).
+        Realised NDCG@k of ``scores`` (``k`` of the run, ``options["k"]``,
+        10 by default; NaN where unscored).
     bound : ndarray float64 [n] or None
-        Certified optimal NDCG@10 (exact solver only; NaN where unscored and
-        where the sample could not be certified, see ``n_degenerate`` and
-        ``n_uncertified``).
+        Exact solver only: a proven upper bound of the optimal NDCG@k; for a
+        *certified* sample it is the optimum. NaN where unscored and where
+        nothing was proven (a search stopped at its node limit, an outer
+        check that did not finish).
     margin : ndarray float64 [n] or None
         Widest common separation of the optimal list (exact solver only).
     summary : metrics.MetricSummary
@@ -111,16 +103,21 @@ class OracleRun:
     n_degenerate : int
         Scored samples with a degenerate candidate (the origin within
         ``DEGENERATE_TOL`` of its action set: the reachable scores may not be
-        an interval) that could not be certified; they keep Raw and are left
-        out of the bound (NaN). A degenerate sample is certified, and solved
+        an interval) whose list could not be proven optimal; they keep Raw
+        and are bounded (``bound`` from the ``[-1, 1]`` search). A degenerate sample is certified, and solved
         like any other, when the search over safely realisable inner
         intervals matches the search with ``[-1, 1]`` for the degenerate
         candidates (``docs/edge-cases.md``).
     n_uncertified : int
-        Other scored samples left out of the bound (NaN): the search stopped
-        at its node limit, or an interval's NNLS at its iteration limit, and
-        the ``[-1, 1]`` check did not confirm the list. Their realised weights
-        are those of the best list found.
+        Other scored samples whose list is not proven optimal: the search
+        stopped at its node limit, or an interval's NNLS at its iteration
+        limit, and the ``[-1, 1]`` check did not confirm the list. Their
+        realised weights are those of the best list found.
+    certified : ndarray bool [n] or None
+        Exact solver only: the sample's list is proven optimal **and** its
+        realised weights, re-scored, reach the bound (``ndcg >= bound -
+        CERTIFY_TOL``). Every other scored sample is *bounded*: ``bound`` an
+        upper bound (or NaN), ``ndcg`` a lower bound of the optimum.
     timings : dict
         Seconds per stage.
     """
@@ -143,16 +140,48 @@ class OracleRun:
     timings: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)
     n_uncertified: int = 0
+    certified: np.ndarray | None = None
 
     @property
     def rho(self) -> np.ndarray:
         return self.weights.sum(axis=1)
 
     @property
-    def mean_bound(self) -> float:
+    def n_certified(self) -> int:
+        """Certified samples (0 without a certificate: surrogate, fixed spaces)."""
+        return 0 if self.certified is None else int(self.certified.sum())
+
+    @property
+    def n_bounded(self) -> int:
+        """Scored samples of the exact solver that are not certified."""
+        if self.certified is None:
+            return 0
+        return int(np.sum(np.isfinite(self.ndcg) & ~self.certified))
+
+    @property
+    def gap(self) -> np.ndarray | None:
+        """``bound - ndcg`` per sample (0 where certified; NaN where no bound)."""
+        if self.bound is None:
+            return None
+        return np.where(self.certified, 0.0, self.bound - self.ndcg)
+
+    @property
+    def mean_gap(self) -> float:
+        """Mean ``bound - ndcg`` over the bounded samples with a bound (0.0 when none is bounded)."""
         if self.bound is None:
             return float("nan")
-        b = self.bound[np.isfinite(self.bound)]
+        bounded = np.isfinite(self.ndcg) & ~self.certified
+        if not bounded.any():
+            return 0.0
+        g = (self.bound - self.ndcg)[bounded & np.isfinite(self.bound)]
+        return float(g.mean()) if g.size else float("nan")
+
+    @property
+    def mean_bound(self) -> float:
+        """Mean certified optimum over the certified samples (NaN when none)."""
+        if self.bound is None or self.certified is None:
+            return float("nan")
+        b = self.bound[self.certified]
         return float(b.mean()) if b.size else float("nan")
 
 
@@ -177,113 +206,23 @@ def _solve_fixed(space, G, a, iou, offsets, *, timings, **_):
     return dict(weights=weights, scores=scores, bound=None, margin=None, n_tight=0, degenerate=np.zeros(offsets.size - 1, bool))
 
 
-def _clear_segments(G, allowed, tol):
-    """bool [N, K+1]: Raw and the allowed experts whose Raw-expert segment stays farther than ``tol`` from the origin.
+def _normalised_gains(iou, offsets):
+    """Gains divided by their sample's largest IoU (float64; 0 for an all-zero sample).
 
-    The squared distance of :math:`(1-\\rho) f_0 + \\rho f_k` from the origin
-    is :math:`Q(\\rho)` at :math:`\\rho_m = \\mathrm{clip}((G_{00} - G_{0k}) /
-    (G_{00} - 2 G_{0k} + G_{kk}), 0, 1)`, the formula of
-    :func:`solvers.intervals.segment_intervals` (so a segment kept here is not
-    flagged degenerate there).
+    NDCG is invariant to a sample's gain scale; the search's tolerances
+    (``SAME_VALUE``, the search's own ``_SAME``) are absolute on DCG values,
+    so they become relative to the sample's scale here: a sample gets the
+    same verdict and value whatever the scale of its IoUs (a power-of-two
+    scale gives bitwise-identical gains).
     """
-    g00 = G[:, :1, 0]
-    g0k = G[:, 0, 1:]
-    gkk = np.diagonal(G, axis1=1, axis2=2)[:, 1:]
-    curv = g00 - 2.0 * g0k + gkk
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rho = np.clip(np.where(curv > 0, (g00 - g0k) / curv, 0.0), 0.0, 1.0)
-    dist2 = (1.0 - rho) ** 2 * g00 + 2.0 * rho * (1.0 - rho) * g0k + rho**2 * gkk
-    out = np.array(np.broadcast_to(allowed, G.shape[:2]))
-    out[:, 1:] &= dist2 > tol**2
-    return out
-
-
-def _rows_of(offsets, samples):
-    """Pair rows of ``samples`` (concatenated) and their offsets in that sub-batch."""
-    counts = offsets[samples + 1] - offsets[samples]
-    sub = np.zeros(samples.size + 1, dtype=np.int64)
-    np.cumsum(counts, out=sub[1:])
-    rows = np.arange(sub[-1], dtype=np.int64) + np.repeat(offsets[samples] - sub[:-1], counts)
-    return rows, sub
-
-
-def _inner_intervals(G, a, gain, sample_of, mask, deg):
-    """Reachable, safely realisable scores of the degenerate rows ``deg``.
-
-    The union of the allowed Raw-expert segments that stay clear of the
-    origin (an interval containing Raw, realised along a segment), plus the
-    vertex score :math:`p_k` of each allowed expert ``k`` whose segment is
-    not clear (:math:`\\lambda = e_k`, a unit feature: reachable and exactly
-    scored). A vertex below the interval extends it down for a zero-gain
-    candidate (lowering a zero-gain item never lowers DCG), one above extends
-    it up for a candidate of its sample's largest gain (raising it never
-    lowers DCG: the exchange argument of ``solvers.exact_ranking``); a target
-    in the gap is then realised by the vertex itself. Every other vertex
-    outside the interval is an isolated point, left to :func:`_best_points`.
-
-    Returns ``(lo, hi, lam_lo, lam_hi, vertex_lo, vertex_hi, cut_lo, cut_hi,
-    points, vcos)`` for the rows of ``deg``: ``lam_*`` the segments' extreme
-    points (the paths of the realisation), ``vertex_*`` the expert (1..K)
-    whose vertex extends the interval on that side (0: none), ``cut_*`` the
-    segments' interval's ends, ``points`` a bool [nd, K+1] mask of the
-    isolated vertices and ``vcos`` [nd, K+1] the vertex scores.
-    """
-    rows = np.flatnonzero(deg)
-    Gd, ad = G[rows], a[rows]
-    clear = _clear_segments(Gd, mask, DEGENERATE_TOL)
-    inner = segment_intervals(Gd, ad, allowed=clear, tol=DEGENERATE_TOL)
-    lo, hi = inner.lo.copy(), inner.hi.copy()
-    cut_lo, cut_hi = lo.copy(), hi.copy()
-    r = np.arange(rows.size)
-    vcos = ad / np.sqrt(np.diagonal(Gd, axis1=1, axis2=2))
-    blocked = np.array(np.broadcast_to(mask, Gd.shape[:2])) & ~clear  # experts whose segment meets the origin
-    g = gain[rows]
-    top_gain = np.zeros(sample_of.max() + 1)
-    np.maximum.at(top_gain, sample_of, gain)
-    k_lo = np.argmin(np.where(blocked, vcos, np.inf), axis=1)
-    k_hi = np.argmax(np.where(blocked, vcos, -np.inf), axis=1)
-    down = blocked.any(axis=1) & (g == 0) & (vcos[r, k_lo] < lo)
-    up = blocked.any(axis=1) & (g > 0) & (g >= top_gain[sample_of[rows]]) & (vcos[r, k_hi] > hi)
-    lo[down], hi[up] = vcos[r, k_lo][down], vcos[r, k_hi][up]
-    vertex_lo, vertex_hi = np.where(down, k_lo, 0), np.where(up, k_hi, 0)
-    points = blocked & ((vcos < lo[:, None]) | (vcos > hi[:, None]))
-    return lo, hi, inner.lam_lo, inner.lam_hi, vertex_lo, vertex_hi, cut_lo, cut_hi, points, vcos
-
-
-def _best_points(lo, hi, gain, offsets, sample_of, rows, points, vcos, value, order, order_offsets, k):
-    """Exact search over the isolated vertex points of the rows ``rows``.
-
-    A candidate with points can take its interval or any one of them; for
-    each sample the search runs on every combination (the intervals of the
-    chosen ones set to ``[p, p]``), at most ``_MAX_COMBOS`` of them, all in
-    one batch. A better list replaces ``value`` / ``order`` in place.
-
-    Returns the chosen vertex per pair row (0: the interval).
-    """
-    chosen = np.zeros(lo.size, dtype=np.int64)
-    owner = sample_of[rows]
-    for s in np.unique(owner[points.any(axis=1)]):
-        mine = np.flatnonzero((owner == s) & points.any(axis=1))
-        options = [[0, *np.flatnonzero(points[j])] for j in mine]
-        combos = list(itertools.product(*options))
-        if len(combos) > _MAX_COMBOS:
-            continue
-        r0, r1 = offsets[s], offsets[s + 1]
-        lo_c = np.tile(lo[r0:r1], (len(combos), 1))
-        hi_c = np.tile(hi[r0:r1], (len(combos), 1))
-        for c, combo in enumerate(combos):
-            for j, e in zip(mine, combo):
-                if e:
-                    lo_c[c, rows[j] - r0] = hi_c[c, rows[j] - r0] = vcos[j, e]
-        sub = np.arange(len(combos) + 1, dtype=np.int64) * (r1 - r0)
-        res = solve_top_k_batch(lo_c.ravel(), hi_c.ravel(), np.tile(gain[r0:r1], len(combos)), sub, k=k)
-        best = int(np.argmax(res.value))
-        if res.value[best] > value[s] + _SAME_VALUE:
-            value[s] = res.value[best]
-            order[order_offsets[s]:order_offsets[s + 1]] = res.order[res.order_offsets[best]:res.order_offsets[best + 1]]
-            for j, e in zip(mine, combos[best]):
-                chosen[rows[j]] = e
-    return chosen
+    gain = np.asarray(iou, dtype=np.float64)
+    counts = np.diff(offsets)
+    top = np.zeros(counts.size)
+    nonempty = counts > 0
+    if gain.size:
+        top[nonempty] = np.maximum.reduceat(gain, offsets[:-1][nonempty])
+    scale = np.repeat(np.where(top > 0, top, 1.0), counts)
+    return gain / scale
 
 
 def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, **_):
@@ -293,7 +232,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     intervals = segment_intervals if space.kind == "single" else hull_intervals
     iv = intervals(G, a, allowed=mask, tol=DEGENERATE_TOL)
     sample_of = np.repeat(np.arange(n), np.diff(offsets))
-    gain = iou.astype(np.float64)
+    gain = _normalised_gains(iou, offsets)
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
     lo, hi = iv.lo.copy(), iv.hi.copy()
     lam_lo, lam_hi = iv.lam_lo.copy(), iv.lam_hi.copy()
@@ -301,44 +240,48 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     # DEGENERATE_TOL of the action set: the cosine is undefined or
     # ill-conditioned there, and the reachable set may not be an interval)
     # and rows whose NNLS stopped at max_iter. They get inner scores
-    # (reachable and realisable: `_inner_intervals` and its points, or the
+    # (reachable and realisable: `inner_intervals` and its points, or the
     # computed interval, attained at feasible points) and an outer interval,
     # [-1, 1], which holds every reachable score. The search on the inner
-    # scores gives a reachable list; the sample is certified when the search
-    # on the outer intervals finds nothing better.
+    # scores gives a reachable list; the outer search bounds every list.
     deg = iv.degenerate
     unsure = deg | (iv.status != STATUS_OPTIMAL)
     vertex = np.zeros(lo.size, dtype=np.int64)  # rows realised by a vertex: its expert (1..K)
-    if deg.any():
-        rows = np.flatnonzero(deg)
-        lo[rows], hi[rows], lam_lo[rows], lam_hi[rows], v_lo, v_hi, cut_lo, cut_hi, points, vcos = _inner_intervals(
-            G, a, gain, sample_of, mask, deg)
+    rows = np.flatnonzero(deg)
+    if rows.size:
+        inner = inner_intervals(G, a, gain, sample_of, mask, rows)
+        lo[rows], hi[rows], lam_lo[rows], lam_hi[rows] = inner.lo, inner.hi, inner.lam_lo, inner.lam_hi
     t0 = _tick(timings, "intervals", t0)
     top = solve_top_k_batch(lo, hi, gain, offsets, k=k, n_jobs=n_jobs, progress=progress)
     value, order = top.value.copy(), top.order.copy()
-    if deg.any() and points.any():
-        chosen = _best_points(lo, hi, gain, offsets, sample_of, rows, points, vcos, value, order,
-                              top.order_offsets, k)
+    if rows.size and inner.points.any():
+        chosen = best_points(lo, hi, gain, offsets, sample_of, rows, inner.points, inner.vcos, value, order,
+                             top.order_offsets, k)
         on = np.flatnonzero(chosen)
-        lo[on] = hi[on] = vcos[np.searchsorted(rows, on), chosen[on]]
+        lo[on] = hi[on] = inner.vcos[np.searchsorted(rows, on), chosen[on]]
         vertex[on] = chosen[on]
-    certified = top.status == "optimal"
+    # upper: a proven upper bound of the optimal DCG@k (NaN: none); solved:
+    # the search's list reaches it (up to SAME_VALUE)
+    solved = top.status == "optimal"
+    upper = np.where(solved, value, np.nan)
     check = np.flatnonzero(np.bincount(sample_of, weights=unsure, minlength=n) > 0)
     if check.size:
-        sub_rows, sub = _rows_of(offsets, check)
+        sub_rows, sub = ragged_rows(offsets, check)
         u = unsure[sub_rows]
         outer = solve_top_k_batch(np.where(u, np.minimum(lo[sub_rows], -1.0), lo[sub_rows]),
                                   np.where(u, np.maximum(hi[sub_rows], 1.0), hi[sub_rows]),
                                   gain[sub_rows], sub, k=k, n_jobs=n_jobs)
         # the inner list is reachable whatever its search status: the outer
         # optimum bounds every reachable list, so equality certifies it
-        certified[check] = (outer.status == "optimal") & (outer.value <= value[check] + _SAME_VALUE)
-    idcg = metrics.idcg_at_k(iou, offsets, k=k)
+        ok = outer.status == "optimal"
+        solved[check] = ok & (outer.value <= value[check] + SAME_VALUE)
+        upper[check] = np.where(solved[check], value[check], np.where(ok, outer.value, np.nan))
+    idcg = metrics.idcg_at_k(gain, offsets, k=k)
     scored = idcg > 0
     deg_sample = np.bincount(sample_of, weights=deg, minlength=n) > 0
-    left_out = scored & deg_sample & ~certified  # kept at Raw, left out of the bound
+    left_out = scored & deg_sample & ~solved  # kept at Raw
     with np.errstate(invalid="ignore", divide="ignore"):
-        bound = np.where(scored & certified, value / np.where(scored, idcg, 1.0), np.nan)
+        bound = np.where(scored, upper / np.where(scored, idcg, 1.0), np.nan)
     t0 = _tick(timings, "search", t0)
     targets = raw.copy()
     margin = np.full(n, np.nan)
@@ -349,13 +292,13 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
         targets[r0:r1] = sep.solution
         margin[s] = sep.max_margin
     vertex[left_out[sample_of]] = 0  # a sample left out keeps Raw, even where a point was chosen
-    if deg.any():
+    if rows.size:
         # a target in the gap between the clear segments' interval and an
-        # extending vertex is realised by the vertex (`_inner_intervals`)
+        # extending vertex is realised by the vertex (`inner_intervals`)
         t = targets[rows]
         free = ~left_out[sample_of[rows]] & (vertex[rows] == 0)  # not already at a chosen point
-        vertex[rows] = np.where(free & (v_lo > 0) & (t < cut_lo), v_lo, vertex[rows])
-        vertex[rows] = np.where(free & (v_hi > 0) & (t > cut_hi), v_hi, vertex[rows])
+        vertex[rows] = np.where(free & (inner.vertex_lo > 0) & (t < inner.cut_lo), inner.vertex_lo, vertex[rows])
+        vertex[rows] = np.where(free & (inner.vertex_hi > 0) & (t > inner.cut_hi), inner.vertex_hi, vertex[rows])
     up = targets >= raw
     lam_to = np.where(up[:, None], lam_hi, lam_lo)
     lam = np.zeros_like(lam_to)
@@ -370,10 +313,13 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     scores = score_of(G, a, lam)
     weights = lam[:, 1:].copy()
     weights[weights < 0] = 0.0
+    # certified: the bound is proven optimal AND the realised weights, re-scored, reach it
+    realised = metrics.ndcg_at_k(scores, gain, offsets, k=k)
+    certified = scored & solved & (realised >= bound - CERTIFY_TOL)
     n_tight = int(np.sum(margin[np.isfinite(margin)] < SEPARATION_TOL))
     _tick(timings, "realise", t0)
     return dict(weights=weights, scores=scores, bound=bound, margin=margin, n_tight=n_tight, degenerate=left_out,
-                n_uncertified=int(np.sum(scored & ~certified & ~deg_sample)))
+                n_uncertified=int(np.sum(scored & ~solved & ~deg_sample)), certified=certified)
 
 
 def _solve_surrogate(space, G, a, iou, offsets, *, timings, rng=None, n_jobs=1, progress=False, **options):
@@ -423,14 +369,19 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
         out = SOLVERS[solver](space, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs,
                               progress=progress, rng=rng, **options)
     t0 = time.perf_counter()
-    ndcg = metrics.ndcg_at_k(out["scores"], iou, offsets, k=10)
+    ndcg = metrics.ndcg_at_k(out["scores"], iou, offsets, k=k)
     summary = metrics.evaluate(out["scores"], iou, offsets)
     _tick(timings, "evaluate", t0)
     n_deg = int(out["degenerate"].sum())
     n_unc = int(out.get("n_uncertified", 0))
-    status = "degenerate" if n_deg else "uncertified" if n_unc else ("optimal" if used == "exact" else "solved")
+    certified = out.get("certified")
+    n_bounded = int(np.sum(np.isfinite(ndcg) & ~certified)) if certified is not None else 0
+    if used != "exact":
+        status = "solved"
+    else:
+        status = "degenerate" if n_deg else "uncertified" if n_unc else "bounded" if n_bounded else "optimal"
     return OracleRun(status=status, space=space, solver=used, split=split if samples is None else "custom",
                      samples=rows, pair_offsets=offsets, weights=out["weights"], scores=out["scores"], iou=iou,
                      ndcg=ndcg, bound=out["bound"], margin=out["margin"], summary=summary,
                      n_tight=out["n_tight"], n_degenerate=n_deg, timings=timings, options=dict(options, k=k),
-                     n_uncertified=n_unc)
+                     n_uncertified=n_unc, certified=certified)

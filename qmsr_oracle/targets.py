@@ -5,10 +5,18 @@ File layout (HDF5), a contract users' scripts rely on:
 * root attributes ``format = "qmsr-targets"``, ``version = 1``, ``space``,
   ``solver``, ``experts`` (all K names of the cache, in its order),
   ``allowed`` (the names the space could use), plus the optional
-  ``split``, ``cache``, ``separation_tol``, ``n_tight``;
+  ``split``, ``cache``, ``separation_tol``, ``n_tight``, ``certify_tol``,
+  ``n_certified``, ``n_bounded`` and ``k`` (the cut-off of ``samples/ndcg@10``
+  and ``samples/bound@10``: 10 unless a library call chose another);
 * ``samples/index`` int64 [n]: rows of the cache's samples;
 * ``samples/ndcg@10`` float64 [n]: realised NDCG@10 (NaN where unscored);
-* ``samples/bound@10`` float64 [n]: certified optimum (exact solver only);
+* ``samples/bound@10`` float64 [n]: exact solver only: a proven upper bound
+  of the optimal NDCG@10, the optimum itself where ``samples/certified``
+  (NaN where unscored or nothing was proven);
+* ``samples/certified`` bool [n] (exact solver only; optional, absent in
+  files written before it): the realised weights, re-scored, reach the
+  bound (NDCG >= bound - ``certify_tol``); otherwise the sample is *bounded*
+  (bound an upper bound, ``samples/ndcg@10`` a lower bound of the optimum);
 * ``pairs/offsets`` int64 [n+1]; ``pairs/weights`` float64 [n_pairs, K]
   (W*, each row in the capped simplex); ``pairs/rho`` float64 [n_pairs]
   (row sums); ``pairs/q`` float32 [n_pairs, K] (W*/rho*, zeros where
@@ -50,6 +58,7 @@ class Targets:
     q: np.ndarray
     score: np.ndarray
     attrs: dict
+    certified: np.ndarray | None = None
 
 
 def _q_of(weights: np.ndarray, rho: np.ndarray) -> np.ndarray:
@@ -61,16 +70,18 @@ def _q_of(weights: np.ndarray, rho: np.ndarray) -> np.ndarray:
 
 def targets_of_run(run, *, cache_path=None) -> Targets:
     """Targets of an :class:`~qmsr_oracle.oracle.OracleRun`."""
-    from qmsr_oracle.oracle import SEPARATION_TOL
+    from qmsr_oracle.oracle import CERTIFY_TOL, SEPARATION_TOL
 
     rho = run.weights.sum(axis=1)
     attrs = {"split": run.split, "separation_tol": SEPARATION_TOL, "n_tight": run.n_tight,
              "n_degenerate": run.n_degenerate, "n_uncertified": getattr(run, "n_uncertified", 0),
-             "cache": str(cache_path or "")}
+             "cache": str(cache_path or ""), "k": int(run.options.get("k", 10))}
+    if run.certified is not None:
+        attrs.update(certify_tol=CERTIFY_TOL, n_certified=run.n_certified, n_bounded=run.n_bounded)
     return Targets(space=run.space.label, solver=run.solver, experts=tuple(run.space.experts),
                    allowed=tuple(run.space.allowed), index=run.samples, ndcg=run.ndcg,
                    bound=run.bound, offsets=run.pair_offsets, weights=run.weights, rho=rho,
-                   q=_q_of(run.weights, rho), score=run.scores, attrs=attrs)
+                   q=_q_of(run.weights, rho), score=run.scores, attrs=attrs, certified=run.certified)
 
 
 def _atomic_h5(out: pathlib.Path):
@@ -98,6 +109,8 @@ def write_targets(targets: Targets, out) -> pathlib.Path:
             f["samples/ndcg@10"] = np.asarray(targets.ndcg, dtype=np.float64)
             if targets.bound is not None:
                 f["samples/bound@10"] = np.asarray(targets.bound, dtype=np.float64)
+            if targets.certified is not None:
+                f["samples/certified"] = np.asarray(targets.certified, dtype=bool)
             f["pairs/offsets"] = np.asarray(targets.offsets, dtype=np.int64)
             f["pairs/weights"] = np.asarray(targets.weights, dtype=np.float64)
             f["pairs/rho"] = np.asarray(targets.rho, dtype=np.float64)
@@ -138,7 +151,8 @@ def read_targets(path) -> Targets:
                        index=f["samples/index"][()], ndcg=f["samples/ndcg@10"][()],
                        bound=f["samples/bound@10"][()] if "samples/bound@10" in f else None,
                        offsets=f["pairs/offsets"][()], weights=f["pairs/weights"][()],
-                       rho=f["pairs/rho"][()], q=f["pairs/q"][()], score=f["pairs/score"][()], attrs=attrs)
+                       rho=f["pairs/rho"][()], q=f["pairs/q"][()], score=f["pairs/score"][()], attrs=attrs,
+                       certified=f["samples/certified"][()] if "samples/certified" in f else None)
 
 
 def distillation_targets(cache, *, space, solver="exact", experts=None, split="train", n_jobs=1, progress=False, **options) -> Targets:

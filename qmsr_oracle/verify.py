@@ -12,7 +12,14 @@ features (not from the statistics the solver used),
 and checks feasibility (capped simplex rows; at most one non-zero per row in
 ``single``; zero weight for experts the space did not allow), consistency
 (``rho = sum W``, ``q = W / rho``, stored scores) and the stated NDCG@10 per
-sample (and, where present, that it does not exceed the certified bound).
+sample (and, where present, that it does not exceed the bound, and that
+every sample marked in ``samples/certified`` reaches its bound).
+
+The re-scoring is row-deterministic, as the solver's scoring is: every dot
+product is summed in one fixed order (:func:`solvers.rowsum.row_dots`) and
+the fused feature is accumulated expert by expert, so two candidates with
+bitwise-identical features and weights get bitwise-identical scores and tie
+exactly, as the solver ranked them (the lower index first).
 """
 
 from __future__ import annotations
@@ -24,7 +31,9 @@ import numpy as np
 
 from qmsr_oracle import metrics
 from qmsr_oracle._cache import open_cache
+from qmsr_oracle._stats import ragged_rows
 from qmsr_oracle.targets import read_targets
+from solvers.rowsum import row_dots
 
 __all__ = ["VerifyReport", "verify_targets"]
 
@@ -71,20 +80,23 @@ def _rescore(cache, index, offsets, weights) -> np.ndarray:
         raw, experts = cache.read_candidates(c0, c1)
         v = np.concatenate([raw[:, None, :], experts], axis=1).astype(np.float64)
         del raw, experts
-        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        v /= np.sqrt(row_dots(v, v))[:, :, None]
         picked = order[lo:hi]
         queries = np.unique(cache.sample_query[index[picked]])
         text = cache.read_text(queries).astype(np.float64)
-        text /= np.linalg.norm(text, axis=-1, keepdims=True)
+        text /= np.sqrt(row_dots(text, text))[:, None]
         for i in picked:
             s = index[i]
             img = cache.sample_image[s]
             r0, r1 = cache.candidate_offsets[img] - c0, cache.candidate_offsets[img + 1] - c0
             w = weights[offsets[i]:offsets[i + 1]]
             lam = np.concatenate([(1.0 - w.sum(axis=1))[:, None], w], axis=1)
-            fused = np.einsum("ck,ckd->cd", lam, v[r0:r1])
+            vc = v[r0:r1]
+            fused = lam[:, :1] * vc[:, 0]
+            for e in range(1, lam.shape[1]):  # one fixed order: equal rows give equal features
+                fused = fused + lam[:, e:e + 1] * vc[:, e]
             t = text[np.searchsorted(queries, cache.sample_query[s])]
-            scores[offsets[i]:offsets[i + 1]] = fused @ t / np.linalg.norm(fused, axis=1)
+            scores[offsets[i]:offsets[i + 1]] = row_dots(fused, t[None, :]) / np.sqrt(row_dots(fused, fused))
     return scores
 
 
@@ -149,8 +161,9 @@ def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyRepo
         scores = _rescore(cache, t.index, t.offsets, w)
         err = np.abs(scores - t.score)
         bad(~(err <= tol), "`pairs/score` differs from the score re-computed from the cache's features")
-        iou_rows = np.concatenate([np.arange(cache.iou_offsets[s], cache.iou_offsets[s + 1]) for s in t.index]) if n else np.zeros(0, np.int64)
-        ndcg = metrics.ndcg_at_k(scores, cache.iou[iou_rows], t.offsets, k=10)
+        iou_rows, _ = ragged_rows(cache.iou_offsets, t.index)
+        k = int(t.attrs.get("k", 10))
+        ndcg = metrics.ndcg_at_k(scores, cache.iou[iou_rows], t.offsets, k=k)
         same_nan = np.isnan(ndcg) == np.isnan(t.ndcg)
         nerr = np.where(np.isnan(ndcg) & np.isnan(t.ndcg), 0.0, np.abs(ndcg - t.ndcg))
         bad(~same_nan | ~(nerr <= tol), "`samples/ndcg@10` differs from the NDCG@10 of the re-scored pairs")
@@ -160,8 +173,18 @@ def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyRepo
                 problems.append(f"`samples/bound@10` has shape {t.bound.shape}, expected {(n,)}")
             else:
                 fin = np.isfinite(t.bound) & np.isfinite(ndcg)
-                bad(fin & (ndcg > t.bound + tol), "`samples/ndcg@10` exceeds the certified `samples/bound@10`")
+                bad(fin & (ndcg > t.bound + tol), "`samples/ndcg@10` exceeds the bound `samples/bound@10`")
                 n_below = int(np.sum(fin & (ndcg < t.bound - tol)))
+                if t.certified is not None:
+                    c = np.asarray(t.certified)
+                    if c.shape != (n,) or c.dtype != bool:
+                        problems.append(f"`samples/certified` has shape {c.shape} and dtype {c.dtype}, "
+                                        f"expected {(n,)} bool")
+                    else:
+                        bad(c & ~fin, "`samples/certified` marks a sample without a finite bound and NDCG")
+                        bad(c & fin & ~(ndcg >= t.bound - tol),
+                            "`samples/certified` marks a sample whose re-scored NDCG is below its bound")
+                        n_below = int(np.sum(fin & ~c & (ndcg < t.bound - tol)))
         return _report(problems, n, n_pairs, float(np.nanmax(err)) if err.size else 0.0,
                        float(np.nanmax(nerr)) if nerr.size else 0.0, n_below, tol)
 
@@ -172,7 +195,7 @@ def _report(problems, n, n_pairs, max_err=float("nan"), max_nerr=float("nan"), n
     else:
         verdict = (f"verify: OK — {n} samples, {n_pairs} pairs: feasible, consistent, scores reproduced "
                    f"(max error {max_err:.1e}) and NDCG@10 reproduced (max error {max_nerr:.1e})"
-                   + (f"; {n_below} samples below their certified bound" if n_below else "")
+                   + (f"; {n_below} bounded samples below their bound" if n_below else "")
                    + f"; tolerance {tol:g}")
     return VerifyReport(ok=not problems, verdict=verdict, problems=problems, n_samples=n, n_pairs=n_pairs,
                         max_score_error=max_err, max_ndcg_error=max_nerr, n_below_bound=n_below)

@@ -71,13 +71,17 @@ __all__ = [
     "nnls_gram_batch",
     "score_of",
     "segment_intervals",
+    "segment_origin_dist2",
 ]
 
-#: Row status code: solved to the KKT tolerance.
-STATUS_OPTIMAL = 0
-#: Row status code: an NNLS sub-problem of the row stopped at ``max_iter``
+#: Row status: solved to the KKT tolerance.
+STATUS_OPTIMAL = "optimal"
+#: Row status: an NNLS sub-problem of the row stopped at ``max_iter``
 #: (its point is feasible, the value is an upper bound on the minimum).
-STATUS_MAX_ITER = 1
+STATUS_MAX_ITER = "max_iter"
+
+# dtype of the status arrays (the longest status fits)
+_STATUS_DTYPE = "<U8"
 
 # A passive column whose squared distance from the span of the other passive
 # columns is below this fraction of its squared norm is treated as dependent
@@ -93,7 +97,7 @@ class NNLSResult:
 
     Attributes
     ----------
-    status : ndarray of int8, shape (N,)
+    status : ndarray of str, shape (N,)
         :data:`STATUS_OPTIMAL` or :data:`STATUS_MAX_ITER` per row.
     value : ndarray, shape (N,)
         :math:`\\lambda^\\top G\\lambda - 2 b^\\top\\lambda + 1` at ``solution``.
@@ -115,7 +119,7 @@ class IntervalResult:
 
     Attributes
     ----------
-    status : ndarray of int8, shape (N,)
+    status : ndarray of str, shape (N,)
         :data:`STATUS_OPTIMAL`, or :data:`STATUS_MAX_ITER` where an NNLS
         sub-problem did not certify optimality.
     lo, hi : ndarray, shape (N,)
@@ -260,13 +264,43 @@ def _score_of_iv(G, a, lam):
 
 
 def _quad(G: np.ndarray, lam: np.ndarray) -> np.ndarray:
-    """Row-wise ``lam @ G @ lam``."""
-    return np.einsum("ni,ni->n", lam, np.einsum("nij,nj->ni", G, lam))
+    """Row-wise ``lam @ G @ lam``, summed in one fixed order (row-deterministic).
+
+    :math:`\\sum_i \\lambda_i (\\sum_j G_{ij} \\lambda_j)` with both sums
+    running over the index in increasing order, as element-wise operations
+    over the rows: a row's value depends on that row alone (a batched
+    ``einsum``/BLAS product may round identical rows differently by position).
+    """
+    return _bilinear(G, lam, lam)
+
+
+def _bilinear(G: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Row-wise ``y @ G @ x`` in the fixed order of :func:`_quad`."""
+    n = x.shape[-1]
+    out = np.zeros(x.shape[0])
+    for i in range(n):
+        inner = G[:, i, 0] * x[:, 0]
+        for j in range(1, n):
+            inner = inner + G[:, i, j] * x[:, j]
+        out = out + y[:, i] * inner
+    return out
+
+
+def _dot(a: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """Row-wise ``a @ lam`` in increasing index order (row-deterministic)."""
+    out = a[:, 0] * lam[:, 0]
+    for i in range(1, lam.shape[-1]):
+        out = out + a[:, i] * lam[:, i]
+    return out
 
 
 def _score(G: np.ndarray, a: np.ndarray, lam: np.ndarray) -> np.ndarray:
-    """Batched cosine without validation; NaN where ``lam @ G @ lam <= 0``."""
-    num = np.einsum("ni,ni->n", a, lam)
+    """Batched cosine without validation; NaN where ``lam @ G @ lam <= 0``.
+
+    Row-deterministic (:func:`_quad`, :func:`_dot`): bitwise-identical rows
+    get bitwise-identical scores wherever they sit in the batch.
+    """
+    num = _dot(a, lam)
     quad = _quad(G, lam)
     out = np.full(num.shape, np.nan)
     ok = quad > 0
@@ -344,7 +378,7 @@ def _nnls_core(G, b, allowed, max_iter: int, tol: float) -> NNLSResult:
     blocked = np.zeros((N, n), dtype=bool)
     outer = np.ones(N, dtype=bool)  # lam is the LS solution on P: look for a column to add
     active = np.ones(N, dtype=bool)
-    status = np.full(N, STATUS_MAX_ITER, dtype=np.int8)
+    status = np.full(N, STATUS_MAX_ITER, dtype=_STATUS_DTYPE)
     n_iter = np.zeros(N, dtype=np.int64)
     # |w| rounding scale: |b| + |G| * sum(lam)
     b_scale = np.abs(b).max(axis=1)
@@ -493,7 +527,7 @@ def _one_hot(idx: np.ndarray, n: int) -> np.ndarray:
 def _cone_extreme(G, a, allowed, vertex_best, vertex_lam, sign: float, max_iter: int):
     """Best point of ``sign * cos`` over the simplex for rows whose best vertex is > 0."""
     lam = vertex_lam.copy()
-    status = np.zeros(a.shape[0], dtype=np.int8)
+    status = np.full(a.shape[0], STATUS_OPTIMAL, dtype=_STATUS_DTYPE)
     need = np.flatnonzero(sign * vertex_best > 0)
     if need.size:
         res = _nnls_core(G[need], sign * a[need], allowed[need], max_iter, 1e-12)
@@ -522,7 +556,7 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
         cert2 = np.where(allowed, row_sum, np.inf).min(axis=1) / np.sqrt(total)
     cert = np.fmax(cert, np.where(total > 0, cert2, -np.inf))
     degenerate = np.zeros(N, dtype=bool)
-    status = np.zeros(N, dtype=np.int8)
+    status = np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE)
     unsure = np.flatnonzero(~(cert > tol))
     if unsure.size:
         # min ||V lam||^2 + (1 - sum lam)^2 over lam >= 0: its minimiser is a
@@ -615,7 +649,8 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalRe
     lam_hi, st_hi = _cone_extreme(G, a, allowed, v_hi, _one_hot(i_hi, n), 1.0, max_iter)
     lam_lo, st_lo = _cone_extreme(G, a, allowed, v_lo, _one_hot(i_lo, n), -1.0, max_iter)
     degenerate, st_deg = _hull_degenerate(G, allowed, tol, max_iter)
-    status = np.maximum(np.maximum(st_hi, st_lo), st_deg).astype(np.int8)
+    stopped = (st_hi == STATUS_MAX_ITER) | (st_lo == STATUS_MAX_ITER) | (st_deg == STATUS_MAX_ITER)
+    status = np.where(stopped, STATUS_MAX_ITER, STATUS_OPTIMAL).astype(_STATUS_DTYPE)
     return IntervalResult(
         status=status,
         lo=_score(G, a, lam_lo),
@@ -689,7 +724,7 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
     lam_raw = _one_hot(np.zeros(N, dtype=np.int64), n)
     if n == 1:
         z = np.zeros(N, dtype=np.int64)
-        return IntervalResult(np.zeros(N, np.int8), raw.copy(), raw.copy(), lam_raw, lam_raw.copy(),
+        return IntervalResult(np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE), raw.copy(), raw.copy(), lam_raw, lam_raw.copy(),
                               np.zeros(N, bool), z, z.copy())
     g0k = G[:, 0, 1:]
     gkk = np.diagonal(G, axis1=1, axis2=2)[:, 1:]
@@ -734,14 +769,9 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
 
     lam_hi, expert_hi = extreme(1.0)
     lam_lo, expert_lo = extreme(-1.0)
-    # distance^2 from the origin to each segment: Q at its minimiser
-    curv = g00 - 2.0 * g0k + gkk
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rho_m = np.clip(np.where(curv > 0, (g00 - g0k) / curv, 0.0), 0.0, 1.0)
-    dist2 = (1.0 - rho_m) ** 2 * g00 + 2.0 * rho_m * (1.0 - rho_m) * g0k + rho_m**2 * gkk
-    degenerate = (exp_ok & (dist2 <= tol**2)).any(axis=1)
+    degenerate = (exp_ok & (segment_origin_dist2(G) <= tol**2)).any(axis=1)
     return IntervalResult(
-        status=np.zeros(N, dtype=np.int8),
+        status=np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE),
         lo=_score(G, a, lam_lo),
         hi=_score(G, a, lam_hi),
         lam_lo=lam_lo,
@@ -750,6 +780,43 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
         expert_lo=expert_lo,
         expert_hi=expert_hi,
     )
+
+
+def segment_origin_dist2(G) -> np.ndarray:
+    """Squared distance from the origin to each Raw-expert segment, in Gram form.
+
+    For :math:`F(\\rho) = (1-\\rho) f_0 + \\rho f_k` the squared norm
+    :math:`Q(\\rho) = (1-\\rho)^2 G_{00} + 2\\rho(1-\\rho) G_{0k} + \\rho^2 G_{kk}`
+    is smallest at :math:`\\rho_m = \\mathrm{clip}((G_{00} - G_{0k}) / (G_{00} -
+    2 G_{0k} + G_{kk}), 0, 1)`; this returns :math:`Q(\\rho_m)`. The one
+    formula behind :func:`segment_intervals`' ``degenerate`` flag and the
+    oracle's clear segments (``qmsr_oracle.degenerate``), so the two agree.
+
+    Parameters
+    ----------
+    G : ndarray, shape (N, K+1, K+1)
+        Gram of the unit features (index 0 = Raw); not validated.
+
+    Returns
+    -------
+    ndarray, shape (N, K)
+        Column ``k - 1`` for the segment to expert ``k``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> G = np.array([[[1.0, -1.0, 0.0], [-1.0, 1.0, 0.0], [0.0, 0.0, 1.0]]])   # expert 1 = -Raw
+    >>> segment_origin_dist2(G).tolist()
+    [[0.0, 0.5]]
+    """
+    G = np.asarray(G, dtype=np.float64)
+    g00 = G[:, :1, 0]
+    g0k = G[:, 0, 1:]
+    gkk = np.diagonal(G, axis1=1, axis2=2)[:, 1:]
+    curv = g00 - 2.0 * g0k + gkk
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho_m = np.clip(np.where(curv > 0, (g00 - g0k) / curv, 0.0), 0.0, 1.0)
+    return (1.0 - rho_m) ** 2 * g00 + 2.0 * rho_m * (1.0 - rho_m) * g0k + rho_m**2 * gkk
 
 
 def score_of(G, a, lam) -> np.ndarray:

@@ -24,8 +24,8 @@ Examples
 >>> G = np.eye(2)
 >>> a = np.array([0.6, 0.8])
 >>> res = hit_scores(G, a, np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.7]))
->>> round(float(res.value[0]), 12), int(res.status[0])
-(0.7, 0)
+>>> round(float(res.value[0]), 12), str(res.status[0])
+(0.7, 'hit')
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .intervals import _gram_batch, _score
+from .intervals import _bilinear, _dot, _gram_batch, _quad, _score
 
 __all__ = [
     "RealiseResult",
@@ -44,15 +44,15 @@ __all__ = [
     "hit_scores",
 ]
 
-#: Row status code: bisection reached ``|score - target| <= tol``.
-STATUS_HIT = 0
-#: Row status code: no point within ``tol`` of the target was found within
+#: Row status: bisection reached ``|score - target| <= tol``.
+STATUS_HIT = "hit"
+#: Row status: no point within ``tol`` of the target was found within
 #: ``max_iter`` halvings (e.g. the segment passes through the origin, where
 #: the score jumps); the closest evaluated point is returned.
-STATUS_MAX_ITER = 1
-#: Row status code: the target equals an endpoint score (within ``tol``); that
+STATUS_MAX_ITER = "max_iter"
+#: Row status: the target equals an endpoint score (within ``tol``); that
 #: endpoint is returned exactly (``t`` is 0 or 1).
-STATUS_ENDPOINT = 2
+STATUS_ENDPOINT = "endpoint"
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ class RealiseResult:
 
     Attributes
     ----------
-    status : ndarray of int8, shape (N,)
+    status : ndarray of str, shape (N,)
         :data:`STATUS_HIT`, :data:`STATUS_ENDPOINT` or :data:`STATUS_MAX_ITER`.
     value : ndarray, shape (N,)
         Achieved score :math:`\\cos(\\lambda(t))`, computed from ``solution``
@@ -168,22 +168,22 @@ def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> Re
     >>> round(float(res.value[0]), 12), bool(0 < res.t[0] < 1)
     (0.5, True)
     >>> res = hit_scores(G, a, e0, e1, np.array([0.2]))      # target = start score
-    >>> int(res.status[0]), float(res.t[0])
-    (2, 0.0)
+    >>> str(res.status[0]), float(res.t[0])
+    ('endpoint', 0.0)
     """
     G, a, lam_from, lam_to, target, s_from, s_to, max_iter, tol = _hit_scores_iv(
         G, a, lam_from, lam_to, target, max_iter, tol
     )
     N = a.shape[0]
     # scalars of the segment: N(t) = n0 + t (n1 - n0), Q(t) = q00 (1-t)^2 + 2 q01 t (1-t) + q11 t^2
-    n0 = np.einsum("ni,ni->n", a, lam_from)
-    n1 = np.einsum("ni,ni->n", a, lam_to)
-    G_from = np.einsum("nij,nj->ni", G, lam_from)
-    q00 = np.einsum("ni,ni->n", lam_from, G_from)
-    q01 = np.einsum("ni,ni->n", lam_to, G_from)
-    q11 = np.einsum("ni,ni->n", lam_to, np.einsum("nij,nj->ni", G, lam_to))
+    # (fixed-order sums: a row's numbers depend on that row only)
+    n0 = _dot(a, lam_from)
+    n1 = _dot(a, lam_to)
+    q00 = _quad(G, lam_from)
+    q01 = _bilinear(G, lam_from, lam_to)
+    q11 = _quad(G, lam_to)
 
-    status = np.full(N, STATUS_MAX_ITER, dtype=np.int8)
+    status = np.full(N, STATUS_MAX_ITER, dtype="<U8")
     t = np.zeros(N)
     at_from = np.abs(s_from - target) <= tol
     at_to = ~at_from & (np.abs(s_to - target) <= tol)
