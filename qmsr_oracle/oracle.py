@@ -225,6 +225,23 @@ def _normalised_gains(iou, offsets):
     return gain / scale
 
 
+def _spread_equal_gains(listed, gain, lo, hi):
+    """``listed`` with each run of equal gains re-ordered by decreasing ``hi`` (then ``lo``, then index).
+
+    The DCG of the list is unchanged (the same gains at the same positions).
+    """
+    listed = np.asarray(listed, dtype=np.int64)
+    g = gain[listed]
+    out = listed.copy()
+    start = 0
+    for p in range(1, listed.size + 1):
+        if p == listed.size or g[p] != g[start]:
+            run = listed[start:p]
+            out[start:p] = run[np.lexsort((run, -lo[run], -hi[run]))]
+            start = p
+    return out
+
+
 def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, **_):
     t0 = time.perf_counter()
     n = offsets.size - 1
@@ -287,8 +304,17 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     margin = np.full(n, np.nan)
     for s in np.flatnonzero(scored & ~left_out):
         r0, r1 = offsets[s], offsets[s + 1]
-        sep = separation_targets(lo[r0:r1], hi[r0:r1], order[top.order_offsets[s]:top.order_offsets[s + 1]],
-                                 preferred=raw[r0:r1], k=k)
+        listed = order[top.order_offsets[s]:top.order_offsets[s + 1]]
+        sep = separation_targets(lo[r0:r1], hi[r0:r1], listed, preferred=raw[r0:r1], k=k)
+        if sep.n_forced:
+            # equal gains may swap places at no cost: a forced tie (a target
+            # between exact ties, which bisection cannot hit exactly) may
+            # disappear when the wider candidates go first
+            spread = _spread_equal_gains(listed, gain[r0:r1], lo[r0:r1], hi[r0:r1])
+            if not np.array_equal(spread, listed):
+                alt = separation_targets(lo[r0:r1], hi[r0:r1], spread, preferred=raw[r0:r1], k=k)
+                if alt.status != "not_separated" and (alt.n_forced, -alt.max_margin) < (sep.n_forced, -sep.max_margin):
+                    sep = alt
         targets[r0:r1] = sep.solution
         margin[s] = sep.max_margin
     vertex[left_out[sample_of]] = 0  # a sample left out keeps Raw, even where a point was chosen

@@ -31,6 +31,19 @@ def pair(tmp_path_factory):
     return cache, out
 
 
+def test_certified_flags_are_written_and_optional_for_older_files(tmp_path, pair):
+    """`samples/certified` is written for the exact solver; a file without it (older) still verifies."""
+    cache, targets = pair
+    with h5py.File(targets["unrestricted"], "r") as f:
+        c = f["samples/certified"][()]
+        assert c.dtype == bool and c.any()
+        n = f["samples/ndcg@10"][()]
+        assert int(c.sum()) == f.attrs["n_certified"] and int(np.isfinite(n).sum() - c.sum()) == f.attrs["n_bounded"]
+    old = _tampered(tmp_path, targets["unrestricted"], lambda f: f.__delitem__("samples/certified"))
+    r = verify_targets(cache, old)
+    assert r.ok, r.verdict
+
+
 def _tampered(tmp_path, src, edit):
     dst = tmp_path / "tampered.h5"
     shutil.copy(src, dst)
@@ -113,14 +126,44 @@ def _edit_bound(f):
     f["samples/bound@10"][...] = b
 
 
+def _edit_certified_bound_up(f):
+    """A certified sample whose bound is raised: its re-scored NDCG no longer reaches it."""
+    c = f["samples/certified"][()]
+    i = int(np.flatnonzero(c)[0])
+    b = f["samples/bound@10"][()]
+    b[i] = min(1.0, b[i] + 0.01) if b[i] < 1.0 else b[i]
+    if b[i] == f["samples/ndcg@10"][i]:  # a perfect sample: mark a bounded one instead
+        j = int(np.flatnonzero(np.isfinite(b) & (f["samples/ndcg@10"][()] < 1.0))[0])
+        b[j] = min(1.0, f["samples/ndcg@10"][j] + 0.01)
+        c[j] = True
+        f["samples/certified"][...] = c
+    f["samples/bound@10"][...] = b
+
+
+def _edit_certified_without_bound(f):
+    c = f["samples/certified"][()]
+    b = f["samples/bound@10"][()]
+    b[int(np.flatnonzero(c)[0])] = np.nan
+    f["samples/bound@10"][...] = b
+
+
+def _edit_certified_shape(f):
+    c = f["samples/certified"][()]
+    del f["samples/certified"]
+    f["samples/certified"] = c[:-1]
+
+
 @pytest.mark.parametrize("space, edit, problem", [
+    ("unrestricted", _edit_certified_bound_up, "`samples/certified` marks a sample whose re-scored NDCG is below its bound"),
+    ("single", _edit_certified_without_bound, "`samples/certified` marks a sample without a finite bound"),
+    ("single", _edit_certified_shape, "`samples/certified` has shape"),
     ("unrestricted", _edit_weight, "`pairs/rho` differs from the row sum of `pairs/weights`"),
     ("unrestricted", _edit_rho, "`pairs/rho` differs from the row sum of `pairs/weights`"),
     ("unrestricted", _edit_q, "`pairs/q` differs from W / rho"),
     ("unrestricted", _edit_score, "`pairs/score` differs from the score re-computed"),
     ("unrestricted", _edit_ndcg, "`samples/ndcg@10` differs from the NDCG@10 of the re-scored pairs"),
     ("unrestricted", _edit_outside_simplex, "`pairs/weights`: row sum above 1"),
-    ("unrestricted", _edit_bound, "`samples/ndcg@10` exceeds the certified `samples/bound@10`"),
+    ("unrestricted", _edit_bound, "`samples/ndcg@10` exceeds the bound `samples/bound@10`"),
     ("single", _edit_two_experts, "`pairs/weights`: more than one expert in a `single` row"),
 ])
 def test_each_kind_of_tampering_is_caught(tmp_path, pair, space, edit, problem):
