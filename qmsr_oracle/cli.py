@@ -71,8 +71,10 @@ def run_json(run, *, seconds, cache) -> dict:
         out["bound@10"] = run.mean_bound
         out["n_tight"] = run.n_tight
         out["separation_tol"] = SEPARATION_TOL
-        out["n_certified"] = int(np.isfinite(run.bound).sum())
+        out["n_certified"] = run.n_certified
         out["n_uncertified"] = run.n_uncertified
+        out["n_bounded"] = run.n_bounded
+        out["mean_gap"] = run.mean_gap
     out["n_degenerate"] = run.n_degenerate
     out["status"] = run.status
     out["timings"] = {k: round(v, 6) for k, v in run.timings.items()}
@@ -114,10 +116,11 @@ def cmd_solve(args) -> int:
         print(f"{'N@5':>8} {'N@10':>8} {'Top1':>8} {'R@1':>8} {'R@3':>8}")
         print(" ".join(f"{_fmt(m[key]):>8}" for key in ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")))
         if run.bound is not None:
-            n_cert = int(np.isfinite(run.bound).sum())
+            n_cert = run.n_certified
             print(f"certified optimum NDCG@10 {_fmt(run.mean_bound)} (mean over {n_cert} certified samples); "
                   f"samples with separations < {SEPARATION_TOL:g}: {run.n_tight}"
                   + (f"; uncertified (search limit): {run.n_uncertified}" if run.n_uncertified else ""))
+            print(f"certified {run.n_certified}, bounded {run.n_bounded} (mean gap {_fmt(run.mean_gap)})")
         if run.n_degenerate:
             print(f"warning: {run.n_degenerate} degenerate samples kept Raw (origin in the hull)")
         if out is not None:

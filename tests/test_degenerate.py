@@ -26,7 +26,7 @@ from scipy.optimize import nnls
 from qmsr_oracle import metrics
 from qmsr_oracle._stats import reduce_cache
 from qmsr_oracle.cli import main
-from qmsr_oracle.oracle import DEGENERATE_TOL, SEPARATION_TOL, solve_space
+from qmsr_oracle.oracle import CERTIFY_TOL, DEGENERATE_TOL, SEPARATION_TOL, solve_space
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run, write_targets
 from qmsr_oracle.verify import verify_targets
@@ -37,6 +37,10 @@ SPACES = ("single", "unrestricted")
 # NDCG values are ratios of sums of at most 10 products of numbers <= 1:
 # two computations of the same list agree to ~1e-15.
 NDCG_TOL = 1e-12
+# The oracle divides a sample's gains by its largest before the search: its
+# bound and the NDCG of the same list from the stored IoUs are one or two
+# roundings (~2.2e-16 each) apart.
+NORM_ULP = 5e-16
 
 
 # --------------------------------------------------------------------------
@@ -428,21 +432,30 @@ def _solve_and_check(path, stats, space, tmp_path):
     raw = solve_space(stats, parse_space("raw", stats.experts), split="all")
     ref = _reference(path, space)
     scored = np.isfinite(raw.ndcg)
-    cert = np.isfinite(run.bound)
+    cert = run.certified
     # unscored samples: NaN everywhere, counted in n_samples only
     assert run.summary.n_samples == raw.summary.n_samples == len(ref)
     assert run.summary.n_scored == int(scored.sum())
     assert np.all(np.isnan(run.ndcg[~scored])) and not np.any(cert & ~scored)
-    # every scored sample is certified or counted, and the status says which
-    assert int(scored.sum() - cert.sum()) == run.n_degenerate + run.n_uncertified
-    assert run.status == ("degenerate" if run.n_degenerate else "uncertified" if run.n_uncertified else "optimal")
-    # the certificate: realised == certified, >= Raw, == the brute force
+    assert np.all(np.isnan(run.bound[~scored]))
+    # every scored sample is certified or bounded, and the status says which
+    assert run.n_certified == int(cert.sum()) and run.n_bounded == int(scored.sum() - cert.sum())
+    assert run.n_degenerate + run.n_uncertified <= run.n_bounded
+    assert run.status == ("degenerate" if run.n_degenerate else "uncertified" if run.n_uncertified
+                          else "bounded" if run.n_bounded else "optimal")
+    # the certificate: realised reaches certified, >= Raw, == the brute force
+    assert np.all(run.ndcg[cert] >= run.bound[cert] - CERTIFY_TOL)
     np.testing.assert_allclose(run.ndcg[cert], run.bound[cert], rtol=0, atol=NDCG_TOL)
     assert np.all(run.bound[cert] >= raw.ndcg[cert] - NDCG_TOL)
     np.testing.assert_allclose(run.bound[cert], ref[cert], rtol=0, atol=NDCG_TOL)
-    # a sample left out keeps Raw, and the brute force is never below Raw
+    # bounded: the bound (where proven) is above the optimum, the realised value below it
+    fin = scored & np.isfinite(run.bound)
+    assert np.all(run.bound[fin] >= ref[fin] - NDCG_TOL)
+    assert np.all(run.ndcg[scored] <= ref[scored] + NDCG_TOL)
+    # a degenerate sample left out keeps Raw, and the brute force is never below Raw
     out = scored & ~cert
-    np.testing.assert_array_equal(run.ndcg[out], raw.ndcg[out])
+    if run.n_bounded == run.n_degenerate:
+        np.testing.assert_array_equal(run.ndcg[out], raw.ndcg[out])
     assert np.all(ref[scored] >= raw.ndcg[scored] - NDCG_TOL)
     # Raw's NDCG from the definition, ties by candidate order
     for s, (V, t, y) in enumerate(_features(path)):
@@ -606,8 +619,9 @@ def test_expert_equal_to_raw_adds_nothing(built):
         np.testing.assert_allclose(full.bound, rest.bound, rtol=0, atol=NDCG_TOL)
         only = solve_space(stats, parse_space(sp, stats.experts, experts=["E1"]), split="all")
         raw = solve_space(stats, parse_space("raw", stats.experts), split="all")
-        np.testing.assert_array_equal(only.bound, raw.ndcg)
-        assert np.all(only.weights == 0)  # nothing to move
+        # gains are normalised per sample before the search: one rounding (NORM_ULP) apart
+        np.testing.assert_allclose(only.bound, raw.ndcg, rtol=0, atol=NORM_ULP)
+        assert np.all(only.weights == 0) and only.status == "optimal"  # nothing to move
 
 
 def test_every_expert_equal_to_raw_is_a_zero_width_interval(built):
@@ -622,8 +636,9 @@ def test_every_expert_equal_to_raw_is_a_zero_width_interval(built):
         np.testing.assert_array_equal(iv.hi, raw)
     r = _runs(built, "all_experts_raw")
     for sp in SPACES:
-        np.testing.assert_array_equal(r[sp].bound, r["raw"].ndcg)
+        np.testing.assert_allclose(r[sp].bound, r["raw"].ndcg, rtol=0, atol=NORM_ULP)
         np.testing.assert_array_equal(r[sp].scores, r["raw"].scores)
+        assert r[sp].status == "optimal"
 
 
 def test_duplicate_candidates_tie_by_candidate_order(built):
@@ -655,8 +670,8 @@ def test_text_orthogonal_to_every_feature(built):
         assert np.all(r[sp].scores == 0.0)
         assert r[sp].ndcg[0] == pytest.approx(_stable_ndcg(np.zeros(6), y), abs=NDCG_TOL)
     for sp in SPACES:
-        assert r[sp].bound[0] == r[sp].ndcg[0] and r[sp].n_tight == 1
-        assert np.all(r[sp].weights == 0)
+        assert r[sp].bound[0] == pytest.approx(r[sp].ndcg[0], abs=NORM_ULP) and r[sp].n_tight == 1
+        assert np.all(r[sp].weights == 0) and r[sp].certified[0]
 
 
 def test_negative_cosines(built):
@@ -714,17 +729,19 @@ def test_anti_raw_expert_that_must_rise_is_certified_by_its_point(built):
 def test_many_anti_raw_candidates_beyond_the_combination_cap(built):
     """Seven candidates with a -Raw expert and positive, unequal gains: more point
     combinations (2^6 + ...) than `_MAX_COMBOS`, so the points are not searched;
-    the sample is certified only if [-1, 1] confirms, else left out and counted."""
-    from qmsr_oracle.oracle import _MAX_COMBOS
+    the sample is certified only if [-1, 1] confirms, else left out and counted.
+    Here [-1, 1] does not confirm (its bound is 1.0, the optimum is below for
+    ``single``): left out, kept at Raw, bounded."""
+    from qmsr_oracle.degenerate import MAX_COMBOS
 
     path, stats = built["many_anti_raw"]
-    assert 2 ** 7 > _MAX_COMBOS
+    assert 2 ** 7 > MAX_COMBOS
     r = _runs(built, "many_anti_raw")
-    ref = _reference(path, "single")
     for sp in SPACES:
+        ref = _reference(path, sp)
         run = r[sp]
-        assert (run.status == "optimal" and run.bound[0] == pytest.approx(ref[0], abs=NDCG_TOL)) or (
-            run.status == "degenerate" and run.n_degenerate == 1 and run.ndcg[0] == r["raw"].ndcg[0])
+        assert run.status == "degenerate" and run.n_degenerate == 1 and not run.certified[0]
+        assert run.ndcg[0] == r["raw"].ndcg[0] < ref[0] <= run.bound[0] == 1.0
 
 
 def test_origin_in_the_hull(built, tmp_path, capsys):
@@ -732,7 +749,8 @@ def test_origin_in_the_hull(built, tmp_path, capsys):
     exact), its hull holds the origin (degenerate for unrestricted). Sample 0:
     candidate 2 (IoU 0) sinks along a segment: certified. Sample 1: candidate 2
     (IoU 0.9) might do better inside the hull than on its segments and [-1, 1]
-    cannot rule it out: kept at Raw, NaN bound, counted; the JSON says so."""
+    cannot rule it out: kept at Raw, bounded (the [-1, 1] search's bound),
+    counted; the JSON says so."""
     path, stats = built["origin_in_hull"]
     from solvers.intervals import hull_intervals, segment_intervals
 
@@ -743,20 +761,25 @@ def test_origin_in_the_hull(built, tmp_path, capsys):
     r = _runs(built, "origin_in_hull")
     assert r["single"].status == "optimal"
     hull = r["unrestricted"]
-    assert np.isfinite(hull.bound[0]) and np.isnan(hull.bound[1])
+    assert hull.certified.tolist() == [True, False] and np.isfinite(hull.bound).all()
     assert hull.status == "degenerate" and hull.n_degenerate == 1 and hull.n_uncertified == 0
+    assert hull.n_certified == 1 and hull.n_bounded == 1
+    assert hull.mean_gap == hull.bound[1] - hull.ndcg[1] > 0
     assert hull.ndcg[1] == r["raw"].ndcg[1] and np.all(hull.weights[hull.pair_offsets[1]:] == 0)
     assert hull.mean_bound == hull.bound[0]  # the mean runs over certified samples
     ref = _reference(path, "unrestricted")
-    assert ref[1] > hull.ndcg[1]  # a better ranking exists: it is left out, never misreported
+    assert hull.bound[1] >= ref[1] > hull.ndcg[1]  # a better ranking exists: bounded, never misreported
     out = tmp_path / "t.h5"
     code = main(["solve", "--cache", str(path), "--space", "unrestricted", "--split", "all", "--json", "--quiet",
                  "--out", str(out)])
     obj = json.loads(capsys.readouterr().out)
     assert code == 0 and obj["status"] == "degenerate" and obj["n_degenerate"] == 1
     assert obj["bound@10"] == pytest.approx(hull.bound[0], abs=NDCG_TOL)
+    assert obj["n_certified"] == 1 and obj["n_bounded"] == 1
+    assert obj["mean_gap"] == pytest.approx(hull.mean_gap, abs=NDCG_TOL)
     with h5py.File(out, "r") as f:
-        assert f.attrs["n_degenerate"] == 1 and np.isnan(f["samples/bound@10"][1])
+        assert f.attrs["n_degenerate"] == 1 and f["samples/certified"][()].tolist() == [True, False]
+        assert f["samples/bound@10"][1] == hull.bound[1]
     assert main(["verify", "--cache", str(path), "--targets", str(out)]) == 0
     assert "verify: OK" in capsys.readouterr().out
     code = main(["solve", "--cache", str(path), "--space", "unrestricted", "--split", "all", "--quiet"])
@@ -772,8 +795,9 @@ def test_d1_features_are_signs(built):
     ref = _reference(path, "single")
     for sp in SPACES:
         assert set(np.unique(r[sp].scores)) <= {-1.0, 1.0}
-        b = r[sp].bound[0]
-        assert (np.isfinite(b) and b == ref[0]) or (np.isnan(b) and r[sp].n_degenerate == 1)
+        # the -Raw experts' vertices are isolated points, searched exactly: certified
+        assert r[sp].status == "optimal" and r[sp].certified[0]
+        assert r[sp].bound[0] == pytest.approx(ref[0], abs=NORM_ULP)
 
 
 def test_float16_subnormal_features(built):
@@ -816,7 +840,9 @@ def test_near_anti_raw_expert_scores_reproduce_in_verify(tmp_path, delta):
     if delta / 2 > DEGENERATE_TOL:
         assert run.status == "optimal" and run.bound[0] == 1.0 == ref[0]
     else:
-        assert run.status == "degenerate" and run.n_degenerate == 1 and np.isnan(run.bound[0])
+        # left out (kept at Raw) and bounded: the [-1, 1] search's bound, above the optimum
+        assert run.status == "degenerate" and run.n_degenerate == 1 and not run.certified[0]
+        assert run.bound[0] >= ref[0] - NDCG_TOL and run.ndcg[0] == raw_run.ndcg[0]
 
 
 def test_sample_on_an_image_without_candidates(built, tmp_path, capsys):
@@ -856,8 +882,9 @@ def test_node_limit_is_not_reported_as_certified(tmp_path, monkeypatch, max_node
     monkeypatch.setattr(oracle, "solve_top_k_batch", lambda *a, **kw: real(*a, **dict(kw, max_nodes=max_nodes)))
     cut = solve_space(stats, space, split="all")
     scored = np.isfinite(full.bound)
-    lost = scored & np.isnan(cut.bound)
+    lost = scored & ~cut.certified
     assert lost.any() and cut.n_uncertified == int(lost.sum()) and cut.status == "uncertified"
+    assert np.all(np.isnan(cut.bound[lost]))  # a search stopped early proves no bound
     np.testing.assert_array_equal(cut.bound[scored & ~lost], full.bound[scored & ~lost])
     assert np.all(cut.ndcg[scored] <= full.bound[scored] + NDCG_TOL)
 
@@ -875,8 +902,11 @@ def test_nnls_iteration_limit_is_not_reported_as_certified(tmp_path, monkeypatch
     monkeypatch.setattr(oracle, "hull_intervals", lambda *a, **kw: real(*a, **dict(kw, max_iter=1)))
     cut = solve_space(stats, space, split="all")
     scored = np.isfinite(full.bound)
-    lost = scored & np.isnan(cut.bound)
+    lost = scored & ~cut.certified
     assert lost.any() and (scored & ~lost).any() and cut.n_uncertified == int(lost.sum())
+    # bounded: the [-1, 1] search's bound (where it finished) is above the optimum
+    fin = lost & np.isfinite(cut.bound)
+    assert np.all(cut.bound[fin] >= full.bound[fin] - NDCG_TOL)
     np.testing.assert_allclose(cut.bound[scored & ~lost], full.bound[scored & ~lost], rtol=0, atol=NDCG_TOL)
     np.testing.assert_allclose(cut.ndcg[scored & ~lost], full.bound[scored & ~lost], rtol=0, atol=NDCG_TOL)
     assert np.all(cut.ndcg[scored] <= full.bound[scored] + NDCG_TOL)
@@ -911,7 +941,7 @@ def test_margins_report(built, record_property):
         path, stats = built[case]
         for sp in SPACES:
             run = solve_space(stats, parse_space(sp, stats.experts), split="all")
-            cert = np.isfinite(run.bound)
+            cert = run.certified
             small = cert & (run.margin <= SEPARATION_TOL)
             if small.any():
                 tight.append(f"{case}/{sp}:{int(small.sum())}")
