@@ -949,3 +949,80 @@ def test_margins_report(built, record_property):
                 np.testing.assert_allclose(run.ndcg[small], run.bound[small], rtol=0, atol=NDCG_TOL)
     record_property("tight", ", ".join(tight))
     assert tight  # the tie cases above do produce forced ties
+
+
+# --------------------------------------------------------------------------
+# issue 8, section 4: the degenerate path against brute force
+# --------------------------------------------------------------------------
+
+
+def test_positive_gain_vertex_below_its_clear_interval_is_a_point(tmp_path):
+    """x (gain 0.5, Raw score 0.5) has one expert equal to -Raw: it reaches only
+    {0.5, -0.5}. Extending its interval down to its -Raw vertex (the mutation
+    ``g == 0`` -> ``g >= 0`` in ``inner_intervals``) would let it sit between y
+    (gain 0.9, 0.3) and z (gain 0.2, -0.1) and certify 1.0; the optimum puts x
+    at -0.5 below z: (0.9 + 0.2 / log2 3 + 0.5 / 2) / (0.9 + 0.5 / log2 3 + 0.2 / 2)."""
+    rng = np.random.default_rng(41)
+    D = 8
+    raw = _with_cos([0.3, 0.5, -0.1], D, rng)  # y, x, z
+    ex = raw[:, None].copy()  # y and z: zero width
+    ex[1, 0] = -raw[1]
+    path = _write(tmp_path / "c.h5", [(raw, ex)], np.eye(D)[:1], [(0, 0, [0.9, 0.5, 0.2])])
+    stats = reduce_cache(path)
+    expected = (0.9 + 0.2 / math.log2(3) + 0.5 / 2) / (0.9 + 0.5 / math.log2(3) + 0.2 / 2)
+    ref = _reference(path, "single")
+    assert ref[0] == pytest.approx(expected, abs=1e-7)  # the IoUs are stored as float32
+    for sp in SPACES:
+        run, raw_run, ref = _solve_and_check(path, stats, sp, tmp_path)
+        # the point list (0.970) is reachable, but [-1, 1] for x reaches 1.0 and
+        # cannot confirm it: left out (kept at Raw), bounded by 1.0, never certified
+        assert run.status == "degenerate" and run.n_degenerate == 1 and not run.certified[0]
+        assert run.bound[0] == 1.0 > ref[0] and run.ndcg[0] == raw_run.ndcg[0]
+        assert np.all(run.weights == 0)
+
+
+def _random_anti_raw_world(seed, D):
+    """Small samples (3-5 candidates, K = 2) where about half the candidates have
+    an expert at or near -Raw (exactly, within DEGENERATE_TOL, or just outside)."""
+    rng = np.random.default_rng(seed)
+    images, samples = [], []
+    text = _unit(rng.standard_normal((10, D)))
+    for s in range(10):
+        c = int(rng.integers(3, 6))
+        raw = _unit(rng.standard_normal((c, D)) + 0.8 * text[s])
+        ex = np.stack([_near(raw, rng, 0.4), _near(raw, rng, 0.4)], axis=1)
+        for j in range(c):
+            if rng.random() < 0.5:
+                delta = rng.choice([0.0, 0.0, 1e-6, 1e-4, 3e-2])
+                ex[j, 0] = -raw[j] + delta * _unit(rng.standard_normal(D))
+            if rng.random() < 0.3:
+                ex[j, 1] = raw[j]
+        y = np.where(rng.random(c) < 0.75, rng.choice([0.1, 0.3, 0.5, 0.9], c), 0.0)
+        images.append((raw, ex))
+        samples.append((s, s, y))
+    return images, text, samples
+
+
+@pytest.mark.parametrize("D", [2, 3, 5, 8])
+def test_degenerate_path_matches_brute_force_on_random_samples(tmp_path, D):
+    """Random small samples with experts at or near -Raw: whenever a sample is
+    certified its bound is the brute-force optimum over the D-dimensional
+    features; otherwise the bound (where proven) is above it and the realised
+    NDCG below it (all inside `_solve_and_check`). Certified here includes the
+    degenerate samples the point search and the [-1, 1] check settle."""
+    n_deg = n_cert_deg = 0
+    for seed in range(3):
+        images, text, samples = _random_anti_raw_world(100 * D + seed, D)
+        path = _write(tmp_path / f"r{seed}.h5", images, text, samples)
+        stats = reduce_cache(path)
+        from solvers.intervals import segment_intervals
+
+        deg = segment_intervals(stats.gram[stats.pair_candidate], stats.a, tol=DEGENERATE_TOL).degenerate
+        per_sample = np.add.reduceat(deg, stats.iou_offsets[:-1]) > 0
+        for sp in SPACES:
+            run, _, ref = _solve_and_check(path, stats, sp, tmp_path)
+            if sp == "single":
+                n_deg += int(per_sample.sum())
+                n_cert_deg += int((per_sample & run.certified).sum())
+    # the family exercises the degenerate path, and most of it gets certified
+    assert n_deg >= 10 and n_cert_deg >= n_deg // 2

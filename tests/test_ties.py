@@ -292,3 +292,47 @@ def test_scaled_ious_give_the_same_verdicts_and_values(worlds, tmp_path, space, 
         np.testing.assert_allclose(b.bound[b.certified], ref[b.certified], rtol=0, atol=NDCG_TOL)
         out = write_targets(targets_of_run(b, cache_path=p2), tmp_path / f"t{seed}.h5")
         assert verify_targets(p2, out).ok
+
+
+@pytest.mark.parametrize("k", [1, 3, 5, 10])
+def test_solve_space_uses_k_everywhere(worlds, tmp_path, k):
+    """`solve_space(..., k=k)` certifies NDCG@k and realises NDCG@k (the realised
+    value was computed at 10 whatever k); both against the brute force at k."""
+    path, _, _, stats = worlds[13]
+    for space in SPACES:
+        run = solve_space(stats, parse_space(space, stats.experts), split="all", k=k)
+        ref = reference(path, space, k=k)
+        np.testing.assert_array_equal(run.ndcg, metrics.ndcg_at_k(run.scores, run.iou, run.pair_offsets, k=k))
+        cert = run.certified
+        assert cert.sum() >= 0.5 * np.isfinite(ref).sum()
+        np.testing.assert_allclose(run.bound[cert], ref[cert], rtol=0, atol=NDCG_TOL)
+        np.testing.assert_allclose(run.ndcg[cert], run.bound[cert], rtol=0, atol=NDCG_TOL)
+        fin = np.isfinite(run.bound)
+        assert np.all(run.ndcg[fin] <= run.bound[fin] + NDCG_TOL)
+        out = write_targets(targets_of_run(run, cache_path=path), tmp_path / f"{space}-{k}.h5")
+        assert read_targets(out).attrs["k"] == k
+        assert verify_targets(path, out).ok
+
+
+def test_realised_weights_short_of_the_bound_are_bounded_not_certified(worlds, tmp_path, monkeypatch):
+    """When the realisation misses its targets (here: bisection cut to 2 halvings),
+    a sample whose re-scored NDCG falls below its bound is *bounded*: bound an
+    upper bound, realised a lower bound, the gap reported; status `bounded`."""
+    import qmsr_oracle.oracle as oracle
+
+    path, _, _, stats = worlds[13]
+    space = parse_space("single", stats.experts)
+    full = solve_space(stats, space, split="all")
+    real = oracle.hit_scores
+    monkeypatch.setattr(oracle, "hit_scores", lambda *a, **kw: real(*a, **dict(kw, max_iter=2)))
+    cut = solve_space(stats, space, split="all")
+    short = np.isfinite(cut.ndcg) & (cut.ndcg < cut.bound - CERTIFY_TOL)
+    assert short.any()
+    np.testing.assert_array_equal(cut.certified, np.isfinite(cut.ndcg) & ~short)
+    np.testing.assert_array_equal(cut.bound, full.bound)  # the search is untouched: the same bound
+    assert cut.status == "bounded" and cut.n_bounded == int(short.sum()) and cut.n_uncertified == 0
+    assert cut.mean_gap == pytest.approx(float(np.mean(cut.bound[short] - cut.ndcg[short])), abs=1e-15)
+    np.testing.assert_array_equal(cut.gap[short], cut.bound[short] - cut.ndcg[short])
+    out = write_targets(targets_of_run(cut, cache_path=path), tmp_path / "t.h5")
+    report = verify_targets(path, out)
+    assert report.ok and report.n_below_bound == int(short.sum()), report.verdict
