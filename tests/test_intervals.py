@@ -735,3 +735,38 @@ def test_score_of_matches_feature_space(instances):
 def test_input_errors(call, exc, msg):
     with pytest.raises(exc, match=re.escape(msg)):
         call()
+
+
+# ----------------------------------------------------------------------------
+# row determinism (issue 8, section 0): a row's numbers depend on that row only
+
+
+@pytest.mark.parametrize("kind", ["random", "realistic_D32", "duplicate"])
+def test_intervals_and_scores_are_row_deterministic(instances, kind):
+    """Rows of a batch, duplicated and shuffled into other positions and batch
+    sizes, give bitwise the same intervals, points and scores as alone: exact
+    ties stay exact, so the index tie-break decides them."""
+    from solvers.realise import hit_scores
+
+    X, t, G, a = instances[kind]
+    rng = np.random.default_rng(83)
+    base = np.arange(min(40, len(a)))
+    pick = np.concatenate([base, rng.choice(base, 57), base[::-1]])
+    lam = rng.dirichlet(np.ones(N_FEAT), len(a))
+    for f in (hull_intervals, segment_intervals):
+        ref = f(G[base], a[base])
+        got = f(G[pick], a[pick])
+        for name in ("lo", "hi", "lam_lo", "lam_hi", "degenerate", "status"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name)[np.searchsorted(base, pick)], name)
+    s_ref = score_of(G[base], a[base], lam[base])
+    np.testing.assert_array_equal(score_of(G[pick], a[pick], lam[pick]), s_ref[pick])
+    for i in base[:5]:  # one row alone, a batch of one
+        assert score_of(G[i], a[i], lam[i])[0] == s_ref[i]
+    iv = hull_intervals(G[base], a[base])
+    target = 0.5 * (iv.lo + iv.hi)
+    e0 = np.eye(N_FEAT)[0]
+    h_ref = hit_scores(G[base], a[base], iv.lam_lo, iv.lam_hi, target)
+    h = hit_scores(G[pick], a[pick], iv.lam_lo[pick], iv.lam_hi[pick], target[pick])
+    np.testing.assert_array_equal(h.value, h_ref.value[pick])
+    np.testing.assert_array_equal(h.solution, h_ref.solution[pick])
+    assert np.all(score_of(G[base], a[base], e0) == a[base, 0] / np.sqrt(G[base, 0, 0]))

@@ -31,6 +31,7 @@ def test_realised_weights_reach_the_certified_optimum(oracle_cache, space):
     scored = np.isfinite(run.bound)
     assert scored.sum() > 5
     wide = scored & (run.margin > SEPARATION_TOL)
+    assert wide.sum() >= 3  # the comparison below is not vacuous
     np.testing.assert_allclose(run.ndcg[wide], run.bound[wide], rtol=0, atol=1e-12)
     # never above the certificate, and never below Raw
     raw = solve_space(stats, parse_space("raw", stats.experts), split="all")

@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 
+import h5py
+
 from qmsr_oracle._stats import reduce_cache
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.reports import baselines_report, coverage_report, gain_coverage
@@ -17,6 +19,58 @@ def test_gain_coverage_is_the_papers_ratio():
     # paper Eq. 17: (0.74982 - 0.46548) / (0.75482 - 0.46548)
     assert gain_coverage(0.46548, 0.74982, 0.75482) == pytest.approx((0.74982 - 0.46548) / (0.75482 - 0.46548))
     assert np.isnan(gain_coverage(0.5, 0.5, 0.5))
+
+
+def _stable_ndcg10(scores, iou):
+    """NDCG@10 from the definition, ties by candidate order (NaN when the IoUs are all 0)."""
+    order = sorted(range(len(scores)), key=lambda i: (-scores[i], i))[:10]
+    disc = 1.0 / np.log2(np.arange(len(order)) + 2.0)
+    idcg = np.sort(iou)[::-1][:10] @ disc
+    return float(np.asarray(iou)[order] @ disc / idcg) if idcg > 0 else float("nan")
+
+
+def _fixed_ndcg10(path, lam_of):
+    """Mean NDCG@10 of a fixed action over a cache's samples, from its D-dimensional features.
+
+    ``lam_of(K)`` gives the K+1 weights of (Raw, experts); the fused feature is
+    the weighted sum of the unit features, scored by its cosine with the text.
+    """
+    with h5py.File(path, "r") as f:
+        raw = f["candidates/raw"][()].astype(np.float64)
+        ex = f["candidates/experts"][()].astype(np.float64)
+        text = f["queries/text"][()].astype(np.float64)
+        off, img, qry = f["images/candidate_offsets"][()], f["samples/image"][()], f["samples/query"][()]
+        ioff, iou = f["samples/iou_offsets"][()], f["samples/iou"][()].astype(np.float64)
+    V = np.concatenate([raw[:, None], ex], axis=1)
+    V /= np.linalg.norm(V, axis=-1, keepdims=True)
+    lam = np.asarray(lam_of(ex.shape[1]), dtype=np.float64)
+    vals = []
+    for s, (i, q) in enumerate(zip(img, qry)):
+        F = np.einsum("k,ckd->cd", lam, V[off[i]:off[i + 1]])
+        t = text[q] / np.linalg.norm(text[q])
+        vals.append(_stable_ndcg10(F @ t / np.linalg.norm(F, axis=1), iou[ioff[s]:ioff[s + 1]]))
+    vals = np.array(vals)
+    return float(np.nanmean(vals)), int(np.isfinite(vals).sum())
+
+
+def _one_hot(K, e):
+    lam = np.zeros(K + 1)
+    lam[e] = 1.0
+    return lam
+
+
+def test_baselines_rows_match_an_independent_recomputation(tmp_path, small_cache):
+    """Each row of Table 1 against NDCG@10 recomputed here from the cache's features."""
+    path, arrays = small_cache
+    data = json.loads(baselines_report(path, tmp_path, split="all")["json"].read_text())
+    K = len(arrays["experts"])
+    lams = {"raw": lambda K: _one_hot(K, 0), "uniform": lambda K: np.r_[0.0, np.full(K, 1.0 / K)]}
+    lams.update({f"fixed:{e}": (lambda K, j=j: _one_hot(K, j + 1)) for j, e in enumerate(arrays["experts"])})
+    assert [r["space"] for r in data["rows"]] == ["raw"] + [f"fixed:{e}" for e in arrays["experts"]] + ["uniform"]
+    for r in data["rows"]:
+        ref, n_scored = _fixed_ndcg10(path, lams[r["space"]])
+        assert r["n_scored"] == n_scored > 0
+        assert r["metrics"]["ndcg@10"] == pytest.approx(ref, abs=1e-12), r["space"]  # score noise ~1e-16
 
 
 def test_baselines_rows_match_solve(tmp_path, small_cache):
@@ -39,6 +93,7 @@ def test_coverage_report_numbers_and_plot(tmp_path, small_cache):
     data = json.loads(paths["json"].read_text())
     ex = data["solvers"]["exact"]
     raw = data["raw"]["ndcg@10"]
+    assert raw == pytest.approx(_fixed_ndcg10(path, lambda K: _one_hot(K, 0))[0], abs=1e-12)  # independent
     assert ex["coverage"] == pytest.approx(gain_coverage(raw, ex["single"]["ndcg@10"], ex["unrestricted"]["ndcg@10"]))
     assert raw <= ex["single"]["ndcg@10"] + 1e-12 <= ex["unrestricted"]["ndcg@10"] + 2e-12
     md = paths["markdown"].read_text()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import os
 import math
 import pathlib
 import re
@@ -199,6 +200,8 @@ def _load_allrank_lambda_loss(monkeypatch):
     """
     spec = importlib.util.find_spec("allrank")
     if spec is None:
+        if os.environ.get("CI"):  # the README's test command installs it: a skip would hide the peer check
+            pytest.fail("allRank is not installed (install it with `pip install --no-deps allrank`, as the README does)")
         pytest.skip("allRank is not installed")
     root = pathlib.Path(next(iter(spec.submodule_search_locations)))
 
