@@ -28,7 +28,7 @@ def oracle_cache(tmp_path_factory):
 def test_realised_weights_reach_the_certified_optimum(oracle_cache, space):
     path, arrays, stats = oracle_cache
     run = solve_space(stats, parse_space(space, stats.experts), split="all")
-    scored = np.isfinite(run.bound)
+    scored = run.certified
     assert scored.sum() > 5
     wide = scored & (run.margin > SEPARATION_TOL)
     assert wide.sum() >= 3  # the comparison below is not vacuous
