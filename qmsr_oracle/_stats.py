@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import h5py
 import numpy as np
 
-from qmsr_oracle._cache import CacheError, open_cache
+from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
 from solvers.rowsum import row_dots
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solvers.exact_ranking import solve_top_k_batch
+from solvers.topk import solve_top_k_batch
 from solvers.intervals import segment_intervals, segment_origin_dist2
 
 __all__ = ["DEGENERATE_TOL", "InnerIntervals", "best_points", "clear_segments", "inner_intervals"]
@@ -111,7 +111,7 @@ def inner_intervals(G, a, gain, sample_of, mask, rows) -> InnerIntervals:
     between two others (the 3-candidate counter-example of
     ``tests/test_degenerate.py``). A vertex above extends the interval up
     only for a candidate of its sample's largest gain (raising it never
-    lowers DCG: the exchange argument of ``solvers.exact_ranking``); a target
+    lowers DCG: the exchange argument of ``solvers.topk``); a target
     in the gap is then realised by the vertex itself. Every other vertex
     outside the interval is an isolated point, left to :func:`best_points`.
 

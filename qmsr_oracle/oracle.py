@@ -12,7 +12,7 @@ space :math:`\\mathcal W` solves
 are its own and the action set is connected, so the scores a candidate can
 reach form an interval ``[lo_c, hi_c]`` (``solvers.intervals``), and the
 oracle is a combinatorial search over the top-10 lists those intervals
-allow (``solvers.exact_ranking``), certified optimal. The optimum is then
+allow (``solvers.topk``), certified optimal. The optimum is then
 realised: target scores with the widest common separation
 (``separation_targets``), Raw kept wherever it already satisfies its
 constraints, and weights hitting each target by bisection along the path from
@@ -44,7 +44,7 @@ from qmsr_oracle import metrics
 from qmsr_oracle._stats import ragged_rows
 from qmsr_oracle.degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.spaces import Space
-from solvers.exact_ranking import separation_targets, solve_top_k_batch
+from solvers.topk import separation_targets, solve_top_k_batch
 from solvers.intervals import STATUS_OPTIMAL, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_scores
 
