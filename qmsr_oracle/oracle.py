@@ -312,8 +312,12 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
             # disappear when the wider candidates go first
             spread = _spread_equal_gains(listed, gain[r0:r1], lo[r0:r1], hi[r0:r1])
             if not np.array_equal(spread, listed):
-                alt = separation_targets(lo[r0:r1], hi[r0:r1], spread, preferred=raw[r0:r1], k=k)
-                if alt.status != "not_separated" and (alt.n_forced, -alt.max_margin) < (sep.n_forced, -sep.max_margin):
+                try:
+                    alt = separation_targets(lo[r0:r1], hi[r0:r1], spread, preferred=raw[r0:r1], k=k)
+                except ValueError:  # the re-ordered list is not reachable: keep the search's
+                    alt = None
+                if (alt is not None and alt.status != "not_separated"
+                        and (alt.n_forced, -alt.max_margin) < (sep.n_forced, -sep.max_margin)):
                     sep = alt
         targets[r0:r1] = sep.solution
         margin[s] = sep.max_margin
