@@ -150,7 +150,7 @@ class IntervalResult:
 # input validation
 
 
-def _gram_batch(G, a, a_name: str, extra=()):
+def _validate_gram_batch(G, a, a_name: str, extra=()):
     """Validate and broadcast ``G`` ([n, n] or [N, n, n]), ``a`` ([n] or [N, n]).
 
     ``extra`` holds more ``(array, name)`` pairs with shape [n] or [N, n];
@@ -220,7 +220,7 @@ def _allowed_batch(allowed, N: int, n: int, *, raw_required: bool) -> np.ndarray
 
 
 def _nnls_gram_batch_iv(G, b, allowed, max_iter, tol):
-    G, b = _gram_batch(G, b, "b")
+    G, b = _validate_gram_batch(G, b, "b")
     N, n = b.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=False)
     return G, b, allowed, _check_max_iter(max_iter, n), _check_tol(tol)
@@ -242,21 +242,21 @@ def _check_max_iter(max_iter, n) -> int:
 
 
 def _hull_intervals_iv(G, a, allowed, tol, max_iter):
-    G, a = _gram_batch(G, a, "a")
+    G, a = _validate_gram_batch(G, a, "a")
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol), _check_max_iter(max_iter, n)
 
 
 def _segment_intervals_iv(G, a, allowed, tol):
-    G, a = _gram_batch(G, a, "a")
+    G, a = _validate_gram_batch(G, a, "a")
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol)
 
 
 def _score_of_iv(G, a, lam):
-    return _gram_batch(G, a, "a", extra=((lam, "lam"),))
+    return _validate_gram_batch(G, a, "a", extra=((lam, "lam"),))
 
 
 # ----------------------------------------------------------------------------

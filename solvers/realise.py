@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .intervals import _bilinear, _dot, _gram_batch, _quad, _score
+from .intervals import _bilinear, _dot, _quad, _score, _validate_gram_batch
 
 __all__ = [
     "RealiseResult",
@@ -79,7 +79,7 @@ class RealiseResult:
 
 
 def _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol):
-    G, a, lam_from, lam_to = _gram_batch(
+    G, a, lam_from, lam_to = _validate_gram_batch(
         G, a, "a", extra=((lam_from, "lam_from"), (lam_to, "lam_to"))
     )
     N = a.shape[0]
