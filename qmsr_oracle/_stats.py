@@ -153,11 +153,47 @@ def candidate_gram(raw: np.ndarray, experts: np.ndarray):
     vn = np.empty((n, k1, D), dtype=np.float64)
     vn[:, 0] = raw
     vn[:, 1:] = experts
-    # every (i, j) summed in the same fixed order: G is exactly symmetric
-    g = row_dots(vn[:, :, None, :], vn[:, None, :, :])
+    g = _upper_gram(vn)
     norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
     g /= norm[:, :, None] * norm[:, None, :]
     return g, vn, norm
+
+
+def _upper_gram(v: np.ndarray, *, block: int = 1 << 18) -> np.ndarray:
+    """Gram ``v v^T`` [n, k, k] of float64 rows [n, k, D], row-deterministic and exactly symmetric.
+
+    The ``k (k + 1) / 2`` products of the upper triangle of a block of
+    candidates go into one reused buffer, then every entry is summed over D
+    in :func:`solvers.rowsum.fold_sum`'s fixed order (the fold is written
+    over the last axis here) and mirrored: the same numbers as
+    ``row_dots(v[:, :, None], v[:, None])`` at half the products.
+    """
+    n, k1, D = v.shape
+    iu, ju = np.triu_indices(k1)
+    g = np.empty((n, k1, k1))
+    if n == 0:
+        return g
+    if D == 0:
+        g[...] = 0.0
+        return g
+    starts = np.concatenate([[0], np.cumsum(np.arange(k1, 0, -1))])
+    step = max(1, block // (iu.size * D))
+    buf = np.empty((min(step, n), iu.size, D))
+    upper = np.empty((n, iu.size))
+    for r in range(0, n, step):
+        m = min(step, n - r)
+        p, vb = buf[:m], v[r:r + m]
+        for i in range(k1):  # row i of the upper triangle: pairs (i, i..k-1)
+            np.multiply(vb[:, i:i + 1], vb[:, i:], out=p[:, starts[i]:starts[i + 1]])
+        k = D
+        while k > 1:
+            h = (k + 1) // 2
+            p[..., : k - h] += p[..., h:k]
+            k = h
+        upper[r:r + m] = p[..., 0]
+    g[:, iu, ju] = upper
+    g[:, ju, iu] = upper
+    return g
 
 
 def image_dots(v, norm, r0: int, r1: int, text_unit: np.ndarray) -> np.ndarray:

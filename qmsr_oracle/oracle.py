@@ -22,12 +22,21 @@ Degenerate candidates (the origin within ``DEGENERATE_TOL`` of the action
 set, e.g. an expert equal to ``-Raw``: the cosine is undefined there and the
 reachable scores may be two pieces) get inner scores, reachable and safely
 realisable (the Raw-expert segments clear of the origin, and the other
-experts' vertices, searched exactly as isolated points), and the outer
-interval ``[-1, 1]``; their sample is certified when both searches agree,
-else it keeps Raw, gets a NaN bound and is counted in ``n_degenerate``. The
-same check guards intervals whose NNLS hit its iteration limit, and a search
-stopped at its node limit is never reported as certified (``n_uncertified``).
-The behaviour on every edge case is listed in ``docs/edge-cases.md``.
+experts' vertices, searched exactly as isolated points,
+``qmsr_oracle.degenerate``), and the outer interval ``[-1, 1]``; their
+list is proven optimal when both searches agree, else the sample keeps Raw,
+is bounded by the outer search and is counted in ``n_degenerate``. The same
+check guards intervals whose NNLS hit its iteration limit, and a search
+stopped at its node limit proves nothing (``n_uncertified``).
+
+A sample is **certified** only when its list is proven optimal *and* its
+realised weights, re-scored, reach the bound (``CERTIFY_TOL``); every other
+scored sample is *bounded* (``bound`` an upper bound, ``ndcg`` a lower one).
+Gains are divided by the sample's largest IoU before the search (NDCG is
+scale-invariant, the search's tolerances are absolute), and every score is
+summed row by row in a fixed order, so identical candidates tie exactly and
+the lower index ranks first. The behaviour on every edge case is listed in
+``docs/edge-cases.md``.
 
 The ``surrogate`` solver is the paper's method (LambdaNDCG@10, Eq. 15): its
 value is a lower bound of the exact optimum.
