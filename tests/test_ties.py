@@ -336,3 +336,18 @@ def test_realised_weights_short_of_the_bound_are_bounded_not_certified(worlds, t
     out = write_targets(targets_of_run(cut, cache_path=path), tmp_path / "t.h5")
     report = verify_targets(path, out)
     assert report.ok and report.n_below_bound == int(short.sum()), report.verdict
+
+
+@pytest.mark.parametrize("space", ["raw", "uniform", "fixed:E1", "single", "unrestricted"])
+@pytest.mark.parametrize("solver", ["exact", "surrogate"])
+def test_verify_passes_on_every_targets_file_the_tool_writes(worlds, tmp_path, space, solver):
+    """Every space and solver, on float16 and float32 tie worlds: the written file re-scores."""
+    for seed in (5, 13):
+        path, _, _, stats = worlds[seed]
+        run = solve_space(stats, parse_space(space, stats.experts), solver=solver, split="all",
+                          **({"max_iter": 20} if solver == "surrogate" and space in SPACES else {}))
+        out = write_targets(targets_of_run(run, cache_path=path), tmp_path / f"{seed}.h5")
+        t = read_targets(out)
+        assert (t.certified is not None) == (run.solver == "exact")
+        report = verify_targets(path, out)
+        assert report.ok, report.verdict
