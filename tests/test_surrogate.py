@@ -14,8 +14,11 @@ import numpy as np
 import pytest
 import torch
 
-from solvers import surrogate as sur
 from solvers.surrogate import SPACES, SurrogateResult, lambda_ndcg_loss, solve_surrogate
+from solvers.surrogate.iterate import _Adam
+from solvers.surrogate.loss import _pair_loss, _pair_loss_grad, _pair_weights, _pairs, _ranks, _ranks_order
+from solvers.surrogate.single import _AltPairs, _block_update, _single_parts, _single_scores
+from solvers.surrogate.unrestricted import _scores, _scores_and_jac
 
 
 # --------------------------------------------------------------------------
@@ -258,12 +261,12 @@ def test_gradient_through_scores_matches_finite_differences():
     rng = np.random.default_rng(8)
     W0 = torch.from_numpy(rng.dirichlet(np.ones(5), size=mask.shape)[..., 1:4] * 0.9)
     with torch.no_grad():
-        S0 = sur._scores(G, a, W0)
-        pairs = sur._pairs(y, mask, 10)
-        weights = sur._pair_weights(pairs, sur._ranks(S0, mask), 10, True)   # fixed |dNDCG|
+        S0 = _scores(G, a, W0)
+        pairs = _pairs(y, mask, 10)
+        weights = _pair_weights(pairs, _ranks(S0, mask), 10, True)   # fixed |dNDCG|
 
     def f(W):
-        return sur._pair_loss(sur._scores(G, a, W), weights, pairs, 20.0)
+        return _pair_loss(_scores(G, a, W), weights, pairs, 20.0)
 
     W = W0.clone().requires_grad_(True)
     # central differences in float64: gradcheck's default eps 1e-6 / atol 1e-5 / rtol 1e-3
@@ -271,15 +274,15 @@ def test_gradient_through_scores_matches_finite_differences():
     # the solver's analytic gradient (dL/dS through dS/dW) equals autograd's
     (g_auto,) = torch.autograd.grad(f(W).sum(), W)
     with torch.no_grad():
-        S, jac = sur._scores_and_jac(G, a, W0)
-        _, gS = sur._pair_loss_grad(S, weights, pairs, 20.0)
+        S, jac = _scores_and_jac(G, a, W0)
+        _, gS = _pair_loss_grad(S, weights, pairs, 20.0)
     torch.testing.assert_close(gS[..., None] * jac * mask[..., None], g_auto, rtol=1e-10, atol=1e-13)
 
 
 def test_single_segment_scores_and_derivative():
     G, a, _, mask = realistic(2, c_lo=4, c_hi=6, k=4, seed=9)
     rho = torch.from_numpy(np.random.default_rng(10).uniform(0.05, 0.95, size=(2, mask.shape[1], 4)))
-    s, ds = sur._single_scores(sur._single_parts(G, a), rho, jac=True)
+    s, ds = _single_scores(_single_parts(G, a), rho, jac=True)
     Gn, an, r = G.numpy(), a.numpy(), rho.numpy()
     for e in range(4):
         W = np.zeros(r.shape)
@@ -303,19 +306,19 @@ def test_alternative_losses_are_exact_loss_changes(truncate):
     rng = np.random.default_rng(12)
     rho = torch.from_numpy(rng.uniform(0, 1, size=(3, mask.shape[1], 4)))
     choice = torch.from_numpy(rng.integers(0, 4, size=mask.shape))
-    s_alt = sur._single_scores(sur._single_parts(G, a), rho)
+    s_alt = _single_scores(_single_parts(G, a), rho)
     S = torch.gather(s_alt, 2, choice[..., None])[..., 0]
-    pairs = sur._pairs(y, mask, 10)
-    ranks, order = sur._ranks_order(S, mask)
-    weights = sur._pair_weights(pairs, ranks, 10, truncate)
-    terms = sur._AltPairs(ranks, order, pairs, 10, truncate, 7.0).losses(s_alt, S)
-    base = sur._pair_loss(S, weights, pairs, 7.0)
+    pairs = _pairs(y, mask, 10)
+    ranks, order = _ranks_order(S, mask)
+    weights = _pair_weights(pairs, ranks, 10, truncate)
+    terms = _AltPairs(ranks, order, pairs, 10, truncate, 7.0).losses(s_alt, S)
+    base = _pair_loss(S, weights, pairs, 7.0)
     for b in range(3):
         for c in np.flatnonzero(mask[b].numpy()):
             for e in range(4):
                 S2 = S.clone()
                 S2[b, c] = s_alt[b, c, e]
-                delta = float(sur._pair_loss(S2, weights, pairs, 7.0)[b] - base[b])
+                delta = float(_pair_loss(S2, weights, pairs, 7.0)[b] - base[b])
                 expect = float(terms[b, c, e] - terms[b, c, choice[b, c]])
                 # differences of O(1) sums in float64
                 assert abs(delta - expect) <= 1e-12
@@ -449,16 +452,16 @@ def test_block_update_decreases_the_fixed_weight_loss():
     rng = np.random.default_rng(20)
     rho = torch.from_numpy(rng.uniform(0, 1, size=(6, mask.shape[1], 5)))
     choice = torch.from_numpy(rng.integers(0, 5, size=mask.shape))
-    s_alt = sur._single_scores(sur._single_parts(G, a), rho)
+    s_alt = _single_scores(_single_parts(G, a), rho)
     S = torch.gather(s_alt, 2, choice[..., None])[..., 0]
-    pairs = sur._pairs(y, mask, 10)
-    ranks, order = sur._ranks_order(S, mask)
-    weights = sur._pair_weights(pairs, ranks, 10, True)
-    before = sur._pair_loss(S, weights, pairs, 100.0)
-    alt = sur._AltPairs(ranks, order, pairs, 10, True, 100.0)
+    pairs = _pairs(y, mask, 10)
+    ranks, order = _ranks_order(S, mask)
+    weights = _pair_weights(pairs, ranks, 10, True)
+    before = _pair_loss(S, weights, pairs, 100.0)
+    alt = _AltPairs(ranks, order, pairs, 10, True, 100.0)
     banned = ~mask[..., None].expand(-1, -1, 5)
-    new, S_new, changed = sur._block_update(alt, s_alt, choice, S, before, weights, pairs, 100.0, banned, 50)
-    after = sur._pair_loss(S_new, weights, pairs, 100.0)
+    new, S_new, changed = _block_update(alt, s_alt, choice, S, before, weights, pairs, 100.0, banned, 50)
+    after = _pair_loss(S_new, weights, pairs, 100.0)
     assert changed
     assert torch.all(after < before)
     torch.testing.assert_close(S_new, torch.gather(s_alt, 2, new[..., None])[..., 0], rtol=0, atol=0)
@@ -467,6 +470,27 @@ def test_block_update_decreases_the_fixed_weight_loss():
     cur = torch.gather(terms, 2, new[..., None])[..., 0]
     gain = torch.where(mask, cur - terms.min(dim=2).values, torch.zeros_like(cur))
     assert float(gain.max()) <= 1e-12 * float(after.max())   # the module's own threshold
+
+
+@pytest.mark.parametrize("block", [False, True])
+def test_adam_step_never_exceeds_lr(block):
+    # why _BETA2_BOUNDED_STEP equals _BETA1 (and not Adam's 0.999): equal decays make the
+    # bias-corrected moments averages with the same weights, so |m_hat| <= sqrt(v_hat)
+    # (Cauchy-Schwarz) and no step exceeds lr, per weight or, with block=True, in RMS over a
+    # candidate's weights. Gradients that jump by 1e4 after 100 small steps (a new ranking)
+    # and keep their sign: with beta2 = 0.999 the steps reach 2.3 lr.
+    rng = np.random.default_rng(5)
+    lr = 0.2
+    adam = _Adam(torch.zeros(64, 9, dtype=torch.float64), block=block)
+    worst = 0.0
+    for t in range(300):
+        scale = 1e-4 if t < 100 else 1.0
+        g = torch.from_numpy(scale * (1.0 + 0.5 * rng.standard_normal((64, 9))))
+        step = adam.step(g, lr)
+        size = step.pow(2).mean(dim=-1).sqrt() if block else step.abs()
+        worst = max(worst, float(size.max()))
+    # the bound is reached (steady gradients give steps of lr), never passed beyond rounding
+    assert lr * 0.9 <= worst <= lr * (1 + 1e-12)
 
 
 def test_gamma_annealing_schedule(instance):
