@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import math
+import os
 import pathlib
 import re
 import sys
@@ -202,6 +203,8 @@ def _load_allrank_lambda_loss(monkeypatch):
     """
     spec = importlib.util.find_spec("allrank")
     if spec is None:
+        if os.environ.get("CI"):  # the README's test command installs it: a skip would hide the peer check
+            pytest.fail("allRank is not installed (install it with `pip install --no-deps allrank`, as the README does)")
         pytest.skip("allRank is not installed")
     root = pathlib.Path(next(iter(spec.submodule_search_locations)))
 
