@@ -174,7 +174,10 @@ def test_a_cell_does_not_depend_on_the_other_cells(tiny):
         assert got["image_ids"] == tuple(i for i in tiny["image_ids"] if i.startswith("test/"))
 
 
-def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys):
+def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys, monkeypatch):
+    import qmsr_oracle._progress as progress_mod
+
+    monkeypatch.setattr(progress_mod, "interactive", lambda stream=None: True)  # a bar is drawn only on a terminal
     path = generate("tiny", seed=0, out=tmp_path / "tiny.h5", progress=True)
     assert path == tmp_path / "tiny.h5" and path.exists()
     with open_cache(path) as cache:
@@ -192,7 +195,7 @@ def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys):
     from_file, in_memory = reduce_cache(path), synth_stats("tiny", seed=0)
     for key in ("gram", "a", "iou", "candidate_offsets", "sample_image", "sample_query", "iou_offsets"):
         np.testing.assert_array_equal(getattr(in_memory, key), getattr(from_file, key))
-    assert "synth tiny" in capsys.readouterr().err
+    assert "synth tiny" in capsys.readouterr().err  # the bar, as a terminal shows it
 
 
 # ----------------------------------------------------------------------------
