@@ -10,6 +10,7 @@ import time
 import numpy as np
 import torch
 
+from solvers.dcg import discount_torch
 from solvers.projections import project_capped_simplex_torch
 from solvers.surrogate import lambda_ndcg_loss
 
@@ -50,7 +51,7 @@ def plain_paper_baseline(raw, experts, text, iou, *, steps=100, lr=0.05, gamma=5
     opt = torch.optim.Adam([W], lr=lr)
     gains = y[0]
     ideal = torch.sort(gains, descending=True).values[:k]
-    disc = 1.0 / torch.log2(torch.arange(2, ideal.numel() + 2, dtype=torch.float64))
+    disc = discount_torch(torch.arange(ideal.numel()))
     idcg = float((ideal * disc).sum())
     best = -1.0
     for _ in range(steps):

@@ -53,6 +53,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.special import gammaln
 
+from solvers.dcg import discounts as _position_discounts
+
 __all__ = [
     "GAINS",
     "METRIC_KEYS",
@@ -124,7 +126,7 @@ def discounts(k: int) -> np.ndarray:
     array([1.    , 0.6309, 0.5   ])
     """
     k = _discounts_iv(k)
-    return 1.0 / np.log2(np.arange(k, dtype=np.float64) + 2.0)
+    return _position_discounts(k)
 
 
 class _Ranked(NamedTuple):

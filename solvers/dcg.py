@@ -23,12 +23,24 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["discounts", "dcg"]
+__all__ = ["dcg", "discount", "discount_torch", "discounts"]
+
+
+def discount(ranks) -> np.ndarray:
+    """:math:`1 / \\log_2(r + 2)` of each 0-based rank in `ranks` (any shape), float64."""
+    return 1.0 / np.log2(np.asarray(ranks, dtype=np.float64) + 2.0)
+
+
+def discount_torch(ranks):
+    """Torch twin of :func:`discount`: a float64 tensor of the shape of the tensor `ranks`."""
+    import torch
+
+    return 1.0 / torch.log2(ranks.to(torch.float64) + 2.0)
 
 
 def discounts(m: int) -> np.ndarray:
-    """:math:`1 / \\log_2(p + 2)` for the 0-based positions ``p = 0 .. m-1``, float64."""
-    return 1.0 / np.log2(np.arange(m, dtype=np.float64) + 2.0)
+    """:math:`d_p` for the 0-based positions ``p = 0 .. m-1``, float64 [m]."""
+    return discount(np.arange(m))
 
 
 def dcg(gain: np.ndarray, order: np.ndarray) -> float:

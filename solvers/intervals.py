@@ -62,6 +62,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from solvers._validate import check_int, check_real
+
 __all__ = [
     "IntervalResult",
     "NNLSResult",
@@ -223,18 +225,12 @@ def _nnls_gram_batch_iv(G, b, allowed, max_iter, tol):
 
 
 def _check_tol(tol) -> float:
-    if not (np.isfinite(tol) and tol >= 0):
-        raise ValueError(f"`tol` must be finite and >= 0; found {tol!r}")
-    return float(tol)
+    return check_real(tol, "tol", low=0.0)
 
 
 def _check_max_iter(max_iter, n) -> int:
     """``max_iter`` as an int (``None``: 10 n, Lawson-Hanson's usual bound)."""
-    if max_iter is None:
-        max_iter = 10 * n
-    if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
-        raise ValueError(f"`max_iter` must be a positive integer; found {max_iter!r}")
-    return int(max_iter)
+    return check_int(10 * n if max_iter is None else max_iter, "max_iter", low=1)
 
 
 def _hull_intervals_iv(G, a, allowed, tol, max_iter):

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._validate import check_int, check_real
 from .intervals import _gram_batch, _score
 
 __all__ = [
@@ -90,10 +91,8 @@ def _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol):
     bad = ~np.isfinite(target)
     if bad.any():
         raise ValueError(f"`target` must be finite; row {int(np.argmax(bad))} is not")
-    if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
-        raise ValueError(f"`max_iter` must be a positive integer; found {max_iter!r}")
-    if not (np.isfinite(tol) and tol >= 0):
-        raise ValueError(f"`tol` must be finite and >= 0; found {tol!r}")
+    max_iter = check_int(max_iter, "max_iter", low=1)
+    tol = check_real(tol, "tol", low=0.0)
     s_from = _score(G, a, lam_from)
     s_to = _score(G, a, lam_to)
     for s, name in ((s_from, "lam_from"), (s_to, "lam_to")):
@@ -109,7 +108,7 @@ def _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol):
             f"`target` must lie between the endpoint scores; row {r} has target {float(target[r])!r} "
             f"outside [{float(s_from[r])!r}, {float(s_to[r])!r}]"
         )
-    return G, a, lam_from, lam_to, target, s_from, s_to, int(max_iter), float(tol)
+    return G, a, lam_from, lam_to, target, s_from, s_to, max_iter, tol
 
 
 def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> RealiseResult:

@@ -273,11 +273,9 @@ def test_iter_image_chunks_bounded_and_covering(tmp_path, max_candidates):
 def test_iter_image_chunks_rejects_bad_bound(spec):
     path, d = spec
     with open_cache(write_spec(path, d)) as cache:
-        with pytest.raises(ValueError, match=re.escape("`max_candidates` must be at least 1, "
-                                                       "found 0")):
+        with pytest.raises(ValueError, match=re.escape("`max_candidates` must be >= 1; found 0")):
             cache.iter_image_chunks(max_candidates=0)
-        with pytest.raises(TypeError, match=re.escape("`max_candidates` must be an integer, "
-                                                      "found float")):
+        with pytest.raises(TypeError, match=re.escape("`max_candidates` must be an integer; found float")):
             cache.iter_image_chunks(max_candidates=2.5)
 
 

@@ -726,7 +726,7 @@ def test_score_of_matches_feature_space(instances):
         (lambda: nnls_gram_batch(np.eye(2), np.zeros((2, 2)), allowed=np.array([[True, False], [False, False]])),
          ValueError, "`allowed` must allow at least one column; row 1 allows none"),
         (lambda: nnls_gram_batch(np.eye(2), np.zeros(2), max_iter=0), ValueError,
-         "`max_iter` must be a positive integer; found 0"),
+         "`max_iter` must be >= 1; found 0"),
         (lambda: hull_intervals(np.eye(2), np.zeros(2), tol=-1.0), ValueError, "`tol` must be finite and >= 0"),
         (lambda: score_of(np.eye(2), np.zeros(2), np.zeros((2, 3))), ValueError,
          "`lam` must have shape (2,) or (N, 2); found (2, 3)"),

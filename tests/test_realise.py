@@ -188,7 +188,7 @@ def test_segment_through_origin_reports_max_iter():
         ({"target": np.zeros(3)}, ValueError, "`target` must be a scalar or have shape (1,); found (3,)"),
         ({"lam_from": np.zeros(2)}, ValueError, "`lam_from` must give a non-zero fused feature; row 0 gives 0"),
         ({"lam_to": np.zeros(3)}, ValueError, "`lam_to` must have shape (2,) or (N, 2); found (3,)"),
-        ({"max_iter": 0}, ValueError, "`max_iter` must be a positive integer; found 0"),
+        ({"max_iter": 0}, ValueError, "`max_iter` must be >= 1; found 0"),
         ({"tol": -1.0}, ValueError, "`tol` must be finite and >= 0; found -1.0"),
     ],
 )

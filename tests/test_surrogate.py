@@ -549,7 +549,7 @@ def test_solver_input_validation(instance):
         solve_surrogate(G[..., 1:, 1:], a, y, mask)
     with pytest.raises(ValueError, match=re.escape("`allowed[0]` (Raw) must be True; found False")):
         solve_surrogate(G, a, y, mask, allowed=np.arange(10) > 0)
-    with pytest.raises(ValueError, match=re.escape("`max_iter` must be an integer >= 0; found -1")):
+    with pytest.raises(ValueError, match=re.escape("`max_iter` must be >= 0; found -1")):
         solve_surrogate(G, a, y, mask, max_iter=-1)
     bad = a.clone()
     bad[4, torch.nonzero(mask[4])[0, 0], 2] = math.nan

@@ -307,18 +307,18 @@ def test_errors_name_the_argument(tmp_path):
     names = ", ".join(sorted(PRESETS))
     with pytest.raises(ValueError, match=re.escape(f"`preset`: unknown preset `huge`; choose one of {names}")):
         next(iter_synth_chunks("huge"))
-    with pytest.raises(TypeError, match=re.escape("`preset` must be a preset name or a Preset, got int")):
+    with pytest.raises(TypeError, match=re.escape("`preset` must be a preset name or a Preset; found int")):
         next(iter_synth_chunks(3))
     with pytest.raises(ValueError, match=re.escape(
-            "`split_mode` must be one of random, category-disjoint, got 'disjoint'")):
+            "`split_mode` must be one of random, category-disjoint; found 'disjoint'")):
         next(iter_synth_chunks("tiny", split_mode="disjoint"))
-    with pytest.raises(ValueError, match=re.escape("`seed` must be >= 0, got -1")):
+    with pytest.raises(ValueError, match=re.escape("`seed` must be >= 0; found -1")):
         next(iter_synth_chunks("tiny", seed=-1))
-    with pytest.raises(TypeError, match=re.escape("`seed` must be an integer, got float")):
+    with pytest.raises(TypeError, match=re.escape("`seed` must be an integer; found float")):
         next(iter_synth_chunks("tiny", seed=1.5))
     with pytest.raises(ValueError, match=re.escape("`splits`: unknown split 'dev'; choose from train, val, test")):
         next(iter_synth_chunks("tiny", splits=("dev",)))
-    with pytest.raises(ValueError, match=re.escape("`images_per_chunk` must be >= 1, got 0")):
+    with pytest.raises(ValueError, match=re.escape("`images_per_chunk` must be >= 1; found 0")):
         next(iter_synth_chunks("tiny", images_per_chunk=0))
     with pytest.raises(TypeError, match=re.escape("`out` is required: the path of the cache to write")):
         generate("tiny", out=None)
@@ -330,7 +330,7 @@ def test_errors_name_the_argument(tmp_path):
     with pytest.raises(ValueError, match=re.escape(
             "preset cell (train, TrashCan): `n_held_out` must be 0, TrashCan has no held-out label")):
         Cell("train", "TrashCan", 4, 1)
-    with pytest.raises(ValueError, match=re.escape("preset `bad`: `dtype` must be float16 or float32, got 'int8'")):
+    with pytest.raises(ValueError, match=re.escape("preset `bad`: `dtype` must be float16 or float32; found 'int8'")):
         Preset("bad", 8, "int8", ())
     # USIS10K has two held-out labels (robots, ruins): at most two per image, fewer than
     # 40 slots in the about 14 images of 40 samples

@@ -19,8 +19,9 @@ from qmsr_oracle._progress import progress_bar
 from qmsr_oracle.cache.errors import _READ_ERRORS, _invalid, _reading
 from qmsr_oracle.cache.rules import (
     _FEATURE_DTYPES, FORMAT, VERSION, _first_bad_iou, _first_bad_length, _first_bad_offset,
-    _first_bad_split, _first_bad_vector, _first_out_of_range, _positive_int_iv,
+    _first_bad_split, _first_bad_vector, _first_out_of_range,
 )
+from solvers._validate import check_int
 
 __all__ = ["CacheReader", "open_cache"]
 
@@ -459,7 +460,7 @@ class CacheReader:
         a chunk on its own. Reading ``read_candidates(candidate_offsets[i0],
         candidate_offsets[i1])`` per chunk bounds the memory of a loop.
         """
-        step = _positive_int_iv("max_candidates", max_candidates)
+        step = check_int(max_candidates, "max_candidates", low=1)
         offsets = self.candidate_offsets
 
         def chunks():
@@ -481,7 +482,7 @@ class CacheReader:
             The first bad vector, by dataset and row.
         """
         self._require_open()
-        step = _positive_int_iv("max_candidates", max_candidates)
+        step = check_int(max_candidates, "max_candidates", low=1)
         text_step = step * (self.K + 1)  # a text row is K + 1 times smaller than a candidate
         with progress_bar(total=self.n_queries + self.n_candidates, desc="validate", unit="row",
                           enable=progress) as bar:

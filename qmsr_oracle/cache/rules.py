@@ -89,11 +89,3 @@ def _first_bad_split(split):
     return row, f"split {str(split[row])!r} is not one of 'train', 'val', 'test'"
 
 
-
-
-def _positive_int_iv(name, value):
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"`{name}` must be an integer, found {type(value).__name__}")
-    if value < 1:
-        raise ValueError(f"`{name}` must be at least 1, found {value}")
-    return int(value)

@@ -19,8 +19,9 @@ import numpy as np
 from qmsr_oracle.cache.errors import _READ_ERRORS
 from qmsr_oracle.cache.rules import (
     _FEATURE_DTYPES, FORMAT, VERSION, _first_bad_iou, _first_bad_length, _first_bad_offset,
-    _first_bad_split, _first_bad_vector, _first_out_of_range, _positive_int_iv,
+    _first_bad_split, _first_bad_vector, _first_out_of_range,
 )
+from solvers._validate import check_int
 
 __all__ = ["CacheWriter", "write_cache"]
 
@@ -82,14 +83,14 @@ def _cache_writer_iv(path, experts, dim, dtype, chunk_rows):
     experts = _strings_iv("experts", experts, len(experts))
     if len(experts) == 0:
         raise ValueError("`experts` must name at least one expert, found none")
-    dim = _positive_int_iv("dim", dim)
+    dim = check_int(dim, "dim", low=1)
     try:
         dtype = np.dtype(dtype)
     except TypeError:
         raise TypeError(f"`dtype` must be float16 or float32, found {dtype!r}") from None
     if dtype not in _FEATURE_DTYPES:
         raise ValueError(f"`dtype` must be float16 or float32, found {dtype}")
-    return path, tuple(experts), dim, dtype, _positive_int_iv("chunk_rows", chunk_rows)
+    return path, tuple(experts), dim, dtype, check_int(chunk_rows, "chunk_rows", low=1)
 
 
 class CacheWriter:

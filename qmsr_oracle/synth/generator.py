@@ -18,7 +18,6 @@ the other cells (the ``paper-test`` preset is exactly the test split of
 
 from __future__ import annotations
 
-import numbers
 import pathlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ import numpy as np
 from qmsr_oracle.synth.labels import _HELD_OUT_MASK, _LABEL_INDEX, _LABEL_WEIGHT, LABELS, SOURCE_LABELS, SOURCES, SPLITS
 from qmsr_oracle.synth.model import _MODEL, EXPERTS, _image, _make_world, _Model, _seed_rng
 from qmsr_oracle.synth.presets import Cell, _preset_iv, _split_mode_iv
+from solvers._validate import check_int
 
 __all__ = ["GENERATOR_VERSION", "SynthChunk", "SynthQueries", "count_images", "generate",
            "iter_synth_chunks", "synth_queries", "synth_stats"]
@@ -396,11 +396,7 @@ def generate(preset, *, seed: int = 0, split_mode: str = "random", out, progress
 
 
 def _seed_iv(seed) -> int:
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral):
-        raise TypeError(f"`seed` must be an integer, got {type(seed).__name__}")
-    if seed < 0:
-        raise ValueError(f"`seed` must be >= 0, got {seed}")
-    return int(seed)
+    return check_int(seed, "seed", low=0)
 
 
 def _iter_synth_chunks_iv(preset, seed, split_mode, splits, images_per_chunk):
@@ -416,11 +412,8 @@ def _iter_synth_chunks_iv(preset, seed, split_mode, splits, images_per_chunk):
         for s in splits:
             if s not in SPLITS:
                 raise ValueError(f"`splits`: unknown split {s!r}; choose from {', '.join(SPLITS)}")
-    if isinstance(images_per_chunk, (bool, np.bool_)) or not isinstance(images_per_chunk, numbers.Integral):
-        raise TypeError(f"`images_per_chunk` must be an integer, got {type(images_per_chunk).__name__}")
-    if images_per_chunk < 1:
-        raise ValueError(f"`images_per_chunk` must be >= 1, got {images_per_chunk}")
-    return preset, seed, split_mode, splits, int(images_per_chunk)
+    images_per_chunk = check_int(images_per_chunk, "images_per_chunk", low=1)
+    return preset, seed, split_mode, splits, images_per_chunk
 
 
 def _out_iv(out) -> pathlib.Path:

@@ -68,7 +68,7 @@ class Cell:
         for name in ("n_samples", "n_held_out"):
             value = getattr(self, name)
             if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or value < 0:
-                raise ValueError(f"{where}: `{name}` must be a non-negative integer, got {value!r}")
+                raise ValueError(f"{where}: `{name}` must be a non-negative integer; found {value!r}")
         if self.n_held_out > self.n_samples:
             raise ValueError(f"{where}: `n_held_out` {self.n_held_out} exceeds `n_samples` {self.n_samples}")
         if self.n_held_out and not set(HELD_OUT) & set(SOURCE_LABELS[self.source]):
@@ -99,9 +99,9 @@ class Preset:
 
     def __post_init__(self):
         if isinstance(self.dim, (bool, np.bool_)) or not isinstance(self.dim, numbers.Integral) or self.dim < 2:
-            raise ValueError(f"preset `{self.name}`: `dim` must be an integer >= 2, got {self.dim!r}")
+            raise ValueError(f"preset `{self.name}`: `dim` must be an integer >= 2; found {self.dim!r}")
         if self.dtype not in ("float16", "float32"):
-            raise ValueError(f"preset `{self.name}`: `dtype` must be float16 or float32, got {self.dtype!r}")
+            raise ValueError(f"preset `{self.name}`: `dtype` must be float16 or float32; found {self.dtype!r}")
         keys = [(c.split, c.source) for c in self.cells]
         if len(set(keys)) != len(keys):
             raise ValueError(f"preset `{self.name}`: a (split, source) cell appears twice in `cells`")
@@ -188,7 +188,7 @@ def _preset_iv(preset) -> Preset:
     if isinstance(preset, Preset):
         return preset
     if not isinstance(preset, str):
-        raise TypeError(f"`preset` must be a preset name or a Preset, got {type(preset).__name__}")
+        raise TypeError(f"`preset` must be a preset name or a Preset; found {type(preset).__name__}")
     if preset not in PRESETS:
         raise ValueError(f"`preset`: unknown preset `{preset}`; choose one of {', '.join(sorted(PRESETS))}")
     return PRESETS[preset]
@@ -196,6 +196,6 @@ def _preset_iv(preset) -> Preset:
 
 def _split_mode_iv(split_mode) -> str:
     if split_mode not in SPLIT_MODES:
-        raise ValueError(f"`split_mode` must be one of {', '.join(SPLIT_MODES)}, got {split_mode!r}")
+        raise ValueError(f"`split_mode` must be one of {', '.join(SPLIT_MODES)}; found {split_mode!r}")
     return split_mode
 

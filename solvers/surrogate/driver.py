@@ -15,8 +15,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
+from solvers._validate import as_float64_tensor, check_iou_torch
 from solvers.surrogate.iterate import _Tracker
-from solvers.surrogate.loss import _check_iou, _pairs
+from solvers.surrogate.loss import _pairs
 from solvers.surrogate.options import SurrogateOptions
 from solvers.surrogate.single import _init_single, _run_single
 from solvers.surrogate.unrestricted import _init_unrestricted, _run_unrestricted, _scores
@@ -71,16 +72,6 @@ class _Problem:
     device: torch.device
 
 
-def _as_float64(x, name, device):
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(x)
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"`{name}` must be a torch.Tensor or ndarray; found {type(x).__name__}")
-    if not (x.is_floating_point() or x.dtype in (torch.int32, torch.int64)):
-        raise TypeError(f"`{name}` must be a real tensor; found dtype {x.dtype}")
-    return x.to(device=device, dtype=torch.float64)
-
-
 def _solve_surrogate_iv(G, a, iou, mask, space, allowed, rng, device, options):
     """``(problem, options, rng)``: the checked arrays, a `SurrogateOptions` and a Generator."""
     if space not in SPACES:
@@ -89,9 +80,9 @@ def _solve_surrogate_iv(G, a, iou, mask, space, allowed, rng, device, options):
         device = torch.device(device)
     except (RuntimeError, TypeError) as err:
         raise ValueError(f"`device` must name a torch device; found {device!r}") from err
-    G = _as_float64(G, "G", device)
-    a = _as_float64(a, "a", device)
-    iou = _as_float64(iou, "iou", device)
+    G = as_float64_tensor(G, "G", device)
+    a = as_float64_tensor(a, "a", device)
+    iou = as_float64_tensor(iou, "iou", device)
     if isinstance(mask, np.ndarray):
         mask = torch.from_numpy(mask)
     if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
@@ -106,7 +97,7 @@ def _solve_surrogate_iv(G, a, iou, mask, space, allowed, rng, device, options):
         raise ValueError(f"`iou` must have shape {(b, c)}; found {tuple(iou.shape)}")
     if tuple(mask.shape) != (b, c):
         raise ValueError(f"`mask` must have shape {(b, c)}; found {tuple(mask.shape)}")
-    _check_iou(iou, mask)
+    check_iou_torch(iou, mask)
     for name, x in (("G", G), ("a", a)):
         bad = mask & ~torch.isfinite(x).flatten(2).all(dim=-1)
         if bool(bad.any()):

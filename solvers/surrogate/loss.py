@@ -41,8 +41,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
+
+from solvers._validate import check_int, check_iou_torch, check_real
+from solvers.dcg import discount_torch
 
 __all__ = ["lambda_ndcg_loss"]
 
@@ -59,22 +61,18 @@ def _ranks(scores, mask):
     return _ranks_order(scores, mask)[0]
 
 
-def _discount(ranks):
-    return 1.0 / torch.log2(ranks.to(torch.float64) + 2.0)
-
-
 def _idcg(gains, mask, k):
     """IDCG@k of the whole list sorted by gain, [B]."""
     g = torch.where(mask, gains, torch.zeros_like(gains))
     top = torch.sort(g, dim=1, descending=True).values[:, :k]
-    disc = _discount(torch.arange(top.shape[1], device=g.device))
+    disc = discount_torch(torch.arange(top.shape[1], device=g.device))
     return (top * disc).sum(dim=1)
 
 
 def _true_ndcg(ranks, gains, mask, idcg, k):
     """NDCG@k of the ranking ``ranks`` (NaN where IDCG = 0), [B]."""
     g = torch.where(mask, gains, torch.zeros_like(gains))
-    dcg = (g * _discount(ranks) * (ranks < k)).sum(dim=1)
+    dcg = (g * discount_torch(ranks) * (ranks < k)).sum(dim=1)
     return torch.where(idcg > 0, dcg / torch.where(idcg > 0, idcg, torch.ones_like(idcg)),
                        torch.full_like(idcg, math.nan))
 
@@ -115,7 +113,7 @@ def _pairs(gains, mask, k):
 
 def _pair_weights(pairs, ranks, k, truncate):
     """|dNDCG_ij| of the current ranking, [B, R, C] (constants: no grad)."""
-    d = _discount(ranks)
+    d = discount_torch(ranks)
     rw = torch.gather(ranks, 1, pairs.win)
     dw = torch.gather(d, 1, pairs.win)
     w = pairs.base * torch.abs(dw[:, :, None] - d[:, None, :])
@@ -145,22 +143,6 @@ def _pair_loss_grad(scores, weights, pairs, gamma):
     return loss, grad
 
 
-def _check_positive(x, name):
-    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
-        raise TypeError(f"`{name}` must be a real number; found {type(x).__name__}")
-    x = float(x)
-    if not (math.isfinite(x) and x > 0):
-        raise ValueError(f"`{name}` must be finite and > 0; found {x!r}")
-    return x
-
-
-def _check_iou(iou, mask):
-    bad = mask & ~((iou >= 0) & (iou <= 1))
-    if bool(bad.any()):
-        row = int(torch.nonzero(bad)[0, 0])
-        raise ValueError(f"`iou` must lie in [0, 1] on valid candidates; found {float(iou[bad][0])!r} in row {row}")
-
-
 def _lambda_ndcg_loss_iv(scores, iou, mask, gamma, k, truncate):
     if not isinstance(scores, torch.Tensor):
         raise TypeError(f"`scores` must be a torch.Tensor; found {type(scores).__name__}")
@@ -177,15 +159,14 @@ def _lambda_ndcg_loss_iv(scores, iou, mask, gamma, k, truncate):
     if mask.dtype != torch.bool:
         raise TypeError(f"`mask` must be a bool tensor; found dtype {mask.dtype}")
     iou = iou.to(scores.dtype)
-    _check_iou(iou, mask)
+    check_iou_torch(iou, mask)
     bad = mask & ~torch.isfinite(scores.detach())
     if bool(bad.any()):
         row = int(torch.nonzero(bad)[0, 0])
         raise ValueError(f"`scores` must be finite on valid candidates; found a non-finite score in row {row}")
-    gamma = _check_positive(gamma, "gamma")
-    if not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 1:
-        raise ValueError(f"`k` must be a positive integer; found {k!r}")
-    return scores, iou, mask, gamma, int(k), bool(truncate)
+    gamma = check_real(gamma, "gamma", low=0.0, strict=True)
+    k = check_int(k, "k", low=1)
+    return scores, iou, mask, gamma, k, bool(truncate)
 
 
 def lambda_ndcg_loss(scores, iou, mask, *, gamma=1.0, k=10, truncate=True):

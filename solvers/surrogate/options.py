@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solvers.surrogate.loss import _check_positive
+from solvers._validate import check_int, check_real
 
 __all__ = ["SurrogateOptions"]
 
@@ -65,21 +65,15 @@ class SurrogateOptions:
 
     def __post_init__(self):
         put = object.__setattr__
-        put(self, "gamma", _check_positive(self.gamma, "gamma"))
+        put(self, "gamma", check_real(self.gamma, "gamma", low=0.0, strict=True))
         if self.gamma_final is not None:
-            put(self, "gamma_final", _check_positive(self.gamma_final, "gamma_final"))
-        put(self, "lr", _check_positive(self.lr, "lr"))
-        for name, lo in (("max_iter", 0), ("restarts", 0), ("batch_size", 1), ("switch_every", 1),
-                         ("max_rounds", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise ValueError(f"`{name}` must be an integer >= {lo}; found {v!r}")
-            put(self, name, int(v))
-        tol = self.tol
-        if isinstance(tol, bool) or not isinstance(tol, (int, float, np.integer, np.floating)) or not tol >= 0:
-            raise ValueError(f"`tol` must be a number >= 0; found {tol!r}")
-        put(self, "tol", float(tol))
-        put(self, "k", int(self.k))
+            put(self, "gamma_final", check_real(self.gamma_final, "gamma_final", low=0.0, strict=True))
+        put(self, "lr", check_real(self.lr, "lr", low=0.0, strict=True))
+        for name, low in (("max_iter", 0), ("restarts", 0), ("batch_size", 1), ("switch_every", 1),
+                          ("max_rounds", 1)):
+            put(self, name, check_int(getattr(self, name), name, low=low))
+        put(self, "tol", check_real(self.tol, "tol", low=0.0))
+        put(self, "k", check_int(self.k, "k", low=1))
         put(self, "truncate", bool(self.truncate))
 
     @property

@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from solvers.surrogate.iterate import _Adam, _evaluate, _max_abs
-from solvers.surrogate.loss import _discount, _pair_loss, _pair_loss_grad
+from solvers.dcg import discount_torch
+from solvers.surrogate.loss import _pair_loss, _pair_loss_grad
 
 __all__ = []
 
@@ -62,7 +63,7 @@ class _AltPairs:
     def __init__(self, ranks, order, pairs, k, truncate, gamma):
         g, m = pairs.gains, pairs.mask
         c = g.shape[1]
-        d = _discount(ranks)
+        d = discount_torch(ranks)
         idcg = torch.where(pairs.idcg > 0, pairs.idcg, torch.ones_like(pairs.idcg))[:, None, None]
         kt = min(k, c) if truncate else c
         self.T = order[:, :kt]
