@@ -54,7 +54,7 @@ def _run(space, G, a, iou, offsets, *, rng, progress, device, **options):
             r0, r1 = offsets[s], offsets[s + 1]
             m = r1 - r0
             Gp[j, :m], ap[j, :m], yp[j, :m], mask[j, :m] = G[r0:r1], a[r0:r1], iou[r0:r1], True
-        res = solve_surrogate(Gp, ap, yp, mask, space="single" if space.kind == "single" else "unrestricted",
+        res = solve_surrogate(Gp, ap, yp, mask, space=space.kind,
                               allowed=space.vertex_mask, rng=np.random.default_rng(seeds[g]), device=device, **options)
         for j, s in enumerate(idx):
             r0, r1 = offsets[s], offsets[s + 1]

@@ -41,7 +41,10 @@ class Space:
     name : str
         Canonical name (``raw``, ``uniform``, ``fixed:NAME``, ``single``, ``unrestricted``).
     kind : str
-        ``"fixed"`` (one action for every candidate), ``"single"`` or ``"hull"``.
+        ``"fixed"`` (one action for every candidate), ``"single"`` (one expert per
+        candidate, Eq. 7) or ``"unrestricted"`` (Raw and the experts mixed in the
+        capped simplex, Eq. 9); the last two are also the names of the
+        surrogate's runners (:data:`solvers.surrogate.RUNNERS`).
     experts : tuple of str
         All K expert names of the cache, in its order.
     allowed : tuple of str
@@ -103,7 +106,7 @@ def _single(experts, allowed, arg):
 
 
 def _unrestricted(experts, allowed, arg):
-    return Space("unrestricted", "hull", experts, allowed)
+    return Space("unrestricted", "unrestricted", experts, allowed)
 
 
 SPACES = {

@@ -17,7 +17,7 @@ EXPERTS = ("FUnIE-GAN", "UColor", "SLURPP")
     ("uniform", "fixed", EXPERTS),
     ("fixed:UColor", "fixed", ("UColor",)),
     ("single", "single", EXPERTS),
-    ("unrestricted", "hull", EXPERTS),
+    ("unrestricted", "unrestricted", EXPERTS),
 ])
 def test_every_registered_space_parses(name, kind, allowed):
     s = parse_space(name, EXPERTS)

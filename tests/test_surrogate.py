@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from solvers.surrogate import SPACES, SurrogateResult, lambda_ndcg_loss, solve_surrogate
+from solvers.surrogate import RUNNERS, SurrogateResult, lambda_ndcg_loss, solve_surrogate
 from solvers.surrogate.iterate import _Adam
 from solvers.surrogate.loss import _pair_loss, _pair_loss_grad, _pair_weights, _pairs, _ranks, _ranks_order
 from solvers.surrogate.single import _AltPairs, _block_update, _single_parts, _single_scores
@@ -356,7 +356,7 @@ def instance():
 
 @pytest.fixture(scope="module")
 def solved(instance):
-    return {space: solve_surrogate(*instance, space=space, **SOLVE) for space in sorted(SPACES)}
+    return {space: solve_surrogate(*instance, space=space, **SOLVE) for space in sorted(RUNNERS)}
 
 
 def raw_ndcg(G, a, y, mask):
@@ -364,7 +364,7 @@ def raw_ndcg(G, a, y, mask):
     return np.array([ref_ndcg(s[b][mask[b].numpy()], y[b].numpy()[mask[b].numpy()]) for b in range(len(s))])
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_solver_improves_on_raw_and_reports_its_iterate(instance, solved, space):
     G, a, y, mask = instance
     res = solved[space]
@@ -406,7 +406,7 @@ def test_single_has_one_expert_per_candidate(solved):
     assert np.count_nonzero(W) > 0
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_allowed_subset_is_respected(instance, space):
     allowed = np.zeros(10, dtype=bool)
     allowed[[0, 2, 7]] = True
@@ -418,7 +418,7 @@ def test_allowed_subset_is_respected(instance, space):
     np.testing.assert_allclose(raw_only.value, raw_ndcg(*instance), rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_restarts_are_deterministic_and_never_worse(instance, solved, space):
     kw = dict(space=space, restarts=1, **SOLVE)
     r1 = solve_surrogate(*instance, rng=123, **kw)
@@ -432,7 +432,7 @@ def test_restarts_are_deterministic_and_never_worse(instance, solved, space):
     assert r1.history["ndcg"].shape[0] == 2
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_results_follow_their_samples_and_candidates(instance, solved, space):
     # samples reversed and padding moved to the end (valid candidates keep their order): each sample's
     # computation is the same, so its result must come back, exactly, at its new place
@@ -513,7 +513,7 @@ def _exact_bounds(G, a, y, mask, space):
     return out
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_never_above_the_exact_bound(instance, solved, space):
     # the certified optimum over the score intervals bounds every reachable ranking; 1e-12: the two
     # NDCGs are sums of at most 10 terms <= 1 computed in different orders
@@ -526,7 +526,7 @@ def test_never_above_the_exact_bound(instance, solved, space):
         assert np.all(value[ok] <= bound[ok] + 1e-12)
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_degenerate_shapes(instance, space):
     G, a, y, mask = instance
     empty = solve_surrogate(G[:0], a[:0], y[:0], mask[:0], space=space, max_iter=3)

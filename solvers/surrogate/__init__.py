@@ -75,8 +75,8 @@ Examples
 0.525701
 """
 
-from solvers.surrogate.driver import SPACES, SurrogateResult, solve_surrogate
+from solvers.surrogate.driver import RUNNERS, SurrogateResult, solve_surrogate
 from solvers.surrogate.loss import lambda_ndcg_loss
 from solvers.surrogate.options import SurrogateOptions
 
-__all__ = ["SPACES", "SurrogateOptions", "SurrogateResult", "lambda_ndcg_loss", "solve_surrogate"]
+__all__ = ["RUNNERS", "SurrogateOptions", "SurrogateResult", "lambda_ndcg_loss", "solve_surrogate"]

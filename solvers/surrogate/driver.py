@@ -2,7 +2,7 @@
 
 Samples are grouped by candidate count (valid candidates packed to the
 front, so batches carry little padding); each batch runs the action space's
-runner (:data:`SPACES`: ``single`` or ``unrestricted``) from Raw and from
+runner (:data:`RUNNERS`: ``single`` or ``unrestricted``) from Raw and from
 ``restarts`` random starts, and the best iterate by true NDCG@k is kept per
 sample, so the result is never worse than Raw.
 """
@@ -22,7 +22,7 @@ from solvers.surrogate.options import SurrogateOptions
 from solvers.surrogate.single import _init_single, _run_single
 from solvers.surrogate.unrestricted import _init_unrestricted, _run_unrestricted, _scores
 
-__all__ = ["SPACES", "SurrogateResult", "solve_surrogate"]
+__all__ = ["RUNNERS", "SurrogateResult", "solve_surrogate"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,8 +74,8 @@ class _Problem:
 
 def _solve_surrogate_iv(G, a, iou, mask, space, allowed, rng, device, options):
     """``(problem, options, rng)``: the checked arrays, a `SurrogateOptions` and a Generator."""
-    if space not in SPACES:
-        raise ValueError(f"`space` must be one of {sorted(SPACES)}; found {space!r}")
+    if space not in RUNNERS:
+        raise ValueError(f"`space` must be one of {sorted(RUNNERS)}; found {space!r}")
     try:
         device = torch.device(device)
     except (RuntimeError, TypeError) as err:
@@ -127,8 +127,9 @@ def _clean_padding(G, a, mask):
     return torch.where(mask[..., None, None], G, eye), torch.where(mask[..., None], a, torch.zeros_like(a))
 
 
-#: Action spaces: name -> (initialiser, runner).
-SPACES = {
+#: The runner of each action space: name -> (initialiser, runner). Not to be confused
+#: with the domain's registry of action spaces, :data:`qmsr_oracle.spaces.SPACES`.
+RUNNERS = {
     "single": (_init_single, _run_single),
     "unrestricted": (_init_unrestricted, _run_unrestricted),
 }
@@ -176,7 +177,7 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     mask : Tensor bool [B, C]
         Valid candidates (the rest is padding).
     space : {"single", "unrestricted"}
-        Action space (keys of :data:`SPACES`).
+        Action space (keys of :data:`RUNNERS`).
     allowed : bool array [K+1] or None
         Vertices the space may use; ``allowed[0]`` (Raw) must be True.
         Default: all.
@@ -269,10 +270,10 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
                                         problem.device)
     b, c, k1 = a.shape
     kk = k1 - 1
-    init_fn, run_fn = SPACES[space]
+    init_fn, run_fn = RUNNERS[space]
     inits = [init_fn(rng, b, c, allowed, r) for r in range(opts.restarts + 1)]
     if not bool(allowed[1:].any()):   # nothing to route: Raw is the only action
-        init_fn, run_fn = SPACES["unrestricted"]
+        init_fn, run_fn = RUNNERS["unrestricted"]
         inits = [torch.zeros(b, c, kk, dtype=torch.float64)]
         opts = replace(opts, max_iter=0, restarts=0)
     max_iter, restarts, batch_size = opts.max_iter, opts.restarts, opts.batch_size
