@@ -174,7 +174,10 @@ def test_a_cell_does_not_depend_on_the_other_cells(tiny):
         assert got["image_ids"] == tuple(i for i in tiny["image_ids"] if i.startswith("test/"))
 
 
-def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys):
+def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys, monkeypatch):
+    import qmsr_oracle._progress as progress_mod
+
+    monkeypatch.setattr(progress_mod, "interactive", lambda stream=None: True)  # a bar is drawn only on a terminal
     path = generate("tiny", seed=0, out=tmp_path / "tiny.h5", progress=True)
     assert path == tmp_path / "tiny.h5" and path.exists()
     with open_cache(path) as cache:
@@ -192,7 +195,7 @@ def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys):
     from_file, in_memory = reduce_cache(path), synth_stats("tiny", seed=0)
     for key in ("gram", "a", "iou", "candidate_offsets", "sample_image", "sample_query", "iou_offsets"):
         np.testing.assert_array_equal(getattr(in_memory, key), getattr(from_file, key))
-    assert "synth tiny" in capsys.readouterr().err
+    assert "synth tiny" in capsys.readouterr().err  # the bar, as a terminal shows it
 
 
 # ----------------------------------------------------------------------------
@@ -307,18 +310,18 @@ def test_errors_name_the_argument(tmp_path):
     names = ", ".join(sorted(PRESETS))
     with pytest.raises(ValueError, match=re.escape(f"`preset`: unknown preset `huge`; choose one of {names}")):
         next(iter_synth_chunks("huge"))
-    with pytest.raises(TypeError, match=re.escape("`preset` must be a preset name or a Preset, got int")):
+    with pytest.raises(TypeError, match=re.escape("`preset` must be a preset name or a Preset; found int")):
         next(iter_synth_chunks(3))
     with pytest.raises(ValueError, match=re.escape(
-            "`split_mode` must be one of random, category-disjoint, got 'disjoint'")):
+            "`split_mode` must be one of random, category-disjoint; found 'disjoint'")):
         next(iter_synth_chunks("tiny", split_mode="disjoint"))
-    with pytest.raises(ValueError, match=re.escape("`seed` must be >= 0, got -1")):
+    with pytest.raises(ValueError, match=re.escape("`seed` must be >= 0; found -1")):
         next(iter_synth_chunks("tiny", seed=-1))
-    with pytest.raises(TypeError, match=re.escape("`seed` must be an integer, got float")):
+    with pytest.raises(TypeError, match=re.escape("`seed` must be an integer; found float")):
         next(iter_synth_chunks("tiny", seed=1.5))
     with pytest.raises(ValueError, match=re.escape("`splits`: unknown split 'dev'; choose from train, val, test")):
         next(iter_synth_chunks("tiny", splits=("dev",)))
-    with pytest.raises(ValueError, match=re.escape("`images_per_chunk` must be >= 1, got 0")):
+    with pytest.raises(ValueError, match=re.escape("`images_per_chunk` must be >= 1; found 0")):
         next(iter_synth_chunks("tiny", images_per_chunk=0))
     with pytest.raises(TypeError, match=re.escape("`out` is required: the path of the cache to write")):
         generate("tiny", out=None)
@@ -330,7 +333,7 @@ def test_errors_name_the_argument(tmp_path):
     with pytest.raises(ValueError, match=re.escape(
             "preset cell (train, TrashCan): `n_held_out` must be 0, TrashCan has no held-out label")):
         Cell("train", "TrashCan", 4, 1)
-    with pytest.raises(ValueError, match=re.escape("preset `bad`: `dtype` must be float16 or float32, got 'int8'")):
+    with pytest.raises(ValueError, match=re.escape("preset `bad`: `dtype` must be float16 or float32; found 'int8'")):
         Preset("bad", 8, "int8", ())
     # USIS10K has two held-out labels (robots, ruins): at most two per image, fewer than
     # 40 slots in the about 14 images of 40 samples
