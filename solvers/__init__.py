@@ -34,8 +34,8 @@ Modules: ``projections`` (capped simplex, unit interval), ``intervals``
 (certified top-k search and target scores; ``topk.references``: MILP and
 brute-force references, for the tests), ``realise`` (weights hitting target
 scores), ``surrogate`` (LambdaNDCG@10, the paper's oracle), ``dcg`` (the
-DCG discount, one definition), ``rowsum`` (row-deterministic sums and
-dots: equal rows give equal numbers), ``convex_checks`` (cvxpy + Clarabel
+DCG discount, one definition), ``rowsum`` (row-deterministic sums and dot
+products), ``convex_checks`` (cvxpy + Clarabel
 references, for the tests) and ``_validate`` (the input checks shared by
 the ``_<fn>_iv`` helpers).
 """
