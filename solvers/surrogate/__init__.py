@@ -63,16 +63,6 @@ References
    ``lambdaLoss``; the untruncated loss equals its ``lambdaRank_scheme``).
 .. [3] D. P. Kingma and J. Ba, "Adam: A Method for Stochastic
    Optimization", ICLR 2015.
-
-Examples
---------
->>> import torch
->>> scores = torch.tensor([[0.3, 0.2, 0.1]], dtype=torch.float64)
->>> iou = torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64)
->>> mask = torch.ones(1, 3, dtype=torch.bool)
->>> loss = lambda_ndcg_loss(scores, iou, mask, gamma=10.0)
->>> round(float(loss[0]), 6)
-0.525701
 """
 
 from solvers.surrogate.driver import RUNNERS, SurrogateResult, solve_surrogate

@@ -1,10 +1,11 @@
-"""Admissible bounds of the top-k branch and bound (shared by both searches).
+"""What both top-k searches share: admissible bounds and the completion of a list.
 
 State: the items placed so far (a prefix of the list), its value, and the
 unplaced items as ``int`` bitmasks in gain order. :func:`_bound` is the
 release-time relaxation (an item with ``r`` unplaced dominators cannot sit
 before position ``pos + r``), solved exactly; :func:`_prunes` tries a
 cheaper bound first. The argument is in ``docs/exact-oracle.md`` ("Search").
+:func:`_complete` fills the free positions once no positive gain is left.
 """
 
 from __future__ import annotations
@@ -15,6 +16,21 @@ __all__ = []
 #: A list within this of an upper bound of the optimum counts as optimal
 #: (the bound and the list's value are sums of at most k products <= 1).
 _SAME = 1e-13
+
+
+def _complete(prefix, mask, fill, m):
+    """``prefix`` completed to ``m`` items by the unplaced ones (not in ``mask``) in ``fill`` order.
+
+    ``fill`` is the order ``(-lo, index)``: the ranking of the scores
+    :math:`t_j = l_j`, reachable below any reachable prefix.
+    """
+    out = list(prefix)
+    for j in fill:
+        if len(out) == m:
+            break
+        if not (mask >> j) & 1:
+            out.append(j)
+    return out
 
 
 def _first(item):

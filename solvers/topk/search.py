@@ -25,7 +25,7 @@ import numpy as np
 
 from solvers._validate import check_int, score_box
 from solvers.dcg import dcg, discounts
-from solvers.topk.bounds import _SAME, _bound, _first
+from solvers.topk.bounds import _SAME, _bound, _complete, _first
 from solvers.topk.reachability import _chain, _dominance
 from solvers.topk.results import TopKBatchResult, TopKResult
 from solvers.topk.ties import _shrink, _TieSearch
@@ -115,15 +115,6 @@ class _Search:
         self.full = (1 << self.nc) - 1
         self.positive = sum(1 << j for j, gj in enumerate(gains) if gj > 0.0)
 
-    def _complete(self, prefix, mask):
-        out = list(prefix)
-        for j in self.fill:
-            if len(out) == self.m:
-                break
-            if not (mask >> j) & 1:
-                out.append(j)
-        return out
-
     def _greedy(self):
         """Available item of largest gain at each step (the incumbent)."""
         g, pred, disc = self.g, self.pred, self.disc
@@ -142,7 +133,7 @@ class _Search:
             path.append(j)
             mask |= 1 << j
             val += g[j] * disc[pos]
-        return val, self._complete(path, mask)
+        return val, _complete(path, mask, self.fill, self.m)
 
     def run(self):
         g, pred, succ, disc, m, nc = self.g, self.pred, self.succ, self.disc, self.m, self.nc
@@ -179,7 +170,7 @@ class _Search:
             rem_pos = positive & rem
             if pos == m or not rem_pos:
                 if val > best_val:
-                    best_val, best = val, self._complete(path[:pos], mask)
+                    best_val, best = val, _complete(path[:pos], mask, self.fill, self.m)
                 return
             if pos:
                 x = path[pos - 1]

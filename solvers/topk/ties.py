@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from solvers.topk.bounds import _SAME, _bound, _first, _prunes
+from solvers.topk.bounds import _SAME, _bound, _complete, _first, _prunes
 
 __all__ = []
 
@@ -84,15 +84,6 @@ class _TieSearch:
             pending = True
         return v2, f2, pending
 
-    def _complete(self, prefix, mask):
-        out = list(prefix)
-        for j in self.fill:
-            if len(out) == self.m:
-                break
-            if not (mask >> j) & 1:
-                out.append(j)
-        return out
-
     def _greedy(self):
         g, disc, orig = self.g, self.disc, self.orig
         mask, placed, val, path = 0, 0, 0.0, []
@@ -119,7 +110,7 @@ class _TieSearch:
             mask |= 1 << j
             placed |= 1 << orig[j]
             val += g[j] * disc[pos]
-        return val, self._complete(path, mask)
+        return val, _complete(path, mask, self.fill, self.m)
 
     def run(self):
         g, pred, disc, m, orig = self.g, self.pred, self.disc, self.m, self.orig
@@ -149,7 +140,7 @@ class _TieSearch:
             rem_pos = positive & rem
             if pos == m or not rem_pos:
                 if val > best_val:
-                    best_val, best = val, self._complete(path[:pos], mask)
+                    best_val, best = val, _complete(path[:pos], mask, self.fill, self.m)
                     if best_val >= ub:
                         stopped = done = True
                 return
