@@ -79,68 +79,87 @@ def _true_ndcg(ranks, gains, mask, idcg, k):
 
 @dataclass(frozen=True, eq=False)
 class _Pairs:
-    """Constant part of the pair structure of a batch.
+    """Constant part of the pair structure of a batch, as a flat list of pairs.
 
-    Only a candidate whose gain exceeds the smallest gain of its sample can be
-    the higher member of a pair, so pairs are stored as ``[B, R, C]`` with the
-    R "winners" of each sample (``win``: their candidate indices, ``wmask``:
-    which of the R slots are real) and ``base[b, i, j] = (Y_i - Y_j)_+``.
+    Only pairs with :math:`Y_i > Y_j` enter Eq. 15, and only a candidate whose
+    gain exceeds the smallest gain of its sample can be their higher member,
+    so the list holds (number of such candidates) x C pairs per sample, not
+    C^2 (most candidates have IoU 0). Pair ``p`` joins the flat candidate
+    indices ``hi[p] = b C + i`` and ``lo[p] = b C + j`` of sample ``row[p] = b``
+    with ``base[p] = Y_i - Y_j > 0``; pairs are ordered by sample, then i,
+    then j.
     """
 
-    win: torch.Tensor
-    wmask: torch.Tensor
+    row: torch.Tensor
+    hi: torch.Tensor
+    lo: torch.Tensor
     base: torch.Tensor
     idcg: torch.Tensor
     gains: torch.Tensor
     mask: torch.Tensor
 
 
+@dataclass(frozen=True, eq=False)
+class _Weights:
+    """The pairs with a non-zero fixed weight |dNDCG_ij| under one ranking (a subset of `_Pairs`)."""
+
+    row: torch.Tensor
+    hi: torch.Tensor
+    lo: torch.Tensor
+    w: torch.Tensor
+
+    def to(self, dtype):
+        return _Weights(self.row, self.hi, self.lo, self.w.to(dtype))
+
+
 def _pairs(gains, mask, k):
     g = torch.where(mask, gains, torch.zeros_like(gains))
-    if g.shape[1] == 0:
-        gmin = g.new_zeros(g.shape[0], 1)
+    b, c = g.shape
+    if c == 0:
+        gmin = g.new_zeros(b, 1)
     else:
         gmin = torch.where(mask, g, torch.full_like(g, math.inf)).amin(dim=1, keepdim=True)
     can_win = mask & (g > gmin)
-    r_max = int(can_win.sum(dim=1).max()) if g.shape[0] > 0 else 0
-    win = torch.sort(can_win.to(torch.int8), dim=1, descending=True, stable=True).indices[:, :r_max]
-    wmask = torch.gather(can_win, 1, win)
-    gw = torch.gather(g, 1, win)
-    base = torch.clamp(gw[:, :, None] - g[:, None, :], min=0.0)
-    base = base * (wmask[:, :, None] & mask[:, None, :])
-    return _Pairs(win, wmask, base, _idcg(g, mask, k), g, mask)
+    bw, iw = torch.nonzero(can_win, as_tuple=True)          # winners, by sample then index
+    gw = g[bw, iw]
+    ok = (gw[:, None] > g[bw]) & mask[bw]                   # [n_winners, C]
+    p, j = torch.nonzero(ok, as_tuple=True)
+    row = bw[p]
+    hi = row * c + iw[p]
+    lo = row * c + j
+    base = gw[p] - g[row, j]
+    return _Pairs(row, hi, lo, base, _idcg(g, mask, k), g, mask)
 
 
 def _pair_weights(pairs, ranks, k, truncate):
-    """|dNDCG_ij| of the current ranking, [B, R, C] (constants: no grad)."""
-    d = discount_torch(ranks)
-    rw = torch.gather(ranks, 1, pairs.win)
-    dw = torch.gather(d, 1, pairs.win)
-    w = pairs.base * torch.abs(dw[:, :, None] - d[:, None, :])
+    """The pairs with a non-zero |dNDCG_ij| of the ranking ``ranks`` and those weights (constants)."""
+    r = ranks.reshape(-1)
+    d = discount_torch(r)
+    w = pairs.base * torch.abs(d[pairs.hi] - d[pairs.lo])
     if truncate:
-        w = w * ((rw[:, :, None] < k) | (ranks[:, None, :] < k))
+        w = w * ((r[pairs.hi] < k) | (r[pairs.lo] < k))
     idcg = torch.where(pairs.idcg > 0, pairs.idcg, torch.ones_like(pairs.idcg))
-    return w / idcg[:, None, None]
+    w = w / idcg[pairs.row]
+    keep = torch.nonzero(w > 0, as_tuple=True)[0]
+    return _Weights(pairs.row[keep], pairs.hi[keep], pairs.lo[keep], w[keep])
 
 
 def _pair_loss(scores, weights, pairs, gamma):
     """sum_ij w_ij softplus(-gamma (S_i - S_j)) per sample (autograd-able)."""
-    s = torch.where(pairs.mask, scores, torch.zeros_like(scores))
-    sw = torch.gather(s, 1, pairs.win)
-    x = -gamma * (sw[:, :, None] - s[:, None, :])
-    return (weights * torch.nn.functional.softplus(x)).sum(dim=(1, 2))
+    s = torch.where(pairs.mask, scores, torch.zeros_like(scores)).reshape(-1)
+    x = -gamma * (s[weights.hi] - s[weights.lo])
+    terms = weights.w * torch.nn.functional.softplus(x)
+    return scores.new_zeros(scores.shape[0]).index_add(0, weights.row, terms)
 
 
 def _pair_loss_grad(scores, weights, pairs, gamma):
     """Loss per sample and its gradient w.r.t. the scores (analytic)."""
-    s = torch.where(pairs.mask, scores, torch.zeros_like(scores))
-    sw = torch.gather(s, 1, pairs.win)
-    x = -gamma * (sw[:, :, None] - s[:, None, :])
-    loss = (weights * torch.nn.functional.softplus(x)).sum(dim=(1, 2))
-    lam = gamma * weights * torch.sigmoid(x)   # d loss / d S_j of pair (i, j); minus that for S_i
-    grad = lam.sum(dim=1)
-    grad = grad.scatter_add(1, pairs.win, -lam.sum(dim=2))
-    return loss, grad
+    s = torch.where(pairs.mask, scores, torch.zeros_like(scores)).reshape(-1)
+    x = -gamma * (s[weights.hi] - s[weights.lo])
+    loss = scores.new_zeros(scores.shape[0]).index_add_(0, weights.row, weights.w * torch.nn.functional.softplus(x))
+    lam = gamma * weights.w * torch.sigmoid(x)   # d loss / d S_j of pair (i, j); minus that for S_i
+    grad = torch.zeros_like(s).index_add_(0, weights.lo, lam).index_add_(0, weights.hi, -lam)
+    return loss, grad.reshape(scores.shape)
 
 
 def _lambda_ndcg_loss_iv(scores, iou, mask, gamma, k, truncate):

@@ -19,8 +19,7 @@ import numpy as np
 import torch
 
 from solvers.surrogate.iterate import _Adam, _evaluate, _max_abs
-from solvers.dcg import discount_torch
-from solvers.surrogate.loss import _pair_loss, _pair_loss_grad
+from solvers.surrogate.loss import _pair_loss, _pair_loss_grad, _pair_weights
 
 __all__ = []
 
@@ -53,44 +52,31 @@ class _AltPairs:
     """Pairs with a non-zero fixed weight, laid out for evaluating alternatives.
 
     With truncation a pair has a non-zero weight only if one member is in the
-    current top k (the set ``T``), so the pairs of candidate c are those with
-    the members of T (part A, ``[B, C, k]``) and, for c in T, those with the
-    candidates outside T (part B, ``[B, k, C]``). Without truncation T is the
-    whole list and part B is empty. A pair's term is
-    ``w * softplus(sign(Y_c - Y_j) * gamma * (S_j - s_c))``.
+    current top k; :func:`solvers.surrogate.loss._pair_weights` lists exactly
+    those pairs (without truncation, every pair with :math:`Y_i > Y_j`). The
+    alternatives of candidate c change only the terms of c's pairs: for a
+    pair (i, j) with :math:`Y_i > Y_j` the term is
+    ``w * softplus(-gamma * (S_i - S_j))`` with c's alternative score in
+    place of :math:`S_i` (c = i) or of :math:`S_j` (c = j). The cost is
+    2 K per listed pair, not 2 k K C per sample.
     """
 
-    def __init__(self, ranks, order, pairs, k, truncate, gamma):
-        g, m = pairs.gains, pairs.mask
-        c = g.shape[1]
-        d = discount_torch(ranks)
-        idcg = torch.where(pairs.idcg > 0, pairs.idcg, torch.ones_like(pairs.idcg))[:, None, None]
-        kt = min(k, c) if truncate else c
-        self.T = order[:, :kt]
-        gT, dT, mT = (torch.gather(x, 1, self.T) for x in (g, d, m))
-        diff = g[:, :, None] - gT[:, None, :]
-        self.wA = diff.abs() * (d[:, :, None] - dT[:, None, :]).abs() * (m[:, :, None] & mT[:, None, :]) / idcg
-        self.sA = torch.sign(diff) * gamma
-        self.part_b = truncate and kt < c
-        if self.part_b:
-            diff = gT[:, :, None] - g[:, None, :]
-            keep = mT[:, :, None] & (m & (ranks >= k))[:, None, :]
-            self.wB = diff.abs() * (dT[:, :, None] - d[:, None, :]).abs() * keep / idcg
-            self.sB = torch.sign(diff) * gamma
+    def __init__(self, ranks, order, pairs, k, truncate, gamma, weights=None):
+        self.w = _pair_weights(pairs, ranks, k, truncate) if weights is None else weights
+        self.gamma = gamma
 
     def losses(self, s_alt, scores):
         """``[B, C, K]``: the terms of c's pairs if its score were ``s_alt[b, c, e]``, others fixed."""
         sp = torch.nn.functional.softplus
-        ST = torch.gather(scores, 1, self.T)
-        x = (self.sA * ST[:, None, :])[:, :, None, :] - self.sA[:, :, None, :] * s_alt[..., None]   # [B, C, K, k]
-        out = (sp(x) * self.wA[:, :, None, :]).sum(dim=-1)
-        if self.part_b:
-            kk = s_alt.shape[-1]
-            idx = self.T[:, :, None].expand(-1, -1, kk)
-            sT = torch.gather(s_alt, 1, idx)                                                        # [B, k, K]
-            x = (self.sB * scores[:, None, :])[:, :, None, :] - self.sB[:, :, None, :] * sT[..., None]  # [B, k, K, C]
-            out = out.scatter_add(1, idx, (sp(x) * self.wB[:, :, None, :]).sum(dim=-1))
-        return out
+        b, c, kk = s_alt.shape
+        w, g = self.w, self.gamma
+        s = scores.reshape(-1)
+        sa = s_alt.reshape(b * c, kk)
+        ww = w.w[:, None]
+        t_hi = sp(-g * (sa[w.hi] - s[w.lo][:, None])) * ww     # [P, K]: the winner moves
+        t_lo = sp(-g * (s[w.hi][:, None] - sa[w.lo])) * ww     # [P, K]: the loser moves
+        out = s_alt.new_zeros(b * c, kk).index_add_(0, w.hi, t_hi).index_add_(0, w.lo, t_lo)
+        return out.reshape(b, c, kk)
 
 
 def _run_single(G, a, pairs, init, tracker, allowed, gammas, opts):
@@ -116,7 +102,7 @@ def _run_single(G, a, pairs, init, tracker, allowed, gammas, opts):
             break
         changed = False
         if t % opts.switch_every == 0:
-            alt = _AltPairs(ranks, order, pairs, opts.k, opts.truncate, gamma)
+            alt = _AltPairs(ranks, order, pairs, opts.k, opts.truncate, gamma, weights=weights)
             choice, S, changed = _block_update(alt, s_alt, choice, S, loss, weights, pairs, gamma, banned,
                                                opts.max_rounds)
             if changed:
