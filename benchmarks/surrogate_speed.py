@@ -1,0 +1,126 @@
+"""Speed of the surrogate oracle: seconds per sample and per sample-step, against the plain loop.
+
+On a cache's statistics (``paper-test`` for the README): the batched
+surrogate (``solve_space(..., solver="surrogate")``, defaults) for both
+spaces on a seeded subsample of a split, its mean NDCG@10 checked against
+the exact oracle's bound on the same samples (never above it), and the
+paper's method written plainly (per sample, Adam with torch autograd on the
+D-dimensional features, ``benchmarks/_common.plain_paper_baseline``) timed in
+the same process on a few of those samples. Seeded, with a warm-up.
+
+    python -m benchmarks.surrogate_speed --cache /work/data/paper-test.h5 [--samples 512] [--baseline-samples 8]
+
+``--samples 0`` runs the whole split. Other work may share the machine: the
+report records ``os.getloadavg()`` before and after, and times taken under a
+load above the core count are slower than on an idle machine.
+Writes ``benchmarks/results/surrogate_speed.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import time
+
+import numpy as np
+
+from benchmarks._common import machine, peak_rss_gb
+from benchmarks.oracle_speed import _baseline
+from qmsr_oracle._stats import load_stats
+from qmsr_oracle.oracle import solve_space
+from qmsr_oracle.spaces import parse_space
+from solvers.surrogate import SurrogateOptions
+
+RESULTS = pathlib.Path(__file__).parent / "results"
+
+#: Slack of the "never above the exact bound" check: NDCG values lie in [0, 1]
+#: and two evaluations of one ranking agree to ~1e-15.
+BOUND_SLACK = 1e-12
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cache", required=True, help="a cache or its statistics file (X.stats.h5)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--samples", type=int, default=512, help="seeded subsample of the split (0: all)")
+    p.add_argument("--baseline-samples", type=int, default=8)
+    p.add_argument("--baseline-steps", type=int, default=150)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=str(RESULTS / "surrogate_speed"), help="path stem of the .md/.json results")
+    args = p.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    load_before = os.getloadavg()
+    stats = load_stats(args.cache)
+    features = stats.cache_path or pathlib.Path(args.cache)
+    rows = stats.select(args.split)
+    if args.samples and args.samples < rows.size:
+        rows = np.sort(rng.choice(rows, size=args.samples, replace=False))
+    opts = SurrogateOptions()
+    for sp in ("single", "unrestricted"):  # warm-up: imports, allocator, first calls
+        solve_space(stats, parse_space(sp, stats.experts), solver="surrogate", samples=rows[:32], max_iter=5)
+
+    spaces = {}
+    for sp in ("single", "unrestricted"):
+        space = parse_space(sp, stats.experts)
+        ex = solve_space(stats, space, samples=rows)
+        t0 = time.perf_counter()
+        su = solve_space(stats, space, solver="surrogate", samples=rows, rng=args.seed)
+        secs = time.perf_counter() - t0
+        ok = np.isfinite(ex.bound)
+        excess = float(np.max(su.ndcg[ok] - ex.bound[ok], initial=0.0))
+        if excess > BOUND_SLACK:
+            raise SystemExit(f"surrogate above the exact bound in `{sp}` by {excess:.3g}")
+        steps = opts.max_iter + 1   # evaluations per sample (a batch may stop earlier: an upper bound)
+        spaces[sp] = {"seconds": secs, "seconds_per_sample": secs / rows.size,
+                      "seconds_per_sample_step": secs / (rows.size * steps),
+                      "ndcg@10": su.summary.metrics["ndcg@10"], "exact_ndcg@10": ex.mean_bound,
+                      "ratio_to_exact": su.summary.metrics["ndcg@10"] / ex.mean_bound,
+                      "max_excess_over_bound": excess}
+
+    scored = [s for s in rows if stats.iou[stats.iou_offsets[s]:stats.iou_offsets[s + 1]].max() > 0]
+    bsub = np.sort(rng.choice(scored, size=min(args.baseline_samples, len(scored)), replace=False))
+    _baseline(features, bsub[:2], steps=5, rng=rng)  # warm-up
+    b_nd, b_s = _baseline(features, bsub, steps=args.baseline_steps, rng=rng)
+    ex_b = solve_space(stats, parse_space("unrestricted", stats.experts), samples=bsub)
+    excess_b = float(np.max(b_nd - ex_b.bound, initial=0.0))
+    if excess_b > BOUND_SLACK:
+        raise SystemExit(f"plain baseline above the exact bound by {excess_b:.3g}")
+    t0 = time.perf_counter()
+    su_b = solve_space(stats, parse_space("unrestricted", stats.experts), solver="surrogate", samples=bsub,
+                       rng=args.seed)
+    t_b = time.perf_counter() - t0
+    baseline = {"n": int(bsub.size), "steps": args.baseline_steps, "seconds_per_sample": float(b_s.mean()),
+                "seconds_per_sample_step": float(b_s.mean() / args.baseline_steps),
+                "ndcg@10": float(np.nanmean(b_nd)),
+                "surrogate_seconds_per_sample_same_samples": t_b / bsub.size,
+                "surrogate_ndcg@10_same_samples": float(np.nanmean(su_b.ndcg))}
+    report = {"machine": machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
+              "cache": str(args.cache), "split": args.split, "n_samples": int(rows.size), "seed": args.seed,
+              "max_iter": opts.max_iter, "spaces": spaces, "baseline": baseline, "peak_rss_gb": peak_rss_gb()}
+    lines = [f"# Surrogate speed ({report['machine']})", "",
+             f"cache `{args.cache}`, split `{args.split}`, {rows.size} seeded samples (seed {args.seed}); "
+             f"load average before {load_before[0]:.1f} / after {report['loadavg_after'][0]:.1f} "
+             f"on {os.cpu_count()} cores (other work shares this machine); peak RSS {report['peak_rss_gb']:.2f} GB", "",
+             "| space | surrogate s | ms/sample | µs/sample-step | NDCG@10 | exact | ratio |", "|---|---|---|---|---|---|---|"]
+    for sp, r in spaces.items():
+        lines.append(f"| {sp} | {r['seconds']:.1f} | {r['seconds_per_sample'] * 1e3:.1f} | "
+                     f"{r['seconds_per_sample_step'] * 1e6:.0f} | {r['ndcg@10']:.4f} | {r['exact_ndcg@10']:.4f} | "
+                     f"{r['ratio_to_exact'] * 100:.1f}% |")
+    b = baseline
+    lines += ["", f"plain per-sample Adam loop ({b['n']} samples, {b['steps']} steps, autograd on D-dim features): "
+              f"{b['seconds_per_sample']:.3f} s/sample, {b['seconds_per_sample_step'] * 1e6:.0f} µs/sample-step, "
+              f"NDCG@10 {b['ndcg@10']:.4f}; batched surrogate on the same samples "
+              f"{b['surrogate_seconds_per_sample_same_samples'] * 1e3:.1f} ms/sample, NDCG@10 "
+              f"{b['surrogate_ndcg@10_same_samples']:.4f} (tiny batches: little of the batching pays off)", ""]
+    text = "\n".join(lines)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
+    out.with_suffix(".md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
