@@ -164,6 +164,51 @@ def test_loss_and_gradient_equal_loop_reference(truncate, levels):
         assert np.all(s.grad[b].numpy()[~m] == 0)
 
 
+@pytest.mark.parametrize("truncate", [True, False])
+def test_pair_list_holds_exactly_the_weighted_pairs(truncate):
+    # the flat pair list must be every valid (i, j) with Y_i > Y_j and nothing else, and the step's
+    # weights exactly the non-zero |dNDCG_ij| of the double loop; cases: ties in the gains and in the
+    # scores, a sample with all gains 0, one with all gains equal, padding interleaved
+    y, mask = random_iou((6, 19), seed=21)
+    y[2] = 0.0
+    y[3] = 0.25
+    s = random_scores((6, 19), seed=22, levels=3)
+    pairs = _pairs(y, mask, 10)
+    ranks = _ranks(s, mask)
+    wts = _pair_weights(pairs, ranks, 10, truncate)
+    c = y.shape[1]
+    got_pairs = {(int(h) // c, int(h) % c, int(lo) % c) for h, lo in zip(pairs.hi, pairs.lo)}
+    assert len(got_pairs) == pairs.hi.numel()          # no pair listed twice
+    got_w = {(int(h) // c, int(h) % c, int(lo) % c): float(w) for h, lo, w in zip(wts.hi, wts.lo, wts.w)}
+    want_pairs, want_w = set(), {}
+    for b in range(6):
+        valid = np.flatnonzero(mask[b].numpy())
+        yb, rb = y[b].numpy(), ref_ranks(s[b].numpy()[valid])
+        rank = dict(zip(valid, rb))
+        idcg = ref_idcg(yb[valid])
+        for i in valid:
+            for j in valid:
+                if yb[i] > yb[j]:
+                    want_pairs.add((b, i, j))
+                    if truncate and min(rank[i], rank[j]) >= 10:
+                        continue
+                    want_w[(b, i, j)] = (yb[i] - yb[j]) * abs(1 / math.log2(rank[i] + 2)
+                                                             - 1 / math.log2(rank[j] + 2)) / idcg
+    assert got_pairs == want_pairs
+    assert not any(b in (2, 3) for b, _, _ in got_pairs)   # all-zero and all-equal gains: no pair
+    assert set(got_w) == set(want_w)
+    for key, w in want_w.items():
+        assert got_w[key] == pytest.approx(w, rel=1e-14, abs=0)   # one product and quotient: rounding only
+    # and the loss and gradient on that list are the loop reference's
+    loss, grad = _pair_loss_grad(s, wts, pairs, 4.0)
+    for b in range(6):
+        m = mask[b].numpy()
+        ref, gref = ref_loss_grad(s[b].numpy()[m], y[b].numpy()[m], gamma=4.0, truncate=truncate)
+        assert abs(float(loss[b]) - ref) <= 1e-12 * max(1.0, ref)   # <= 19^2 float64 terms of size <= 4
+        np.testing.assert_allclose(grad[b].numpy()[m], gref, rtol=0, atol=1e-12)
+        assert np.all(grad[b].numpy()[~m] == 0)
+
+
 def test_truncation_drops_pairs_below_the_top_k():
     # 12 candidates, the only relevant one last: with k = 10 its pairs with
     # ranks 10 and 11 are out, so the truncated loss is smaller
