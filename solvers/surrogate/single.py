@@ -25,27 +25,33 @@ __all__ = []
 
 
 def _single_parts(G, a):
-    """Per (candidate, expert) statistics of the Raw-expert segment."""
+    """Per (candidate, expert) coefficients of the Raw-expert segment's score.
+
+    Along :math:`\lambda = (1 - \rho)\,e_0 + \rho\,e_e` the numerator is
+    :math:`a_0 + \rho\,(a_e - a_0)` and the squared norm the quadratic
+    :math:`G_{00} + \rho\,(2 (G_{0e} - G_{00}) + \rho\,(G_{00} - 2 G_{0e} + G_{ee}))`;
+    returns ``(a0, da, g00, b1, c2)`` with ``b1 = 2 (G_0e - G_00)`` and
+    ``c2 = G_00 - 2 G_0e + G_ee``.
+    """
     a0 = a[..., :1]
-    ae = a[..., 1:]
     g00 = G[..., 0, :1]
     g0e = G[..., 0, 1:]
     gee = torch.diagonal(G, dim1=-2, dim2=-1)[..., 1:]
-    return a0, ae, g00, g0e, gee
+    return a0, a[..., 1:] - a0, g00, 2.0 * (g0e - g00), g00 - 2.0 * g0e + gee
 
 
 def _single_scores(parts, rho, *, jac=False):
-    """Scores of every (candidate, expert) alternative at strengths ``rho``."""
-    a0, ae, g00, g0e, gee = parts
-    u = 1.0 - rho
-    num = u * a0 + rho * ae
-    den2 = torch.clamp(u * u * g00 + 2.0 * rho * u * g0e + rho * rho * gee, min=1e-300)
-    den = torch.sqrt(den2)
-    s = num / den
+    """Scores of every (candidate, expert) alternative at strengths ``rho`` (and d score / d rho)."""
+    a0, da, g00, b1, c2 = parts
+    t = rho * c2
+    q = b1 + t
+    den2 = torch.addcmul(g00, rho, q).clamp_(min=1e-300)
+    den = den2.sqrt()
+    s = torch.addcmul(a0, rho, da).div_(den)
     if not jac:
         return s
-    dden2 = -2.0 * u * g00 + 2.0 * (u - rho) * g0e + 2.0 * rho * gee
-    return s, (ae - a0) / den - 0.5 * s * dden2 / den2
+    dden2 = q.add_(t)   # b1 + 2 rho c2
+    return s, (da - 0.5 * s * dden2 / den).div_(den)
 
 
 class _AltPairs:
