@@ -9,6 +9,7 @@ D-dimensional features, ``benchmarks/_common.plain_paper_baseline``) timed in
 the same process on a few of those samples. Seeded, with a warm-up.
 
     python -m benchmarks.surrogate_speed --cache /work/data/paper-test.h5 [--samples 512] [--baseline-samples 8]
+        [--stress-cache stress.stats.h5 --stress-samples 150]
 
 ``--samples 0`` runs the whole split. Other work may share the machine: the
 report records ``os.getloadavg()`` before and after, and times taken under a
@@ -48,6 +49,9 @@ def main(argv=None):
     p.add_argument("--baseline-samples", type=int, default=8)
     p.add_argument("--baseline-steps", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stress-cache", default=None,
+                   help="statistics of a `synth --preset stress` cache: default against vertex starts")
+    p.add_argument("--stress-samples", type=int, default=150, help="seeded subsample of the stress test split")
     p.add_argument("--out", default=str(RESULTS / "surrogate_speed"), help="path stem of the .md/.json results")
     args = p.parse_args(argv)
     rng = np.random.default_rng(args.seed)
@@ -96,9 +100,11 @@ def main(argv=None):
                 "ndcg@10": float(np.nanmean(b_nd)),
                 "surrogate_seconds_per_sample_same_samples": t_b / bsub.size,
                 "surrogate_ndcg@10_same_samples": float(np.nanmean(su_b.ndcg))}
+    stress = _stress(args, rng) if args.stress_cache else None
     report = {"machine": machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
               "cache": str(args.cache), "split": args.split, "n_samples": int(rows.size), "seed": args.seed,
-              "max_iter": opts.max_iter, "spaces": spaces, "baseline": baseline, "peak_rss_gb": peak_rss_gb()}
+              "max_iter": opts.max_iter, "spaces": spaces, "baseline": baseline, "stress": stress,
+              "peak_rss_gb": peak_rss_gb()}
     lines = [f"# Surrogate speed ({report['machine']})", "",
              f"cache `{args.cache}`, split `{args.split}`, {rows.size} seeded samples (seed {args.seed}); "
              f"load average before {load_before[0]:.1f} / after {report['loadavg_after'][0]:.1f} "
@@ -114,12 +120,52 @@ def main(argv=None):
               f"NDCG@10 {b['ndcg@10']:.4f}; batched surrogate on the same samples "
               f"{b['surrogate_seconds_per_sample_same_samples'] * 1e3:.1f} ms/sample, NDCG@10 "
               f"{b['surrogate_ndcg@10_same_samples']:.4f} (tiny batches: little of the batching pays off)", ""]
+    if stress:
+        lines += [f"stress world (`{stress['cache']}`, {stress['n_samples']} seeded test samples; Raw NDCG@10 "
+                  f"{stress['raw_ndcg@10']:.4f}): mean NDCG@10 and its ratio to the exact mean; no exact information "
+                  "enters the surrogate", "",
+                  "| space | setting | NDCG@10 | exact | ratio | s |", "|---|---|---|---|---|---|"]
+        for r in stress["rows"]:
+            lines.append(f"| {r['space']} | {r['setting']} | {r['ndcg@10']:.4f} | {r['exact_ndcg@10']:.4f} | "
+                         f"{r['ratio_to_exact'] * 100:.1f}% | {r['seconds']:.1f} |")
+        lines.append("")
     text = "\n".join(lines)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
     out.with_suffix(".md").write_text(text)
     print(text)
+
+
+#: Surrogate settings compared on the stress world (keyword options of ``solve_space``).
+STRESS_SETTINGS = (("default (from Raw)", {}),
+                   ("anneal gamma 50 -> 2000", {"gamma": 50.0, "gamma_final": 2000.0}),
+                   ("vertex starts", {"vertex_starts": True}))
+
+
+def _stress(args, rng):
+    stats = load_stats(args.stress_cache)
+    rows = stats.select("test")
+    if args.stress_samples and args.stress_samples < rows.size:
+        rows = np.sort(rng.choice(rows, size=args.stress_samples, replace=False))
+    raw = solve_space(stats, parse_space("raw", stats.experts), samples=rows)
+    out = []
+    for sp in ("single", "unrestricted"):
+        space = parse_space(sp, stats.experts)
+        ex = solve_space(stats, space, samples=rows)
+        ok = np.isfinite(ex.bound)
+        for name, opts in STRESS_SETTINGS:
+            t0 = time.perf_counter()
+            su = solve_space(stats, space, solver="surrogate", samples=rows, rng=args.seed, **opts)
+            secs = time.perf_counter() - t0
+            excess = float(np.max(su.ndcg[ok] - ex.bound[ok], initial=0.0))
+            if excess > BOUND_SLACK:
+                raise SystemExit(f"surrogate ({name}) above the exact bound in `{sp}` by {excess:.3g}")
+            out.append({"space": sp, "setting": name, "seconds": secs, "ndcg@10": float(np.mean(su.ndcg[ok])),
+                        "exact_ndcg@10": float(np.mean(ex.bound[ok])),
+                        "ratio_to_exact": float(np.mean(su.ndcg[ok]) / np.mean(ex.bound[ok]))})
+    return {"cache": str(args.stress_cache), "n_samples": int(rows.size),
+            "raw_ndcg@10": raw.summary.metrics["ndcg@10"], "rows": out}
 
 
 if __name__ == "__main__":

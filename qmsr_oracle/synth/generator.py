@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from qmsr_oracle.synth.labels import _HELD_OUT_MASK, _LABEL_INDEX, _LABEL_WEIGHT, LABELS, SOURCE_LABELS, SOURCES, SPLITS
-from qmsr_oracle.synth.model import _MODEL, EXPERTS, _image, _make_world, _Model, _seed_rng
+from qmsr_oracle.synth.model import EXPERTS, _image, _make_world, _Model, _seed_rng
 from qmsr_oracle.synth.presets import Cell, _preset_iv, _split_mode_iv
 from solvers._validate import check_int
 
@@ -166,7 +166,7 @@ class SynthChunk:
 def synth_queries(preset, *, seed: int = 0) -> SynthQueries:
     """The text features of the 59 queries of `preset` for `seed`."""
     preset, seed = _preset_iv(preset), _seed_iv(seed)
-    world = _make_world(preset.dim, seed, _MODEL)
+    world = _make_world(preset.dim, seed, preset.latent_model())
     return SynthQueries(world.text.astype(preset.dtype), LABELS)
 
 
@@ -201,7 +201,7 @@ def iter_synth_chunks(preset, *, seed: int = 0, split_mode: str = "random", spli
     """
     preset, seed, split_mode, splits, images_per_chunk = _iter_synth_chunks_iv(
         preset, seed, split_mode, splits, images_per_chunk)
-    model = _MODEL if model is None else model
+    model = preset.latent_model() if model is None else model
     world = _make_world(preset.dim, seed, model)
     queries = SynthQueries(world.text.astype(preset.dtype), LABELS)
     jobs = []  # (cell, cell plan, image index in cell, kept sample positions)
@@ -252,7 +252,7 @@ def count_images(preset, *, seed: int = 0, split_mode: str = "random", splits=No
     n = 0
     for cell in preset.cells:
         if cell.split in splits:
-            for labs in _plan_cell(cell, seed, _MODEL).labels:
+            for labs in _plan_cell(cell, seed, preset.latent_model()).labels:
                 drop = split_mode == "category-disjoint" and cell.split != "test"
                 n += bool((~_HELD_OUT_MASK[labs]).any() if drop else labs.size)
     return n

@@ -14,20 +14,25 @@ preset            D     samples (train / val / test)     size (float16)
 ``medium``        1024  8,000 / 1,500 / 1,500            about 6 GB
 ``paper-test``    1024  0 / 0 / 6,377                    3.4 GiB
 ``paper``         1024  39,390 / 6,835 / 6,377          about 30 GB
+``stress``        256   0 / 0 / 600 (float32)            about 0.2 GB
 ================  ====  ===============================  ======================
 
-The test split of ``paper`` (and ``paper-test``) has the paper's 1,382 COU,
-3,115 UIIS10K and 1,880 USIS10K samples. Our per-source choice for train /
-val (the paper gives only the totals): COU 9,120 / 1,310, TrashCan 9,870 /
-1,905 (TrashCan only in train and val, like its public splits), UIIS10K
-12,540 / 2,260, USIS10K 7,860 / 1,360. The held-out labels have 4,819
-train (COU 1,830, UIIS10K 2,140, USIS10K 849), 1,067 val (342, 468, 257)
-and 774 test (301, 321, 152) samples, so ``split_mode="category-disjoint"``
-keeps the paper's 34,571 train, 5,768 val, 5,603 seen test and 774 unseen
-test samples. ``small`` has 1,000 test samples (not the minimum 300) because
-the calibration contracts are tight: with 1,000 samples the standard error
-of Raw NDCG@10 is about 0.009 and that of the paired differences to SLURPP
-and Uniform-9 about 0.4 % and 0.2 % of Raw.
+``stress`` is not calibrated to the paper: it is a harder world for the
+oracles (``Preset.model`` overrides of the latent model, :data:`STRESS_MODEL`).
+The experts sit far from Raw: each expert's own domain shift ``shift`` is
+1.5 times the raw feature's norm instead of 0.07, so raw--enhanced cosines
+drop from about 0.97 to about 0.5-0.6 and the fused feature's norm dips
+between Raw and an expert (the score along a Raw--expert segment is no
+longer monotone: from Raw the gradient can point away from a vertex that
+scores higher); the candidates' reachable score intervals are several times
+wider. The image and text means are orthogonal (``gap_cos`` 0 instead of
+0.42) and the text's semantic part weaker (``b_text`` 0.3 instead of 0.55),
+so about half the image--text cosines are negative, where the dip lowers a
+score instead of raising it. The expert mean loses evidence
+(``consensus_gain`` -0.05), so Uniform-9 is no longer a safe fallback. The
+exact optimum stays well below 1 (about 0.82 against Raw 0.43), so the
+preset tells a surrogate that follows the gradient from Raw apart from the
+optimum; it is a test of robustness, not of the paper's numbers.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ import numpy as np
 
 from qmsr_oracle.synth.labels import HELD_OUT, SOURCE_LABELS, SOURCES, SPLITS
 
-__all__ = ["SPLIT_MODES", "Cell", "Preset", "PRESETS"]
+__all__ = ["SPLIT_MODES", "Cell", "Preset", "PRESETS", "STRESS_MODEL"]
 
 SPLIT_MODES = ("random", "category-disjoint")
 
@@ -89,6 +94,10 @@ class Preset:
     cells : tuple of Cell
         Planned samples per (split, source), in generation order.
     description : str
+    model : tuple of (str, float)
+        Overrides of the latent model's parameters (fields of
+        :class:`qmsr_oracle.synth.model._Model`); empty for the calibrated
+        presets, so their output does not depend on this field.
     """
 
     name: str
@@ -96,6 +105,7 @@ class Preset:
     dtype: str
     cells: tuple[Cell, ...]
     description: str = ""
+    model: tuple = ()
 
     def __post_init__(self):
         if isinstance(self.dim, (bool, np.bool_)) or not isinstance(self.dim, numbers.Integral) or self.dim < 2:
@@ -105,6 +115,17 @@ class Preset:
         keys = [(c.split, c.source) for c in self.cells]
         if len(set(keys)) != len(keys):
             raise ValueError(f"preset `{self.name}`: a (split, source) cell appears twice in `cells`")
+        from qmsr_oracle.synth.model import _Model
+        known = set(_Model.__dataclass_fields__)
+        for name, _ in self.model:
+            if name not in known:
+                raise ValueError(f"preset `{self.name}`: `model` overrides unknown parameter `{name}`")
+
+    def latent_model(self):
+        """The latent model's parameters of this preset (the calibrated ones, with ``model`` applied)."""
+        from dataclasses import replace
+        from qmsr_oracle.synth.model import _MODEL
+        return replace(_MODEL, **dict(self.model)) if self.model else _MODEL
 
     @property
     def n_samples(self) -> dict[str, dict[str, int]]:
@@ -158,6 +179,10 @@ _PAPER = {
     "test": _PAPER_TEST,
 }
 
+#: The latent-model overrides of the ``stress`` preset (module docstring: what and why).
+STRESS_MODEL = (("shift", 1.5), ("shift_common", 0.2), ("gap_cos", 0.0), ("b_text", 0.3),
+                ("consensus_gain", -0.05))
+
 PRESETS: dict[str, Preset] = {p.name: p for p in [
     Preset("tiny", 32, "float32", _cells({
         "train": {"COU": (4, 1), "TrashCan": (4, 0), "UIIS10K": (4, 1), "USIS10K": (4, 0)},
@@ -180,6 +205,10 @@ PRESETS: dict[str, Preset] = {p.name: p for p in [
            "the paper's test split only: 6,377 samples, D = 1024 (about 3.6 GB)"),
     Preset("paper", 1024, "float16", _cells(_PAPER),
            "the paper's train/val/test sizes 39,390 / 6,835 / 6,377, D = 1024 (about 30 GB)"),
+    Preset("stress", 256, "float32", _cells({
+        "test": {"COU": (150, 30), "UIIS10K": (300, 30), "USIS10K": (150, 15)},
+    }), "a hard world, not calibrated: experts far from Raw, wide score intervals, negative cosines; "
+        "600 test samples, D = 256", model=STRESS_MODEL),
 ]}
 
 

@@ -46,7 +46,8 @@ class SurrogateResult:
     n_iter : int
         Largest number of gradient steps taken by a batch in a restart.
     history : dict
-        ``"loss"`` and ``"ndcg"``: float64 [restarts + 1, n_iter + 1], the mean
+        ``"loss"`` and ``"ndcg"``: float64 [n_runs, n_iter + 1] (runs: Raw,
+        then the vertex starts, then the restarts), the mean
         over scored samples of the loss (at that step's gamma) and of the true
         NDCG@10 of each iterate (a batch that stopped early keeps its last
         values); ``"gamma"``: [n_iter + 1] the schedule.
@@ -149,7 +150,7 @@ def _take_init(init, rows, col):
 
 def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamma=500.0, gamma_final=None,
                     max_iter=150, lr=0.2, restarts=0, tol=1e-9, rng=None, device="cpu", k=10, truncate=True,
-                    batch_size=256, switch_every=5, max_rounds=3):
+                    batch_size=256, switch_every=5, max_rounds=3, vertex_starts=False):
     """Surrogate oracle: minimise LambdaNDCG@10 over the routing weights (paper Eq. 9-11, 15).
 
     For every sample, independently,
@@ -225,6 +226,12 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
         ``single``: steps between block updates of the expert choices.
     max_rounds : int
         ``single``: rounds of re-choosing per block update.
+    vertex_starts : bool
+        Also run from each allowed expert vertex (every candidate of the
+        sample on that expert: ``W = e_j``, or strength 1 on expert j for
+        ``single``), one run per expert, after the run from Raw and before
+        the random restarts; the best iterate over all runs is kept. No exact
+        information is used. About K + 1 times the time of the default.
 
     Returns
     -------
@@ -265,24 +272,29 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     problem, opts, rng = _solve_surrogate_iv(
         G, a, iou, mask, space, allowed, rng, device,
         dict(gamma=gamma, gamma_final=gamma_final, max_iter=max_iter, lr=lr, restarts=restarts, tol=tol, k=k,
-             truncate=truncate, batch_size=batch_size, switch_every=switch_every, max_rounds=max_rounds))
+             truncate=truncate, batch_size=batch_size, switch_every=switch_every, max_rounds=max_rounds,
+             vertex_starts=vertex_starts))
     G, a, iou, mask, allowed, device = (problem.G, problem.a, problem.iou, problem.mask, problem.allowed,
                                         problem.device)
     b, c, k1 = a.shape
     kk = k1 - 1
     init_fn, run_fn = RUNNERS[space]
-    inits = [init_fn(rng, b, c, allowed, r) for r in range(opts.restarts + 1)]
+    inits = [init_fn(rng, b, c, allowed, 0)]
+    if opts.vertex_starts:
+        inits += [init_fn(rng, b, c, allowed, 0, vertex=int(e)) for e in torch.nonzero(allowed[1:]).flatten()]
+    inits += [init_fn(rng, b, c, allowed, r) for r in range(1, opts.restarts + 1)]
     if not bool(allowed[1:].any()):   # nothing to route: Raw is the only action
         init_fn, run_fn = RUNNERS["unrestricted"]
         inits = [torch.zeros(b, c, kk, dtype=torch.float64)]
         opts = replace(opts, max_iter=0, restarts=0)
-    max_iter, restarts, batch_size = opts.max_iter, opts.restarts, opts.batch_size
+    max_iter, batch_size = opts.max_iter, opts.batch_size
+    n_runs = len(inits)
     gammas = opts.gamma_schedule()
     best_W = torch.zeros(b, c, kk, dtype=torch.float64, device=device)
     best_S = torch.zeros(b, c, dtype=torch.float64, device=device)
     best_v = torch.full((b,), math.nan, dtype=torch.float64, device=device)
-    hist_loss = np.zeros((restarts + 1, max_iter + 1))
-    hist_ndcg = np.zeros((restarts + 1, max_iter + 1))
+    hist_loss = np.zeros((n_runs, max_iter + 1))
+    hist_ndcg = np.zeros((n_runs, max_iter + 1))
     n_scored = 0
     n_iter = 0
     converged_all = True
@@ -302,7 +314,7 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
             n_scored += int((pairs.idcg > 0).sum())
             tracker = _Tracker(Gb.shape[0], width, kk, device)
             rows_cpu, col_cpu = rows.cpu(), col.cpu()
-            for r in range(restarts + 1):
+            for r in range(n_runs):
                 init = _to_device(_take_init(inits[r], rows_cpu, col_cpu), device)
                 steps, conv, (hl, hn) = run_fn(Gb, ab, pairs, init, tracker, allowed, gammas, opts)
                 n_iter = max(n_iter, steps)

@@ -49,6 +49,9 @@ class SurrogateOptions:
         ``single``: steps between block updates of the expert choices (>= 1).
     max_rounds : int
         ``single``: rounds of re-choosing per block update (>= 1).
+    vertex_starts : bool
+        Also run from every allowed expert vertex (all candidates on that
+        expert), after the run from Raw and before the random restarts.
     """
 
     gamma: float = 500.0
@@ -62,6 +65,7 @@ class SurrogateOptions:
     batch_size: int = 256
     switch_every: int = 5
     max_rounds: int = 3
+    vertex_starts: bool = False
 
     def __post_init__(self):
         put = object.__setattr__
@@ -75,6 +79,7 @@ class SurrogateOptions:
         put(self, "tol", check_real(self.tol, "tol", low=0.0))
         put(self, "k", check_int(self.k, "k", low=1))
         put(self, "truncate", bool(self.truncate))
+        put(self, "vertex_starts", bool(self.vertex_starts))
 
     @property
     def can_stop(self) -> bool:

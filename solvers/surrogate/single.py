@@ -156,9 +156,14 @@ def _block_update(alt, s_alt, choice, S, loss, weights, pairs, gamma, banned, ma
     return choice, S, changed
 
 
-def _init_single(rng, b, c, allowed, restart):
+def _init_single(rng, b, c, allowed, restart, *, vertex=None):
+    """Start ``restart`` (0: Raw; else random), or the expert ``vertex`` at full strength for every candidate."""
     kk = allowed.shape[0] - 1
     ok = allowed[1:].cpu().numpy()
+    if vertex is not None:
+        rho = torch.zeros(b, c, kk, dtype=torch.float64)
+        rho[..., vertex] = 1.0
+        return rho, torch.full((b, c), vertex, dtype=torch.int64)
     first = int(np.argmax(ok)) if ok.any() else 0
     if restart == 0 or not ok.any():
         return torch.zeros(b, c, kk, dtype=torch.float64), torch.full((b, c), first, dtype=torch.int64)

@@ -70,8 +70,13 @@ def _run_unrestricted(G, a, pairs, W0, tracker, allowed, gammas, opts):
     return t, converged, hist
 
 
-def _init_unrestricted(rng, b, c, allowed, restart):
+def _init_unrestricted(rng, b, c, allowed, restart, *, vertex=None):
+    """Start ``restart`` (0: Raw; else uniform on the capped simplex), or the expert ``vertex`` for every candidate."""
     kk = allowed.shape[0] - 1
+    if vertex is not None:
+        W = torch.zeros(b, c, kk, dtype=torch.float64)
+        W[..., vertex] = 1.0
+        return W
     if restart == 0:
         return torch.zeros(b, c, kk, dtype=torch.float64)
     # uniform on the capped simplex over Raw and the allowed experts
