@@ -23,9 +23,11 @@ The experts sit far from Raw: each expert's own domain shift ``shift`` is
 1.5 times the raw feature's norm instead of 0.07, so raw--enhanced cosines
 drop from about 0.97 to about 0.5-0.6 and the fused feature's norm dips
 between Raw and an expert (the score along a Raw--expert segment is no
-longer monotone: from Raw the gradient can point away from a vertex that
-scores higher); the candidates' reachable score intervals are several times
-wider. The image and text means are orthogonal (``gap_cos`` 0 instead of
+longer monotone on about 38 % of the segments against 25 %: from Raw the
+gradient can point away from a vertex that scores higher); relative to the
+scores, the reachable intervals are about four times wider (the range of a
+pair's segment scores is about 1.2 times the median raw score's magnitude,
+against 0.3; ``tests/test_surrogate_stress.py`` checks these properties). The image and text means are orthogonal (``gap_cos`` 0 instead of
 0.42) and the text's semantic part weaker (``b_text`` 0.3 instead of 0.55),
 so about half the image--text cosines are negative, where the dip lowers a
 score instead of raising it. The expert mean loses evidence

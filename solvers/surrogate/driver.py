@@ -218,10 +218,11 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     batch_size : int
         Samples optimised together (samples are grouped by candidate count and
         their valid candidates packed, so batches carry little padding).
-        Working memory per batch: about ``batch_size * C * (R + 2 k K)``
-        doubles (R: the largest count of candidates above their sample's
-        smallest gain), ``batch_size * C^2 * K`` for ``single`` without
-        truncation. The result does not depend on it beyond rounding.
+        Working memory per batch: about ``batch_size * C * K`` doubles plus
+        a few per pair with :math:`Y_i > Y_j` (the pairs are a flat list: the
+        relevant candidates of each sample times its C, not padded), ``K``
+        per pair with a non-zero weight for ``single``. The result does not
+        depend on it beyond rounding.
     switch_every : int
         ``single``: steps between block updates of the expert choices.
     max_rounds : int

@@ -27,9 +27,9 @@ __all__ = []
 def _single_parts(G, a):
     """Per (candidate, expert) coefficients of the Raw-expert segment's score.
 
-    Along :math:`\lambda = (1 - \rho)\,e_0 + \rho\,e_e` the numerator is
-    :math:`a_0 + \rho\,(a_e - a_0)` and the squared norm the quadratic
-    :math:`G_{00} + \rho\,(2 (G_{0e} - G_{00}) + \rho\,(G_{00} - 2 G_{0e} + G_{ee}))`;
+    Along :math:`\\lambda = (1 - \\rho)\\,e_0 + \\rho\\,e_e` the numerator is
+    :math:`a_0 + \\rho\\,(a_e - a_0)` and the squared norm the quadratic
+    :math:`G_{00} + \\rho\\,(2 (G_{0e} - G_{00}) + \\rho\\,(G_{00} - 2 G_{0e} + G_{ee}))`;
     returns ``(a0, da, g00, b1, c2)`` with ``b1 = 2 (G_0e - G_00)`` and
     ``c2 = G_00 - 2 G_0e + G_ee``.
     """
