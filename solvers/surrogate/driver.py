@@ -254,8 +254,10 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     estimate of the derivative at the alternative's score); each block update
     then re-chooses experts with their current strengths, exactly evaluated.
 
-    Speed (CPU, one torch thread, ~84 candidates, K = 9, defaults): about
-    25 s (``unrestricted``) and 61 s (``single``) per 1,000 samples. The
+    Speed (CPU, one torch thread, ~84 candidates, K = 9, defaults; all
+    6,377 ``paper-test`` samples, ``benchmarks/surrogate_speed.py``, with a
+    load average of about 10 on 2 cores): about 25 ms (``unrestricted``)
+    and 46 ms (``single``) per sample. The
     work is many small element-wise kernels: on cores shared with other
     processes, ``torch.set_num_threads(1)`` was several times faster than
     two threads.
