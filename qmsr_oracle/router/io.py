@@ -1,0 +1,94 @@
+"""Saving and loading a router: safetensors weights and a JSON config beside them.
+
+A router folder ``ROUTER/`` holds ``router.safetensors`` (the weights; no
+pickle anywhere, ``torch.load`` is never used) and ``config.json`` (the
+architecture, the loss weights, ``tau_rho``, the experts, the targets'
+space and solver, the training data's fingerprint and the training record).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import tempfile
+
+from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle.router.model import Router, RouterConfig
+
+__all__ = ["save_router", "load_router", "WEIGHTS_NAME", "CONFIG_NAME", "ROUTER_FORMAT"]
+
+WEIGHTS_NAME = "router.safetensors"
+CONFIG_NAME = "config.json"
+ROUTER_FORMAT = "qmsr-router"
+
+
+def _atomic_write(path: pathlib.Path, write):
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_router(router: Router, meta: dict, out) -> pathlib.Path:
+    """Write ``out/router.safetensors`` and ``out/config.json`` (each replaced atomically)."""
+    from safetensors.torch import save_file
+
+    out = pathlib.Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"`--out` {out} exists and is not a folder")
+    if not out.parent.exists():
+        raise ValueError(f"`--out`: folder {out.parent} does not exist")
+    out.mkdir(exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in router.state_dict().items()}
+    meta = dict(meta, format=ROUTER_FORMAT, version=1, architecture=router.config.as_dict())
+    _atomic_write(out / WEIGHTS_NAME, lambda p: save_file(tensors, p, metadata={"format": ROUTER_FORMAT}))
+    _atomic_write(out / CONFIG_NAME, lambda p: pathlib.Path(p).write_text(json.dumps(clean_json(meta), indent=2) + "\n"))
+    return out
+
+
+def load_router(path) -> Router:
+    """Load a router folder written by :func:`save_router` (or ``qmsr-oracle train``).
+
+    Returns the :class:`Router` in eval mode, with its JSON config as the
+    attribute ``meta`` (``meta["tau_rho"]``, ``meta["experts"]``, ...).
+    Anything malformed raises ``ValueError`` naming the file.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = pathlib.Path(path)
+    cfg_path, w_path = path / CONFIG_NAME, path / WEIGHTS_NAME
+    for p in (cfg_path, w_path):
+        if not p.is_file():
+            raise ValueError(f"`--router` {path}: missing `{p.name}` (a router folder written by `train`)")
+    try:
+        meta = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"`{cfg_path}`: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != ROUTER_FORMAT:
+        raise ValueError(f"`{cfg_path}`: key `format` is not `{ROUTER_FORMAT}`")
+    try:
+        arch = meta["architecture"]
+        cfg = RouterConfig(dim=arch["dim"], experts=tuple(arch["experts"]), hidden=arch["hidden"],
+                           perspectives=arch["perspectives"])
+        float(meta["tau_rho"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"`{cfg_path}`: invalid `architecture` or `tau_rho` ({type(exc).__name__}: {exc})") from None
+    try:
+        tensors = load_file(str(w_path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ValueError(f"`{w_path}`: not a readable safetensors file ({exc})") from None
+    router = Router(cfg)
+    try:
+        router.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"`{w_path}`: weights do not fit the architecture of `{CONFIG_NAME}` ({first})") from None
+    router.eval()
+    router.meta = meta
+    return router
