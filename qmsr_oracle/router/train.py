@@ -38,8 +38,8 @@ from qmsr_oracle.router.scoring import fused_scores, ste_onehot
 __all__ = ["TrainConfig", "LossWeights", "TrainResult", "train_router", "DEFAULT_EPOCHS", "DEFAULT_PATIENCE",
            "TAU_GRID", "route_split"]
 
-DEFAULT_EPOCHS = 12
-DEFAULT_PATIENCE = 4
+DEFAULT_EPOCHS = 6
+DEFAULT_PATIENCE = 2
 TAU_GRID = tuple(round(0.05 * i, 2) for i in range(0, 13))   # 0, 0.05, ..., 0.6
 
 
