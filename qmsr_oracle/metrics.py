@@ -456,32 +456,32 @@ def evaluate(scores, iou, offsets, *, ties="stable") -> MetricSummary:
 
 def _check_int(value, name: str) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"`{name}` must be an integer, got {type(value).__name__}")
+        raise TypeError(f"`{name}` must be an integer; found {type(value).__name__}")
     if value < 1:
-        raise ValueError(f"`{name}` must be >= 1, got {value}")
+        raise ValueError(f"`{name}` must be >= 1; found {value}")
     return int(value)
 
 
 def _check_choice(value, name: str, choices: dict) -> str:
     if not isinstance(value, str) or value not in choices:
-        raise ValueError(f"`{name}` must be one of {sorted(choices)}, got {value!r}")
+        raise ValueError(f"`{name}` must be one of {sorted(choices)}; found {value!r}")
     return value
 
 
 def _check_offsets(offsets) -> np.ndarray:
     offsets = np.asarray(offsets)
     if offsets.ndim != 1 or offsets.size == 0:
-        raise ValueError(f"`offsets` must be a non-empty 1-D array, got shape {offsets.shape}")
+        raise ValueError(f"`offsets` must be a non-empty 1-D array; found shape {offsets.shape}")
     if offsets.dtype == bool or not np.issubdtype(offsets.dtype, np.integer):
-        raise TypeError(f"`offsets` must be an integer array, got dtype {offsets.dtype}")
+        raise TypeError(f"`offsets` must be an integer array; found dtype {offsets.dtype}")
     offsets = offsets.astype(np.int64)
     if offsets[0] != 0:
-        raise ValueError(f"`offsets` must start at 0, got offsets[0] = {offsets[0]}")
+        raise ValueError(f"`offsets` must start at 0; found offsets[0] = {offsets[0]}")
     bad = np.flatnonzero(np.diff(offsets) < 0)
     if bad.size:
         s = int(bad[0])
         raise ValueError(
-            f"`offsets` must be non-decreasing, got offsets[{s}] = {offsets[s]} > offsets[{s + 1}] = {offsets[s + 1]}"
+            f"`offsets` must be non-decreasing; found offsets[{s}] = {offsets[s]} > offsets[{s + 1}] = {offsets[s + 1]}"
         )
     return offsets
 
@@ -489,28 +489,28 @@ def _check_offsets(offsets) -> np.ndarray:
 def _check_pairs(values, name: str, offsets: np.ndarray, *, nonnegative: bool) -> np.ndarray:
     values = np.asarray(values)
     if values.ndim != 1:
-        raise ValueError(f"`{name}` must be a 1-D array, got shape {values.shape}")
+        raise ValueError(f"`{name}` must be a 1-D array; found shape {values.shape}")
     real = np.issubdtype(values.dtype, np.integer) or np.issubdtype(values.dtype, np.floating)
     if values.dtype == bool or not real:
-        raise TypeError(f"`{name}` must be a real numeric array, got dtype {values.dtype}")
+        raise TypeError(f"`{name}` must be a real numeric array; found dtype {values.dtype}")
     values = values.astype(np.float64)
     if values.size != offsets[-1]:
-        raise ValueError(f"`{name}` must have offsets[-1] = {offsets[-1]} entries, got {values.size}")
+        raise ValueError(f"`{name}` must have offsets[-1] = {offsets[-1]} entries; found {values.size}")
     bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
-        raise ValueError(f"`{name}` must be finite, got {values[bad[0]]} at row {bad[0]}")
+        raise ValueError(f"`{name}` must be finite; found {values[bad[0]]} at row {bad[0]}")
     if nonnegative:
         bad = np.flatnonzero(values < 0)
         if bad.size:
-            raise ValueError(f"`{name}` must be >= 0, got {values[bad[0]]} at row {bad[0]}")
+            raise ValueError(f"`{name}` must be >= 0; found {values[bad[0]]} at row {bad[0]}")
     return values
 
 
 def _check_threshold(threshold) -> float:
     if isinstance(threshold, (bool, np.bool_)) or not isinstance(threshold, numbers.Real):
-        raise TypeError(f"`threshold` must be a real number, got {type(threshold).__name__}")
+        raise TypeError(f"`threshold` must be a real number; found {type(threshold).__name__}")
     if not np.isfinite(threshold):
-        raise ValueError(f"`threshold` must be finite, got {threshold}")
+        raise ValueError(f"`threshold` must be finite; found {threshold}")
     return float(threshold)
 
 
