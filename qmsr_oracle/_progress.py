@@ -1,4 +1,11 @@
-"""Progress bars on stderr (tqdm), silent when disabled or not a terminal."""
+"""Progress bars on stderr (tqdm).
+
+The library draws a bar wherever its caller asks (``progress=True``). The
+command line asks only when :func:`interactive` says stderr is watched live
+(a terminal, or a Jupyter kernel where tqdm draws a widget): with stderr
+redirected to a file or a pipe it draws nothing, so no ``\\r`` redraws end
+up in logs.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +13,18 @@ import sys
 
 from tqdm.auto import tqdm
 
-__all__ = ["progress_bar"]
+__all__ = ["progress_bar", "interactive"]
+
+
+def interactive(stream=None) -> bool:
+    """Whether progress drawn on ``stream`` (default stderr) is seen live."""
+    stream = sys.stderr if stream is None else stream
+    try:
+        if stream.isatty():
+            return True
+    except (AttributeError, ValueError):
+        return False
+    return "ipykernel" in sys.modules
 
 
 def progress_bar(*, total=None, desc="", unit="it", enable=True):

@@ -1,4 +1,4 @@
-"""Tests of the v1 feature cache reader and writers (qmsr_oracle/_cache.py).
+"""Tests of the v1 feature cache reader and writers (the package qmsr_oracle/cache/).
 
 Reference layout: `spec_datasets` + `write_spec` below write a cache with plain
 h5py calls, exactly as docs/cache-format.md describes it, independently of our
@@ -14,7 +14,8 @@ import h5py
 import numpy as np
 import pytest
 
-from qmsr_oracle._cache import CacheError, CacheWriter, _first_bad_vector, open_cache, write_cache
+from qmsr_oracle.cache import CacheError, CacheWriter, open_cache, write_cache
+from qmsr_oracle.cache.rules import _first_bad_vector
 
 EXPERTS = ["funie", "ushape", "ucolor"]
 K, D = len(EXPERTS), 8
@@ -272,11 +273,9 @@ def test_iter_image_chunks_bounded_and_covering(tmp_path, max_candidates):
 def test_iter_image_chunks_rejects_bad_bound(spec):
     path, d = spec
     with open_cache(write_spec(path, d)) as cache:
-        with pytest.raises(ValueError, match=re.escape("`max_candidates` must be at least 1, "
-                                                       "found 0")):
+        with pytest.raises(ValueError, match=re.escape("`max_candidates` must be >= 1; found 0")):
             cache.iter_image_chunks(max_candidates=0)
-        with pytest.raises(TypeError, match=re.escape("`max_candidates` must be an integer, "
-                                                      "found float")):
+        with pytest.raises(TypeError, match=re.escape("`max_candidates` must be an integer; found float")):
             cache.iter_image_chunks(max_candidates=2.5)
 
 

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from qmsr_oracle import synth
+from qmsr_oracle.synth.presets import _cells
 from qmsr_oracle.cli import main
 from qmsr_oracle.router import (LossWeights, TrainConfig, evaluate_router, load_router, save_router,
                                 train_router)
@@ -20,7 +21,7 @@ from qmsr_oracle.targets import distillation_targets, read_targets, write_target
 torch.set_num_threads(1)
 
 # 20 train samples (the overfit test's size), 8 val, 8 test; D = 32
-_CELLS = synth._cells({
+_CELLS = _cells({
     "train": {"COU": (5, 0), "TrashCan": (5, 0), "UIIS10K": (5, 0), "USIS10K": (5, 0)},
     "val": {"COU": (2, 0), "TrashCan": (2, 0), "UIIS10K": (2, 0), "USIS10K": (2, 0)},
     "test": {"COU": (3, 0), "UIIS10K": (3, 0), "USIS10K": (2, 0)},

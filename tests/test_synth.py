@@ -10,6 +10,8 @@ import pytest
 from qmsr_oracle import open_cache, parse_space, reduce_cache, solve_space, synth
 from qmsr_oracle.synth import (EXPERTS, HELD_OUT, LABEL_MERGES, LABELS, PRESETS, SOURCE_LABELS, SOURCES, SPLITS,
                                Cell, Preset, generate, iter_synth_chunks, synth_queries, synth_stats)
+from qmsr_oracle.synth.generator import _plan_cell
+from qmsr_oracle.synth.model import _MODEL, _zero_sum
 
 PAPER_EXPERTS = ("FUnIE-GAN", "U-Shape Transformer", "UColor", "Semi-UIR", "PUGAN", "WF-Diff", "WaterMamba",
                  "SS-UIE", "SLURPP")
@@ -83,7 +85,7 @@ def test_the_paper_plan_has_exactly_the_planned_samples():
     # the plan (objects and labels of every image) of all 52,602 samples, without features
     names = np.array(LABELS)
     for cell in PRESETS["paper"].cells:
-        plan = synth._plan_cell(cell, 0, synth._MODEL)
+        plan = _plan_cell(cell, 0, _MODEL)
         labels = np.concatenate(plan.labels)
         assert labels.size == cell.n_samples
         assert np.isin(names[labels], HELD_OUT).sum() == cell.n_held_out
@@ -172,7 +174,10 @@ def test_a_cell_does_not_depend_on_the_other_cells(tiny):
         assert got["image_ids"] == tuple(i for i in tiny["image_ids"] if i.startswith("test/"))
 
 
-def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys):
+def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys, monkeypatch):
+    import qmsr_oracle._progress as progress_mod
+
+    monkeypatch.setattr(progress_mod, "interactive", lambda stream=None: True)  # a bar is drawn only on a terminal
     path = generate("tiny", seed=0, out=tmp_path / "tiny.h5", progress=True)
     assert path == tmp_path / "tiny.h5" and path.exists()
     with open_cache(path) as cache:
@@ -190,7 +195,7 @@ def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys):
     from_file, in_memory = reduce_cache(path), synth_stats("tiny", seed=0)
     for key in ("gram", "a", "iou", "candidate_offsets", "sample_image", "sample_query", "iou_offsets"):
         np.testing.assert_array_equal(getattr(in_memory, key), getattr(from_file, key))
-    assert "synth tiny" in capsys.readouterr().err
+    assert "synth tiny" in capsys.readouterr().err  # the bar, as a terminal shows it
 
 
 # ----------------------------------------------------------------------------
@@ -288,7 +293,7 @@ def test_feature_geometry_is_clip_like(small_test_stats):
 
 def test_zero_sum_is_the_conditional_law_given_a_zero_sum():
     rng = np.random.default_rng(7)
-    y = synth._zero_sum(rng.standard_normal((200_000, len(EXPERTS))), axis=1)
+    y = _zero_sum(rng.standard_normal((200_000, len(EXPERTS))), axis=1)
     np.testing.assert_allclose(y.sum(axis=1), 0.0, atol=1e-12)
     s2 = synth.NOISE ** 2
     # var(x_e | sum x = 0) = s_e^2 (1 - s_e^2 / sum s^2); 200,000 draws: relative error of a
@@ -305,18 +310,18 @@ def test_errors_name_the_argument(tmp_path):
     names = ", ".join(sorted(PRESETS))
     with pytest.raises(ValueError, match=re.escape(f"`preset`: unknown preset `huge`; choose one of {names}")):
         next(iter_synth_chunks("huge"))
-    with pytest.raises(TypeError, match=re.escape("`preset` must be a preset name or a Preset, got int")):
+    with pytest.raises(TypeError, match=re.escape("`preset` must be a preset name or a Preset; found int")):
         next(iter_synth_chunks(3))
     with pytest.raises(ValueError, match=re.escape(
-            "`split_mode` must be one of random, category-disjoint, got 'disjoint'")):
+            "`split_mode` must be one of random, category-disjoint; found 'disjoint'")):
         next(iter_synth_chunks("tiny", split_mode="disjoint"))
-    with pytest.raises(ValueError, match=re.escape("`seed` must be >= 0, got -1")):
+    with pytest.raises(ValueError, match=re.escape("`seed` must be >= 0; found -1")):
         next(iter_synth_chunks("tiny", seed=-1))
-    with pytest.raises(TypeError, match=re.escape("`seed` must be an integer, got float")):
+    with pytest.raises(TypeError, match=re.escape("`seed` must be an integer; found float")):
         next(iter_synth_chunks("tiny", seed=1.5))
     with pytest.raises(ValueError, match=re.escape("`splits`: unknown split 'dev'; choose from train, val, test")):
         next(iter_synth_chunks("tiny", splits=("dev",)))
-    with pytest.raises(ValueError, match=re.escape("`images_per_chunk` must be >= 1, got 0")):
+    with pytest.raises(ValueError, match=re.escape("`images_per_chunk` must be >= 1; found 0")):
         next(iter_synth_chunks("tiny", images_per_chunk=0))
     with pytest.raises(TypeError, match=re.escape("`out` is required: the path of the cache to write")):
         generate("tiny", out=None)
@@ -328,7 +333,7 @@ def test_errors_name_the_argument(tmp_path):
     with pytest.raises(ValueError, match=re.escape(
             "preset cell (train, TrashCan): `n_held_out` must be 0, TrashCan has no held-out label")):
         Cell("train", "TrashCan", 4, 1)
-    with pytest.raises(ValueError, match=re.escape("preset `bad`: `dtype` must be float16 or float32, got 'int8'")):
+    with pytest.raises(ValueError, match=re.escape("preset `bad`: `dtype` must be float16 or float32; found 'int8'")):
         Preset("bad", 8, "int8", ())
     # USIS10K has two held-out labels (robots, ruins): at most two per image, fewer than
     # 40 slots in the about 14 images of 40 samples

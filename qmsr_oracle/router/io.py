@@ -9,9 +9,7 @@ space and solver, the training data's fingerprint and the training record).
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import tempfile
 
 from qmsr_oracle._jsonutil import clean_json
 from qmsr_oracle.router.model import Router, RouterConfig
@@ -24,14 +22,10 @@ ROUTER_FORMAT = "qmsr-router"
 
 
 def _atomic_write(path: pathlib.Path, write):
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+    from qmsr_oracle._atomic import atomic_output
+
+    with atomic_output(path) as tmp:
+        write(str(tmp))
 
 
 def save_router(router: Router, meta: dict, out) -> pathlib.Path:

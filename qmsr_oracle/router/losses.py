@@ -14,7 +14,7 @@ the oracle's targets :math:`\\rho^*_c` and :math:`q^*_c` (Eq. 11; zeros where
     \\qquad \\pi_b = \\frac{\\sum_{c \\in \\mathcal A} Y_c \\rho^*_c q^*_c}{\\sum_{c \\in \\mathcal A} Y_c \\rho^*_c} \\\\
     \\mathcal L_{center} &= \\operatorname{mean}_b \\Big\\lVert \\frac{\\sum_c Y_c \\Delta z_c}{\\sum_c Y_c} \\Big\\rVert^2 \\\\
     \\mathcal L_{rank} &= \\operatorname{mean}_b \\text{LambdaNDCG@10}(S_b)
-    \\quad (15,\\ :func:`solvers.surrogate.lambda_ndcg_loss`) \\\\
+    \\quad (15,\\ :func:`solvers.surrogate.loss.lambda_ndcg_loss`) \\\\
     \\mathcal L &= \\lambda_h \\mathcal L^{hard}_{rank} + \\lambda_a \\mathcal L^{soft}_{rank}
         + \\lambda_d \\mathcal L_{distill} + \\lambda_\\rho \\mathcal L_\\rho
         + \\lambda_p \\mathcal L_{prior} + \\lambda_c \\mathcal L_{center} \\quad (16)
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import torch
 
-from solvers.surrogate import lambda_ndcg_loss
+from solvers.surrogate.loss import lambda_ndcg_loss
 
 __all__ = ["distill_loss", "rho_loss", "prior_loss", "center_loss", "rank_loss"]
 
