@@ -35,9 +35,7 @@ def save_router(router: Router, meta: dict, out) -> pathlib.Path:
     out = pathlib.Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"`--out` {out} exists and is not a folder")
-    if not out.parent.exists():
-        raise ValueError(f"`--out`: folder {out.parent} does not exist")
-    out.mkdir(exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in router.state_dict().items()}
     meta = dict(meta, format=ROUTER_FORMAT, version=1, architecture=router.config.as_dict())
     _atomic_write(out / WEIGHTS_NAME, lambda p: save_file(tensors, p, metadata={"format": ROUTER_FORMAT}))
