@@ -1,7 +1,7 @@
 """The ``qmsr-oracle`` command line.
 
 Subcommands: ``synth``, ``reduce``, ``solve``, ``report baselines``,
-``report coverage``, ``verify``. User errors (bad input, invalid caches)
+``report coverage``, ``verify``, ``analyze``. User errors (bad input, invalid caches)
 print one line on stderr and exit with status 2; never a traceback.
 """
 
@@ -231,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--tol", type=float, default=1e-9)
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_verify)
+
+    from qmsr_oracle._cli_analyze import add_analyze_parser
+    add_analyze_parser(sub)
     return p
 
 

@@ -1,0 +1,217 @@
+"""``qmsr-oracle analyze removal|shapley|complementarity``: the analyses of the action space.
+
+Each prints a table (or one JSON object with ``--json``) and, with
+``--out DIR``, writes ``DIR/<analysis>.json`` and ``DIR/<analysis>.md``
+(the Markdown states the command that made it). User errors are
+``ValueError`` with one line (``qmsr_oracle.cli.main`` turns them into exit 2).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import shlex
+import sys
+import time
+
+from qmsr_oracle._jsonutil import clean_json
+
+__all__ = ["add_analyze_parser"]
+
+SPLITS = ["test", "train", "val", "all"]
+
+
+def _f(x) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4f}"
+
+
+def _out_dir(args) -> pathlib.Path | None:
+    if args.out is None:
+        return None
+    out = pathlib.Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"`--out` {out} exists and is not a folder")
+    if not out.parent.exists():
+        raise ValueError(f"`--out`: folder {out.parent} does not exist")
+    return out
+
+
+def _load(args):
+    from qmsr_oracle._stats import load_stats
+    from qmsr_oracle.cli import _resolve_input
+
+    src = _resolve_input(args)
+    return src, load_stats(src, progress=not args.quiet)
+
+
+def _command() -> str:
+    return "qmsr-oracle " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "qmsr-oracle analyze"
+
+
+def _emit(args, name: str, data: dict, md: str) -> None:
+    data = clean_json(data)
+    out = _out_dir(args)
+    if out is not None:
+        out.mkdir(exist_ok=True)
+        (out / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
+        (out / f"{name}.md").write_text(md)
+        print(f"written: {out / (name + '.json')}, {out / (name + '.md')}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(data))
+    else:
+        print(md, end="")
+
+
+# ----------------------------------------------------------------------------
+# removal
+
+
+def removal_markdown(data: dict, *, experts, command: str) -> str:
+    """Markdown tables of ``analyze removal``'s JSON object."""
+    lines = ["# Expert removal", "", f"`{command}`"]
+    for space, d in (("unrestricted", data), ("single", data.get("single"))):
+        if d is None:
+            continue
+        lines += ["", f"## {space}", "", f"all experts: {_f(d['full'])}; Raw alone: {_f(d.get('raw'))}",
+                  "", "| expert | without it | backward: removed | after | forward: added | after |",
+                  "|---|---|---|---|---|---|"]
+        for i, e in enumerate(experts):
+            b, f = d["backward"][i], d["forward"][i]
+            lines.append(f"| {e} | {_f(d['leave_one_out'][e])} | {b['removed']} | {_f(b['ndcg@10'])} | "
+                         f"{f['added']} | {_f(f['ndcg@10'])} |")
+        lines.append(f"\n{d.get('subsets_solved')} subsets, {d.get('interval_solves')} interval solves, "
+                     f"{d.get('search_solves')} search solves, {d.get('seconds', 0):.1f} s")
+    return "\n".join(lines) + "\n"
+
+
+def cmd_removal(args) -> int:
+    from qmsr_oracle.analyses.removal import expert_removal
+
+    _out_dir(args)
+    src, stats = _load(args)
+    t0 = time.perf_counter()
+    curves = expert_removal(stats, solver=args.solver, split=args.split, experts=args.experts,
+                            reuse=not args.no_reuse, n_jobs=args.jobs, rng=args.seed, progress=not args.quiet)
+    data = curves["unrestricted"].as_dict()
+    data["single"] = curves["single"].as_dict()
+    data.update(solver=args.solver, split=args.split, experts=list(curves["unrestricted"].players),
+                seconds_total=time.perf_counter() - t0, cache=str(src))
+    _emit(args, "removal", data, removal_markdown(data, experts=curves["unrestricted"].players, command=_command()))
+    return 0
+
+
+# ----------------------------------------------------------------------------
+# shapley
+
+
+def shapley_markdown(data: dict, *, command: str) -> str:
+    ci = data.get("ci")
+    lines = ["# Shapley values of the experts", "", f"`{command}`", "",
+             f"method: {data['method']} ({data.get('choice', '')})", "",
+             f"v(all) = {_f(data['v_all'])}, v(Raw) = {_f(data['v_raw'])}; the values sum to "
+             f"{_f(sum(data['values'].values()))} (v(all) - v(Raw) = {_f(data['v_all'] - data['v_raw'])})", "",
+             "| expert | Shapley value |" + (" 95% interval |" if ci else ""),
+             "|---|---|" + ("---|" if ci else "")]
+    for e, v in sorted(data["values"].items(), key=lambda kv: -kv[1]):
+        lines.append(f"| {e} | {_f(v)} |" + (f" [{_f(ci[e][0])}, {_f(ci[e][1])}] |" if ci else ""))
+    extra = f", {data['n_permutations']} permutations" if data.get("n_permutations") else ""
+    lines.append(f"\n{data['subsets_solved']} subsets solved{extra}, {data['seconds']:.1f} s")
+    return "\n".join(lines) + "\n"
+
+
+def cmd_shapley(args) -> int:
+    from qmsr_oracle.analyses.shapley import expert_shapley
+
+    _out_dir(args)
+    src, stats = _load(args)
+    res = expert_shapley(stats, space=args.space, solver=args.solver, split=args.split, experts=args.experts,
+                         method=args.method, budget=args.budget, n_permutations=args.permutations, seed=args.seed,
+                         reuse=not args.no_reuse, n_jobs=args.jobs, progress=not args.quiet,
+                         log=lambda line: print(line, file=sys.stderr))
+    data = res.as_dict()
+    data.update(space=args.space, solver=args.solver, split=args.split, budget=args.budget, cache=str(src))
+    _emit(args, "shapley", data, shapley_markdown(data, command=_command()))
+    return 0
+
+
+# ----------------------------------------------------------------------------
+# complementarity
+
+
+def complementarity_markdown(data: dict, *, command: str) -> str:
+    lines = ["# Complementary rescue", "", f"`{command}`", "",
+             f"targets: {data['space']} ({data['solver']}); events with weight >= {data['min_weight']:g}", "",
+             f"{data['events']} events, {data['harmful_alone']} harmful alone, {data['rescued']} rescued "
+             f"(rate {_f(data['rate'])})", "",
+             "| expert | events | harmful alone | rescued | rate |", "|---|---|---|---|---|"]
+    for e, d in data["per_expert"].items():
+        rate = d["rescued"] / d["harmful_alone"] if d["harmful_alone"] else float("nan")
+        lines.append(f"| {e} | {d['events']} | {d['harmful_alone']} | {d['rescued']} | {_f(rate)} |")
+    return "\n".join(lines) + "\n"
+
+
+def cmd_complementarity(args) -> int:
+    from qmsr_oracle.analyses.complementarity import complementarity
+    from qmsr_oracle.targets import read_targets, targets_of_run
+
+    _out_dir(args)
+    src, stats = _load(args)
+    if args.targets is not None:
+        targets = read_targets(args.targets)
+    else:
+        from qmsr_oracle.oracle import solve_space
+        from qmsr_oracle.spaces import parse_space
+
+        run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=args.solver, split=args.split,
+                          n_jobs=args.jobs, rng=args.seed, progress=not args.quiet)
+        targets = targets_of_run(run)
+    data = complementarity(stats, targets, min_weight=args.min_weight)
+    data.update(targets=args.targets, cache=str(src))
+    _emit(args, "complementarity", data, complementarity_markdown(data, command=_command()))
+    return 0
+
+
+# ----------------------------------------------------------------------------
+
+
+def add_analyze_parser(sub) -> None:
+    """Add the ``analyze`` subcommand (and its three analyses) to ``sub``."""
+    p = sub.add_parser("analyze", help="analyses of the action space: removal, shapley, complementarity")
+    which = p.add_subparsers(dest="analysis", required=True)
+
+    def common(q, *, solver=True):
+        q.add_argument("--cache", help="v1 feature cache or statistics file (default: the built-in `small` synthetic data)")
+        if solver:
+            q.add_argument("--solver", default="exact", choices=["exact", "surrogate"])
+        q.add_argument("--split", default="test", choices=SPLITS)
+        q.add_argument("--out", help="folder for <analysis>.json and <analysis>.md")
+        q.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+        q.add_argument("--jobs", type=int, default=1, help="parallel workers (results do not depend on it)")
+        q.add_argument("--seed", type=int, default=0, help="seed of the surrogate (and of Shapley's sampling)")
+        q.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    q = which.add_parser("removal", help="leave-one-out, backward elimination and forward selection of experts")
+    common(q)
+    q.add_argument("--experts", help="comma-separated experts to analyse (the others are never used)")
+    q.add_argument("--no-reuse", action="store_true", help="solve every subset from scratch (same numbers, slower)")
+    q.set_defaults(func=cmd_removal)
+
+    q = which.add_parser("shapley", help="Shapley values of the experts (exact or permutation sampling)")
+    common(q)
+    q.add_argument("--experts", help="comma-separated experts of the game (the others are never used)")
+    q.add_argument("--space", default="unrestricted", choices=["unrestricted", "single"])
+    q.add_argument("--method", default="auto", choices=["auto", "exact", "permutation"])
+    q.add_argument("--budget", type=float, default=900.0,
+                   help="seconds: auto takes exact when predicted to fit, else samples within it (default 900)")
+    q.add_argument("--permutations", type=int, help="sampled orders (permutation; reproducible, overrides --budget)")
+    q.add_argument("--no-reuse", action="store_true", help="solve every subset from scratch (same numbers, slower)")
+    q.set_defaults(func=cmd_shapley)
+
+    q = which.add_parser("complementarity", help="expert events harmful alone and rescued in combination")
+    common(q, solver=False)
+    src = q.add_mutually_exclusive_group(required=True)
+    src.add_argument("--targets", help="targets file (qmsr-oracle solve --out) whose weights W are analysed")
+    src.add_argument("--solver", choices=["exact", "surrogate"], help="solve the unrestricted targets first")
+    q.add_argument("--min-weight", type=float, default=0.05, help="smallest weight W[c, e] that makes an event")
+    q.set_defaults(func=cmd_complementarity)
