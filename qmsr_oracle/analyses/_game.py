@@ -8,7 +8,7 @@ values (:mod:`.shapley`) are functions of this game.
 
 Reuse across subsets (exact solver)
 -----------------------------------
-If a solved superset :math:`T \supseteq S` realised a sample's optimum with
+If a solved superset :math:`T \\supseteq S` realised a sample's optimum with
 weights that use only experts of :math:`S`, that solution is feasible over
 :math:`S`; the optimum over :math:`S` is at most the optimum over :math:`T`
 (a smaller action set), so it is attained and the sample's value over
