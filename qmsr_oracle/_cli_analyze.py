@@ -1,4 +1,4 @@
-"""``qmsr-oracle analyze removal|shapley|complementarity``: the analyses of the action space.
+"""``qmsr-oracle analyze removal|shapley|complementarity`` and ``report all``: the analyses of the action space.
 
 Each prints a table (or one JSON object with ``--json``) and, with
 ``--out DIR``, writes ``DIR/<analysis>.json`` and ``DIR/<analysis>.md``
@@ -169,6 +169,23 @@ def cmd_complementarity(args) -> int:
     data = complementarity(stats, targets, min_weight=args.min_weight)
     data.update(targets=args.targets, cache=str(src))
     _emit(args, "complementarity", data, complementarity_markdown(data, command=_command()))
+    return 0
+
+
+# ----------------------------------------------------------------------------
+# report all
+
+
+def cmd_report_all(args, src, out_dir) -> int:
+    """``report all``: the self-contained HTML page (called by ``cli.cmd_report``)."""
+    from qmsr_oracle._stats import load_stats
+    from qmsr_oracle.analyses.report import full_report
+
+    stats = load_stats(src, progress=not args.quiet)
+    paths = full_report(stats, src, out_dir, split=args.split, n_jobs=args.jobs, progress=not args.quiet,
+                        command=_command(), log=lambda line: print(line, file=sys.stderr))
+    print(pathlib.Path(paths["markdown"]).read_text())
+    print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
     return 0
 
 

@@ -158,6 +158,9 @@ def cmd_report(args) -> int:
     out_dir = pathlib.Path(args.out) if args.out else pathlib.Path("reports")
     out_dir.mkdir(parents=True, exist_ok=True)
     kw = dict(n_jobs=args.jobs, progress=not args.quiet, split=args.split)
+    if args.which == "all":
+        from qmsr_oracle._cli_analyze import cmd_report_all
+        return cmd_report_all(args, src, out_dir)
     if args.which == "baselines":
         paths = reports.baselines_report(src, out_dir, **kw)
     else:
@@ -217,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_synth)
 
     q = sub.add_parser("report", help="write a report (Markdown, JSON, PNG)")
-    q.add_argument("which", choices=["baselines", "coverage"])
+    q.add_argument("which", choices=["baselines", "coverage", "all"])
     common(q)
     q.add_argument("--out", help="output folder (default: reports/)")
     q.add_argument("--split", default="test", choices=["test", "train", "val", "all"])

@@ -1,0 +1,435 @@
+"""``report all``: one self-contained web page with every table and plot.
+
+The page (``report.html``) embeds its plots as PNG data URIs (no network,
+no other file needed to open it) and is written from the same JSON object
+as ``report.json`` and ``report.md``: every number shown in an HTML table
+carries the JSON path it comes from (``data-key``), so a test can check the
+page against the JSON. Contents:
+
+* Table 1 baselines (:func:`qmsr_oracle.reports.baselines_report`);
+* Table 4 gain coverage, exact and surrogate (:func:`qmsr_oracle.reports.coverage_report`);
+* expert removal curves (:mod:`.removal`, plot);
+* Shapley values with intervals (:mod:`.shapley`, bar chart);
+* complementary rescue per expert for both solvers' targets (:mod:`.complementarity`, table and plot);
+* the distribution of expert use and of :math:`\\rho^*` in the targets;
+* the paper's Fig. 7 view: the change in text-image cosine relative to Raw
+  under each expert, candidates ordered by IoU, for a few samples.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+import pathlib
+import time
+
+import numpy as np
+
+from qmsr_oracle._jsonutil import clean_json
+
+__all__ = ["full_report", "FIG7_SAMPLES"]
+
+#: Samples shown in the Fig. 7 view, and candidates per sample (the best by IoU).
+FIG7_SAMPLES = 3
+FIG7_CANDIDATES = 20
+
+# Run by the browser on load: every image must have decoded (a failure is a
+# console error); the count lands on <body> for headless checks.
+_CHECK_IMAGES = """<script>
+window.addEventListener("load", function () {
+  var imgs = Array.prototype.slice.call(document.images), ok = 0;
+  imgs.forEach(function (im) {
+    if (im.complete && im.naturalWidth > 0) { ok += 1; } else { console.error("image failed to load: " + im.alt); }
+  });
+  document.body.setAttribute("data-images-loaded", ok + "/" + imgs.length);
+});
+</script>"""
+
+
+def _f(x, nd=4) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return buf.getvalue()
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+# ----------------------------------------------------------------------------
+# plots (from the report's JSON object only, so they show the tables' numbers)
+
+
+def _plot_removal(data):
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), squeeze=False)
+    for ax, space in zip(axes[0], ("unrestricted", "single")):
+        d = data["removal"][space]
+        K = len(d["backward"])
+        back = [d["full"]] + [s["ndcg@10"] for s in d["backward"]]
+        fwd = [d["raw"]] + [s["ndcg@10"] for s in d["forward"]]
+        ax.plot(range(K, -1, -1), back, "o-", label="backward elimination (remove the least costly)")
+        ax.plot(range(0, K + 1), fwd, "s--", label="forward selection (add the most useful)")
+        for i, s in enumerate(d["backward"]):
+            ax.annotate(s["removed"], (K - 1 - i, s["ndcg@10"]), fontsize=7, rotation=30,
+                        textcoords="offset points", xytext=(3, 4))
+        ax.set_xlabel("experts available")
+        ax.set_ylabel("mean NDCG@10 (oracle)")
+        ax.set_title(f"Expert removal: {space}", pad=14)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    out = _png(fig)
+    plt.close(fig)
+    return out
+
+
+def _plot_shapley(data):
+    plt = _plt()
+    sh = data["shapley"]
+    names = sorted(sh["values"], key=lambda e: -sh["values"][e])
+    vals = np.array([sh["values"][e] for e in names])
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    yerr = None
+    if sh.get("ci"):
+        lo = np.array([sh["ci"][e][0] for e in names])
+        hi = np.array([sh["ci"][e][1] for e in names])
+        yerr = np.stack([vals - lo, hi - vals])
+    ax.bar(range(len(names)), vals, yerr=yerr, capsize=4, color="#4c72b0")
+    ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("Shapley value (NDCG@10)")
+    title = f"Shapley values of the experts ({sh['method']}"
+    ax.set_title(title + (", 95% intervals)" if yerr is not None else ")"))
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    out = _png(fig)
+    plt.close(fig)
+    return out
+
+
+def _plot_complementarity(data):
+    plt = _plt()
+    solvers = list(data["complementarity"])
+    experts = list(data["experts"])
+    fig, axes = plt.subplots(1, len(solvers), figsize=(6.5 * len(solvers), 4.2), squeeze=False)
+    x = np.arange(len(experts))
+    for ax, s in zip(axes[0], solvers):
+        per = data["complementarity"][s]["per_expert"]
+        ax.bar(x - 0.2, [per[e]["harmful_alone"] for e in experts], 0.4, label="harmful alone")
+        ax.bar(x + 0.2, [per[e]["rescued"] for e in experts], 0.4, label="rescued in combination")
+        ax.set_xticks(x, experts, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel("events")
+        ax.set_title(f"Complementary rescue, {s} targets")
+        ax.legend(fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    out = _png(fig)
+    plt.close(fig)
+    return out
+
+
+def _plot_use(data):
+    plt = _plt()
+    use = data["expert_use"]
+    solvers = list(use)
+    experts = list(data["experts"])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    for s in solvers:
+        h = use[s]["rho_hist"]
+        centers = 0.5 * (np.array(h["edges"][:-1]) + np.array(h["edges"][1:]))
+        axes[0].step(centers, h["counts"], where="mid", label=f"{s} (mean rho* {use[s]['rho_mean']:.3f})")
+    axes[0].set_xlabel("rho* = sum of the expert weights")
+    axes[0].set_ylabel("candidates")
+    axes[0].set_yscale("symlog")
+    axes[0].set_title("Distribution of rho* in the unrestricted targets")
+    axes[0].legend(fontsize=8)
+    x = np.arange(len(experts))
+    width = 0.8 / max(len(solvers), 1)
+    for i, s in enumerate(solvers):
+        axes[1].bar(x + (i - (len(solvers) - 1) / 2) * width, [use[s]["share_used"][e] for e in experts], width, label=s)
+    axes[1].set_xticks(x, experts, rotation=30, ha="right", fontsize=8)
+    axes[1].set_ylabel(f"share of candidates with W >= {data['min_weight']:g}")
+    axes[1].set_title("Expert use in the targets")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    out = _png(fig)
+    plt.close(fig)
+    return out
+
+
+def _plot_fig7(data):
+    plt = _plt()
+    views = data["fig7"]
+    fig, axes = plt.subplots(len(views), 1, figsize=(10, 3.2 * len(views)), squeeze=False)
+    for ax, v in zip(axes[:, 0], views):
+        delta = np.array(v["delta"])  # [candidates, K], ordered by IoU
+        for e, name in enumerate(data["experts"]):
+            ax.plot(range(delta.shape[0]), delta[:, e], marker=".", lw=1, label=name)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xticks(range(delta.shape[0]), [f"{u:.2f}" for u in v["iou"]], rotation=90, fontsize=6)
+        ax.set_xlabel("candidates, by IoU with the referred object (descending)")
+        ax.set_ylabel("cos(expert) - cos(Raw)")
+        ax.set_title(f"sample {v['sample']}: change in text-image cosine under each expert (Fig. 7 view)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    out = _png(fig)
+    plt.close(fig)
+    return out
+
+
+# ----------------------------------------------------------------------------
+# numbers
+
+
+def _expert_use(run, experts, min_weight):
+    rho = run.weights.sum(axis=1)
+    counts, edges = np.histogram(rho, bins=20, range=(0.0, 1.0))
+    return {"rho_mean": float(rho.mean()) if rho.size else float("nan"),
+            "rho_zero_share": float(np.mean(rho == 0)) if rho.size else float("nan"),
+            "rho_hist": {"edges": edges.tolist(), "counts": counts.tolist()},
+            "share_used": {e: float(np.mean(run.weights[:, i] >= min_weight)) if rho.size else float("nan")
+                           for i, e in enumerate(experts)}}
+
+
+def _fig7(stats, run, n):
+    """Per candidate of a few samples (by IoU): cos under each expert alone minus cos under Raw."""
+    from solvers.intervals import score_of
+
+    K = stats.K
+    rows, offsets = stats.pairs_of(run.samples)
+    pick = np.flatnonzero(np.isfinite(run.ndcg) & (np.diff(offsets) >= 3))[:n]  # the first scored samples
+    out = []
+    G, a = stats.gram[stats.pair_candidate[rows]], stats.a[rows]
+    for s in pick:
+        r0, r1 = offsets[s], offsets[s + 1]
+        iou = stats.iou[rows[r0:r1]].astype(np.float64)
+        order = np.lexsort((np.arange(r1 - r0), -iou))[:FIG7_CANDIDATES]
+        cos = np.stack([score_of(G[r0:r1], a[r0:r1], np.eye(K + 1)[e]) for e in range(K + 1)], axis=1)
+        delta = cos[order, 1:] - cos[order, :1]
+        out.append({"sample": int(run.samples[s]), "iou": iou[order].tolist(), "delta": delta.tolist()})
+    return out
+
+
+def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, solvers, min_weight, log):
+    from qmsr_oracle import reports
+    from qmsr_oracle.analyses.complementarity import complementarity
+    from qmsr_oracle.analyses.removal import expert_removal
+    from qmsr_oracle.analyses.shapley import expert_shapley
+    from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle.spaces import parse_space
+    from qmsr_oracle.targets import targets_of_run
+
+    timings = {}
+    t0 = time.perf_counter()
+    log("report: Table 1 baselines")
+    base = json.loads(pathlib.Path(reports.baselines_report(cache, out_dir, split=split, n_jobs=n_jobs)["json"]).read_text())
+    timings["baselines"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    log(f"report: Table 4 gain coverage ({', '.join(solvers)})")
+    cov = json.loads(pathlib.Path(reports.coverage_report(cache, out_dir, solvers=",".join(solvers), split=split,
+                                                          n_jobs=n_jobs, progress=progress)["json"]).read_text())
+    timings["coverage"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    log("report: expert removal (exact)")
+    rem = expert_removal(stats, split=split, n_jobs=n_jobs, progress=progress)
+    removal = {space: c.as_dict() for space, c in rem.items()}
+    timings["removal"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    log(f"report: Shapley values (budget {shapley_budget:g} s)")
+    shap = expert_shapley(stats, split=split, budget=shapley_budget, n_jobs=n_jobs, progress=progress, log=log).as_dict()
+    timings["shapley"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    comp, use = {}, {}
+    runs = {}
+    for solver in solvers:
+        log(f"report: complementarity and expert use ({solver} targets)")
+        run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=solver, split=split,
+                          n_jobs=n_jobs, progress=progress)
+        runs[solver] = run
+        comp[solver] = complementarity(stats, targets_of_run(run), min_weight=min_weight)
+        use[solver] = _expert_use(run, stats.experts, min_weight)
+    timings["complementarity"] = time.perf_counter() - t0
+    fig7 = _fig7(stats, runs[solvers[0]], FIG7_SAMPLES)
+    return {"cache": str(cache), "split": split, "experts": list(stats.experts), "min_weight": min_weight,
+            "baselines": base, "coverage": cov, "removal": removal, "shapley": shap, "complementarity": comp,
+            "expert_use": use, "fig7": fig7, "timings": timings}
+
+
+# ----------------------------------------------------------------------------
+# rendering
+
+
+def _cell(data, path):
+    """An HTML cell showing the number at JSON ``path`` (tuple of keys), tagged with it."""
+    x = data
+    for k in path:
+        x = x[k]
+    key = ".".join(str(k) for k in path)
+    text = str(x) if isinstance(x, int) and not isinstance(x, bool) else _f(x)
+    return f'<td data-key="{html.escape(key)}">{text}</td>'
+
+
+def _table(head, rows):
+    out = ["<table>", "<tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
+    for label, cells in rows:
+        out.append(f"<tr><th>{html.escape(label)}</th>" + "".join(cells) + "</tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def _md_table(head, rows):
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for label, cells in rows:
+        vals = [c.split(">", 1)[1].rsplit("<", 1)[0] for c in cells]
+        lines.append("| " + " | ".join([label] + vals) + " |")
+    return "\n".join(lines)
+
+
+def _sections(data):
+    """(title, intro, head, rows, image key) of every section, rows as (label, [cells])."""
+    E = data["experts"]
+    metric_keys = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
+    out = []
+    rows = []
+    for i, r in enumerate(data["baselines"]["rows"]):
+        label = {"raw": "Raw", "uniform": "Uniform"}.get(r["space"], r["space"].removeprefix("fixed:"))
+        rows.append((label, [_cell(data, ("baselines", "rows", i, "metrics", k)) for k in metric_keys]))
+    out.append(("Table 1: baselines", "Raw, each expert alone, and the uniform average (no routing).",
+                ["Method", "N@5", "N@10", "Top1", "R@1", "R@3"], rows, None))
+    solvers = list(data["coverage"]["solvers"])
+    rows = [("Raw", [_cell(data, ("coverage", "raw", "ndcg@10")) for _ in solvers] + ["<td>—</td>" for _ in solvers])]
+    for space, label in (("single", "Raw + Single Expert"), ("unrestricted", f"Raw + {len(E)} Experts")):
+        cells = [_cell(data, ("coverage", "solvers", s, space, "ndcg@10")) for s in solvers]
+        cells += [_cell(data, ("coverage", "solvers", s, "coverage")) if space == "single" else "<td>100%</td>"
+                  for s in solvers]
+        rows.append((label, cells))
+    out.append(("Table 4: gain coverage", "Oracle NDCG@10 of each action space and the share of the unrestricted "
+                "gain over Raw that the single-expert space keeps (paper Eq. 17).",
+                ["Action space"] + [f"NDCG@10 ({s})" for s in solvers] + [f"coverage ({s})" for s in solvers],
+                rows, "coverage"))
+    rows = []
+    for i, e in enumerate(E):
+        cells = []
+        for space in ("unrestricted", "single"):
+            cells += [_cell(data, ("removal", space, "leave_one_out", e)),
+                      f"<td>{html.escape(data['removal'][space]['backward'][i]['removed'])}</td>",
+                      _cell(data, ("removal", space, "backward", i, "ndcg@10")),
+                      f"<td>{html.escape(data['removal'][space]['forward'][i]['added'])}</td>",
+                      _cell(data, ("removal", space, "forward", i, "ndcg@10"))]
+        rows.append((e, cells))
+    r = data["removal"]
+    intro = (f"Exact oracle. All experts: unrestricted {_f(r['unrestricted']['full'])}, single "
+             f"{_f(r['single']['full'])}; Raw alone {_f(r['unrestricted']['raw'])}. Row i of the curves is step i. "
+             f"Work: {r['unrestricted']['interval_solves'] + r['single']['interval_solves']} interval solves, "
+             f"{r['unrestricted']['search_solves'] + r['single']['search_solves']} search solves.")
+    out.append(("Expert removal", intro,
+                ["Expert"] + [f"{h} ({sp})" for sp in ("unrestricted", "single")
+                              for h in ("without it", "backward: removed", "after", "forward: added", "after")],
+                rows, "removal"))
+    sh = data["shapley"]
+    rows = []
+    for e in sorted(sh["values"], key=lambda e: -sh["values"][e]):
+        cells = [_cell(data, ("shapley", "values", e))]
+        if sh.get("ci"):
+            cells += [_cell(data, ("shapley", "ci", e, 0)), _cell(data, ("shapley", "ci", e, 1))]
+        rows.append((e, cells))
+    intro = (f"Game v(S) = oracle NDCG@10 (unrestricted) with the experts S; v(all) {_f(sh['v_all'])}, v(Raw) "
+             f"{_f(sh['v_raw'])}. Method: {sh['method']} ({sh.get('choice', '')}); {sh['subsets_solved']} subsets, "
+             f"{sh['seconds']:.1f} s.")
+    out.append(("Shapley values of the experts", intro,
+                ["Expert", "Shapley value"] + (["95% low", "95% high"] if sh.get("ci") else []), rows, "shapley"))
+    comp = data["complementarity"]
+    rows = []
+    for e in E:
+        cells = []
+        for s in comp:
+            cells += [_cell(data, ("complementarity", s, "per_expert", e, k)) for k in ("events", "harmful_alone", "rescued")]
+        rows.append((e, cells))
+    rows.append(("all", [c for s in comp for c in
+                         [_cell(data, ("complementarity", s, k)) for k in ("events", "harmful_alone", "rescued")]]))
+    rows.append(("rate", [c for s in comp for c in ["<td></td>", "<td></td>", _cell(data, ("complementarity", s, "rate"))]]))
+    out.append(("Complementary rescue", f"Events (candidate, expert) with W >= {data['min_weight']:g}; harmful alone: "
+                "the expert alone at its weight ranks worse than Raw; rescued: harmful alone, and the combination "
+                "without it ranks worse than with it.",
+                ["Expert"] + [f"{h} ({s})" for s in comp for h in ("events", "harmful alone", "rescued")],
+                rows, "complementarity"))
+    use = data["expert_use"]
+    rows = [(e, [_cell(data, ("expert_use", s, "share_used", e)) for s in use]) for e in E]
+    rows.append(("mean rho*", [_cell(data, ("expert_use", s, "rho_mean")) for s in use]))
+    rows.append(("share rho* = 0", [_cell(data, ("expert_use", s, "rho_zero_share")) for s in use]))
+    out.append(("Expert use and rho* in the targets", "Share of the candidates whose unrestricted target gives the "
+                f"expert a weight of at least {data['min_weight']:g}.", ["Expert"] + [f"share used ({s})" for s in use],
+                rows, "use"))
+    out.append(("Fig. 7 view", "Change in text-image cosine relative to Raw under each expert alone, for the "
+                f"{FIG7_CANDIDATES} best candidates (by IoU) of a few samples.", None, None, "fig7"))
+    return out
+
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:1250px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:0.6em 0;font-size:0.85em}th,td{border:1px solid #ccc;padding:3px 7px}
+td{text-align:right;font-variant-numeric:tabular-nums}th{background:#f3f3f3;text-align:left}
+img{max-width:100%;border:1px solid #eee}code{background:#f6f6f6;padding:1px 4px}"""
+
+
+def _render(data, images, command):
+    parts = [f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>qmsr-oracle report</title>"
+             f"<style>{_CSS}</style></head><body>",
+             "<h1>qmsr-oracle: the action space, analysed</h1>",
+             f"<p>Cache <code>{html.escape(data['cache'])}</code>, split <code>{html.escape(data['split'])}</code>. "
+             f"Made by <code>{html.escape(command)}</code>.</p>"]
+    md = ["# qmsr-oracle: the action space, analysed", "", f"Cache `{data['cache']}`, split `{data['split']}`. "
+          f"Made by `{command}`."]
+    for title, intro, head, rows, img in _sections(data):
+        parts += [f"<h2>{html.escape(title)}</h2>", f"<p>{html.escape(intro)}</p>"]
+        md += ["", f"## {title}", "", intro]
+        if head is not None:
+            parts.append(_table(head, rows))
+            md += ["", _md_table(head, rows)]
+        if img is not None:
+            b64 = base64.b64encode(images[img]).decode()
+            parts.append(f'<p><img alt="{html.escape(title)}" src="data:image/png;base64,{b64}"></p>')
+            md += ["", f"![{title}]({img}.png)"]
+    parts.append(_CHECK_IMAGES + "</body></html>")
+    return "\n".join(parts) + "\n", "\n".join(md) + "\n"
+
+
+def full_report(stats, cache, out_dir, *, split="test", n_jobs=1, progress=False, shapley_budget=900.0,
+                solvers=("exact", "surrogate"), min_weight=0.05, command="qmsr-oracle report all", log=None) -> dict:
+    """Write ``report.html`` (self-contained), ``report.md``, ``report.json`` and the PNGs to ``out_dir``.
+
+    Returns
+    -------
+    dict
+        Paths: ``html``, ``markdown``, ``json``, and one per image.
+    """
+    log = log or (lambda line: None)
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = clean_json(_collect(stats, cache, out_dir, split=split, n_jobs=n_jobs, progress=progress,
+                               shapley_budget=shapley_budget, solvers=tuple(solvers), min_weight=min_weight, log=log))
+    images = {"coverage": (out_dir / "coverage.png").read_bytes(), "removal": _plot_removal(data),
+              "shapley": _plot_shapley(data), "complementarity": _plot_complementarity(data), "use": _plot_use(data),
+              "fig7": _plot_fig7(data)}
+    page, md = _render(data, images, command)
+    paths = {"html": out_dir / "report.html", "markdown": out_dir / "report.md", "json": out_dir / "report.json"}
+    for name, blob in images.items():
+        if name != "coverage":
+            (out_dir / f"{name}.png").write_bytes(blob)
+        paths[name] = out_dir / f"{name}.png"
+    paths["json"].write_text(json.dumps(data, indent=2) + "\n")
+    paths["markdown"].write_text(md)
+    paths["html"].write_text(page)
+    return paths

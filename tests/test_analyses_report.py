@@ -1,0 +1,150 @@
+"""``report all``: the page's numbers are the JSON's, and it opens in a real browser.
+
+The browser test drives headless Chromium (Debian package ``chromium``,
+installed by ``.ci/run`` when missing): no console error, every image
+decoded, and a screenshot that is not blank.
+"""
+
+from __future__ import annotations
+
+import base64
+import html.parser
+import json
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from qmsr_oracle import load_stats
+from qmsr_oracle.analyses.report import _f, full_report
+from qmsr_oracle.cli import main
+from tests.cachegen import build_arrays, write_h5_cache
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    rng = np.random.default_rng(77)
+    arrays = build_arrays(rng, n_images=6, K=3, dim=10, n_queries=3, samples_per_image=2,
+                          counts=rng.integers(4, 10, 6), split=False)
+    root = tmp_path_factory.mktemp("report")
+    path = write_h5_cache(root / "cache.h5", arrays)
+    paths = full_report(load_stats(path), path, root / "out", shapley_budget=600.0)
+    return paths
+
+
+class _Cells(html.parser.HTMLParser):
+    """``(data-key, text)`` of every tagged cell, and the ``src`` of every image."""
+
+    def __init__(self):
+        super().__init__()
+        self.cells, self.images, self._key, self._text = [], [], None, []
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        if tag == "td" and "data-key" in attrs:
+            self._key, self._text = attrs["data-key"], []
+        if tag == "img":
+            self.images.append(attrs.get("src", ""))
+
+    def handle_data(self, data):
+        if self._key is not None:
+            self._text.append(data)
+
+    def handle_endtag(self, tag):
+        if tag == "td" and self._key is not None:
+            self.cells.append((self._key, "".join(self._text)))
+            self._key = None
+
+
+def _at(data, key):
+    for part in key.split("."):
+        data = data[int(part)] if isinstance(data, list) else data[part]
+    return data
+
+
+def test_html_numbers_equal_the_json(report):
+    data = json.loads(report["json"].read_text())
+    parser = _Cells()
+    parser.feed(report["html"].read_text())
+    assert len(parser.cells) > 60
+    sections = {key.split(".")[0] for key, _ in parser.cells}
+    assert sections == {"baselines", "coverage", "removal", "shapley", "complementarity", "expert_use"}
+    for key, text in parser.cells:
+        value = _at(data, key)
+        shown = str(value) if isinstance(value, int) and not isinstance(value, bool) else _f(value)
+        assert text == shown, key
+    # and the JSON's numbers are the analyses' own (spot checks against the parts written alongside)
+    assert data["baselines"] == json.loads((report["json"].parent / "baselines.json").read_text())
+    assert data["shapley"]["method"] == "exact"
+    assert sum(data["shapley"]["values"].values()) == pytest.approx(
+        data["shapley"]["v_all"] - data["shapley"]["v_raw"], abs=1e-12)
+    assert data["removal"]["unrestricted"]["full"] == data["shapley"]["v_all"]
+
+
+def test_html_is_self_contained(report):
+    text = report["html"].read_text()
+    parser = _Cells()
+    parser.feed(text)
+    assert len(parser.images) == 6
+    for src in parser.images:
+        assert src.startswith("data:image/png;base64,")
+        assert base64.b64decode(src.split(",", 1)[1]).startswith(PNG_MAGIC)
+    assert not re.search(r"""(src|href)=["'](?!data:)""", text)  # nothing fetched from elsewhere
+    for name in ("removal", "shapley", "complementarity", "use", "fig7", "coverage"):
+        assert report[name].read_bytes().startswith(PNG_MAGIC)
+
+
+def _chromium():
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _headless(page, *extra, tmp_path):
+    exe = _chromium()
+    cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr", "--v=0",
+           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000", *extra, page.as_uri()]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+def _console(stderr):
+    return [line for line in stderr.splitlines() if ":CONSOLE" in line]
+
+
+@pytest.mark.skipif(_chromium() is None, reason="headless Chromium not installed (apt-get install chromium)")
+def test_page_opens_in_headless_chromium(report, tmp_path):
+    # the console check itself detects errors (a page with one)
+    broken = tmp_path / "broken.html"
+    broken.write_text('<!DOCTYPE html><html><body><script>console.error("boom")</script></body></html>')
+    assert any("boom" in line for line in _console(_headless(broken, "--dump-dom", tmp_path=tmp_path).stderr))
+    res = _headless(report["html"], "--dump-dom", tmp_path=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert _console(res.stderr) == []
+    loaded = re.search(r'data-images-loaded="(\d+)/(\d+)"', res.stdout)
+    assert loaded and loaded.group(1) == loaded.group(2) == "6"
+    shot = tmp_path / "shot.png"
+    res = _headless(report["html"], f"--screenshot={shot}", "--window-size=1200,1800", tmp_path=tmp_path)
+    assert shot.exists(), res.stderr[-2000:]
+    import matplotlib.image
+
+    pixels = matplotlib.image.imread(shot)[..., :3]
+    assert pixels.shape[:2] == (1800, 1200)
+    assert pixels.std() > 0.05  # text, tables and plots: far from a blank page
+    assert (pixels.min(axis=2) < 0.5).mean() > 0.01  # some dark ink
+
+
+def test_report_all_cli_writes_the_page(capsys, tmp_path):
+    rng = np.random.default_rng(78)
+    arrays = build_arrays(rng, n_images=3, K=2, dim=8, n_queries=2, samples_per_image=2, split=False)
+    path = write_h5_cache(tmp_path / "c.h5", arrays)
+    assert main(["report", "all", "--cache", str(path), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    out = capsys.readouterr()
+    assert out.out.startswith("# qmsr-oracle: the action space, analysed")
+    assert (tmp_path / "r" / "report.html").read_text().startswith("<!DOCTYPE html>")
+    data = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert set(data["complementarity"]) == {"exact", "surrogate"}
