@@ -376,3 +376,13 @@ def test_analyze_errors_are_one_line_exit_2(capsys, tmp_path, game_cache, small_
     with pytest.raises(SystemExit) as exc:  # both sources: argparse's usage error
         main(["analyze", "complementarity", "--cache", str(path), "--targets", str(tpath), "--solver", "exact"])
     assert exc.value.code == 2
+
+
+def test_surrogate_game_values_equal_the_surrogate_runs(game_cache):
+    _, stats = game_cache
+    two = list(stats.experts[:2])
+    game = SubsetGame(stats, solver="surrogate", split="all", players=two, rng=4)
+    for mask, names in ((0b01, two[:1]), (0b10, two[1:]), (0b11, two)):
+        sp = parse_space("unrestricted", stats.experts, experts=names)
+        assert game.value(mask) == solve_space(stats, sp, solver="surrogate", split="all", rng=4).summary.metrics["ndcg@10"]
+    assert game.interval_solves == 0 and game.search_solves == 3 * stats.n_samples

@@ -79,9 +79,10 @@ class SubsetGame:
     v_raw, v_all : float
         :math:`v(\\emptyset)` (Raw) and :math:`v(\\text{players})`.
     interval_solves : int
-        Candidate rows whose interval was computed (all subsets together).
+        Candidate rows whose interval was computed (all subsets together;
+        0 for the surrogate).
     search_solves : int
-        Samples searched (all subsets together).
+        Samples searched, or optimised by the surrogate (all subsets together).
     subsets_solved : int
         Distinct subsets evaluated (the empty set and the full set included).
     """
@@ -149,7 +150,8 @@ class SubsetGame:
         rows = self.rows if samples is None else self.rows[samples]
         run = solve_space(self.stats, self._space(mask), solver=self.solver, split=self.split, n_jobs=self.n_jobs,
                           rng=self.rng, samples=None if samples is None else rows)
-        self.interval_solves += int(run.pair_offsets[-1])
+        if self.solver == "exact":  # the surrogate computes no intervals; its "search" is the optimisation
+            self.interval_solves += int(run.pair_offsets[-1])
         self.search_solves += int(rows.size)
         return run
 
