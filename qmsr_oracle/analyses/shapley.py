@@ -19,9 +19,11 @@ order :math:`\\pi` [1]_. The values add up to :math:`v(N) - v(\\emptyset)`
   orders [2]_, with a normal 95% confidence interval (``mean +- 1.96 sd /
   sqrt(m)`` over ``m`` orders). Every order's contributions add up to
   :math:`v(N) - v(\\emptyset)`, so the estimate is efficient too.
-* ``auto``: exact when a pilot (one random subset of each size, timed)
-  predicts it fits the time budget, permutation sampling within the budget
-  otherwise.
+* ``auto``: exact when a pilot (one random subset of each size, timed; it
+  stops as soon as its extrapolation exceeds the budget) predicts it fits
+  the time budget, permutation sampling within the budget otherwise (at
+  least two orders, so the budget can be exceeded by up to two orders' worth
+  of new subsets).
 
 References
 ----------
@@ -227,13 +229,15 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
     if method == "auto":
         gen = np.random.default_rng(seed)
         t1 = time.perf_counter()
-        pilot = 0
+        pilot, per, predicted = 0, 0.0, time.perf_counter() - t0
         for size in range(K - 1, 0, -1):
             members = gen.choice(K, size=size, replace=False)
             game.value(int(np.sum(1 << members.astype(np.int64))))
             pilot += 1
-        per = (time.perf_counter() - t1) / pilot if pilot else 0.0
-        predicted = time.perf_counter() - t0 + per * ((1 << K) - 2 - pilot)
+            per = (time.perf_counter() - t1) / pilot
+            predicted = time.perf_counter() - t0 + per * ((1 << K) - 2 - pilot)
+            if predicted > budget:  # already decided: stop the pilot
+                break
         method = "exact" if predicted <= budget else "permutation"
         choice = (f"auto: pilot of {pilot} subsets, {per:.2f} s each, predicts {predicted:.0f} s for all {1 << K} "
                   f"subsets against a budget of {budget:.0f} s")
