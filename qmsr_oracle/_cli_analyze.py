@@ -27,22 +27,24 @@ def _f(x) -> str:
 
 
 def _out_dir(args) -> pathlib.Path | None:
-    if args.out is None:
-        return None
-    out = pathlib.Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"`--out` {out} exists and is not a folder")
-    if not out.parent.exists():
-        raise ValueError(f"`--out`: folder {out.parent} does not exist")
-    return out
+    """``--out``, checked before any work (nothing is created until the results are written)."""
+    from qmsr_oracle._atomic import check_out_dir
+
+    return None if args.out is None else check_out_dir(args.out)
 
 
 def _load(args):
     from qmsr_oracle._stats import load_stats
-    from qmsr_oracle.cli import _resolve_input
+    from qmsr_oracle.cli import _progress, _resolve_input
 
     src = _resolve_input(args)
-    return src, load_stats(src, progress=not args.quiet)
+    return src, load_stats(src, progress=_progress(args))
+
+
+def _bars(args) -> bool:
+    from qmsr_oracle.cli import _progress
+
+    return _progress(args)
 
 
 def _command() -> str:
@@ -53,7 +55,7 @@ def _emit(args, name: str, data: dict, md: str) -> None:
     data = clean_json(data)
     out = _out_dir(args)
     if out is not None:
-        out.mkdir(exist_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
         (out / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
         (out / f"{name}.md").write_text(md)
         print(f"written: {out / (name + '.json')}, {out / (name + '.md')}", file=sys.stderr)
@@ -92,7 +94,7 @@ def cmd_removal(args) -> int:
     src, stats = _load(args)
     t0 = time.perf_counter()
     curves = expert_removal(stats, solver=args.solver, split=args.split, experts=args.experts,
-                            reuse=not args.no_reuse, n_jobs=args.jobs, rng=args.seed, progress=not args.quiet)
+                            reuse=not args.no_reuse, n_jobs=args.jobs, rng=args.seed, progress=_bars(args))
     data = curves["unrestricted"].as_dict()
     data["single"] = curves["single"].as_dict()
     data.update(solver=args.solver, split=args.split, experts=list(curves["unrestricted"].players),
@@ -127,7 +129,7 @@ def cmd_shapley(args) -> int:
     src, stats = _load(args)
     res = expert_shapley(stats, space=args.space, solver=args.solver, split=args.split, experts=args.experts,
                          method=args.method, budget=args.budget, n_permutations=args.permutations, seed=args.seed,
-                         reuse=not args.no_reuse, n_jobs=args.jobs, progress=not args.quiet,
+                         reuse=not args.no_reuse, n_jobs=args.jobs, progress=_bars(args),
                          log=lambda line: print(line, file=sys.stderr))
     data = res.as_dict()
     data.update(space=args.space, solver=args.solver, split=args.split, budget=args.budget, cache=str(src))
@@ -164,7 +166,7 @@ def cmd_complementarity(args) -> int:
         from qmsr_oracle.spaces import parse_space
 
         run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=args.solver, split=args.split,
-                          n_jobs=args.jobs, rng=args.seed, progress=not args.quiet)
+                          n_jobs=args.jobs, rng=args.seed, progress=_bars(args))
         targets = targets_of_run(run)
     data = complementarity(stats, targets, min_weight=args.min_weight)
     data.update(targets=args.targets, cache=str(src))
@@ -181,8 +183,10 @@ def cmd_report_all(args, src, out_dir) -> int:
     from qmsr_oracle._stats import load_stats
     from qmsr_oracle.analyses.report import full_report
 
-    stats = load_stats(src, progress=not args.quiet)
-    paths = full_report(stats, src, out_dir, split=args.split, n_jobs=args.jobs, progress=not args.quiet,
+    if args.solvers is not None:
+        raise ValueError("`--solvers` applies to `report coverage` only (`report all` uses exact and surrogate)")
+    stats = load_stats(src, progress=_bars(args))
+    paths = full_report(stats, src, out_dir, split=args.split, n_jobs=args.jobs, progress=_bars(args),
                         command=_command(), log=lambda line: print(line, file=sys.stderr))
     print(pathlib.Path(paths["markdown"]).read_text())
     print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
@@ -192,43 +196,53 @@ def cmd_report_all(args, src, out_dir) -> int:
 # ----------------------------------------------------------------------------
 
 
-def add_analyze_parser(sub) -> None:
-    """Add the ``analyze`` subcommand (and its three analyses) to ``sub``."""
-    p = sub.add_parser("analyze", help="analyses of the action space: removal, shapley, complementarity")
-    which = p.add_subparsers(dest="analysis", required=True)
+def add_analyze_parser(sub, parser) -> None:
+    """Add the ``analyze`` subcommand and its three analyses to ``sub`` (``parser``: ``cli``'s factory)."""
+    from qmsr_oracle.cli import _HelpFormatter, _JOBS, _SEED
+
+    p = parser("analyze", "analyses of the action space: removal, shapley, complementarity",
+               "Which experts the oracle needs, and together (paper Sec. IV-E). Each analysis prints a table "
+               "(or one JSON object with --json) and writes <analysis>.json and <analysis>.md with --out.")
+    which = p.add_subparsers(dest="analysis", required=True, metavar="ANALYSIS")
+
+    def analysis(name, text):
+        return which.add_parser(name, help=text, description=text, formatter_class=_HelpFormatter)
 
     def common(q, *, solver=True):
-        q.add_argument("--cache", help="v1 feature cache or statistics file (default: the built-in `small` synthetic data)")
+        q.add_argument("--cache", help="v1 feature cache or statistics file (from `reduce`) "
+                       "(default: the built-in `small` synthetic data in $QMSR_ORACLE_HOME)")
         if solver:
-            q.add_argument("--solver", default="exact", choices=["exact", "surrogate"])
-        q.add_argument("--split", default="test", choices=SPLITS)
-        q.add_argument("--out", help="folder for <analysis>.json and <analysis>.md")
-        q.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-        q.add_argument("--jobs", type=int, default=1, help="parallel workers (results do not depend on it)")
-        q.add_argument("--seed", type=int, default=0, help="seed of the surrogate (and of Shapley's sampling)")
+            q.add_argument("--solver", default="exact", choices=["exact", "surrogate"],
+                           help="oracle of every subset: exact (certified) or surrogate")
+        q.add_argument("--split", default="test", choices=SPLITS, help="samples to analyse")
+        q.add_argument("--out", help="folder for <analysis>.json and <analysis>.md (default: none written)")
+        q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table")
+        q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
+        q.add_argument("--seed", type=_SEED, default=0, help="seed of the surrogate (and of Shapley's sampling)")
         q.add_argument("--quiet", action="store_true", help="no progress bars")
 
-    q = which.add_parser("removal", help="leave-one-out, backward elimination and forward selection of experts")
+    q = analysis("removal", "leave-one-out, backward elimination and forward selection of experts")
     common(q)
-    q.add_argument("--experts", help="comma-separated experts to analyse (the others are never used)")
+    q.add_argument("--experts", help="comma-separated experts to analyse; the others are never used (default: all)")
     q.add_argument("--no-reuse", action="store_true", help="solve every subset from scratch (same numbers, slower)")
     q.set_defaults(func=cmd_removal)
 
-    q = which.add_parser("shapley", help="Shapley values of the experts (exact or permutation sampling)")
+    q = analysis("shapley", "Shapley values of the experts (exact, or permutation sampling with 95% intervals)")
     common(q)
-    q.add_argument("--experts", help="comma-separated experts of the game (the others are never used)")
-    q.add_argument("--space", default="unrestricted", choices=["unrestricted", "single"])
-    q.add_argument("--method", default="auto", choices=["auto", "exact", "permutation"])
+    q.add_argument("--experts", help="comma-separated experts of the game; the others are never used (default: all)")
+    q.add_argument("--space", default="unrestricted", choices=["unrestricted", "single"], help="the game's space")
+    q.add_argument("--method", default="auto", choices=["auto", "exact", "permutation"],
+                   help="auto: exact when a timed pilot predicts it fits --budget, else sampling")
     q.add_argument("--budget", type=float, default=900.0,
-                   help="seconds: auto takes exact when predicted to fit, else samples within it (default 900)")
+                   help="seconds allowed to auto's exact computation and to the sampling")
     q.add_argument("--permutations", type=int, help="sampled orders (permutation; reproducible, overrides --budget)")
     q.add_argument("--no-reuse", action="store_true", help="solve every subset from scratch (same numbers, slower)")
     q.set_defaults(func=cmd_shapley)
 
-    q = which.add_parser("complementarity", help="expert events harmful alone and rescued in combination")
+    q = analysis("complementarity", "expert events harmful alone and rescued in combination")
     common(q, solver=False)
     src = q.add_mutually_exclusive_group(required=True)
-    src.add_argument("--targets", help="targets file (qmsr-oracle solve --out) whose weights W are analysed")
+    src.add_argument("--targets", help="targets file (`solve --out`) whose weights W are analysed")
     src.add_argument("--solver", choices=["exact", "surrogate"], help="solve the unrestricted targets first")
     q.add_argument("--min-weight", type=float, default=0.05, help="smallest weight W[c, e] that makes an event")
     q.set_defaults(func=cmd_complementarity)

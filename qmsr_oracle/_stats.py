@@ -26,9 +26,7 @@ the cache's index datasets (``images/candidate_offsets``, ``samples/image``,
 
 from __future__ import annotations
 
-import os
 import pathlib
-import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -36,12 +34,12 @@ from dataclasses import dataclass, field
 
 import h5py
 import numpy as np
-import torch
 
 from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
+from solvers.rowsum import row_dots
 
-__all__ = ["Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "image_dots"]
+__all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "image_dots"]
 
 STATS_FORMAT = "qmsr-stats"
 STATS_VERSION = 1
@@ -50,7 +48,26 @@ STATS_VERSION = 1
 def unit_rows(x: np.ndarray) -> np.ndarray:
     """l2-normalise the last axis in float64 (rows are known to be non-zero)."""
     x = np.asarray(x, dtype=np.float64)
-    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+    return x / np.sqrt(row_dots(x, x))[..., None]
+
+
+def ragged_rows(offsets: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of the ragged groups ``index`` (group i owns ``offsets[i]:offsets[i+1]``).
+
+    Returns ``(rows, sub)``: the groups' rows concatenated in the order of
+    ``index``, and their offsets in that concatenation (``sub[0] = 0``).
+
+    >>> rows, sub = ragged_rows(np.array([0, 2, 2, 5]), np.array([2, 0]))
+    >>> rows.tolist(), sub.tolist()
+    ([2, 3, 4, 0, 1], [0, 3, 5])
+    """
+    offsets = np.asarray(offsets, dtype=np.int64)
+    index = np.asarray(index, dtype=np.int64)
+    counts = offsets[index + 1] - offsets[index]
+    sub = np.zeros(index.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=sub[1:])
+    rows = np.arange(sub[-1], dtype=np.int64) + np.repeat(offsets[index] - sub[:-1], counts)
+    return rows, sub
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,13 +130,7 @@ class Stats:
 
     def pairs_of(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pair rows of ``samples`` (concatenated in sample order) and their offsets."""
-        samples = np.asarray(samples, dtype=np.int64)
-        counts = self.iou_offsets[samples + 1] - self.iou_offsets[samples]
-        offsets = np.zeros(samples.shape[0] + 1, dtype=np.int64)
-        np.cumsum(counts, out=offsets[1:])
-        starts = np.repeat(self.iou_offsets[samples] - offsets[:-1], counts)
-        rows = np.arange(offsets[-1], dtype=np.int64) + starts
-        return rows, offsets
+        return ragged_rows(self.iou_offsets, samples)
 
 
 def candidate_gram(raw: np.ndarray, experts: np.ndarray):
@@ -127,34 +138,75 @@ def candidate_gram(raw: np.ndarray, experts: np.ndarray):
 
     Computed in float64 from the stored values: the Gram of the raw vectors,
     then normalised, ``G_ij / (|v_i| |v_j|)`` (no pass over the D-vectors to
-    normalise them). Returns ``(gram ndarray [n, K+1, K+1], v, norm)`` with
-    ``v`` the float64 torch tensor [n, K+1, D] and ``norm`` [n, K+1] for
-    :func:`image_dots`.
+    normalise them). Every dot product is summed in one fixed order
+    (:func:`solvers.rowsum.row_dots`; products of float16/float32 values are
+    exact in float64), so a candidate's Gram depends on its own features
+    only: bitwise-identical candidates get bitwise-identical Grams, wherever
+    they sit in the cache.
+    Returns ``(gram ndarray [n, K+1, K+1], v, norm)`` with ``v`` the float64
+    features [n, K+1, D] and ``norm`` [n, K+1] for :func:`image_dots`.
     """
     n, D = raw.shape
-    # numpy's float16/float32 -> float64 fill is the fastest here; torch's
-    # batched product then runs on the same memory (no copy)
-    vn = np.empty((n, experts.shape[1] + 1, D), dtype=np.float64)
+    k1 = experts.shape[1] + 1
+    vn = np.empty((n, k1, D), dtype=np.float64)
     vn[:, 0] = raw
     vn[:, 1:] = experts
-    v = torch.from_numpy(vn)
-    g = torch.bmm(v, v.transpose(1, 2))
-    norm = torch.sqrt(torch.diagonal(g, dim1=1, dim2=2))
+    g = _upper_gram(vn)
+    norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
     g /= norm[:, :, None] * norm[:, None, :]
-    return g.numpy(), v, norm
+    return g, vn, norm
+
+
+def _upper_gram(v: np.ndarray, *, block: int = 1 << 18) -> np.ndarray:
+    """Gram ``v v^T`` [n, k, k] of float64 rows [n, k, D], row-deterministic and exactly symmetric.
+
+    The ``k (k + 1) / 2`` products of the upper triangle of a block of
+    candidates go into one reused buffer, then every entry is summed over D
+    in :func:`solvers.rowsum.fold_sum`'s fixed order (the fold is written
+    over the last axis here) and mirrored: the same numbers as
+    ``row_dots(v[:, :, None], v[:, None])`` at half the products.
+    """
+    n, k1, D = v.shape
+    iu, ju = np.triu_indices(k1)
+    g = np.empty((n, k1, k1))
+    if n == 0:
+        return g
+    if D == 0:
+        g[...] = 0.0
+        return g
+    starts = np.concatenate([[0], np.cumsum(np.arange(k1, 0, -1))])
+    step = max(1, block // (iu.size * D))
+    buf = np.empty((min(step, n), iu.size, D))
+    upper = np.empty((n, iu.size))
+    for r in range(0, n, step):
+        m = min(step, n - r)
+        p, vb = buf[:m], v[r:r + m]
+        for i in range(k1):  # row i of the upper triangle: pairs (i, i..k-1)
+            np.multiply(vb[:, i:i + 1], vb[:, i:], out=p[:, starts[i]:starts[i + 1]])
+        k = D
+        while k > 1:
+            h = (k + 1) // 2
+            p[..., : k - h] += p[..., h:k]
+            k = h
+        upper[r:r + m] = p[..., 0]
+    g[:, iu, ju] = upper
+    g[:, ju, iu] = upper
+    return g
 
 
 def image_dots(v, norm, r0: int, r1: int, text_unit: np.ndarray) -> np.ndarray:
     """Dots [r1 - r0, K+1, m] of candidates ``r0:r1`` of ``v`` with m unit texts [m, D] (float64).
 
-    One matrix product for all the queries of an image.
+    Each dot is summed in one fixed order (:func:`solvers.rowsum.row_dots`):
+    a candidate's value depends only on its features and the text, not on
+    its position among the image's candidates.
     """
-    vi = v[r0:r1].numpy()
-    n, k1, d = vi.shape
+    vi = np.asarray(v[r0:r1])
     text_unit = np.asarray(text_unit, dtype=np.float64)
-    # explicit m: `-1` cannot be inferred for an image without candidates (n = 0)
-    dots = (vi.reshape(n * k1, d) @ text_unit.T).reshape(n, k1, text_unit.shape[0])
-    return dots / norm[r0:r1].numpy()[:, :, None]
+    if vi.shape[0] == 0:  # an image without candidates
+        return np.zeros((0, vi.shape[1], text_unit.shape[0]))
+    dots = row_dots(vi[:, :, None, :], text_unit[None, None, :, :])
+    return dots / np.asarray(norm[r0:r1])[:, :, None]
 
 
 def reduce_cache(path, *, max_candidates: int = 4096, n_jobs: int = 1, progress: bool = False) -> Stats:
@@ -245,10 +297,10 @@ _STRINGS = {"samples/split": "split", "samples/source": "source", "queries/label
 
 def write_stats(stats: Stats, out) -> pathlib.Path:
     """Write ``stats`` to ``out`` atomically (temporary file, then rename)."""
+    from qmsr_oracle._atomic import atomic_output
+
     out = pathlib.Path(out)
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent or ".")
-    os.close(fd)
-    try:
+    with atomic_output(out) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = STATS_FORMAT
             f.attrs["version"] = STATS_VERSION
@@ -260,10 +312,6 @@ def write_stats(stats: Stats, out) -> pathlib.Path:
                 f.create_dataset(name, data=getattr(stats, attr))
             for name, attr in _STRINGS.items():
                 f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=object), dtype=h5py.string_dtype())
-        os.replace(tmp, out)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
     return out
 
 

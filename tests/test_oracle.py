@@ -28,9 +28,10 @@ def oracle_cache(tmp_path_factory):
 def test_realised_weights_reach_the_certified_optimum(oracle_cache, space):
     path, arrays, stats = oracle_cache
     run = solve_space(stats, parse_space(space, stats.experts), split="all")
-    scored = np.isfinite(run.bound)
+    scored = run.certified
     assert scored.sum() > 5
     wide = scored & (run.margin > SEPARATION_TOL)
+    assert wide.sum() >= 3  # the comparison below is not vacuous
     np.testing.assert_allclose(run.ndcg[wide], run.bound[wide], rtol=0, atol=1e-12)
     # never above the certificate, and never below Raw
     raw = solve_space(stats, parse_space("raw", stats.experts), split="all")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import math
+import os
 import pathlib
 import re
 import sys
@@ -14,8 +15,11 @@ import numpy as np
 import pytest
 import torch
 
-from solvers import surrogate as sur
-from solvers.surrogate import SPACES, SurrogateResult, lambda_ndcg_loss, solve_surrogate
+from solvers.surrogate import RUNNERS, SurrogateResult, lambda_ndcg_loss, solve_surrogate
+from solvers.surrogate.iterate import _Adam
+from solvers.surrogate.loss import _pair_loss, _pair_loss_grad, _pair_weights, _pairs, _ranks, _ranks_order
+from solvers.surrogate.single import _AltPairs, _block_update, _single_parts, _single_scores
+from solvers.surrogate.unrestricted import _scores, _scores_and_jac
 
 
 # --------------------------------------------------------------------------
@@ -199,6 +203,8 @@ def _load_allrank_lambda_loss(monkeypatch):
     """
     spec = importlib.util.find_spec("allrank")
     if spec is None:
+        if os.environ.get("CI"):  # the README's test command installs it: a skip would hide the peer check
+            pytest.fail("allRank is not installed (install it with `pip install --no-deps allrank`, as the README does)")
         pytest.skip("allRank is not installed")
     root = pathlib.Path(next(iter(spec.submodule_search_locations)))
 
@@ -258,12 +264,12 @@ def test_gradient_through_scores_matches_finite_differences():
     rng = np.random.default_rng(8)
     W0 = torch.from_numpy(rng.dirichlet(np.ones(5), size=mask.shape)[..., 1:4] * 0.9)
     with torch.no_grad():
-        S0 = sur._scores(G, a, W0)
-        pairs = sur._pairs(y, mask, 10)
-        weights = sur._pair_weights(pairs, sur._ranks(S0, mask), 10, True)   # fixed |dNDCG|
+        S0 = _scores(G, a, W0)
+        pairs = _pairs(y, mask, 10)
+        weights = _pair_weights(pairs, _ranks(S0, mask), 10, True)   # fixed |dNDCG|
 
     def f(W):
-        return sur._pair_loss(sur._scores(G, a, W), weights, pairs, 20.0)
+        return _pair_loss(_scores(G, a, W), weights, pairs, 20.0)
 
     W = W0.clone().requires_grad_(True)
     # central differences in float64: gradcheck's default eps 1e-6 / atol 1e-5 / rtol 1e-3
@@ -271,15 +277,15 @@ def test_gradient_through_scores_matches_finite_differences():
     # the solver's analytic gradient (dL/dS through dS/dW) equals autograd's
     (g_auto,) = torch.autograd.grad(f(W).sum(), W)
     with torch.no_grad():
-        S, jac = sur._scores_and_jac(G, a, W0)
-        _, gS = sur._pair_loss_grad(S, weights, pairs, 20.0)
+        S, jac = _scores_and_jac(G, a, W0)
+        _, gS = _pair_loss_grad(S, weights, pairs, 20.0)
     torch.testing.assert_close(gS[..., None] * jac * mask[..., None], g_auto, rtol=1e-10, atol=1e-13)
 
 
 def test_single_segment_scores_and_derivative():
     G, a, _, mask = realistic(2, c_lo=4, c_hi=6, k=4, seed=9)
     rho = torch.from_numpy(np.random.default_rng(10).uniform(0.05, 0.95, size=(2, mask.shape[1], 4)))
-    s, ds = sur._single_scores(sur._single_parts(G, a), rho, jac=True)
+    s, ds = _single_scores(_single_parts(G, a), rho, jac=True)
     Gn, an, r = G.numpy(), a.numpy(), rho.numpy()
     for e in range(4):
         W = np.zeros(r.shape)
@@ -303,19 +309,19 @@ def test_alternative_losses_are_exact_loss_changes(truncate):
     rng = np.random.default_rng(12)
     rho = torch.from_numpy(rng.uniform(0, 1, size=(3, mask.shape[1], 4)))
     choice = torch.from_numpy(rng.integers(0, 4, size=mask.shape))
-    s_alt = sur._single_scores(sur._single_parts(G, a), rho)
+    s_alt = _single_scores(_single_parts(G, a), rho)
     S = torch.gather(s_alt, 2, choice[..., None])[..., 0]
-    pairs = sur._pairs(y, mask, 10)
-    ranks, order = sur._ranks_order(S, mask)
-    weights = sur._pair_weights(pairs, ranks, 10, truncate)
-    terms = sur._AltPairs(ranks, order, pairs, 10, truncate, 7.0).losses(s_alt, S)
-    base = sur._pair_loss(S, weights, pairs, 7.0)
+    pairs = _pairs(y, mask, 10)
+    ranks, order = _ranks_order(S, mask)
+    weights = _pair_weights(pairs, ranks, 10, truncate)
+    terms = _AltPairs(ranks, order, pairs, 10, truncate, 7.0).losses(s_alt, S)
+    base = _pair_loss(S, weights, pairs, 7.0)
     for b in range(3):
         for c in np.flatnonzero(mask[b].numpy()):
             for e in range(4):
                 S2 = S.clone()
                 S2[b, c] = s_alt[b, c, e]
-                delta = float(sur._pair_loss(S2, weights, pairs, 7.0)[b] - base[b])
+                delta = float(_pair_loss(S2, weights, pairs, 7.0)[b] - base[b])
                 expect = float(terms[b, c, e] - terms[b, c, choice[b, c]])
                 # differences of O(1) sums in float64
                 assert abs(delta - expect) <= 1e-12
@@ -353,7 +359,7 @@ def instance():
 
 @pytest.fixture(scope="module")
 def solved(instance):
-    return {space: solve_surrogate(*instance, space=space, **SOLVE) for space in sorted(SPACES)}
+    return {space: solve_surrogate(*instance, space=space, **SOLVE) for space in sorted(RUNNERS)}
 
 
 def raw_ndcg(G, a, y, mask):
@@ -361,7 +367,7 @@ def raw_ndcg(G, a, y, mask):
     return np.array([ref_ndcg(s[b][mask[b].numpy()], y[b].numpy()[mask[b].numpy()]) for b in range(len(s))])
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_solver_improves_on_raw_and_reports_its_iterate(instance, solved, space):
     G, a, y, mask = instance
     res = solved[space]
@@ -403,7 +409,7 @@ def test_single_has_one_expert_per_candidate(solved):
     assert np.count_nonzero(W) > 0
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_allowed_subset_is_respected(instance, space):
     allowed = np.zeros(10, dtype=bool)
     allowed[[0, 2, 7]] = True
@@ -415,7 +421,7 @@ def test_allowed_subset_is_respected(instance, space):
     np.testing.assert_allclose(raw_only.value, raw_ndcg(*instance), rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_restarts_are_deterministic_and_never_worse(instance, solved, space):
     kw = dict(space=space, restarts=1, **SOLVE)
     r1 = solve_surrogate(*instance, rng=123, **kw)
@@ -429,7 +435,7 @@ def test_restarts_are_deterministic_and_never_worse(instance, solved, space):
     assert r1.history["ndcg"].shape[0] == 2
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_results_follow_their_samples_and_candidates(instance, solved, space):
     # samples reversed and padding moved to the end (valid candidates keep their order): each sample's
     # computation is the same, so its result must come back, exactly, at its new place
@@ -449,16 +455,16 @@ def test_block_update_decreases_the_fixed_weight_loss():
     rng = np.random.default_rng(20)
     rho = torch.from_numpy(rng.uniform(0, 1, size=(6, mask.shape[1], 5)))
     choice = torch.from_numpy(rng.integers(0, 5, size=mask.shape))
-    s_alt = sur._single_scores(sur._single_parts(G, a), rho)
+    s_alt = _single_scores(_single_parts(G, a), rho)
     S = torch.gather(s_alt, 2, choice[..., None])[..., 0]
-    pairs = sur._pairs(y, mask, 10)
-    ranks, order = sur._ranks_order(S, mask)
-    weights = sur._pair_weights(pairs, ranks, 10, True)
-    before = sur._pair_loss(S, weights, pairs, 100.0)
-    alt = sur._AltPairs(ranks, order, pairs, 10, True, 100.0)
+    pairs = _pairs(y, mask, 10)
+    ranks, order = _ranks_order(S, mask)
+    weights = _pair_weights(pairs, ranks, 10, True)
+    before = _pair_loss(S, weights, pairs, 100.0)
+    alt = _AltPairs(ranks, order, pairs, 10, True, 100.0)
     banned = ~mask[..., None].expand(-1, -1, 5)
-    new, S_new, changed = sur._block_update(alt, s_alt, choice, S, before, weights, pairs, 100.0, banned, 50)
-    after = sur._pair_loss(S_new, weights, pairs, 100.0)
+    new, S_new, changed = _block_update(alt, s_alt, choice, S, before, weights, pairs, 100.0, banned, 50)
+    after = _pair_loss(S_new, weights, pairs, 100.0)
     assert changed
     assert torch.all(after < before)
     torch.testing.assert_close(S_new, torch.gather(s_alt, 2, new[..., None])[..., 0], rtol=0, atol=0)
@@ -467,6 +473,27 @@ def test_block_update_decreases_the_fixed_weight_loss():
     cur = torch.gather(terms, 2, new[..., None])[..., 0]
     gain = torch.where(mask, cur - terms.min(dim=2).values, torch.zeros_like(cur))
     assert float(gain.max()) <= 1e-12 * float(after.max())   # the module's own threshold
+
+
+@pytest.mark.parametrize("block", [False, True])
+def test_adam_step_never_exceeds_lr(block):
+    # why _BETA2_BOUNDED_STEP equals _BETA1 (and not Adam's 0.999): equal decays make the
+    # bias-corrected moments averages with the same weights, so |m_hat| <= sqrt(v_hat)
+    # (Cauchy-Schwarz) and no step exceeds lr, per weight or, with block=True, in RMS over a
+    # candidate's weights. Gradients that jump by 1e4 after 100 small steps (a new ranking)
+    # and keep their sign: with beta2 = 0.999 the steps reach 2.3 lr.
+    rng = np.random.default_rng(5)
+    lr = 0.2
+    adam = _Adam(torch.zeros(64, 9, dtype=torch.float64), block=block)
+    worst = 0.0
+    for t in range(300):
+        scale = 1e-4 if t < 100 else 1.0
+        g = torch.from_numpy(scale * (1.0 + 0.5 * rng.standard_normal((64, 9))))
+        step = adam.step(g, lr)
+        size = step.pow(2).mean(dim=-1).sqrt() if block else step.abs()
+        worst = max(worst, float(size.max()))
+    # the bound is reached (steady gradients give steps of lr), never passed beyond rounding
+    assert lr * 0.9 <= worst <= lr * (1 + 1e-12)
 
 
 def test_gamma_annealing_schedule(instance):
@@ -489,7 +516,7 @@ def _exact_bounds(G, a, y, mask, space):
     return out
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_never_above_the_exact_bound(instance, solved, space):
     # the certified optimum over the score intervals bounds every reachable ranking; 1e-12: the two
     # NDCGs are sums of at most 10 terms <= 1 computed in different orders
@@ -502,7 +529,7 @@ def test_never_above_the_exact_bound(instance, solved, space):
         assert np.all(value[ok] <= bound[ok] + 1e-12)
 
 
-@pytest.mark.parametrize("space", sorted(SPACES))
+@pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_degenerate_shapes(instance, space):
     G, a, y, mask = instance
     empty = solve_surrogate(G[:0], a[:0], y[:0], mask[:0], space=space, max_iter=3)
@@ -525,7 +552,7 @@ def test_solver_input_validation(instance):
         solve_surrogate(G[..., 1:, 1:], a, y, mask)
     with pytest.raises(ValueError, match=re.escape("`allowed[0]` (Raw) must be True; found False")):
         solve_surrogate(G, a, y, mask, allowed=np.arange(10) > 0)
-    with pytest.raises(ValueError, match=re.escape("`max_iter` must be an integer >= 0; found -1")):
+    with pytest.raises(ValueError, match=re.escape("`max_iter` must be >= 0; found -1")):
         solve_surrogate(G, a, y, mask, max_iter=-1)
     bad = a.clone()
     bad[4, torch.nonzero(mask[4])[0, 0], 2] = math.nan
