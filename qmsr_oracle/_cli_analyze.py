@@ -227,7 +227,7 @@ def add_analyze_parser(sub, parser) -> None:
     q.add_argument("--no-reuse", action="store_true", help="solve every subset from scratch (same numbers, slower)")
     q.set_defaults(func=cmd_removal)
 
-    q = analysis("shapley", "Shapley values of the experts (exact, or permutation sampling with 95% intervals)")
+    q = analysis("shapley", "Shapley values of the experts (exact, or permutation sampling with confidence intervals)")
     common(q)
     q.add_argument("--experts", help="comma-separated experts of the game; the others are never used (default: all)")
     q.add_argument("--space", default="unrestricted", choices=["unrestricted", "single"], help="the game's space")
