@@ -16,8 +16,10 @@ order :math:`\\pi` [1]_. The values add up to :math:`v(N) - v(\\emptyset)`
 * ``exact``: all :math:`2^K` subsets (evaluated from the largest down, so the
   reuse of :mod:`._game` applies), then the sum above.
 * ``permutation``: the mean of the marginal contributions over sampled
-  orders [2]_, with a normal 95% confidence interval (``mean +- 1.96 sd /
-  sqrt(m)`` over ``m`` orders). Every order's contributions add up to
+  orders [2]_, with a 95% confidence interval (``mean +- t sd / sqrt(m)``
+  over ``m`` orders, ``t`` the Student quantile with ``m - 1`` degrees of
+  freedom: wide when few orders fit the budget; an expert whose sampled
+  contributions all agree gets a zero-width interval). Every order's contributions add up to
   :math:`v(N) - v(\\emptyset)`, so the estimate is efficient too.
 * ``auto``: exact when a pilot (one random subset of each size, timed; it
   stops as soon as its extrapolation exceeds the budget) predicts it fits
@@ -54,8 +56,8 @@ __all__ = ["METHODS", "ShapleyResult", "expert_shapley", "shapley_exact", "shapl
 
 METHODS = ("auto", "exact", "permutation")
 
-#: Two-sided 95% normal quantile of the permutation estimate's interval.
-_Z95 = 1.959963984540054
+#: Coverage of the permutation estimate's interval.
+_LEVEL = 0.95
 
 
 def _n_players_iv(n):
@@ -145,7 +147,10 @@ def shapley_permutation(n_players, v, *, n_permutations=None, time_budget=None, 
             break
     c = np.array(rows)
     mean = c.mean(axis=0)
-    half = _Z95 * c.std(axis=0, ddof=1) / math.sqrt(len(rows))
+    from scipy.stats import t as student_t
+
+    q = float(student_t.ppf(0.5 + _LEVEL / 2, len(rows) - 1))  # Student t: honest for few orders
+    half = q * c.std(axis=0, ddof=1) / math.sqrt(len(rows))
     return PermutationEstimate(values=mean, ci=np.stack([mean - half, mean + half], axis=1), n_permutations=len(rows))
 
 
