@@ -24,8 +24,8 @@ Bounded time: ``derandomize=True`` (the same examples on every run, no
 example database), a fixed number of examples per kind (`EXAMPLES` for each
 of the ~100 mutation kinds, `FILE_EXAMPLES`, `VALID_EXAMPLES`): ~630 cases,
 25--45 s on the loaded 2-core development machine, so under 60 s in CI. Each
-case runs under `case_limits`: a 5 s alarm (a hang fails the test at once,
-without minutes of shrinking), a 60 s `faulthandler` watchdog that ends the
+case runs under `case_limits`: a 30 s alarm (a hang fails the test at once,
+without minutes of shrinking), a 120 s `faulthandler` watchdog that ends the
 run if a hang sits inside C code, and a memory cap.
 """
 
@@ -52,6 +52,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import qmsr_oracle.oracle  # noqa: F401  (the CLI imports it lazily: here, not inside a timed case)
+import scipy.special  # noqa: F401  (likewise)
 from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle.cli import main
 from tests.cachegen import build_arrays, write_h5_cache
@@ -64,8 +66,11 @@ pytestmark = pytest.mark.skipif(not hasattr(signal, "setitimer"),
 EXAMPLES = 5          # per mutation kind
 FILE_EXAMPLES = 40    # truncations and byte overwrites
 VALID_EXAMPLES = 12   # per valid storage variant
-CASE_SECONDS = 5      # one case (write, mutate, read, CLI): ~0.05 s unloaded, <= 0.5 s loaded
-WATCHDOG_SECONDS = 60
+# one case (write, mutate, read, CLI): ~0.05 s unloaded, <= 0.5 s loaded; the
+# limit is wide because a machine at load 10+ stretched single cases past 5 s
+# (the heavy modules the CLI imports lazily are imported below, not inside a case)
+CASE_SECONDS = 30
+WATCHDOG_SECONDS = 120
 MEMORY_HEADROOM = 2**30  # address space a case may add (tiny files need a few MB)
 
 FUZZ = settings(deadline=None, derandomize=True, database=None, print_blob=False,
