@@ -11,6 +11,7 @@ import base64
 import html.parser
 import json
 import re
+import os
 import shutil
 import subprocess
 
@@ -116,8 +117,10 @@ def _console(stderr):
     return [line for line in stderr.splitlines() if ":CONSOLE" in line]
 
 
-@pytest.mark.skipif(_chromium() is None, reason="headless Chromium not installed (apt-get install chromium)")
+@pytest.mark.skipif(_chromium() is None and not os.environ.get("CI"),
+                    reason="headless Chromium not installed (apt-get install chromium); under CI this fails")
 def test_page_opens_in_headless_chromium(report, tmp_path):
+    assert _chromium() is not None, "headless Chromium is missing (.ci/run installs the Debian package `chromium`)"
     # the console check itself detects errors (a page with one)
     broken = tmp_path / "broken.html"
     broken.write_text('<!DOCTYPE html><html><body><script>console.error("boom")</script></body></html>')
