@@ -18,6 +18,11 @@ then checks the calibration contracts of ``qmsr_oracle.synth``: Raw N@10 in
 within 1 % of Raw; unrestricted oracle in [0.75, 0.90]; coverage >= 95 %.
 The exit status is 1 when a check fails.
 
+The printed report, with the command and the load average at the start and
+the end, is also written to ``benchmarks/results/calibration-PRESET.md``
+(with ``--preset``; ``--results NAME`` writes ``NAME.md`` instead, and is
+needed to write one with ``--cache``).
+
 Examples::
 
     python benchmarks/calibration.py --preset small --seeds 0 1 2
@@ -28,6 +33,8 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import os
 import pathlib
 import platform
@@ -132,7 +139,43 @@ def report(label, stats, split, *, oracle, n_jobs, timings) -> list[str]:
     return failed
 
 
+class _Tee(io.TextIOBase):
+    """Write to several text streams at once (the terminal and the results file's buffer)."""
+
+    def __init__(self, *streams):
+        self.streams = streams
+
+    def write(self, text):
+        for st in self.streams:
+            st.write(text)
+        return len(text)
+
+    def flush(self):
+        for st in self.streams:
+            st.flush()
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    p = _parser()
+    args = p.parse_args(argv)
+    name = args.results or (None if args.cache else f"calibration-{args.preset}")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(_Tee(sys.stdout, buf)):
+        print("command: `python benchmarks/calibration.py " + " ".join(argv) + "`")
+        print(f"load average (1, 5, 15 min) at the start {[round(x, 2) for x in os.getloadavg()]}")
+        status = _run(args)
+        print(f"load average (1, 5, 15 min) at the end {[round(x, 2) for x in os.getloadavg()]} (the machine's "
+              f"cores are shared with other work: times are noisier than on an idle machine)")
+    if name:
+        out = pathlib.Path(__file__).resolve().parent / "results" / f"{name}.md"
+        out.parent.mkdir(exist_ok=True)
+        out.write_text("```\n" + buf.getvalue().rstrip("\n") + "\n```\n")
+        print(f"written: {out}", file=sys.stderr)
+    return status
+
+
+def _parser():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="small", choices=sorted(synth.PRESETS))
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -144,7 +187,12 @@ def main(argv=None) -> int:
     p.add_argument("--no-oracle", action="store_true", help="skip the exact-oracle rows")
     p.add_argument("--n-jobs", type=int, default=1)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    args = p.parse_args(argv)
+    p.add_argument("--results", help="write the report to benchmarks/results/RESULTS.md "
+                                     "(default with --preset: calibration-PRESET)")
+    return p
+
+
+def _run(args) -> int:
     print(f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, numpy {np.__version__}; generator v{synth.GENERATOR_VERSION}")
     failed = []
