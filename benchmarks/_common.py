@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import json
 import os
 import pathlib
@@ -14,8 +13,8 @@ import numpy as np
 import torch
 
 from solvers.projections import project_capped_simplex_torch
-import solvers.surrogate as _surrogate
-from solvers.surrogate import lambda_ndcg_loss, solve_surrogate
+import solvers.surrogate.iterate as _adam
+from solvers.surrogate import SurrogateOptions, lambda_ndcg_loss
 
 
 def machine() -> str:
@@ -75,14 +74,14 @@ def reset_peak_rss() -> bool:
 
 
 def surrogate_defaults() -> dict:
-    """The surrogate's default hyper-parameters, read from ``solve_surrogate``'s signature and Adam's constants.
+    """The surrogate's default hyper-parameters: :class:`solvers.surrogate.SurrogateOptions` and its Adam's constants.
 
     The plain baseline takes its settings from here, so it can never drift
     from the implementation it is compared with.
     """
-    params = inspect.signature(solve_surrogate).parameters
-    out = {name: params[name].default for name in ("gamma", "lr", "max_iter", "k", "truncate")}
-    out.update(betas=(_surrogate._BETA1, _surrogate._BETA2), eps=_surrogate._ADAM_EPS)
+    d = SurrogateOptions()
+    out = {name: getattr(d, name) for name in ("gamma", "lr", "max_iter", "k", "truncate")}
+    out.update(betas=(_adam._BETA1, _adam._BETA2_BOUNDED_STEP), eps=_adam._ADAM_EPS)
     return out
 
 

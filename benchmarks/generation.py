@@ -29,7 +29,7 @@ import time
 
 from benchmarks._common import RESULTS, load_average, machine, write_results
 from qmsr_oracle import synth
-from qmsr_oracle._cache import open_cache
+from qmsr_oracle.cache import open_cache
 
 
 def planned_counts(preset: str, split_mode: str = "random") -> dict[str, dict[str, int]]:

@@ -32,7 +32,7 @@ import numpy as np
 
 from benchmarks._checks import AnswerMismatch, check_exact_answer
 from benchmarks._common import load_average, machine, peak_rss_gb, plain_paper_baseline, surrogate_defaults, write_results
-from qmsr_oracle._cache import open_cache
+from qmsr_oracle.cache import open_cache
 from qmsr_oracle._stats import reduce_cache
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
@@ -99,7 +99,8 @@ def main(argv=None):
         runs[sp] = run
         rows[sp] = {**run.timings, "write": t_write, "solve_total": t_solve,
                     "ndcg@10": run.summary.metrics["ndcg@10"], "bound@10": run.mean_bound,
-                    "n_samples": run.summary.n_samples, "n_tight": run.n_tight, "status": run.status}
+                    "n_samples": run.summary.n_samples, "n_tight": run.n_tight, "status": run.status,
+                    "n_certified": run.n_certified, "n_bounded": run.n_bounded, "mean_gap": run.mean_gap}
     total = time.perf_counter() - t_all
     peak = peak_rss_gb()
     n_split = rows["single"]["n_samples"]
@@ -150,18 +151,19 @@ def main(argv=None):
           f"cache `{cache}`, split `{args.split}`: {n_split} samples; both spaces from the HDF5 cache to both "
           f"targets files in **{total:.1f} s** (warm-up included); peak RSS {peak:.2f} GB", "",
           f"shared stages: read {stage['read']:.1f} s, reduce {stage['reduce']:.1f} s", "",
-          "| space | gather | intervals | search | realise | evaluate | write | NDCG@10 realised | certified | tight | status |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| space | gather | intervals | search | realise | evaluate | write | NDCG@10 realised | bound | certified | bounded | status |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for sp, r in rows.items():
         md.append(f"| {sp} | {r.get('gather', 0):.2f} | {r.get('intervals', 0):.2f} | {r.get('search', 0):.2f} | "
                   f"{r.get('realise', 0):.2f} | {r.get('evaluate', 0):.2f} | {r['write']:.2f} | {r['ndcg@10']:.4f} | "
-                  f"{r['bound@10']:.4f} | {r['n_tight']} | {r['status']} |")
+                  f"{r['bound@10']:.4f} | {r['n_certified']} | {r['n_bounded']} | {r['status']} |")
     md += ["", "## Answer checks (not timed)", ""]
     for sp, c in checks.items():
         sc = c["subsample"]
         refs = ", ".join(f"{n} {name}" for name, n in sc["reference"].items())
-        md.append(f"- {sp}: realised = certified on {c['realised_vs_bound']['n_wide']} / "
-                  f"{c['realised_vs_bound']['n_scored']} scored samples (the rest need separations below 1e-9); "
+        rv = c["realised_vs_bound"]
+        md.append(f"- {sp}: {rv['n_certified']} of {rv['n_scored']} scored samples certified ({rv['n_bounded']} "
+                  f"bounded), realised = bound on each certified one and never above a bound; "
                   f"`{paths[sp].name}`: {c['verify']['verdict']} ({c['verify']['seconds']:.1f} s); "
                   f"{sc['n_checked']} seeded samples: certified bound = exact reference over the intervals "
                   f"({refs}; max difference {sc['max_abs_reference_minus_bound']:.1e}), {sc['n_draws']} random "

@@ -16,7 +16,7 @@ from benchmarks._common import plain_paper_baseline, surrogate_defaults
 from benchmarks.generation import check_generated
 from qmsr_oracle import load_stats, parse_space, solve_space
 from qmsr_oracle.targets import targets_of_run, write_targets
-from solvers.exact_ranking import BRUTE_FORCE_MAX_N
+from solvers.topk.references import BRUTE_FORCE_MAX_N
 from tests.cachegen import build_arrays, write_h5_cache
 
 # 5 and 7 candidates: brute force; 11 and 12: the MILP (BRUTE_FORCE_MAX_N = 8)
@@ -45,10 +45,10 @@ def _with(run, **fields):
 def test_exact_check_passes_on_the_run_and_uses_both_references(world, sp):
     path, stats, runs = world
     run, targets = runs[sp]
-    assert np.isfinite(run.bound).sum() >= 6  # enough certified samples to check
+    assert run.n_certified >= 6  # enough certified samples to check
     out = check_exact_answer(stats, path, run, targets, n_check=100, seed=0)
     sub = out["subsample"]
-    assert sub["n_checked"] == np.isfinite(run.bound).sum() - sub["skipped_degenerate"] - sub["skipped_tied_ends"]
+    assert sub["n_checked"] == run.n_certified - sub["skipped_degenerate"] - sub["skipped_tied_ends"]
     # both references ran: brute force on the samples of <= 8 candidates, the MILP on the others
     assert BRUTE_FORCE_MAX_N == 8
     assert sub["reference"].get("brute force", 0) >= 1 and sub["reference"].get("MILP", 0) >= 1
@@ -73,7 +73,7 @@ def test_subsample_check_fails_on_a_lowered_bound(world, sp):
     """A certificate that sampled weights beat is caught before the reference is even asked."""
     path, stats, runs = world
     run, _ = runs[sp]
-    bad = _with(run, bound=np.where(np.isfinite(run.bound), 0.0, run.bound))
+    bad = _with(run, bound=np.where(run.certified, 0.0, run.bound))
     with pytest.raises(AnswerMismatch, match=r"sampled weights reach NDCG@10 .* above the certified bound 0\.0"):
         check_subsample(stats, path, bad, n_check=100)
 
@@ -97,14 +97,14 @@ def test_subsample_check_fails_on_intervals_too_narrow(world, monkeypatch):
 def test_realised_check_fails_on_tampered_ndcg(world):
     path, stats, runs = world
     run, _ = runs["single"]
-    s = int(np.flatnonzero(np.isfinite(run.bound))[0])
+    s = int(np.flatnonzero(run.certified)[0])
     above = run.ndcg.copy()
     above[s] = run.bound[s] + 1e-6
     with pytest.raises(AnswerMismatch, match=rf"sample {int(run.samples[s])} realises NDCG@10 .* above"):
         check_realised_vs_bound(_with(run, ndcg=above))
     below = run.ndcg.copy()
     below[s] = run.bound[s] - 1e-3
-    with pytest.raises(AnswerMismatch, match=rf"sample {int(run.samples[s])} realises NDCG@10 .*, certified"):
+    with pytest.raises(AnswerMismatch, match=rf"sample {int(run.samples[s])} is certified but realises NDCG@10"):
         check_realised_vs_bound(_with(run, ndcg=below))
 
 
@@ -127,7 +127,8 @@ def test_surrogate_check_fails_above_the_bound(world):
     run, _ = runs["unrestricted"]
     sur = solve_space(stats, run.space, solver="surrogate", rng=0, max_iter=20)
     out = check_surrogate_below_bound(run, sur)
-    assert out["n_compared"] == np.isfinite(run.bound).sum() and out["max_excess_over_bound"] == 0.0
+    # the same list scored twice agrees to rounding: the check's tolerance 1e-12
+    assert out["n_compared"] == np.isfinite(run.bound).sum() and out["max_excess_over_bound"] <= 1e-12
     s = int(np.flatnonzero(np.isfinite(run.bound))[-1])
     nd = sur.ndcg.copy()
     nd[s] = run.bound[s] + 1e-9
@@ -158,7 +159,7 @@ def test_plain_baseline_uses_the_surrogate_defaults_and_stays_below_the_bound(wo
     path, stats, runs = world
     run, _ = runs["unrestricted"]
     raw_run = solve_space(stats, parse_space("raw", stats.experts))
-    from qmsr_oracle._cache import open_cache
+    from qmsr_oracle.cache import open_cache
 
     with open_cache(path) as c:
         for i, s in enumerate(run.samples):
