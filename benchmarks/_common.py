@@ -12,6 +12,7 @@ import time
 import numpy as np
 import torch
 
+from solvers.dcg import discount_torch
 from solvers.projections import project_capped_simplex_torch
 import solvers.surrogate.iterate as _adam
 from solvers.surrogate import SurrogateOptions, lambda_ndcg_loss
@@ -128,7 +129,7 @@ def _plain_loop(raw, experts, text, iou, steps, lr, gamma, k, truncate, betas, e
     opt = torch.optim.Adam([W], lr=lr, betas=betas, eps=eps)
     gains = y[0]
     ideal = torch.sort(gains, descending=True).values[:k]
-    disc = 1.0 / torch.log2(torch.arange(2, ideal.numel() + 2, dtype=torch.float64))
+    disc = discount_torch(torch.arange(ideal.numel()))
     idcg = float((ideal * disc).sum())
     best = -1.0
     for t in range(steps + 1):

@@ -62,6 +62,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from solvers._validate import check_int, check_real
+
 __all__ = [
     "IntervalResult",
     "NNLSResult",
@@ -150,7 +152,7 @@ class IntervalResult:
 # input validation
 
 
-def _gram_batch(G, a, a_name: str, extra=()):
+def _validate_gram_batch(G, a, a_name: str, extra=()):
     """Validate and broadcast ``G`` ([n, n] or [N, n, n]), ``a`` ([n] or [N, n]).
 
     ``extra`` holds more ``(array, name)`` pairs with shape [n] or [N, n];
@@ -220,43 +222,37 @@ def _allowed_batch(allowed, N: int, n: int, *, raw_required: bool) -> np.ndarray
 
 
 def _nnls_gram_batch_iv(G, b, allowed, max_iter, tol):
-    G, b = _gram_batch(G, b, "b")
+    G, b = _validate_gram_batch(G, b, "b")
     N, n = b.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=False)
     return G, b, allowed, _check_max_iter(max_iter, n), _check_tol(tol)
 
 
 def _check_tol(tol) -> float:
-    if not (np.isfinite(tol) and tol >= 0):
-        raise ValueError(f"`tol` must be finite and >= 0; found {tol!r}")
-    return float(tol)
+    return check_real(tol, "tol", low=0.0)
 
 
 def _check_max_iter(max_iter, n) -> int:
     """``max_iter`` as an int (``None``: 10 n, Lawson-Hanson's usual bound)."""
-    if max_iter is None:
-        max_iter = 10 * n
-    if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
-        raise ValueError(f"`max_iter` must be a positive integer; found {max_iter!r}")
-    return int(max_iter)
+    return check_int(10 * n if max_iter is None else max_iter, "max_iter", low=1)
 
 
 def _hull_intervals_iv(G, a, allowed, tol, max_iter):
-    G, a = _gram_batch(G, a, "a")
+    G, a = _validate_gram_batch(G, a, "a")
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol), _check_max_iter(max_iter, n)
 
 
 def _segment_intervals_iv(G, a, allowed, tol):
-    G, a = _gram_batch(G, a, "a")
+    G, a = _validate_gram_batch(G, a, "a")
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol)
 
 
 def _score_of_iv(G, a, lam):
-    return _gram_batch(G, a, "a", extra=((lam, "lam"),))
+    return _validate_gram_batch(G, a, "a", extra=((lam, "lam"),))
 
 
 # ----------------------------------------------------------------------------

@@ -63,20 +63,10 @@ References
    ``lambdaLoss``; the untruncated loss equals its ``lambdaRank_scheme``).
 .. [3] D. P. Kingma and J. Ba, "Adam: A Method for Stochastic
    Optimization", ICLR 2015.
-
-Examples
---------
->>> import torch
->>> scores = torch.tensor([[0.3, 0.2, 0.1]], dtype=torch.float64)
->>> iou = torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64)
->>> mask = torch.ones(1, 3, dtype=torch.bool)
->>> loss = lambda_ndcg_loss(scores, iou, mask, gamma=10.0)
->>> round(float(loss[0]), 6)
-0.525701
 """
 
-from solvers.surrogate.driver import SPACES, SurrogateResult, solve_surrogate
+from solvers.surrogate.driver import RUNNERS, SurrogateResult, solve_surrogate
 from solvers.surrogate.loss import lambda_ndcg_loss
 from solvers.surrogate.options import SurrogateOptions
 
-__all__ = ["SPACES", "SurrogateOptions", "SurrogateResult", "lambda_ndcg_loss", "solve_surrogate"]
+__all__ = ["RUNNERS", "SurrogateOptions", "SurrogateResult", "lambda_ndcg_loss", "solve_surrogate"]

@@ -2,7 +2,7 @@
 
 Samples are grouped by candidate count (valid candidates packed to the
 front, so batches carry little padding); each batch runs the action space's
-runner (:data:`SPACES`: ``single`` or ``unrestricted``) from Raw and from
+runner (:data:`RUNNERS`: ``single`` or ``unrestricted``) from Raw and from
 ``restarts`` random starts, and the best iterate by true NDCG@k is kept per
 sample, so the result is never worse than Raw.
 """
@@ -15,13 +15,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
+from solvers._validate import as_float64_tensor, check_iou_torch
 from solvers.surrogate.iterate import _Tracker
-from solvers.surrogate.loss import _check_iou, _pairs
+from solvers.surrogate.loss import _pairs
 from solvers.surrogate.options import SurrogateOptions
 from solvers.surrogate.single import _init_single, _run_single
 from solvers.surrogate.unrestricted import _init_unrestricted, _run_unrestricted, _scores
 
-__all__ = ["SPACES", "SurrogateResult", "solve_surrogate"]
+__all__ = ["RUNNERS", "SurrogateResult", "solve_surrogate"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,27 +72,17 @@ class _Problem:
     device: torch.device
 
 
-def _as_float64(x, name, device):
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(x)
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"`{name}` must be a torch.Tensor or ndarray; found {type(x).__name__}")
-    if not (x.is_floating_point() or x.dtype in (torch.int32, torch.int64)):
-        raise TypeError(f"`{name}` must be a real tensor; found dtype {x.dtype}")
-    return x.to(device=device, dtype=torch.float64)
-
-
 def _solve_surrogate_iv(G, a, iou, mask, space, allowed, rng, device, options):
     """``(problem, options, rng)``: the checked arrays, a `SurrogateOptions` and a Generator."""
-    if space not in SPACES:
-        raise ValueError(f"`space` must be one of {sorted(SPACES)}; found {space!r}")
+    if space not in RUNNERS:
+        raise ValueError(f"`space` must be one of {sorted(RUNNERS)}; found {space!r}")
     try:
         device = torch.device(device)
     except (RuntimeError, TypeError) as err:
         raise ValueError(f"`device` must name a torch device; found {device!r}") from err
-    G = _as_float64(G, "G", device)
-    a = _as_float64(a, "a", device)
-    iou = _as_float64(iou, "iou", device)
+    G = as_float64_tensor(G, "G", device)
+    a = as_float64_tensor(a, "a", device)
+    iou = as_float64_tensor(iou, "iou", device)
     if isinstance(mask, np.ndarray):
         mask = torch.from_numpy(mask)
     if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
@@ -106,7 +97,7 @@ def _solve_surrogate_iv(G, a, iou, mask, space, allowed, rng, device, options):
         raise ValueError(f"`iou` must have shape {(b, c)}; found {tuple(iou.shape)}")
     if tuple(mask.shape) != (b, c):
         raise ValueError(f"`mask` must have shape {(b, c)}; found {tuple(mask.shape)}")
-    _check_iou(iou, mask)
+    check_iou_torch(iou, mask)
     for name, x in (("G", G), ("a", a)):
         bad = mask & ~torch.isfinite(x).flatten(2).all(dim=-1)
         if bool(bad.any()):
@@ -136,8 +127,9 @@ def _clean_padding(G, a, mask):
     return torch.where(mask[..., None, None], G, eye), torch.where(mask[..., None], a, torch.zeros_like(a))
 
 
-#: Action spaces: name -> (initialiser, runner).
-SPACES = {
+#: The runner of each action space: name -> (initialiser, runner). Not to be confused
+#: with the domain's registry of action spaces, :data:`qmsr_oracle.spaces.SPACES`.
+RUNNERS = {
     "single": (_init_single, _run_single),
     "unrestricted": (_init_unrestricted, _run_unrestricted),
 }
@@ -185,7 +177,7 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     mask : Tensor bool [B, C]
         Valid candidates (the rest is padding).
     space : {"single", "unrestricted"}
-        Action space (keys of :data:`SPACES`).
+        Action space (keys of :data:`RUNNERS`).
     allowed : bool array [K+1] or None
         Vertices the space may use; ``allowed[0]`` (Raw) must be True.
         Default: all.
@@ -278,10 +270,10 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
                                         problem.device)
     b, c, k1 = a.shape
     kk = k1 - 1
-    init_fn, run_fn = SPACES[space]
+    init_fn, run_fn = RUNNERS[space]
     inits = [init_fn(rng, b, c, allowed, r) for r in range(opts.restarts + 1)]
     if not bool(allowed[1:].any()):   # nothing to route: Raw is the only action
-        init_fn, run_fn = SPACES["unrestricted"]
+        init_fn, run_fn = RUNNERS["unrestricted"]
         inits = [torch.zeros(b, c, kk, dtype=torch.float64)]
         opts = replace(opts, max_iter=0, restarts=0)
     max_iter, restarts, batch_size = opts.max_iter, opts.restarts, opts.batch_size
