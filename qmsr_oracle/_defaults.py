@@ -37,7 +37,8 @@ def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.
     """Path of the default data, generating it on first use.
 
     With ``statistics`` (what the oracle commands use), the path of its
-    statistics file, reduced once next to the cache (whose path it records).
+    statistics file, reduced once next to the cache (whose path and identity
+    it records; rebuilt, with a one-line notice, when it no longer matches).
 
     The one-line notice that the data is being generated is printed on
     stderr whatever ``progress`` says (it explains a long first run);
@@ -58,9 +59,13 @@ def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.
         synth.generate(DEFAULT_PRESET, seed=DEFAULT_SEED, out=path, progress=progress)
     if not statistics:
         return path
-    if not stats_path.exists():
-        from qmsr_oracle._stats import reduce_cache, write_stats
+    from qmsr_oracle._stats import reduce_cache, stale_reason, write_stats
 
+    # statistics made from another version of the cache (or recording none) are rebuilt
+    reason = stale_reason(stats_path, path) if stats_path.exists() else None
+    if reason is not None or not stats_path.exists():
         _check_home(home, stats_path)
+        if reason is not None:
+            print(f"qmsr-oracle: {stats_path} is stale: {reason}; rebuilding it", file=sys.stderr)
         write_stats(reduce_cache(path, progress=progress), stats_path)
     return stats_path

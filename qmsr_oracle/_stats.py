@@ -14,19 +14,41 @@ with :math:`V_c` the (K+1) x D matrix of unit features. So the
 the K+1 dot products ``a`` per (sample, candidate) pair are all the oracle
 needs: no D-dimensional work after this reduction.
 
+Statistics of a split (``reduce_cache(path, split="test")``, ``reduce
+--split test``) hold only that split's samples and the images they use,
+renumbered in the cache's order: every array below covers the subset, and
+``sample_index`` / ``image_index`` / ``candidate_index`` map its rows back to
+the cache's (a targets file records the cache's sample rows). Nothing else
+of the cache is read: a test-split reduction reads only the candidates of
+the test images.
+
 Statistics file (HDF5, written by :func:`write_stats`): root attributes
 ``format = "qmsr-stats"``, ``version = 1``, ``experts``, ``cache`` (absolute
 path of the cache it was reduced from, where the unit Raw and text features
-for the router stay reachable); datasets ``stats/gram`` float64
-[n_candidates, K+1, K+1], ``stats/a`` float64 [n_pairs, K+1], and copies of
-the cache's index datasets (``images/candidate_offsets``, ``samples/image``,
+for the router stay reachable), ``split`` (``"all"``: every sample; a split
+name: that split only, refused for any other), and the cache's identity
+``cache_size``, ``cache_mtime_ns`` and ``cache_fingerprint``
+(:func:`cache_identity`); datasets ``stats/gram`` float64
+[n_candidates, K+1, K+1], ``stats/a`` float64 [n_pairs, K+1], copies of the
+cache's index datasets (``images/candidate_offsets``, ``samples/image``,
 ``samples/query``, ``samples/iou_offsets``, ``samples/iou``,
-``samples/split``, ``samples/source``, ``queries/label``).
+``samples/split``, ``samples/source``, ``queries/label``), restricted and
+renumbered for a split, and then ``samples/cache_index``,
+``images/cache_index``, ``candidates/cache_index`` (the cache's rows). Files
+written before the split and identity attributes hold every sample.
+
+A statistics file ``X.stats.h5`` beside a cache ``X.h5`` is used in place
+of a reduction when it was made from that very cache (same size,
+modification time and fingerprint); a stale one is rebuilt, with a one-line
+notice (:func:`load_stats`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
 import pathlib
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -39,10 +61,14 @@ from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
 from solvers.rowsum import row_dots
 
-__all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows", "candidate_gram", "image_dots"]
+__all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows",
+           "candidate_gram", "image_dots", "cache_identity", "sibling_stats", "stale_reason", "SPLITS"]
 
 STATS_FORMAT = "qmsr-stats"
 STATS_VERSION = 1
+
+#: The ``split`` arguments: one split, or ``"all"`` (every sample).
+SPLITS = ("test", "train", "val", "all")
 
 
 def unit_rows(x: np.ndarray) -> np.ndarray:
@@ -70,9 +96,46 @@ def ragged_rows(offsets: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.
     return rows, sub
 
 
+def _split_iv(split, *, allow_none=False):
+    if split is None and allow_none:
+        return None
+    if split not in SPLITS:
+        raise ValueError(f"`--split` must be one of {', '.join(SPLITS)}; found `{split}`")
+    return split
+
+
+@dataclass(frozen=True)
+class _Subset:
+    """Rows of a set of samples and of the images they use, and their renumbered index.
+
+    ``samples`` and ``images`` are sorted rows of the source; the subset's
+    image j is ``images[j]``, its candidates are ``cand_rows`` (offsets
+    ``cand_offsets``), its sample i is ``samples[i]`` with pairs
+    ``pair_rows`` (offsets ``iou_offsets``) and image ``sample_image[i]``.
+    """
+
+    samples: np.ndarray
+    images: np.ndarray
+    cand_rows: np.ndarray
+    cand_offsets: np.ndarray
+    pair_rows: np.ndarray
+    iou_offsets: np.ndarray
+    sample_image: np.ndarray
+
+
+def _subset(candidate_offsets, sample_image, iou_offsets, samples, images=None) -> _Subset:
+    """The subset of ``samples`` (sorted unique rows) and ``images`` (default: the images they use)."""
+    samples = np.asarray(samples, dtype=np.int64)
+    images = np.unique(sample_image[samples]) if images is None else np.asarray(images, dtype=np.int64)
+    cand_rows, cand_offsets = ragged_rows(candidate_offsets, images)
+    pair_rows, pair_offsets = ragged_rows(iou_offsets, samples)
+    local = np.searchsorted(images, sample_image[samples]).astype(np.int64)
+    return _Subset(samples, images, cand_rows, cand_offsets, pair_rows, pair_offsets, local)
+
+
 @dataclass(frozen=True, eq=False)
 class Stats:
-    """Sufficient statistics of every sample of a cache (float64).
+    """Sufficient statistics of the samples of a cache (float64).
 
     Attributes
     ----------
@@ -84,9 +147,21 @@ class Stats:
         Dots of each pair's unit features with its sample's unit text feature.
     candidate_offsets, sample_image, sample_query, iou_offsets, iou, split,
     source, query_labels
-        The cache's index datasets (see ``docs/cache-format.md``).
+        The cache's index datasets (see ``docs/cache-format.md``); for
+        statistics of a split, restricted to its samples and the images they
+        use, renumbered (``sample_query`` and ``query_labels`` keep the
+        cache's query rows).
     cache_path : pathlib.Path or None
         The cache the statistics were reduced from (for features).
+    scope : str
+        ``"all"`` (every sample of the cache) or the one split they hold;
+        :meth:`select` refuses any other split.
+    sample_index, image_index, candidate_index : ndarray of int64 or None
+        The cache's row of each sample, image and candidate (None: the
+        statistics hold every row, in the cache's order).
+    cache_identity : dict or None
+        The cache's ``size``, ``mtime_ns`` and ``fingerprint`` at reduction
+        (:func:`cache_identity`; None in files written before it).
     """
 
     experts: tuple[str, ...]
@@ -103,6 +178,11 @@ class Stats:
     cache_path: pathlib.Path | None = None
     timings: dict = field(default_factory=dict, repr=False)
     _pair_candidate: list = field(default_factory=list, repr=False)
+    scope: str = "all"
+    sample_index: np.ndarray | None = None
+    image_index: np.ndarray | None = None
+    candidate_index: np.ndarray | None = None
+    cache_identity: dict | None = None
 
     @property
     def K(self) -> int:
@@ -122,8 +202,18 @@ class Stats:
             self._pair_candidate.append(np.arange(self.iou.shape[0], dtype=np.int64) + shift)
         return self._pair_candidate[0]
 
+    def covers(self, split: str) -> bool:
+        """Whether these statistics hold every sample of ``split``."""
+        return self.scope == "all" or split == self.scope
+
     def select(self, split: str) -> np.ndarray:
-        """Sample rows of ``split`` (``"all"`` for every sample)."""
+        """Sample rows of ``split`` (``"all"`` for every sample).
+
+        Statistics of one split (``scope``) refuse every other split.
+        """
+        _split_iv(split)
+        if not self.covers(split):
+            raise _ScopeError(_scope_refusal(self.scope, split, self.cache_path and f"this Stats object (of {self.cache_path})"))
         if split == "all":
             return np.arange(self.n_samples, dtype=np.int64)
         return np.flatnonzero(self.split == split).astype(np.int64)
@@ -131,6 +221,50 @@ class Stats:
     def pairs_of(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pair rows of ``samples`` (concatenated in sample order) and their offsets."""
         return ragged_rows(self.iou_offsets, samples)
+
+    def cache_samples(self, samples) -> np.ndarray:
+        """The cache's sample rows of ``samples`` (rows of these statistics)."""
+        samples = np.asarray(samples, dtype=np.int64)
+        return samples.copy() if self.sample_index is None else self.sample_index[samples]
+
+    def restrict(self, split: str) -> "Stats":
+        """These statistics restricted to ``split``: the same numbers, bit for bit, for fewer rows."""
+        _split_iv(split)
+        if not self.covers(split):
+            raise _ScopeError(_scope_refusal(self.scope, split))
+        if split == self.scope:
+            return self
+        sub = _subset(self.candidate_offsets, self.sample_image, self.iou_offsets, self.select(split))
+        return Stats(experts=self.experts, gram=self.gram[sub.cand_rows], a=self.a[sub.pair_rows],
+                     cache_path=self.cache_path, timings=dict(self.timings), cache_identity=self.cache_identity,
+                     **_subset_index(sub, split, self.sample_query, self.iou, self.split, self.source,
+                                     self.query_labels, _compose(self.sample_index, sub.samples),
+                                     _compose(self.image_index, sub.images),
+                                     _compose(self.candidate_index, sub.cand_rows)))
+
+
+def _compose(index, rows):
+    return rows.copy() if index is None else index[rows]
+
+
+def _subset_index(sub: _Subset, scope, sample_query, iou, split, source, query_labels,
+                  sample_index, image_index, candidate_index) -> dict:
+    """The index fields of :class:`Stats` for the subset ``sub`` of the given source arrays."""
+    return dict(candidate_offsets=sub.cand_offsets, sample_image=sub.sample_image,
+                sample_query=np.asarray(sample_query)[sub.samples], iou_offsets=sub.iou_offsets,
+                iou=np.asarray(iou)[sub.pair_rows], split=np.asarray(split)[sub.samples],
+                source=np.asarray(source)[sub.samples], query_labels=np.array(query_labels),
+                scope=scope, sample_index=sample_index, image_index=image_index, candidate_index=candidate_index)
+
+
+class _ScopeError(ValueError):
+    """Statistics of one split asked for another (one line)."""
+
+
+def _scope_refusal(scope, split, what=None) -> str:
+    what = what or "this Stats object"
+    return (f"`--split`: {what} holds split '{scope}' only (reduced with `--split {scope}`) and cannot "
+            f"answer split '{split}'; pass the feature cache, or statistics of every sample")
 
 
 def candidate_gram(raw: np.ndarray, experts: np.ndarray):
@@ -209,52 +343,103 @@ def image_dots(v, norm, r0: int, r1: int, text_unit: np.ndarray) -> np.ndarray:
     return dots / np.asarray(norm[r0:r1])[:, :, None]
 
 
-def reduce_cache(path, *, max_candidates: int = 4096, n_jobs: int = 1, progress: bool = False) -> Stats:
+def _image_chunks(offsets: np.ndarray, max_candidates: int):
+    """Consecutive image ranges ``(j0, j1)`` of at most ``max_candidates`` candidates (an image larger is alone)."""
+    n = offsets.shape[0] - 1
+    i = 0
+    while i < n:
+        j = int(np.searchsorted(offsets, offsets[i] + max_candidates, side="right")) - 1
+        j = max(j, i + 1)
+        yield i, j
+        i = j
+
+
+def _read_images(cache, images: np.ndarray):
+    """Raw and expert features (as stored) of the candidates of ``images`` (sorted), one read per run of images."""
+    offs = cache.candidate_offsets
+    cuts = np.flatnonzero(np.diff(images) != 1) + 1
+    parts = [cache.read_candidates(int(offs[run[0]]), int(offs[run[-1] + 1]), dtype=None)
+             for run in np.split(images, cuts) if run.size]
+    if len(parts) == 1:
+        return parts[0]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int = 1,
+                 progress: bool = False) -> Stats:
     """Reduce a v1 cache to its sufficient statistics, streaming over images.
 
-    Memory is bounded by ``max_candidates`` feature rows (in float64) at a
-    time. An image shared by several queries is reduced once (its Gram), and
-    its dot products with all its queries' texts come from one product.
-    ``n_jobs`` threads reduce chunks in parallel (reads are serialised); each
-    chunk fills its own rows, so the result does not depend on ``n_jobs``.
+    Parameters
+    ----------
+    path : path-like
+        A v1 feature cache.
+    split : {"all", "test", "train", "val"}
+        ``"all"``: every sample and image. A split: only its samples, and
+        only the candidates of the images they use are read (the features
+        of other images are neither read nor validated); the result holds
+        that subset (``Stats.scope``), with the same numbers, bit for bit,
+        as the full reduction's rows of it.
+    max_candidates : int
+        Memory bound: feature rows (in float64) reduced at a time.
+    n_jobs : int
+        Threads reducing chunks in parallel (reads are serialised); each
+        chunk fills its own rows, so the result does not depend on it.
+
+    An image shared by several queries is reduced once (its Gram), and its
+    dot products with all its queries' texts come from one product. Every
+    value depends only on its own candidate's (and text's) features, summed
+    in a fixed order (:func:`candidate_gram`, :func:`image_dots`), so a
+    subset's numbers equal the full reduction's.
     """
+    split = _split_iv(split)
     with open_cache(path) as cache:
-        K, n_pairs = cache.K, cache.n_pairs
-        gram = np.empty((cache.n_candidates, K + 1, K + 1), dtype=np.float64)
-        a = np.empty((n_pairs, K + 1), dtype=np.float64)
-        by_image = np.argsort(cache.sample_image, kind="stable")
-        image_sorted = cache.sample_image[by_image]
-        chunks = list(cache.iter_image_chunks(max_candidates=max_candidates))
-        bar = progress_bar(total=cache.n_candidates, desc="reduce", unit="cand", enable=progress)
+        identity = cache_identity(path)
+        K = cache.K
+        if split == "all":
+            samples = np.arange(cache.n_samples, dtype=np.int64)
+            sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples,
+                          np.arange(cache.n_images, dtype=np.int64))
+        else:
+            samples = np.flatnonzero(cache.split == split).astype(np.int64)
+            if samples.size == 0:
+                raise ValueError(f"`--split`: split '{split}' has no samples in {path}")
+            sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples)
+        query = cache.sample_query[samples]
+        gram = np.empty((sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
+        a = np.empty((sub.pair_rows.shape[0], K + 1), dtype=np.float64)
+        by_image = np.argsort(sub.sample_image, kind="stable")
+        image_sorted = sub.sample_image[by_image]
+        chunks = list(_image_chunks(sub.cand_offsets, max_candidates))
+        bar = progress_bar(total=int(sub.cand_offsets[-1]), desc="reduce", unit="cand", enable=progress)
         t_start = time.perf_counter()
         read_lock = threading.Lock()
 
         def reduce_chunk(bounds):
-            i0, i1 = bounds
-            c0, c1 = int(cache.candidate_offsets[i0]), int(cache.candidate_offsets[i1])
+            j0, j1 = bounds
+            c0, c1 = int(sub.cand_offsets[j0]), int(sub.cand_offsets[j1])
             t0 = time.perf_counter()
-            lo, hi = np.searchsorted(image_sorted, [i0, i1])
-            samples = by_image[lo:hi]
-            queries = np.unique(cache.sample_query[samples])
+            lo, hi = np.searchsorted(image_sorted, [j0, j1])
+            rows = by_image[lo:hi]  # this chunk's samples (rows of the subset), sorted by image
+            queries = np.unique(query[rows])
             with read_lock:  # HDF5 reads are serialised; the arithmetic below runs in parallel
-                raw, experts = cache.read_candidates(c0, c1, dtype=None)
-                text = cache.read_text(queries) if samples.size else None
+                raw, experts = _read_images(cache, sub.images[j0:j1])
+                text = cache.read_text(queries) if rows.size else None
             t_read = time.perf_counter() - t0
             gram[c0:c1], v, norm = candidate_gram(raw, experts)
             del raw, experts
-            if samples.size:
+            if rows.size:
                 text = unit_rows(text)
-                qpos = np.searchsorted(queries, cache.sample_query[samples])
-                images = cache.sample_image[samples]
-                # samples are sorted by image: one product per image with all its queries
+                qpos = np.searchsorted(queries, query[rows])
+                images = sub.sample_image[rows]
+                # one product per image with all its queries
                 cuts = np.flatnonzero(np.diff(images)) + 1
-                for grp in np.split(np.arange(samples.size), cuts):
+                for grp in np.split(np.arange(rows.size), cuts):
                     img = images[grp[0]]
-                    r0 = cache.candidate_offsets[img] - c0
-                    r1 = cache.candidate_offsets[img + 1] - c0
+                    r0 = sub.cand_offsets[img] - c0
+                    r1 = sub.cand_offsets[img + 1] - c0
                     dots = image_dots(v, norm, r0, r1, text[qpos[grp]])
-                    for j, s in enumerate(samples[grp]):
-                        a[cache.iou_offsets[s]:cache.iou_offsets[s + 1]] = dots[:, :, j]
+                    for j, s in enumerate(rows[grp]):
+                        a[sub.iou_offsets[s]:sub.iou_offsets[s + 1]] = dots[:, :, j]
             return c1 - c0, t_read
 
         t_read = 0.0
@@ -264,26 +449,122 @@ def reduce_cache(path, *, max_candidates: int = 4096, n_jobs: int = 1, progress:
                 t_read += t
                 bar.update(n_done)
         bar.close()
-        # every text row must be valid, also those no sample uses (the format's rule)
-        unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
-        for r in range(0, unused.size, 4096):
-            cache.read_text(unused[r:r + 4096])
-        return Stats(
-            experts=tuple(cache.experts),
-            gram=gram,
-            a=a,
-            candidate_offsets=cache.candidate_offsets.copy(),
-            sample_image=cache.sample_image.copy(),
-            sample_query=cache.sample_query.copy(),
-            iou_offsets=cache.iou_offsets.copy(),
-            iou=cache.iou.copy(),
-            split=cache.split.copy(),
-            source=cache.source.copy(),
-            query_labels=cache.query_labels.copy(),
-            cache_path=pathlib.Path(path).resolve(),
-            timings={"read": t_read, "reduce": time.perf_counter() - t_start - t_read},
-        )
+        if split == "all":
+            # every text row must be valid, also those no sample uses (the format's rule)
+            unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
+            for r in range(0, unused.size, 4096):
+                cache.read_text(unused[r:r + 4096])
+            index = dict(candidate_offsets=cache.candidate_offsets.copy(), sample_image=cache.sample_image.copy(),
+                         sample_query=cache.sample_query.copy(), iou_offsets=cache.iou_offsets.copy(),
+                         iou=cache.iou.copy(), split=cache.split.copy(), source=cache.source.copy(),
+                         query_labels=cache.query_labels.copy())
+        else:
+            index = _subset_index(sub, split, cache.sample_query, cache.iou, cache.split, cache.source,
+                                  cache.query_labels, sub.samples, sub.images, sub.cand_rows)
+        return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=pathlib.Path(path).resolve(),
+                     timings={"read": t_read, "reduce": time.perf_counter() - t_start - t_read},
+                     cache_identity=identity, **index)
 
+
+# -- the cache's identity
+
+#: Datasets whose contents enter the fingerprint (the index, labels and splits the statistics copy).
+_FINGERPRINT_DATA = ("images/candidate_offsets", "samples/image", "samples/query", "samples/iou_offsets",
+                     "samples/iou", "samples/split", "samples/source", "queries/label")
+#: Datasets whose shape and dtype enter the fingerprint (the features: too large to hash).
+_FINGERPRINT_SHAPE = ("candidates/raw", "candidates/experts", "queries/text", "images/id")
+
+
+def _canonical(value) -> bytes:
+    """Bytes of an attribute or dataset value, the same for the same content however h5py returns strings."""
+    arr = np.asarray(value)
+    if arr.dtype.kind in "OSU":
+        items = [v.decode("utf-8", "surrogateescape") if isinstance(v, bytes) else str(v) for v in arr.ravel().tolist()]
+        return f"str{arr.shape}:".encode() + "\x1f".join(items).encode("utf-8", "surrogateescape")
+    arr = np.ascontiguousarray(arr)
+    return f"{arr.dtype.str}{arr.shape}:".encode() + arr.tobytes()
+
+
+def cache_identity(path) -> dict:
+    """``{"size", "mtime_ns", "fingerprint"}`` of the file ``path``, to tell whether statistics were made from it.
+
+    The fingerprint is a SHA-256 of the root attributes, the index datasets
+    (offsets, sample images and queries, IoU, splits, sources, labels) and
+    the features' shapes and dtypes: cheap (the features are not read) and
+    independent of where the file lies. It is ``""`` when the file cannot
+    be read as HDF5 (never equal to a recorded one).
+    """
+    path = pathlib.Path(path)
+    st = os.stat(path)
+    h = hashlib.sha256()
+    try:
+        with h5py.File(path, "r") as f:
+            for name in sorted(f.attrs):
+                h.update(name.encode() + b"=" + _canonical(f.attrs[name]) + b"\n")
+            for name in _FINGERPRINT_DATA + _FINGERPRINT_SHAPE:
+                obj = f.get(name)
+                if not isinstance(obj, h5py.Dataset):
+                    h.update(f"{name}: none\n".encode())
+                    continue
+                h.update(f"{name}: {obj.shape} {obj.dtype.str}\n".encode())
+                if name in _FINGERPRINT_DATA:
+                    h.update(_canonical(obj[()]) + b"\n")
+        fingerprint = h.hexdigest()
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError):
+        fingerprint = ""
+    return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "fingerprint": fingerprint}
+
+
+_IDENTITY_ATTRS = {"size": "cache_size", "mtime_ns": "cache_mtime_ns", "fingerprint": "cache_fingerprint"}
+_IDENTITY_WORDS = {"fingerprint": "content", "size": "size", "mtime_ns": "modification time"}
+
+
+def _identity_diff(recorded: dict | None, cache) -> str | None:
+    """What differs between a recorded identity and the cache's now, as a phrase (None: nothing)."""
+    if recorded is None:
+        return f"it records no identity of its cache {cache} (an older version wrote it)"
+    now = cache_identity(cache)
+    diffs = [word for key, word in _IDENTITY_WORDS.items() if recorded.get(key) != now[key]]
+    return f"{cache} changed since it was reduced ({', '.join(diffs)})" if diffs else None
+
+
+def sibling_stats(cache) -> pathlib.Path:
+    """The statistics file beside a cache: ``X.stats.h5`` for ``X.h5``."""
+    cache = pathlib.Path(cache)
+    return cache.with_name(cache.stem + ".stats.h5")
+
+
+def _header(path) -> dict:
+    """The root attributes of a statistics file that say what it holds and where it came from."""
+    with h5py.File(path, "r") as f:
+        return _header_of(f)
+
+
+def _header_of(f) -> dict:
+    attrs = {k: f.attrs[k] for k in ("format", "split", "cache", *_IDENTITY_ATTRS.values()) if k in f.attrs}
+    out = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in attrs.items()}
+    out["split"] = str(out.get("split", "all"))
+    out["cache"] = str(out.get("cache", ""))
+    if all(a in out for a in _IDENTITY_ATTRS.values()):
+        out["identity"] = {"size": int(out["cache_size"]), "mtime_ns": int(out["cache_mtime_ns"]),
+                           "fingerprint": str(out["cache_fingerprint"])}
+    else:
+        out["identity"] = None
+    return out
+
+
+def stale_reason(stats_path, cache) -> str | None:
+    """Why the statistics file ``stats_path`` was not made from ``cache`` as it is now (None: it was)."""
+    try:
+        head = _header(stats_path)
+    except (OSError, KeyError, ValueError, TypeError):
+        return "it is not a readable statistics file"
+    if head.get("format") != STATS_FORMAT:
+        return "it is not a statistics file"
+    return _identity_diff(head["identity"], cache)
+
+
+# -- statistics files
 
 _INDEX = {
     "images/candidate_offsets": "candidate_offsets",
@@ -293,6 +574,8 @@ _INDEX = {
     "samples/iou": "iou",
 }
 _STRINGS = {"samples/split": "split", "samples/source": "source", "queries/label": "query_labels"}
+_CACHE_INDEX = {"samples/cache_index": "sample_index", "images/cache_index": "image_index",
+                "candidates/cache_index": "candidate_index"}
 
 
 def write_stats(stats: Stats, out) -> pathlib.Path:
@@ -306,40 +589,86 @@ def write_stats(stats: Stats, out) -> pathlib.Path:
             f.attrs["version"] = STATS_VERSION
             f.attrs["experts"] = np.array(stats.experts, dtype=h5py.string_dtype())
             f.attrs["cache"] = str(stats.cache_path) if stats.cache_path else ""
+            f.attrs["split"] = stats.scope
+            if stats.cache_identity is not None:
+                for key, attr in _IDENTITY_ATTRS.items():
+                    f.attrs[attr] = stats.cache_identity[key]
             f.create_dataset("stats/gram", data=stats.gram, chunks=True, compression="gzip", compression_opts=1)
             f.create_dataset("stats/a", data=stats.a, chunks=True, compression="gzip", compression_opts=1)
             for name, attr in _INDEX.items():
                 f.create_dataset(name, data=getattr(stats, attr))
             for name, attr in _STRINGS.items():
                 f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=object), dtype=h5py.string_dtype())
+            for name, attr in _CACHE_INDEX.items():
+                if getattr(stats, attr) is not None:
+                    f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=np.int64))
     return out
 
 
-def read_stats(path) -> Stats:
-    """Read a statistics file written by :func:`write_stats`."""
+def _take_rows(ds, rows: np.ndarray, *, slab: int = 1 << 16) -> np.ndarray:
+    """``ds[rows]`` for sorted ``rows``, reading only slabs of at most ``slab`` rows that hold some of them."""
+    out = np.empty((rows.shape[0],) + ds.shape[1:], dtype=ds.dtype)
+    i = 0
+    while i < rows.shape[0]:
+        lo = int(rows[i])
+        j = int(np.searchsorted(rows, lo + slab, side="left"))
+        hi = int(rows[j - 1]) + 1
+        out[i:j] = ds[lo:hi][rows[i:j] - lo]
+        i = j
+    return out
+
+
+def read_stats(path, *, split: str | None = None) -> Stats:
+    """Read a statistics file written by :func:`write_stats`.
+
+    ``split`` (default: whatever the file holds) reads only that split's
+    rows of a file of every sample; a file of one split refuses any other
+    (``ValueError``, one line).
+    """
     path = pathlib.Path(path)
+    split = _split_iv(split, allow_none=True)
     try:
         with h5py.File(path, "r") as f:
             if f.attrs.get("format") != STATS_FORMAT:
                 raise CacheError("not a qmsr-stats file", path=path, dataset="format")
             if int(f.attrs.get("version", -1)) != STATS_VERSION:
                 raise CacheError(f"unsupported version {f.attrs.get('version')!r} (expected 1)", path=path, dataset="version")
+            head = _header_of(f)
+            scope = head["split"]
+            if scope not in SPLITS:
+                raise CacheError(f"expected one of {', '.join(SPLITS)}, found {scope!r}", path=path, attribute="split")
+            if split is not None and not (scope == "all" or split == scope):
+                raise _ScopeError(_scope_refusal(scope, split, f"statistics file {path}"))
             experts = tuple(str(e) for e in f.attrs["experts"])
             kw = {attr: f[name][()] for name, attr in _INDEX.items()}
             for name, attr in _STRINGS.items():
                 kw[attr] = np.array([s.decode() if isinstance(s, bytes) else str(s) for s in f[name][()]], dtype=object)
-            gram, a = f["stats/gram"][()], f["stats/a"][()]
-            cache = str(f.attrs.get("cache", ""))
-    except CacheError:
+            for name, attr in _CACHE_INDEX.items():
+                kw[attr] = f[name][()] if name in f else None
+            expected = (kw["candidate_offsets"][-1], len(experts) + 1, len(experts) + 1)
+            if f["stats/gram"].shape != expected:
+                raise CacheError(f"shape {f['stats/gram'].shape} does not match the index datasets {expected}",
+                                 path=path, dataset="stats/gram")
+            if f["stats/a"].shape != (kw["iou"].shape[0], len(experts) + 1):
+                raise CacheError(f"shape {f['stats/a'].shape} does not match `samples/iou`", path=path, dataset="stats/a")
+            if split is None or split == "all" or scope == split:
+                gram, a = f["stats/gram"][()], f["stats/a"][()]
+            else:  # a split of a file of every sample: read only its rows
+                rows = np.flatnonzero(kw["split"] == split).astype(np.int64)
+                sub = _subset(kw["candidate_offsets"], kw["sample_image"], kw["iou_offsets"], rows)
+                gram, a = _take_rows(f["stats/gram"], sub.cand_rows), _take_rows(f["stats/a"], sub.pair_rows)
+                kw = _subset_index(sub, split, kw["sample_query"], kw["iou"], kw["split"], kw["source"],
+                                   kw["query_labels"], _compose(kw["sample_index"], sub.samples),
+                                   _compose(kw["image_index"], sub.images), _compose(kw["candidate_index"], sub.cand_rows))
+                scope = split
+            kw["scope"] = scope
+    except (CacheError, _ScopeError):
         raise
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, TypeError) as exc:
         raise CacheError(f"unreadable statistics file ({type(exc).__name__}: {exc})".replace("\n", " "), path=path) from None
-    expected = (kw["candidate_offsets"][-1], len(experts) + 1, len(experts) + 1)
-    if gram.shape != expected:
-        raise CacheError(f"shape {gram.shape} does not match the index datasets {expected}", path=path, dataset="stats/gram")
-    if a.shape != (kw["iou"].shape[0], len(experts) + 1):
-        raise CacheError(f"shape {a.shape} does not match `samples/iou`", path=path, dataset="stats/a")
-    return Stats(experts=experts, gram=gram, a=a, cache_path=pathlib.Path(cache) if cache else None, **kw)
+    cache = head["cache"]
+    return Stats(experts=experts, gram=gram, a=a, cache_path=pathlib.Path(cache) if cache else None,
+                 cache_identity=head["identity"], **kw)
 
 
 def file_format(path) -> str:
@@ -360,8 +689,90 @@ def file_format(path) -> str:
     return str(fmt)
 
 
-def load_stats(path, *, progress: bool = False) -> Stats:
-    """Statistics of ``path``: read a statistics file, or reduce a cache."""
+def _notice(text: str) -> None:
+    print(f"qmsr-oracle: {text}", file=sys.stderr)
+
+
+def load_stats(path, *, split: str | None = None, progress: bool = False) -> Stats:
+    """Statistics of ``path`` for ``split``: read a statistics file, or reduce a cache.
+
+    Parameters
+    ----------
+    path : path-like
+        A v1 feature cache or a statistics file.
+    split : {"test", "train", "val", "all"} or None
+        The samples asked for; None: every sample (``"all"``). The result
+        may hold only these (``Stats.scope``): a cache is reduced for them
+        alone, and only their rows of a statistics file are read.
+
+    A statistics file is refused (``ValueError``, one line) when it holds
+    one split and another is asked, or when the cache it records is there
+    but changed since (size, modification time or fingerprint,
+    :func:`cache_identity`). For a cache ``X.h5``, the statistics file
+    ``X.stats.h5`` beside it is read instead of reducing when it was made
+    from that very cache and holds the split; a stale one is rebuilt
+    (same scope, rewritten in place) with a one-line notice on stderr.
+    """
+    split = _split_iv(split, allow_none=True)
+    want = split or "all"
+    path = pathlib.Path(path)
     if file_format(path) == STATS_FORMAT:
-        return read_stats(path)
-    return reduce_cache(path, progress=progress)
+        _refuse_stale(path)
+        return read_stats(path, split=split)
+    sib = sibling_stats(path)
+    if sib.is_file():
+        reason = stale_reason(sib, path)
+        scope = _scope_of(sib)
+        covers = scope == "all" or scope == want
+        if reason is None and covers:
+            st = read_stats(sib, split=split)
+            return _with_cache(st, path)
+        if reason is not None and covers:
+            return _rebuild(sib, path, scope, reason, split=split, progress=progress)
+    return reduce_cache(path, split=want, progress=progress)
+
+
+def _scope_of(stats_path) -> str | None:
+    try:
+        return _header(stats_path)["split"]
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+
+
+def _with_cache(stats: Stats, cache) -> Stats:
+    """``stats`` recording ``cache`` (where it lies now) as its cache."""
+    import dataclasses
+
+    return dataclasses.replace(stats, cache_path=pathlib.Path(cache).resolve(), _pair_candidate=[])
+
+
+def _rebuild(sib, cache, scope, reason, *, split, progress) -> Stats:
+    """Reduce ``cache`` for ``scope`` again and rewrite its stale statistics file ``sib`` (notice on stderr)."""
+    from qmsr_oracle._atomic import OutputError, check_out_file
+
+    try:
+        check_out_file(sib, what="the statistics file")
+        writable = None
+    except OutputError as exc:
+        writable = str(exc)
+    _notice(f"{sib} is stale: {reason}; "
+            + ("rebuilding it" if writable is None else f"reducing the cache instead ({writable})"))
+    stats = reduce_cache(cache, split=scope, progress=progress)
+    if writable is None:
+        write_stats(stats, sib)
+    return stats.restrict(split) if split is not None else stats
+
+
+def _refuse_stale(path) -> None:
+    """Refuse a statistics file whose recorded cache is there but changed since."""
+    try:
+        head = _header(path)
+    except (OSError, KeyError, ValueError, TypeError):
+        return  # read_stats says what is wrong with it
+    cache = head["cache"]
+    if head["identity"] is None or not cache or not pathlib.Path(cache).is_file():
+        return
+    reason = _identity_diff(head["identity"], cache)
+    if reason is not None:
+        raise ValueError(f"`--cache` {path} is stale: {reason}; pass the cache itself, "
+                         f"or rerun `qmsr-oracle reduce --cache {cache} --out {path}`")

@@ -164,7 +164,7 @@ def cmd_solve(args) -> int:
     src = _resolve_input(args)
     out = _check_out(args.out, src)
     t0 = time.perf_counter()
-    stats = load_stats(src, progress=_progress(args))
+    stats = load_stats(src, split=args.split, progress=_progress(args))  # only the split's rows
     t_read = time.perf_counter() - t0
     _check_split(stats, args.split, src)
     space = parse_space(args.space, stats.experts, experts=args.experts)
@@ -207,9 +207,11 @@ def cmd_reduce(args) -> int:
 
     out = _check_out(args.out, args.cache)
     t0 = time.perf_counter()
-    stats = reduce_cache(args.cache, progress=_progress(args))
+    stats = reduce_cache(args.cache, split=args.split, progress=_progress(args))
     write_stats(stats, out)
-    print(f"statistics of {stats.n_samples} samples written to {out} ({time.perf_counter() - t0:.2f} s)", file=sys.stderr)
+    what = "" if args.split == "all" else f" (split '{args.split}' only)"
+    print(f"statistics of {stats.n_samples} samples{what} written to {out} ({time.perf_counter() - t0:.2f} s)",
+          file=sys.stderr)
     return 0
 
 
@@ -374,6 +376,9 @@ def build_parser() -> argparse.ArgumentParser:
                "`solve` and `report` accept the result as --cache; `verify` needs the feature cache.")
     q.add_argument("--cache", required=True, help="v1 feature cache to reduce")
     q.add_argument("--out", required=True, help="statistics file to write (HDF5), replaced atomically")
+    q.add_argument("--split", default="all", choices=SPLITS,
+                   help="samples to reduce: one split (only its images are read; the file then answers that "
+                   "split only) or all")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_reduce)
 

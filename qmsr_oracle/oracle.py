@@ -86,7 +86,11 @@ class OracleRun:
         ``"exact"``, ``"surrogate"`` or ``"fixed"`` (a fixed space: nothing to solve).
     split : str
     samples : ndarray int64 [n]
-        Rows of the cache's samples.
+        Rows of the statistics' samples.
+    sample_index : ndarray int64 [n] or None
+        The cache's rows of those samples (they differ from ``samples`` for
+        statistics of one split, ``Stats.cache_samples``); what a targets
+        file records.
     pair_offsets : ndarray int64 [n+1]
         Sample i owns rows ``pair_offsets[i]:pair_offsets[i+1]`` of the pair arrays.
     weights : ndarray float64 [n_pairs, K]
@@ -150,6 +154,7 @@ class OracleRun:
     options: dict = field(default_factory=dict)
     n_uncertified: int = 0
     certified: np.ndarray | None = None
+    sample_index: np.ndarray | None = None
 
     @property
     def rho(self) -> np.ndarray:
@@ -195,9 +200,10 @@ class OracleRun:
 
 
 def _gather(stats, samples):
+    """The pair arrays of ``samples`` (rows of ``stats``), and the cache's rows of those samples."""
     rows, offsets = stats.pairs_of(samples)
     cand = stats.pair_candidate[rows]
-    return stats.gram[cand], stats.a[rows], stats.iou[rows], offsets
+    return stats.gram[cand], stats.a[rows], stats.iou[rows], offsets, stats.cache_samples(samples)
 
 
 def _tick(timings, key, t0):
@@ -387,7 +393,8 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
         Ignored for fixed spaces (``raw``, ``uniform``, ``fixed:NAME``).
     split : {"test", "train", "val", "all"}
     samples : array of int, optional
-        Explicit sample rows (overrides ``split``).
+        Explicit sample rows of ``stats`` (overrides ``split``; for statistics
+        of every sample, the cache's rows).
     """
     if solver not in SOLVERS:
         raise ValueError(f"`--solver`: unknown solver `{solver}`; choose one of {', '.join(sorted(SOLVERS))}")
@@ -398,7 +405,7 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
     rows = stats.select(split) if samples is None else np.asarray(samples, dtype=np.int64)
     timings: dict = {}
     t0 = time.perf_counter()
-    G, a, iou, offsets = _gather(stats, rows)
+    G, a, iou, offsets, cache_rows = _gather(stats, rows)
     _tick(timings, "gather", t0)
     if space.kind == "fixed":
         used = "fixed"
@@ -423,4 +430,4 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
                      samples=rows, pair_offsets=offsets, weights=out["weights"], scores=out["scores"], iou=iou,
                      ndcg=ndcg, bound=out["bound"], margin=out["margin"], summary=summary,
                      n_tight=out["n_tight"], n_degenerate=n_deg, timings=timings, options=dict(options, k=k),
-                     n_uncertified=n_unc, certified=certified)
+                     n_uncertified=n_unc, certified=certified, sample_index=cache_rows)

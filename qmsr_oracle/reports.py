@@ -70,9 +70,9 @@ def solvers_iv(solvers) -> list[str]:
 
 def _stats_iv(cache, split, progress):
     """Statistics of ``cache`` with at least one sample in ``split``."""
-    stats = load_stats(cache, progress=progress)
     if split not in ("test", "train", "val", "all"):
         raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
+    stats = load_stats(cache, split=split, progress=progress)  # only the split's rows are read
     if stats.select(split).size == 0:
         raise ValueError(f"`--split`: split '{split}' has no samples in {cache}")
     return stats

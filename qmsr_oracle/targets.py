@@ -66,6 +66,12 @@ def _q_of(weights: np.ndarray, rho: np.ndarray) -> np.ndarray:
     return q
 
 
+def _cache_rows(run) -> np.ndarray:
+    """The cache's sample rows of a run (its statistics may hold one split, renumbered)."""
+    index = getattr(run, "sample_index", None)
+    return run.samples if index is None else index
+
+
 def targets_of_run(run, *, cache_path=None) -> Targets:
     """Targets of an :class:`~qmsr_oracle.oracle.OracleRun`."""
     from qmsr_oracle.oracle import CERTIFY_TOL, SEPARATION_TOL
@@ -77,7 +83,7 @@ def targets_of_run(run, *, cache_path=None) -> Targets:
     if run.certified is not None:
         attrs.update(certify_tol=CERTIFY_TOL, n_certified=run.n_certified, n_bounded=run.n_bounded)
     return Targets(space=run.space.label, solver=run.solver, experts=tuple(run.space.experts),
-                   allowed=tuple(run.space.allowed), index=run.samples, ndcg=run.ndcg,
+                   allowed=tuple(run.space.allowed), index=_cache_rows(run), ndcg=run.ndcg,
                    bound=run.bound, offsets=run.pair_offsets, weights=run.weights, rho=rho,
                    q=_q_of(run.weights, rho), score=run.scores, attrs=attrs, certified=run.certified)
 
@@ -167,7 +173,7 @@ def distillation_targets(cache, *, space, solver="exact", experts=None, split="t
     from qmsr_oracle.oracle import solve_space
     from qmsr_oracle.spaces import parse_space
 
-    stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
+    stats = cache if isinstance(cache, Stats) else load_stats(cache, split=split, progress=progress)
     sp = parse_space(space, stats.experts, experts=experts)
     run = solve_space(stats, sp, solver=solver, split=split, n_jobs=n_jobs, progress=progress, **options)
     return targets_of_run(run, cache_path=stats.cache_path)
