@@ -35,9 +35,10 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 HEAVY = ("torch", "scipy", "scipy.special", "h5py", "numpy", "tqdm", "matplotlib")
-CHECK = ("import sys, qmsr_oracle.cli as c\n"
-         "try:\n    c.main(['--help'])\nexcept SystemExit:\n    pass\n"
-         "print('\\n' + repr((c.__file__, sorted(m for m in {heavy!r} if m in sys.modules))))")
+CHECK = ("import contextlib, io, sys, qmsr_oracle.cli as c\n"
+         "with contextlib.redirect_stdout(io.StringIO()):\n"
+         "    try:\n        c.main({argv!r})\n    except SystemExit:\n        pass\n"
+         "print(repr((c.__file__, sorted(m for m in {heavy!r} if m in sys.modules))))")
 
 
 def _env(tree: pathlib.Path, home: pathlib.Path) -> dict:
@@ -57,8 +58,16 @@ def _wall(cmd, *, env, cwd, runs: int) -> list[float]:
     return out
 
 
-def _import_times(tree, env) -> tuple[float, dict]:
-    """Total import seconds of ``--help`` (top-level modules' cumulative) and per heavy package."""
+def _import_times(tree, env, runs: int) -> tuple[float, dict]:
+    """Median over ``runs`` of the import seconds of ``--help`` (all, and per heavy package)."""
+    samples = [_import_time(tree, env) for _ in range(runs)]
+    total = statistics.median(t for t, _ in samples)
+    per = {m: statistics.median(p[m] for _, p in samples) for m in samples[0][1]}
+    return total, per
+
+
+def _import_time(tree, env) -> tuple[float, dict]:
+    """Import seconds of one ``--help`` (top-level modules' cumulative) and per heavy package."""
     err = subprocess.run([sys.executable, "-X", "importtime", "-m", "qmsr_oracle.cli", "--help"],
                          env=env, cwd=tree, check=True, capture_output=True, text=True).stderr
     total, per = 0.0, {}
@@ -75,9 +84,10 @@ def _import_times(tree, env) -> tuple[float, dict]:
     return total, per
 
 
-def _loaded(tree, env) -> tuple[str, list[str]]:
-    out = subprocess.run([sys.executable, "-c", CHECK.format(heavy=HEAVY)], env=env, cwd=tree, check=True,
-                         capture_output=True, text=True).stdout
+def _loaded(tree, env, argv) -> tuple[str, list[str]]:
+    """Where ``qmsr_oracle.cli`` came from, and the heavy modules loaded after ``main(argv)``."""
+    out = subprocess.run([sys.executable, "-c", CHECK.format(argv=list(argv), heavy=HEAVY)], env=env, cwd=tree,
+                         check=True, capture_output=True, text=True).stdout
     return eval(out.strip().splitlines()[-1])  # noqa: S307 - our own repr
 
 
@@ -123,16 +133,17 @@ def main(argv=None) -> int:
         rows, answers = [], {}
         for label, tree in trees.items():
             env = _env(tree, home)
-            where, loaded = _loaded(tree, env)
+            where, loaded = _loaded(tree, env, ["--help"])
+            loaded_solve = _loaded(tree, env, solve[3:])[1]
             if not pathlib.Path(where).resolve().is_relative_to(tree.resolve()):
                 raise SystemExit(f"{label}: imported {where}, not the tree {tree}")
             help_t = _wall([sys.executable, "-m", "qmsr_oracle.cli", "--help"], env=env, cwd=tree, runs=args.runs)
-            imp, per = _import_times(tree, env)
+            imp, per = _import_times(tree, env, args.runs)
             solve_t = _wall(solve, env=env, cwd=tree, runs=args.runs)
             out = json.loads(subprocess.run(solve, env=env, cwd=tree, check=True, capture_output=True,
                                             text=True).stdout)
             answers[label] = (out["n_samples"], out["metrics"])
-            rows.append((label, help_t, imp, per, loaded, solve_t))
+            rows.append((label, help_t, imp, per, loaded, solve_t, loaded_solve))
         first = next(iter(answers.values()))
         if any(v != first for v in answers.values()):
             raise SystemExit(f"the trees disagree on the tiny solve: {answers}")
@@ -148,17 +159,20 @@ def main(argv=None) -> int:
         f"`python -c pass` {_stats(bare_t)}.",
         "",
         "| tree | `--help` | import time of `--help` | heavy modules after `--help` | "
-        "`solve --space single` (tiny cache, whole process) |",
-        "|---|---|---|---|---|",
+        "`solve --space single` (tiny cache, whole process) | heavy modules after the solve |",
+        "|---|---|---|---|---|---|",
     ]
-    for label, help_t, imp, per, loaded, solve_t in rows:
-        heavy = ", ".join(f"{m} {per[m]:.2f}" if m in per else m for m in loaded) or "none"
-        lines.append(f"| {label} | {_stats(help_t)} | {imp:.3f} | {heavy} | {_stats(solve_t)} |")
+    for label, help_t, imp, per, loaded, solve_t, loaded_solve in rows:
+        heavy = ", ".join(f"{m} ({per[m]:.2f})" if m in per else m for m in loaded) or "none"
+        lines.append(f"| {label} | {_stats(help_t)} | {imp:.3f} | {heavy} | {_stats(solve_t)} | "
+                     f"{', '.join(loaded_solve) or 'none'} |")
     n, metrics = first
     lines += ["", f"Answer checked: every tree's tiny solve gives the same {n} samples and metrics, bit for bit "
               f"(NDCG@10 {metrics['ndcg@10']!r}).", "",
-              "Import times are `python -X importtime -m qmsr_oracle.cli --help`: the sum of the top-level "
-              "modules' cumulative times, and a heavy package's cumulative time where it is first imported.",
+              "Import times are `python -X importtime -m qmsr_oracle.cli --help` (median of the runs): the sum "
+              "of the top-level "
+              "modules' cumulative times, and (in brackets) a heavy package's cumulative time where it is first "
+              "imported.",
               "", f"Command: `python -m benchmarks.startup --runs {args.runs}"
               + (f" --before {args.before}`" if args.before else "`"), ""]
     text = "\n".join(lines)

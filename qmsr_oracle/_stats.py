@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 import h5py
 import numpy as np
 
+from qmsr_oracle._ragged import ragged_rows
 from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
 from solvers.rowsum import row_dots
@@ -75,25 +76,6 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
     """l2-normalise the last axis in float64 (rows are known to be non-zero)."""
     x = np.asarray(x, dtype=np.float64)
     return x / np.sqrt(row_dots(x, x))[..., None]
-
-
-def ragged_rows(offsets: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of the ragged groups ``index`` (group i owns ``offsets[i]:offsets[i+1]``).
-
-    Returns ``(rows, sub)``: the groups' rows concatenated in the order of
-    ``index``, and their offsets in that concatenation (``sub[0] = 0``).
-
-    >>> rows, sub = ragged_rows(np.array([0, 2, 2, 5]), np.array([2, 0]))
-    >>> rows.tolist(), sub.tolist()
-    ([2, 3, 4, 0, 1], [0, 3, 5])
-    """
-    offsets = np.asarray(offsets, dtype=np.int64)
-    index = np.asarray(index, dtype=np.int64)
-    counts = offsets[index + 1] - offsets[index]
-    sub = np.zeros(index.shape[0] + 1, dtype=np.int64)
-    np.cumsum(counts, out=sub[1:])
-    rows = np.arange(sub[-1], dtype=np.int64) + np.repeat(offsets[index] - sub[:-1], counts)
-    return rows, sub
 
 
 def _split_iv(split, *, allow_none=False):

@@ -26,8 +26,6 @@ import pathlib
 import sys
 import time
 
-import numpy as np
-
 from qmsr_oracle._jsonutil import clean_json
 
 __all__ = ["main", "build_parser"]
@@ -434,7 +432,6 @@ def _stdout_gone() -> int:
 def main(argv=None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 verify failed, 2 bad input)."""
     from qmsr_oracle._atomic import OutputError
-    from qmsr_oracle.cache import CacheError
 
     try:
         args = build_parser().parse_args(argv)
@@ -446,6 +443,8 @@ def main(argv=None) -> int:
         except BrokenPipeError:
             return _stdout_gone()
         raise
+    from qmsr_oracle.cache import CacheError  # h5py: not needed for `--help` or an argument error
+
     try:
         code = args.func(args)
         sys.stdout.flush()

@@ -51,7 +51,6 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from scipy.special import gammaln
 
 from solvers.dcg import discounts as _position_discounts
 
@@ -217,8 +216,12 @@ def _recall(rk: _Ranked, iou: np.ndarray, k: int, threshold: float) -> np.ndarra
     c_s, m_s, j_s = c[straddle], hits[straddle], k - p[straddle]
     possible = c_s - m_s >= j_s
     miss = np.zeros(c_s.size)
-    a, m, j = c_s[possible], m_s[possible], j_s[possible]
-    miss[possible] = np.exp((gammaln(a - m + 1) - gammaln(a + 1)) + (gammaln(a - j + 1) - gammaln(a - m - j + 1)))
+    if possible.any():
+        # a tie group straddling the cut-off (rare with real scores): scipy only then, off the start-up path
+        from scipy.special import gammaln
+
+        a, m, j = c_s[possible], m_s[possible], j_s[possible]
+        miss[possible] = np.exp((gammaln(a - m + 1) - gammaln(a + 1)) + (gammaln(a - j + 1) - gammaln(a - m - j + 1)))
     miss_straddle = np.ones(rk.n_samples)
     miss_straddle[rk.g_seg[straddle]] = miss
     out = np.where(hit_inside, 1.0, 1.0 - miss_straddle)
