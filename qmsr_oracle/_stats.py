@@ -704,7 +704,7 @@ def load_stats(path, *, split: str | None = None, progress: bool = False) -> Sta
     sib = sibling_stats(path)
     if sib.is_file():
         reason = stale_reason(sib, path)
-        scope = _scope_of(sib)
+        scope = _scope_of(sib) or "all"  # an unreadable one is rebuilt whole
         covers = scope == "all" or scope == want
         if reason is None and covers:
             st = read_stats(sib, split=split)
@@ -741,7 +741,10 @@ def _rebuild(sib, cache, scope, reason, *, split, progress) -> Stats:
             + ("rebuilding it" if writable is None else f"reducing the cache instead ({writable})"))
     stats = reduce_cache(cache, split=scope, progress=progress)
     if writable is None:
-        write_stats(stats, sib)
+        try:
+            write_stats(stats, sib)
+        except OutputError as exc:  # e.g. the disk filled up: the statistics in memory still answer
+            _notice(f"could not rewrite {sib} ({exc}); continuing with the statistics reduced now")
     return stats.restrict(split) if split is not None else stats
 
 

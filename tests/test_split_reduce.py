@@ -256,6 +256,16 @@ def test_touched_cache_and_statistics_without_identity_are_stale(cache, capsys):
     assert stale_reason(sib, path) is None
 
 
+def test_unreadable_sibling_is_rebuilt(cache, capsys):
+    path, _ = cache
+    sib = sibling_stats(path)
+    sib.write_bytes(b"not an HDF5 file")
+    code, out, err = _run(capsys, "solve", "--cache", path, "--space", "raw", "--split", "val", "--json", "--quiet")
+    assert code == 0
+    assert err == f"qmsr-oracle: {sib} is stale: it is not a readable statistics file; rebuilding it\n"
+    assert stale_reason(sib, path) is None and read_stats(sib).scope == "all"
+
+
 def test_stale_statistics_file_given_as_cache_is_refused(cache, tmp_path, capsys):
     path, arrays = cache
     out = tmp_path / "elsewhere.stats.h5"
