@@ -675,7 +675,8 @@ def assert_refused(path, names, hit, *, chunk):
         assert err.row == hit.row and f"row {hit.row}" in msg, (msg, hit)
     if hit.expert is not None:
         assert err.expert == hit.expert and f"(expert {hit.expert})" in msg, (msg, hit)
-    status, _, stderr = run_cli(path)
+    # `--split all`: the whole file is read (a split's solve reads only the rows of its images)
+    status, _, stderr = run_cli(path, "--split", "all")
     assert status == 2 and len(stderr.splitlines()) == 1 and "Traceback" not in stderr, stderr
     assert stderr.startswith("qmsr-oracle: error: invalid cache") and f"`{err.dataset}`" in stderr
 
@@ -722,7 +723,7 @@ def test_file_cut_at_random_length_is_one_line_error(spec, data):
             read_everything(path, chunk=4)
         msg = str(info.value)
         assert "\n" not in msg and msg.startswith(f"invalid cache `{path}`: "), msg
-        status, _, stderr = run_cli(path)
+        status, _, stderr = run_cli(path, "--split", "all")  # the whole file is read
         assert status == 2 and len(stderr.splitlines()) == 1 and "Traceback" not in stderr, stderr
         assert stderr.startswith(f"qmsr-oracle: error: invalid cache `{path}`"), stderr
     CASES["truncate"] += 1
@@ -763,7 +764,7 @@ def test_random_byte_overwrites_give_error_or_valid_data(spec, data):
         except CacheError as err:
             OVERWRITES["refused"] += 1
             assert "\n" not in str(err) and str(err).startswith(f"invalid cache `{path}`: ")
-            status, _, stderr = run_cli(path)
+            status, _, stderr = run_cli(path, "--split", "all")  # the whole file is read
             assert status == 2 and len(stderr.splitlines()) == 1, stderr
             assert "Traceback" not in stderr, stderr
             CASES["overwrite"] += 1

@@ -164,6 +164,19 @@ def test_split_solve_reads_only_the_split_images(cache, split, monkeypatch, caps
     assert json.loads(out)["n_samples"] == int(samples.sum())
 
 
+def test_a_split_validates_the_features_it_reads_and_only_those(cache, capsys):
+    path, arrays = cache
+    off = arrays["candidate_offsets"]
+    with h5py.File(path, "r+") as f:  # image 3 serves the val split only
+        f["candidates/raw"][off[3] + 1, 0] = np.nan
+    assert _run(capsys, "solve", "--cache", path, "--space", "raw", "--split", "test", "--quiet")[0] == 0
+    for argv in (["solve", "--space", "raw", "--split", "val"], ["solve", "--space", "raw", "--split", "all"],
+                 ["reduce", "--out", path.with_name("s.h5")]):
+        code, _, err = _run(capsys, *argv, "--cache", path, "--quiet")
+        assert code == 2 and err.count("\n") == 1
+        assert f"`candidates/raw` row {off[3] + 1}: " in err
+
+
 def test_full_reduction_reads_every_candidate_once(cache, monkeypatch):
     path, arrays = cache
     count = _Counting(monkeypatch)
