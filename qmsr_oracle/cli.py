@@ -1,7 +1,7 @@
 """The ``qmsr-oracle`` command line.
 
 Subcommands: ``synth``, ``reduce``, ``solve``, ``report baselines``,
-``report coverage``, ``verify``.
+``report coverage``, ``report all``, ``verify``, ``analyze`` (``_cli_analyze``).
 
 * Every user error (a bad argument, an invalid cache, an output path that
   cannot be written) prints **one line** on stderr and exits with status 2;
@@ -229,6 +229,9 @@ def cmd_report(args) -> int:
 
     out_dir = check_out_dir(args.out if args.out else "reports")
     kw = dict(n_jobs=args.jobs, progress=_progress(args), split=args.split)
+    if args.which == "all":
+        from qmsr_oracle._cli_analyze import cmd_report_all
+        return cmd_report_all(args, _resolve_input(args), out_dir)
     if args.which == "baselines":
         if args.solvers is not None:
             raise UserError("`--solvers` applies to `report coverage` only")
@@ -393,8 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_synth)
 
     q = parser("report", "write a report (Markdown, JSON, PNG)")
-    q.add_argument("which", choices=["baselines", "coverage"],
-                   help="baselines: Table 1 rows (Raw, fixed experts, Uniform); coverage: Table 4 gain coverage")
+    q.add_argument("which", choices=["baselines", "coverage", "all"],
+                   help="baselines: Table 1 rows (Raw, fixed experts, Uniform); coverage: Table 4 gain coverage; "
+                   "all: one self-contained HTML page with every table and the analyses")
     q.add_argument("--cache", help=cache_help)
     q.add_argument("--out", help="output folder, created when the report is written (default: reports/)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to report on")
@@ -415,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the verdict")
     q.add_argument("--quiet", action="store_true", help="print nothing; the exit status tells the verdict")
     q.set_defaults(func=cmd_verify)
+
+    from qmsr_oracle._cli_analyze import add_analyze_parser
+    add_analyze_parser(sub, parser)
     return p
 
 
