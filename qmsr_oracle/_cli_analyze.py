@@ -33,12 +33,13 @@ def _out_dir(args) -> pathlib.Path | None:
     return None if args.out is None else check_out_dir(args.out)
 
 
-def _load(args):
+def _load(args, split=None):
+    """The input and its statistics for ``split`` (default ``--split``: only its rows are read)."""
     from qmsr_oracle._stats import load_stats
     from qmsr_oracle.cli import _progress, _resolve_input
 
     src = _resolve_input(args)
-    return src, load_stats(src, progress=_progress(args))
+    return src, load_stats(src, split=split or args.split, progress=_progress(args))
 
 
 def _bars(args) -> bool:
@@ -158,10 +159,11 @@ def cmd_complementarity(args) -> int:
     from qmsr_oracle.targets import read_targets, targets_of_run
 
     _out_dir(args)
-    src, stats = _load(args)
-    if args.targets is not None:
-        targets = read_targets(args.targets)
-    else:
+    targets = None if args.targets is None else read_targets(args.targets)
+    # a targets file's samples are those of its split (every sample where it names none of them)
+    split = args.split if targets is None else targets.attrs.get("split")
+    src, stats = _load(args, split=split if split in ("test", "train", "val") else "all")
+    if targets is None:
         from qmsr_oracle.oracle import solve_space
         from qmsr_oracle.spaces import parse_space
 
@@ -185,7 +187,7 @@ def cmd_report_all(args, src, out_dir) -> int:
 
     if args.solvers is not None:
         raise ValueError("`--solvers` applies to `report coverage` only (`report all` uses exact and surrogate)")
-    stats = load_stats(src, progress=_bars(args))
+    stats = load_stats(src, split=args.split, progress=_bars(args))  # only the split's rows
     paths = full_report(stats, src, out_dir, split=args.split, n_jobs=args.jobs, progress=_bars(args),
                         command=_command(), log=lambda line: print(line, file=sys.stderr))
     print(pathlib.Path(paths["markdown"]).read_text())

@@ -209,6 +209,20 @@ class Stats:
         samples = np.asarray(samples, dtype=np.int64)
         return samples.copy() if self.sample_index is None else self.sample_index[samples]
 
+    def rows_of(self, cache_samples) -> np.ndarray:
+        """Rows of these statistics holding the cache's samples ``cache_samples`` (-1 where not held).
+
+        The inverse of :meth:`cache_samples` (a targets file records the
+        cache's rows; statistics of one split hold them renumbered).
+        """
+        cache_samples = np.asarray(cache_samples, dtype=np.int64)
+        if self.sample_index is None:
+            return np.where((cache_samples >= 0) & (cache_samples < self.n_samples), cache_samples, -1)
+        pos = np.searchsorted(self.sample_index, cache_samples)  # sample_index is sorted
+        held = pos < self.sample_index.shape[0]
+        held[held] = self.sample_index[pos[held]] == cache_samples[held]
+        return np.where(held, pos, -1).astype(np.int64)
+
     def restrict(self, split: str) -> "Stats":
         """These statistics restricted to ``split``: the same numbers, bit for bit, for fewer rows."""
         _split_iv(split)

@@ -198,6 +198,58 @@ def test_report_reads_only_the_split_and_matches_a_full_statistics_file(cache, t
     assert [r["metrics"] for r in a["rows"]] == [r["metrics"] for r in b["rows"]]
 
 
+def _untimed(obj):
+    """An analysis's JSON without its timings and input path (what may differ between two equal runs)."""
+    if isinstance(obj, dict):
+        return {k: _untimed(v) for k, v in obj.items() if "seconds" not in k and k not in ("cache", "timings")}
+    if isinstance(obj, list):
+        return [_untimed(v) for v in obj]
+    return obj
+
+
+def test_analyze_reads_only_the_split_and_matches_a_full_statistics_file(cache, tmp_path, monkeypatch, capsys):
+    path, arrays = cache
+    full = tmp_path / "full.stats.h5"
+    write_stats(reduce_cache(path), full)
+    want_rows = _candidate_rows(arrays, _split_images(arrays, "val"))
+    for argv in (["removal", "--experts", "E0,E1"], ["complementarity", "--solver", "exact"]):
+        code, ref, err = _run(capsys, "analyze", *argv, "--cache", full, "--split", "val", "--json", "--quiet")
+        assert code == 0, err
+        count = _Counting(monkeypatch)
+        code, got, err = _run(capsys, "analyze", *argv, "--cache", path, "--split", "val", "--json", "--quiet")
+        assert code == 0, err
+        assert np.array_equal(np.sort(count.rows("candidates")), want_rows)
+        assert _untimed(json.loads(got)) == _untimed(json.loads(ref))
+        monkeypatch.undo()
+
+
+def test_complementarity_of_a_targets_file_reads_its_split(cache, tmp_path, monkeypatch, capsys):
+    path, arrays = cache
+    t = tmp_path / "t.h5"
+    assert main(["solve", "--cache", str(path), "--space", "unrestricted", "--split", "train", "--out", str(t),
+                 "--quiet"]) == 0
+    full = tmp_path / "full.stats.h5"
+    write_stats(reduce_cache(path), full)
+    capsys.readouterr()
+    argv = ["analyze", "complementarity", "--targets", t, "--json", "--quiet"]
+    code, ref, err = _run(capsys, *argv, "--cache", full)
+    assert code == 0, err
+    count = _Counting(monkeypatch)
+    code, got, err = _run(capsys, *argv, "--cache", path)  # the targets' split (train), whatever --split says
+    assert code == 0, err
+    assert np.array_equal(np.sort(count.rows("candidates")), _candidate_rows(arrays, _split_images(arrays, "train")))
+    ref, got = json.loads(ref), json.loads(got)
+    assert got["events"] == ref["events"] > 0 and got["per_expert"] == ref["per_expert"]
+    # statistics of another split cannot hold the targets' samples: one line naming the dataset and row
+    other = tmp_path / "val.stats.h5"
+    write_stats(reduce_cache(path, split="val"), other)
+    from qmsr_oracle.analyses.complementarity import complementarity
+    first = int(read_targets(t).index[0])
+    with pytest.raises(ValueError, match=re.escape(f"`--targets`: dataset `samples/index` row 0: sample {first} is "
+                                                   "not in the statistics of split 'val'")):
+        complementarity(read_stats(other), read_targets(t))
+
+
 # -- the statistics file beside its cache
 
 

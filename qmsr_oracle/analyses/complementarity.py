@@ -197,9 +197,14 @@ def complementarity(stats, targets, *, min_weight=0.05) -> dict:
     if tuple(targets.experts) != tuple(stats.experts):
         raise ValueError(f"`--targets`: its experts ({', '.join(targets.experts)}) are not the cache's "
                          f"({', '.join(stats.experts)})")
-    index = np.asarray(targets.index, dtype=np.int64)
-    if index.size and (index.min() < 0 or index.max() >= stats.n_samples):
-        raise ValueError(f"`--targets`: dataset `samples/index` refers to samples outside the cache's {stats.n_samples}")
+    # the targets record the cache's sample rows; statistics of one split hold them renumbered
+    index = stats.rows_of(targets.index)
+    if index.size and index.min() < 0:
+        row = int(np.argmax(index < 0))
+        if stats.sample_index is None:
+            raise ValueError(f"`--targets`: dataset `samples/index` refers to samples outside the cache's {stats.n_samples}")
+        raise ValueError(f"`--targets`: dataset `samples/index` row {row}: sample {int(targets.index[row])} is not "
+                         f"in the statistics of split '{stats.scope}'")
     rows, offsets = stats.pairs_of(index)
     if not np.array_equal(offsets, targets.offsets):
         bad = int(np.argmax(offsets != np.resize(targets.offsets, offsets.shape))) if offsets.shape == targets.offsets.shape else 0
