@@ -365,7 +365,7 @@ def test_analyze_errors_are_one_line_exit_2(capsys, tmp_path, game_cache, small_
     code, _, err = _run(capsys, "analyze", "shapley", "--cache", str(path), "--budget", "-1", "--quiet")
     assert code == 2 and "`--budget` must be a positive number of seconds" in err
     code, _, err = _run(capsys, "analyze", "removal", "--cache", str(path), "--split", "val", "--quiet")
-    assert code == 2 and "`--split`: the cache has no `val` samples" in err
+    assert code == 2 and f"`--split`: split 'val' has no samples in {path}" in err  # as `solve` says it
     # targets of another cache (other experts): refused, naming --targets
     other, _ = small_cache
     ostats = load_stats(other)
