@@ -1,7 +1,8 @@
 """The ``qmsr-oracle`` command line.
 
 Subcommands: ``synth``, ``reduce``, ``solve``, ``report baselines``,
-``report coverage``, ``report all``, ``verify``, ``analyze`` (``_cli_analyze``).
+``report coverage``, ``report all``, ``verify``, ``analyze`` (``_cli_analyze``),
+``train``, ``evaluate`` (the student router, ``_cli_router``).
 
 * Every user error (a bad argument, an invalid cache, an output path that
   cannot be written) prints **one line** on stderr and exits with status 2;
@@ -422,6 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from qmsr_oracle._cli_analyze import add_analyze_parser
     add_analyze_parser(sub, parser)
+    from qmsr_oracle._cli_router import add_parsers
+    add_parsers(parser)
     return p
 
 
