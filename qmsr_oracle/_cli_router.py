@@ -54,7 +54,7 @@ def cmd_evaluate(args) -> int:
 
 def add_parsers(parser) -> None:
     """Add ``train`` and ``evaluate`` with the CLI's ``parser(name, help, description)`` helper."""
-    from qmsr_oracle.router.train import DEFAULT_EPOCHS, DEFAULT_PATIENCE
+    from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE  # no torch for `--help`
 
     q = parser("train", "train the student router on oracle targets (paper Sec. III)",
                "Train the QMSR student router (Raw + text inputs, hard single-expert routing) on the "

@@ -5,16 +5,33 @@
 - :func:`save_router` / :func:`load_router` (safetensors + JSON config);
 - :func:`evaluate_router` (Table 1 with Raw, best fixed, Uniform and the
   share of the oracle's gain).
+
+The names are loaded on first use (PEP 562): importing a torch-free part
+(``qmsr_oracle.router._defaults``, for the command line's help) imports no
+torch.
 """
 
-from qmsr_oracle.router.evaluate import RouterEvaluation, evaluate_router, oracle_gain_share
-from qmsr_oracle.router.io import load_router, save_router
-from qmsr_oracle.router.model import Router, RouterConfig, RouterOutput
-from qmsr_oracle.router.train import LossWeights, TrainConfig, TrainResult, train_router
+import importlib
 
-__all__ = [
-    "Router", "RouterConfig", "RouterOutput",
-    "TrainConfig", "LossWeights", "TrainResult", "train_router",
-    "save_router", "load_router",
-    "RouterEvaluation", "evaluate_router", "oracle_gain_share",
-]
+_EXPORTS = {
+    "qmsr_oracle.router.model": ("Router", "RouterConfig", "RouterOutput"),
+    "qmsr_oracle.router.train": ("TrainConfig", "LossWeights", "TrainResult", "train_router"),
+    "qmsr_oracle.router.io": ("save_router", "load_router"),
+    "qmsr_oracle.router.evaluate": ("RouterEvaluation", "evaluate_router", "oracle_gain_share"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = [name for names in _EXPORTS.values() for name in names]
+
+
+def __getattr__(name):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'qmsr_oracle.router' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -33,13 +33,12 @@ from qmsr_oracle._progress import progress_bar
 from qmsr_oracle.router import losses as L
 from qmsr_oracle.router.data import batch, check_targets, fingerprint, load_split
 from qmsr_oracle.router.model import Router, RouterConfig
+from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE
 from qmsr_oracle.router.scoring import fused_scores, ste_onehot
 
 __all__ = ["TrainConfig", "LossWeights", "TrainResult", "train_router", "DEFAULT_EPOCHS", "DEFAULT_PATIENCE",
            "TAU_GRID", "route_split"]
 
-DEFAULT_EPOCHS = 6
-DEFAULT_PATIENCE = 2
 TAU_GRID = tuple(round(0.05 * i, 2) for i in range(0, 13))   # 0, 0.05, ..., 0.6
 
 
