@@ -27,8 +27,6 @@ import pathlib
 import sys
 import time
 
-import numpy as np
-
 from qmsr_oracle._jsonutil import clean_json
 
 __all__ = ["main", "build_parser"]
@@ -165,7 +163,7 @@ def cmd_solve(args) -> int:
     src = _resolve_input(args)
     out = _check_out(args.out, src)
     t0 = time.perf_counter()
-    stats = load_stats(src, progress=_progress(args))
+    stats = load_stats(src, split=args.split, progress=_progress(args))  # only the split's rows
     t_read = time.perf_counter() - t0
     _check_split(stats, args.split, src)
     space = parse_space(args.space, stats.experts, experts=args.experts)
@@ -208,9 +206,11 @@ def cmd_reduce(args) -> int:
 
     out = _check_out(args.out, args.cache)
     t0 = time.perf_counter()
-    stats = reduce_cache(args.cache, progress=_progress(args))
+    stats = reduce_cache(args.cache, split=args.split, progress=_progress(args))
     write_stats(stats, out)
-    print(f"statistics of {stats.n_samples} samples written to {out} ({time.perf_counter() - t0:.2f} s)", file=sys.stderr)
+    what = "" if args.split == "all" else f" (split '{args.split}' only)"
+    print(f"statistics of {stats.n_samples} samples{what} written to {out} ({time.perf_counter() - t0:.2f} s)",
+          file=sys.stderr)
     return 0
 
 
@@ -378,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
                "`solve` and `report` accept the result as --cache; `verify` needs the feature cache.")
     q.add_argument("--cache", required=True, help="v1 feature cache to reduce")
     q.add_argument("--out", required=True, help="statistics file to write (HDF5), replaced atomically")
+    q.add_argument("--split", default="all", choices=SPLITS,
+                   help="samples to reduce: one split (only its images are read; the file then answers that "
+                   "split only) or all")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_reduce)
 
@@ -439,7 +442,6 @@ def _stdout_gone() -> int:
 def main(argv=None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 verify failed, 2 bad input)."""
     from qmsr_oracle._atomic import OutputError
-    from qmsr_oracle.cache import CacheError
 
     try:
         args = build_parser().parse_args(argv)
@@ -451,6 +453,8 @@ def main(argv=None) -> int:
         except BrokenPipeError:
             return _stdout_gone()
         raise
+    from qmsr_oracle.cache import CacheError  # h5py: not needed for `--help` or an argument error
+
     try:
         code = args.func(args)
         sys.stdout.flush()
