@@ -171,3 +171,78 @@ def test_report_refuses_an_empty_split_and_empty_solver_list(tmp_path, small_cac
     with pytest.raises(ValueError, match=re.escape("`--solvers`: empty list")):
         coverage_report(small_cache[0], tmp_path / "rr", solvers=" , ")
     assert not (tmp_path / "rr").exists()
+
+
+def _independent_intervals(Vc, t, space):
+    """Score interval of one candidate from its unit features ``Vc`` [K+1, D], computed here.
+
+    ``single``: each Raw-expert segment scanned on a grid and refined by a
+    bounded scalar minimiser (scipy). ``unrestricted``: the largest score over
+    the hull by cvxpy/Clarabel (the norm of T's projection onto the cone) where
+    some vertex cosine is positive, else the largest vertex cosine (cos is
+    quasi-concave where it is >= 0, of -T here); the smallest likewise with -T.
+    """
+    from scipy.optimize import minimize_scalar
+
+    from solvers.convex_checks import cvx_max_score
+
+    vcos = Vc @ t
+    if space == "single":
+        lo, hi = vcos[0], vcos[0]
+        for e in range(1, Vc.shape[0]):
+            def cos(r, e=e):
+                F = (1 - r) * Vc[0] + r * Vc[e]
+                return float(F @ t / np.linalg.norm(F))
+            grid = np.linspace(0.0, 1.0, 2001)
+            vals = np.array([cos(r) for r in grid])
+            for sign, pick in ((1.0, np.argmin), (-1.0, np.argmax)):
+                j = int(pick(vals))
+                res = minimize_scalar(lambda r: sign * cos(r), bounds=(grid[max(j - 1, 0)], grid[min(j + 1, 2000)]),
+                                      method="bounded", options={"xatol": 1e-12})
+                best = min(sign * vals[j], res.fun) * sign
+                lo, hi = (min(lo, best), hi) if sign > 0 else (lo, max(hi, best))
+        return lo, hi
+    G = Vc @ Vc.T
+    hi = cvx_max_score(G, Vc @ t).value if vcos.max() > 0 else vcos.max()
+    lo = -cvx_max_score(G, -(Vc @ t)).value if vcos.min() < 0 else vcos.min()
+    return lo, hi
+
+
+def test_coverage_report_exact_values_match_an_independent_oracle(tmp_path):
+    """Table 4's exact columns against intervals computed here and a MILP over them.
+
+    Neither the solver's intervals nor its branch-and-bound are used: the
+    intervals come from the D-dimensional features (grid + scipy for
+    ``single``, cvxpy/Clarabel for ``unrestricted``), the best top-10 list
+    over them from scipy's HiGHS MILP (``solvers.topk.references``). The
+    references are accurate to ~1e-8 in the interval ends, so the means agree
+    to 1e-6 unless two ends of different candidates lie within 1e-8 (not on
+    this seeded cache).
+    """
+    from solvers.topk.references import milp_top_k
+    from tests.cachegen import build_arrays, write_h5_cache
+
+    rng = np.random.default_rng(8)
+    arrays = build_arrays(rng, n_images=5, K=3, dim=12, counts=rng.integers(3, 9, size=5))
+    path = write_h5_cache(tmp_path / "c.h5", arrays)
+    data = json.loads(coverage_report(path, tmp_path / "rr", split="all")["json"].read_text())
+    with h5py.File(path, "r") as f:
+        raw, ex, text = (f[n][()].astype(np.float64) for n in ("candidates/raw", "candidates/experts", "queries/text"))
+        off, img, qry = f["images/candidate_offsets"][()], f["samples/image"][()], f["samples/query"][()]
+        ioff, iou = f["samples/iou_offsets"][()], f["samples/iou"][()].astype(np.float64)
+    V = np.concatenate([raw[:, None], ex], axis=1)
+    V /= np.linalg.norm(V, axis=-1, keepdims=True)
+    for space in ("single", "unrestricted"):
+        vals = []
+        for s, (i, q) in enumerate(zip(img, qry)):
+            gain = iou[ioff[s]:ioff[s + 1]]
+            if gain.max() <= 0:
+                continue
+            t = text[q] / np.linalg.norm(text[q])
+            ends = np.array([_independent_intervals(V[c], t, space) for c in range(off[i], off[i + 1])])
+            best = milp_top_k(ends[:, 0], ends[:, 1], gain, k=10).value
+            ideal = np.sort(gain)[::-1][:10] @ (1.0 / np.log2(np.arange(min(10, gain.size)) + 2.0))
+            vals.append(best / ideal)
+        assert len(vals) >= 5  # the check is not vacuous
+        assert data["solvers"]["exact"][space]["ndcg@10"] == pytest.approx(np.mean(vals), abs=1e-6), space
+    assert data["solvers"]["exact"]["single"]["ndcg@10"] > data["raw"]["ndcg@10"] + 0.01  # the oracle moved something
