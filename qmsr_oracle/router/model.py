@@ -124,7 +124,7 @@ class Router(nn.Module):
     >>> _ = torch.manual_seed(0)
     >>> r = Router(RouterConfig(dim=8, experts=("A", "B", "C"), hidden=16, perspectives=4))
     >>> out = r(torch.randn(2, 5, 8), torch.randn(2, 8), torch.tensor([[1, 1, 1, 0, 0], [1] * 5], dtype=torch.bool))
-    >>> tuple(out.p.shape), tuple(out.rho.shape), float(out.rho[0, 3])
+    >>> tuple(out.p.shape), tuple(out.rho.shape), float(out.rho[0, 3].detach())
     ((2, 5, 3), (2, 5), 0.0)
     """
 
