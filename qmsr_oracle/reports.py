@@ -148,6 +148,7 @@ def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, 
             runs[(solver, space)] = run
             col[space] = {"ndcg@10": run.summary.metrics["ndcg@10"], "bound@10": run.mean_bound,
                           "n_tight": run.n_tight, "n_degenerate": run.n_degenerate,
+                          "n_certified": run.n_certified, "n_bounded": run.n_bounded, "mean_gap": run.mean_gap,
                           "seconds": time.perf_counter() - t0, "by_source": _by_source(run.ndcg, sources)}
             per_sample[f"{space} ({solver})"] = run.ndcg
         r = raw.summary.metrics["ndcg@10"]
@@ -163,10 +164,12 @@ def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, 
             per_sample[f"gap {space}"] = gap
     raw10 = raw.summary.metrics["ndcg@10"]
     if "exact" in solvers:
-        provenance = (f"Exact values are certified optima (separation tolerance {SEPARATION_TOL:g}); "
+        provenance = (f"Exact values are the NDCG@10 the exact oracle's weights realise: the certified optimum on every "
+                      "certified sample (realised = proven bound), a lower bound on the bounded ones (counts below); "
                       "surrogate values are the NDCG@10 its weights realise, lower bounds on the optimum."
                       if "surrogate" in solvers else
-                      f"Exact values are certified optima (separation tolerance {SEPARATION_TOL:g}).")
+                      "Exact values are the NDCG@10 the exact oracle's weights realise: the certified optimum on every "
+                      "certified sample (realised = proven bound), a lower bound on the bounded ones (counts below).")
     else:
         provenance = ("Surrogate values are the NDCG@10 its weights realise: lower bounds on each space's optimum, "
                       "not certified (run `--solvers exact,surrogate` for the certified values and the gap).")
@@ -217,7 +220,12 @@ def _solver_notes(columns: dict, solvers) -> list[str]:
         c = columns[s]
         if s == "exact":
             lines += ["", f"Exact: certified optimum single {_f(c['single']['bound@10'])}, unrestricted "
-                      f"{_f(c['unrestricted']['bound@10'])}; samples with separations below {SEPARATION_TOL:g}: "
+                      f"{_f(c['unrestricted']['bound@10'])} (means over the certified samples); certified / bounded "
+                      f"samples: {c['single']['n_certified']} / {c['single']['n_bounded']} (single), "
+                      f"{c['unrestricted']['n_certified']} / {c['unrestricted']['n_bounded']} (unrestricted)"
+                      + "".join(f"; mean gap of the bounded {sp} samples {_f(c[sp]['mean_gap'])}"
+                                for sp in ("single", "unrestricted") if c[sp]["n_bounded"])
+                      + f"; samples with separations below {SEPARATION_TOL:g}: "
                       f"{c['single']['n_tight']} (single), {c['unrestricted']['n_tight']} (unrestricted)."]
         if s == "surrogate":
             single, unres = c["single"]["ndcg@10"], c["unrestricted"]["ndcg@10"]

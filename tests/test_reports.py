@@ -98,6 +98,14 @@ def test_coverage_report_numbers_and_plot(tmp_path, small_cache):
     assert raw <= ex["single"]["ndcg@10"] + 1e-12 <= ex["unrestricted"]["ndcg@10"] + 2e-12
     md = paths["markdown"].read_text()
     assert f"{ex['coverage'] * 100:.1f}%" in md
+    # every scored sample is counted certified or bounded, as the oracle run says, and the report says it
+    stats = reduce_cache(path)
+    for space in ("single", "unrestricted"):
+        run = solve_space(stats, parse_space(space, stats.experts), split="all")
+        assert (ex[space]["n_certified"], ex[space]["n_bounded"]) == (run.n_certified, run.n_bounded)
+        assert ex[space]["n_certified"] + ex[space]["n_bounded"] == data["n_scored"] > 0
+    assert (f"certified / bounded samples: {ex['single']['n_certified']} / {ex['single']['n_bounded']} (single)"
+            in md)
     assert paths["png"].stat().st_size > 1000 and paths["png"].read_bytes()[:4] == b"\x89PNG"
 
 
