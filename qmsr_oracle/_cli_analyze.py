@@ -200,6 +200,7 @@ def cmd_report_all(args, src, out_dir) -> int:
 
 def add_analyze_parser(sub, parser) -> None:
     """Add the ``analyze`` subcommand and its three analyses to ``sub`` (``parser``: ``cli``'s factory)."""
+    from qmsr_oracle.oracle import SOLVERS  # the registry: choices never go stale
     from qmsr_oracle.cli import _HelpFormatter, _JOBS, _SEED
 
     p = parser("analyze", "analyses of the action space: removal, shapley, complementarity",
@@ -214,7 +215,7 @@ def add_analyze_parser(sub, parser) -> None:
         q.add_argument("--cache", help="v1 feature cache or statistics file (from `reduce`) "
                        "(default: the built-in `small` synthetic data in $QMSR_ORACLE_HOME)")
         if solver:
-            q.add_argument("--solver", default="exact", choices=["exact", "surrogate"],
+            q.add_argument("--solver", default="exact", choices=sorted(SOLVERS),
                            help="oracle of every subset: exact (certified) or surrogate")
         q.add_argument("--split", default="test", choices=SPLITS, help="samples to analyse")
         q.add_argument("--out", help="folder for <analysis>.json and <analysis>.md (default: none written)")
@@ -245,6 +246,6 @@ def add_analyze_parser(sub, parser) -> None:
     common(q, solver=False)
     src = q.add_mutually_exclusive_group(required=True)
     src.add_argument("--targets", help="targets file (`solve --out`) whose weights W are analysed")
-    src.add_argument("--solver", choices=["exact", "surrogate"], help="solve the unrestricted targets first")
+    src.add_argument("--solver", choices=sorted(SOLVERS), help="solve the unrestricted targets first")
     q.add_argument("--min-weight", type=float, default=0.05, help="smallest weight W[c, e] that makes an event")
     q.set_defaults(func=cmd_complementarity)
