@@ -39,3 +39,21 @@ def test_reference_solvers_are_not_imported_by_the_hot_path():
             "'solvers.convex_checks', 'cvxpy')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_every_subpackage_is_installed():
+    """A non-editable install ships every package directory (the old explicit list missed router/ and analyses/)."""
+    import pathlib
+    import tomllib
+
+    from setuptools import find_packages
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    conf = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    if "packages" in conf and isinstance(conf["packages"], list):
+        shipped = set(conf["packages"])
+    else:
+        shipped = set(find_packages(str(root), include=conf["packages"]["find"]["include"]))
+    on_disk = {str(p.parent.relative_to(root)).replace("/", ".")
+               for top in ("qmsr_oracle", "solvers") for p in (root / top).rglob("__init__.py")}
+    assert on_disk <= shipped, f"not installed: {sorted(on_disk - shipped)}"
