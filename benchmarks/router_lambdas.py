@@ -1,0 +1,170 @@
+"""The loss weights of Eq. 16 chosen on validation: a short sequential search (issue 10).
+
+The paper gives no lambda values. This benchmark searches them on the val
+split with a small, fixed budget (the first ``--n-train`` train samples of
+the targets file, ``--epochs`` epochs, early stopping and ``tau_rho`` on the
+whole val split; the test split is never read):
+
+* **stage A** (seed 0): the current default, then one lambda at a time moved
+  away from it (off, and x10 or /10): soft 0; distill 0, 1; rho 0.1, 5;
+  prior 0, 0.5; center 0, 0.1. ``hard`` stays 1: it sets the scale of the
+  loss, to which AdamW is invariant up to its epsilon and weight decay.
+* **stage B**: every stage-A move that beat the default, combined into one
+  setting (seed 0); then the best setting of A and B and the default again
+  at seeds 1 and 2.
+
+A setting replaces the default only when its 3-seed mean val NDCG@10 beats
+the default's by more than the larger of the two seed-to-seed standard
+deviations (so a difference is claimed only where it exceeds the spread).
+Checked inside: each trained router, re-scored on val by ``evaluate``'s hard
+actions, reproduces the val NDCG@10 recorded at its ``tau_rho`` exactly.
+
+    python -m benchmarks.router_lambdas --cache /work/data/medium-seed0.h5 \
+        --targets /work/data/teachers/targets-single-exact-train.h5 [--n-train 2000] [--epochs 2] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+from benchmarks._common import load_average, machine
+from benchmarks._students import run_many, seed_spread, stats_path_of
+
+RESULTS = pathlib.Path(__file__).parent / "results"
+LAMBDA_KEYS = ("hard", "soft", "distill", "rho", "prior", "center")
+
+STAGE_A = (
+    ("default", {}),
+    ("soft 0", {"soft": 0.0}),
+    ("distill 0", {"distill": 0.0}),
+    ("distill 1", {"distill": 1.0}),
+    ("rho 0.1", {"rho": 0.1}),
+    ("rho 5", {"rho": 5.0}),
+    ("prior 0", {"prior": 0.0}),
+    ("prior 0.5", {"prior": 0.5}),
+    ("center 0", {"center": 0.0}),
+    ("center 0.1", {"center": 0.1}),
+)
+
+
+def _combine(stage_a, base_val):
+    """One setting holding every stage-A move that beat the default (the better move per lambda)."""
+    best_per_key = {}
+    for name, over, rec in stage_a:
+        if not over or rec["val_ndcg@10"] <= base_val:
+            continue
+        (key, value), = over.items()
+        if key not in best_per_key or rec["val_ndcg@10"] > best_per_key[key][1]:
+            best_per_key[key] = (value, rec["val_ndcg@10"])
+    return {k: v for k, (v, _) in best_per_key.items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", required=True, help="the v1 cache (features)")
+    ap.add_argument("--stats", help="its statistics file (default: CACHE with .stats.h5)")
+    ap.add_argument("--targets", required=True, help="train-split targets (the default teacher: exact single)")
+    ap.add_argument("--n-train", type=int, default=2000)
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--jobs", type=int, default=2, help="runs side by side (one torch thread each)")
+    ap.add_argument("--out", default=str(RESULTS / "router_lambdas"))
+    args = ap.parse_args(argv)
+    from qmsr_oracle import load_stats
+    from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle.router import LossWeights
+    from qmsr_oracle.spaces import parse_space
+
+    stats_path = stats_path_of(args.cache, args.stats)
+    st = load_stats(stats_path)
+    raw_val = solve_space(st, parse_space("raw", st.experts), split="val").summary.metrics["ndcg@10"]
+    default = {k: getattr(LossWeights(), k) for k in LAMBDA_KEYS}
+    common = dict(cache=args.cache, stats=str(stats_path), targets=args.targets, n_train=args.n_train,
+                  epochs=args.epochs, splits=("val",))
+    load0, t0 = load_average(), time.perf_counter()
+    recs = run_many([dict(common, seed=0, lambdas=over, tag=name) for name, over in STAGE_A], jobs=args.jobs)
+    stage_a = [(name, over, rec) for (name, over), rec in zip(STAGE_A, recs)]
+    base_val = stage_a[0][2]["val_ndcg@10"]
+    combo = _combine(stage_a, base_val)
+    stage_b = []
+    if len(combo) > 1:
+        rec, = run_many([dict(common, seed=0, lambdas=combo, tag="combined")], jobs=1)
+        stage_b.append(("combined", combo, rec))
+    cands = stage_a + stage_b
+    best_name, best_over, best_rec = max(cands, key=lambda c: (c[2]["val_ndcg@10"], c[0] == "default"))
+    confirm = [("default", {})] + ([(best_name, best_over)] if best_over else [])
+    more = run_many([dict(common, seed=s, lambdas=over, tag=name) for name, over in confirm for s in (1, 2)],
+                    jobs=args.jobs)
+    seconds = time.perf_counter() - t0
+    for rec in recs + [r for *_, r in stage_b] + more:
+        if rec["val"]["ndcg@10"] != rec["val_ndcg@10"]:
+            raise SystemExit(f"{rec['tag']} seed {rec['seed']}: re-scored val NDCG@10 {rec['val']['ndcg@10']!r} "
+                             f"differs from the recorded {rec['val_ndcg@10']!r}")
+    per_seed = {name: [r for r in recs + [r for *_, r in stage_b] + more if r["tag"] == name]
+                for name, _ in confirm}
+    spread = {name: seed_spread([r["val_ndcg@10"] for r in sorted(v, key=lambda r: r["seed"])])
+              for name, v in per_seed.items()}
+    adopt = False
+    if best_over:
+        d, b = spread["default"], spread[best_name]
+        adopt = b["mean"] - d["mean"] > max(d["sd"], b["sd"])
+    chosen = dict(default, **best_over) if adopt else default
+    out = {"machine": machine(), "load_average_start": load0, "load_average_end": load_average(),
+           "command": "python -m benchmarks.router_lambdas " + " ".join(sys.argv[1:] if argv is None else argv),
+           "budget": {"n_train": args.n_train, "epochs": args.epochs, "val_split": "val (all samples)",
+                      "jobs": args.jobs, "threads_per_run": 1, "seconds_wall": seconds,
+                      "core_seconds": sum(r["seconds_train"] + r["seconds_eval"]
+                                          for r in recs + [r for *_, r in stage_b] + more)},
+           "targets": args.targets, "raw_val_ndcg@10": raw_val, "default": default,
+           "stage_a": [{"name": n, "override": o, **r} for n, o, r in stage_a],
+           "stage_b": [{"name": n, "override": o, **r} for n, o, r in stage_b],
+           "confirm": [{"name": r["tag"], **r} for r in more],
+           "seed_spread": spread, "best": best_name, "adopted": adopt, "chosen": chosen}
+    stem = pathlib.Path(args.out)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(str(stem) + ".json").write_text(json.dumps(out, indent=2, default=float) + "\n")
+    fmt = lambda lam: "(" + ", ".join(f"{lam[k]:g}" for k in LAMBDA_KEYS) + ")"  # noqa: E731
+    rows = [f"| {n} | {fmt(dict(default, **o))} | 0 | {r['val_ndcg@10']:.4f} | {r['val_ndcg@10_tau0']:.4f} | "
+            f"{r['tau_rho']:g} | {r['val_ndcg@10'] - raw_val:+.4f} | {r['val']['raw_share']:.2f} | "
+            f"{r['val']['top_expert_share']:.2f} |" for n, o, r in stage_a + stage_b]
+    rows += [f"| {r['tag']} | {fmt(dict(default, **(dict(confirm)[r['tag']])))} | {r['seed']} | {r['val_ndcg@10']:.4f} | "
+             f"{r['val_ndcg@10_tau0']:.4f} | {r['tau_rho']:g} | {r['val_ndcg@10'] - raw_val:+.4f} | "
+             f"{r['val']['raw_share']:.2f} | {r['val']['top_expert_share']:.2f} |" for r in more]
+    sp = "\n".join(f"| {n} | {s['mean']:.4f} | {s['sd']:.4f} | {s['range']:.4f} | "
+                   + ", ".join(f"{v:.4f}" for v in s["values"]) + " |" for n, s in spread.items())
+    md = f"""# Loss weights (Eq. 16) on validation
+
+Machine: {machine()}; one torch thread per run, {args.jobs} runs side by side; load average
+{load0} at the start, {out['load_average_end']} at the end. {seconds / 60:.1f} min wall,
+{out['budget']['core_seconds'] / 60:.1f} core-min of training and scoring.
+
+Budget per run: the first {args.n_train} train samples of `{args.targets}`, {args.epochs} epochs
+(no early stop inside them; the best epoch by val NDCG@10 kept), `tau_rho` from the val grid; val = the
+whole val split ({int(st.select('val').size)} samples), Raw on val: NDCG@10 {raw_val:.4f}.
+Lambdas are (hard, soft, distill, rho, prior, center). "val N@10" is at the chosen `tau_rho`,
+"tau 0" at tau_rho = 0 (early stopping's number); "at Raw" the share of val candidates kept at Raw
+(rho below tau_rho); "top expert" the share of the routed ones sent to the most used expert.
+
+| setting | lambdas | seed | val N@10 | tau 0 | tau_rho | vs Raw | at Raw | top expert |
+|---|---|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+
+Seed-to-seed spread (seeds 0, 1, 2; val NDCG@10 at tau_rho):
+
+| setting | mean | sd | range | values |
+|---|---|---|---|---|
+{sp}
+
+Best setting: **{best_name}**; adopted as the new default: **{adopt}** (rule: 3-seed mean above the
+default's by more than the larger seed sd). Chosen lambdas: {fmt(chosen)}.
+"""
+    pathlib.Path(str(stem) + ".md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
