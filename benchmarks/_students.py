@@ -2,16 +2,28 @@
 
 A *run* trains a router with :func:`qmsr_oracle.router.train_router` on the
 first ``n_train`` samples of a targets file (in the file's order), validates
-on the whole val split, and scores the trained router on the requested
-splits with the hard actions of ``evaluate`` (Eq. 6-8, ``tau_rho`` from the
-val grid). Each run is one seeded, single-threaded process task, so its
-numbers do not depend on how many run side by side (``--jobs``).
+on the first ``n_val`` samples of the val split (early stopping and the
+``tau_rho`` grid), and scores the trained router on the requested splits
+with the hard actions of ``evaluate`` (Eq. 6-8). Each run is one seeded,
+single-threaded process task, so its numbers do not depend on how many run
+side by side (``--jobs``).
+
+Training is deterministic bit for bit on CPU (tested in
+``tests/test_router_train.py``), so a run whose training identity (the
+training samples and their targets, the val samples, epochs, seed, lambdas,
+and the router code) was already trained can reuse that router: with
+``runs_dir`` set, each trained router is stored there (safetensors + JSON,
+:func:`~qmsr_oracle.router.save_router`) under the SHA-256 of that identity,
+and found again by it. Only the training is reused; every split is scored
+afresh.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import math
 import pathlib
 import statistics
@@ -33,6 +45,41 @@ def stats_path_of(cache, stats=None) -> pathlib.Path:
 def _stats(path: str):
     from qmsr_oracle import load_stats
     return load_stats(path)
+
+
+def with_val_subset(stats, n_val):
+    """``stats`` with only the first ``n_val`` val samples labelled ``val`` (the rest ``val-unused``; None: all)."""
+    if n_val is None:
+        return stats
+    val = stats.select("val")
+    if n_val < 1:
+        raise ValueError(f"`--n-val` must be at least 1; found {n_val}")
+    if n_val >= val.size:
+        return stats
+    split = np.asarray(stats.split).astype(object)
+    split[val[n_val:]] = "val-unused"
+    return dataclasses.replace(stats, split=split.astype(str), _pair_candidate=[])
+
+
+_CODE = ("model.py", "train.py", "losses.py", "scoring.py", "data.py")
+
+
+def training_identity(stats, tg, *, epochs, seed, lambdas, extra=None) -> str:
+    """SHA-256 of everything a trained router depends on (see the module docstring)."""
+    from qmsr_oracle.router.data import fingerprint
+    import qmsr_oracle.router as rpkg
+
+    h = hashlib.sha256()
+    h.update(fingerprint(stats, np.asarray(tg.index, dtype=np.int64)).encode())
+    h.update(fingerprint(stats, stats.select("val")).encode())
+    for x in (tg.rho, tg.q):
+        h.update(np.ascontiguousarray(x).tobytes())
+    h.update(json.dumps({"epochs": epochs, "seed": seed, "lambdas": lambdas, "space": tg.space,
+                         "solver": tg.solver, "extra": extra}, sort_keys=True).encode())
+    base = pathlib.Path(rpkg.__file__).parent
+    for name in _CODE:
+        h.update((base / name).read_bytes())
+    return h.hexdigest()
 
 
 @functools.lru_cache(maxsize=8)
@@ -77,34 +124,48 @@ def _split_metrics(stats, router, cache, split):
 
 
 def run_student(*, cache, stats, targets, n_train, epochs, seed, lambdas=None, threads=1, splits=("test",),
-                tag=None) -> dict:
-    """Train one student and score it; returns a JSON-able record.
+                tag=None, n_val=None, runs_dir=None) -> dict:
+    """Train one student (or reuse its stored twin, see the module docstring) and score it.
 
     ``lambdas`` is a dict of :class:`~qmsr_oracle.router.LossWeights` fields
     overriding the defaults (``{"soft": 0}``: the hard branch alone, the
-    paper's "Soft Rank: No").
+    paper's "Soft Rank: No"). Returns a JSON-able record.
     """
     import torch
-    from qmsr_oracle.router import LossWeights, TrainConfig, train_router
+    from dataclasses import asdict
+    from qmsr_oracle.router import LossWeights, TrainConfig, load_router, save_router, train_router
 
     torch.set_num_threads(threads)
-    st = _stats(str(stats))
+    st = with_val_subset(_stats(str(stats)), n_val)
     tg = subset_targets(_targets(str(targets)), n_train)
     lam = LossWeights(**(lambdas or {}))
     cfg = TrainConfig(epochs=epochs, patience=epochs, seed=seed, lambdas=lam)
-    t0 = time.perf_counter()
-    res = train_router(st, tg, config=cfg, cache_path=pathlib.Path(cache), log=None)
-    t_train = time.perf_counter() - t0
-    meta = res.meta
-    rec = {"tag": tag, "targets": str(targets), "space": tg.space, "solver": tg.solver, "seed": seed,
-           "n_train": int(tg.index.size), "epochs": epochs, "lambdas": meta["lambdas"],
-           "best_epoch": meta["best_epoch"], "val_ndcg@10_tau0": meta["val_ndcg@10"],
-           "tau_rho": meta["tau_rho"], "val_ndcg@10": meta["tau_grid"][str(meta["tau_rho"])],
-           "history": [{k: v for k, v in h.items()} for h in res.history],
-           "seconds_train": t_train, "fingerprint": meta["fingerprint"]}
+    key = training_identity(st, tg, epochs=epochs, seed=seed, lambdas=asdict(lam))
+    store = pathlib.Path(runs_dir) / key if runs_dir else None
+    reused = store is not None and (store / "record.json").is_file()
+    if reused:
+        router = load_router(store)
+        rec = json.loads((store / "record.json").read_text())
+    else:
+        t0 = time.perf_counter()
+        res = train_router(st, tg, config=cfg, cache_path=pathlib.Path(cache), log=None)
+        t_train = time.perf_counter() - t0
+        router, meta = res.router, res.meta
+        rec = {"space": tg.space, "solver": tg.solver, "seed": seed,
+               "n_train": int(tg.index.size), "n_val": meta["n_val"], "epochs": epochs, "lambdas": meta["lambdas"],
+               "best_epoch": meta["best_epoch"], "val_ndcg@10_tau0": meta["val_ndcg@10"],
+               "tau_rho": meta["tau_rho"], "val_ndcg@10": meta["tau_grid"][str(meta["tau_rho"])],
+               "history": [dict(h) for h in res.history], "seconds_train": t_train,
+               "fingerprint": meta["fingerprint"], "identity": key}
+        if store is not None:
+            save_router(router, dict(meta, seconds=t_train), store)
+            tmp = store / "record.json.tmp"
+            tmp.write_text(json.dumps(rec, indent=1, default=float) + "\n")
+            tmp.replace(store / "record.json")
+    rec = dict(rec, tag=tag, targets=str(targets), reused=reused)
     t0 = time.perf_counter()
     for split in splits:
-        rec[split] = _split_metrics(st, res.router, pathlib.Path(cache), split)
+        rec[split] = _split_metrics(st, router, pathlib.Path(cache), split)
     rec["seconds_eval"] = time.perf_counter() - t0
     return rec
 

@@ -3,11 +3,11 @@
 The paper gives no lambda values. This benchmark searches them on the val
 split with a small, fixed budget (the first ``--n-train`` train samples of
 the targets file, ``--epochs`` epochs, early stopping and ``tau_rho`` on the
-whole val split; the test split is never read):
+first ``--n-val`` val samples; the test split is never read):
 
 * **stage A** (seed 0): the current default, then one lambda at a time moved
   away from it (off, and x10 or /10): soft 0; distill 0, 1; rho 0.1, 5;
-  prior 0, 0.5; center 0, 0.1. ``hard`` stays 1: it sets the scale of the
+  prior 0, 0.5; center 0.1 (x10; the default 0.01 is nearly off). ``hard`` stays 1: it sets the scale of the
   loss, to which AdamW is invariant up to its epsilon and weight decay.
 * **stage B**: every stage-A move that beat the default, combined into one
   setting (seed 0); then the best setting of A and B and the default again
@@ -20,7 +20,8 @@ Checked inside: each trained router, re-scored on val by ``evaluate``'s hard
 actions, reproduces the val NDCG@10 recorded at its ``tau_rho`` exactly.
 
     python -m benchmarks.router_lambdas --cache /work/data/medium-seed0.h5 \
-        --targets /work/data/teachers/targets-single-exact-train.h5 [--n-train 2000] [--epochs 2] [--jobs 2]
+        --targets /work/data/teachers/targets-single-exact-train.h5 [--n-train 2000] [--n-val 500] [--epochs 2] \
+        [--jobs 2] [--runs-dir /work/data/teachers/runs]
 """
 
 from __future__ import annotations
@@ -46,7 +47,6 @@ STAGE_A = (
     ("rho 5", {"rho": 5.0}),
     ("prior 0", {"prior": 0.0}),
     ("prior 0.5", {"prior": 0.5}),
-    ("center 0", {"center": 0.0}),
     ("center 0.1", {"center": 0.1}),
 )
 
@@ -70,6 +70,8 @@ def main(argv=None) -> int:
     ap.add_argument("--targets", required=True, help="train-split targets (the default teacher: exact single)")
     ap.add_argument("--n-train", type=int, default=2000)
     ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--n-val", type=int, default=500, help="first val samples used (early stopping, tau_rho)")
+    ap.add_argument("--runs-dir", help="store of trained routers to reuse (benchmarks/_students.py); none: train all")
     ap.add_argument("--jobs", type=int, default=2, help="runs side by side (one torch thread each)")
     ap.add_argument("--out", default=str(RESULTS / "router_lambdas"))
     args = ap.parse_args(argv)
@@ -80,10 +82,12 @@ def main(argv=None) -> int:
 
     stats_path = stats_path_of(args.cache, args.stats)
     st = load_stats(stats_path)
+    from benchmarks._students import with_val_subset
+    st = with_val_subset(st, args.n_val)
     raw_val = solve_space(st, parse_space("raw", st.experts), split="val").summary.metrics["ndcg@10"]
     default = {k: getattr(LossWeights(), k) for k in LAMBDA_KEYS}
     common = dict(cache=args.cache, stats=str(stats_path), targets=args.targets, n_train=args.n_train,
-                  epochs=args.epochs, splits=("val",))
+                  epochs=args.epochs, splits=("val",), n_val=args.n_val, runs_dir=args.runs_dir)
     load0, t0 = load_average(), time.perf_counter()
     recs = run_many([dict(common, seed=0, lambdas=over, tag=name) for name, over in STAGE_A], jobs=args.jobs)
     stage_a = [(name, over, rec) for (name, over), rec in zip(STAGE_A, recs)]
@@ -114,9 +118,9 @@ def main(argv=None) -> int:
     chosen = dict(default, **best_over) if adopt else default
     out = {"machine": machine(), "load_average_start": load0, "load_average_end": load_average(),
            "command": "python -m benchmarks.router_lambdas " + " ".join(sys.argv[1:] if argv is None else argv),
-           "budget": {"n_train": args.n_train, "epochs": args.epochs, "val_split": "val (all samples)",
+           "budget": {"n_train": args.n_train, "epochs": args.epochs, "n_val": int(st.select("val").size),
                       "jobs": args.jobs, "threads_per_run": 1, "seconds_wall": seconds,
-                      "core_seconds": sum(r["seconds_train"] + r["seconds_eval"]
+                      "core_seconds": sum(r["seconds_eval"] + (0 if r["reused"] else r["seconds_train"])
                                           for r in recs + [r for *_, r in stage_b] + more)},
            "targets": args.targets, "raw_val_ndcg@10": raw_val, "default": default,
            "stage_a": [{"name": n, "override": o, **r} for n, o, r in stage_a],
@@ -143,7 +147,8 @@ Machine: {machine()}; one torch thread per run, {args.jobs} runs side by side; l
 
 Budget per run: the first {args.n_train} train samples of `{args.targets}`, {args.epochs} epochs
 (no early stop inside them; the best epoch by val NDCG@10 kept), `tau_rho` from the val grid; val = the
-whole val split ({int(st.select('val').size)} samples), Raw on val: NDCG@10 {raw_val:.4f}.
+first {int(st.select('val').size)} val samples, Raw on them: NDCG@10 {raw_val:.4f}. Trained routers reused
+from an earlier identical training (bit-for-bit deterministic): {sum(r['reused'] for r in recs + [r for *_, r in stage_b] + more)}.
 Lambdas are (hard, soft, distill, rho, prior, center). "val N@10" is at the chosen `tau_rho`,
 "tau 0" at tau_rho = 0 (early stopping's number); "at Raw" the share of val candidates kept at Raw
 (rho below tau_rho); "top expert" the share of the routed ones sent to the most used expert.

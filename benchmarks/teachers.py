@@ -13,8 +13,8 @@ Each with and without the soft-rank branch (Eq. 13; "Soft Rank: No" is the
 hard branch alone, lambda_soft = 0, which ``train`` exposes as
 ``--no-soft-rank``), seeds 0, 1, 2. Budget per student: the first
 ``--n-train`` samples of each targets file (the same samples for every
-teacher), ``--epochs`` epochs, early stopping and ``tau_rho`` on the whole
-val split, then the test split scored once with the hard actions of
+teacher), ``--epochs`` epochs, early stopping and ``tau_rho`` on the first
+``--n-val`` val samples, then the whole test split scored once with the hard actions of
 ``evaluate``. Raw and the best fixed expert on test are computed in the same
 run. A difference between two rows is claimed only where the gap of their
 3-seed means exceeds the larger of their seed-to-seed standard deviations.
@@ -25,7 +25,7 @@ NDCG@10 is reproduced by re-scoring it, and the teachers' own train NDCG@10
 is re-computed from their stored scores.
 
     python -m benchmarks.teachers --cache /work/data/medium-seed0.h5 --targets-dir /work/data/teachers \
-        [--n-train 2000] [--epochs 2] [--jobs 2]
+        [--n-train 2000] [--n-val 500] [--epochs 2] [--jobs 2] [--runs-dir /work/data/teachers/runs]
 
 ``--targets-dir`` holds ``targets-{single,unrestricted}-{surrogate,exact}-train.h5``.
 """
@@ -94,6 +94,8 @@ def main(argv=None) -> int:
     ap.add_argument("--targets-dir", required=True, help="folder of targets-{space}-{solver}-train.h5")
     ap.add_argument("--n-train", type=int, default=2000)
     ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--n-val", type=int, default=500, help="first val samples used (early stopping, tau_rho)")
+    ap.add_argument("--runs-dir", help="store of trained routers to reuse (benchmarks/_students.py); none: train all")
     ap.add_argument("--jobs", type=int, default=2, help="students side by side (one torch thread each)")
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (at least 2, for the spread)")
     ap.add_argument("--out", default=str(RESULTS / "teachers"))
@@ -112,7 +114,8 @@ def main(argv=None) -> int:
     from qmsr_oracle.spaces import parse_space
 
     stats_path = stats_path_of(args.cache, args.stats)
-    st = load_stats(stats_path)
+    from benchmarks._students import with_val_subset
+    st = with_val_subset(load_stats(stats_path), args.n_val)
     tdir = pathlib.Path(args.targets_dir)
     paths = {t: tdir / f"targets-{t[0]}-{t[1]}-train.h5" for t in TEACHERS}
     missing = [str(p) for p in paths.values() if not p.is_file()]
@@ -136,7 +139,7 @@ def main(argv=None) -> int:
         runs = {n: solve_space(st, parse_space(n, st.experts), split=split).summary.metrics
                 for n in ["raw"] + [f"fixed:{e}" for e in st.experts]}
         best = max((n for n in runs if n != "raw"), key=lambda n: (runs[n]["ndcg@10"], n))
-        base[split] = {"raw": runs["raw"]["ndcg@10"], "best_fixed": runs[best]["ndcg@10"],
+        base[split] = {"n": int(st.select(split).size), "raw": runs["raw"]["ndcg@10"], "best_fixed": runs[best]["ndcg@10"],
                        "best_fixed_name": best.removeprefix("fixed:")}
     default = {k: getattr(LossWeights(), k) for k in ("hard", "soft", "distill", "rho", "prior", "center")}
     tasks = []
@@ -144,7 +147,7 @@ def main(argv=None) -> int:
         lam = {} if soft else {"soft": 0.0}
         tasks.append(dict(cache=args.cache, stats=str(stats_path), targets=str(paths[(space, solver)]),
                           n_train=args.n_train, epochs=args.epochs, seed=seed, lambdas=lam,
-                          splits=("val", "test"), tag=f"{space}/{solver}/{'soft' if soft else 'hard'}"))
+                          splits=("val", "test"), n_val=args.n_val, runs_dir=args.runs_dir, tag=f"{space}/{solver}/{'soft' if soft else 'hard'}"))
     load0, t0 = load_average(), time.perf_counter()
     recs = run_many(tasks, jobs=args.jobs)
     seconds = time.perf_counter() - t0
@@ -178,9 +181,10 @@ def main(argv=None) -> int:
               for k, s in summary.items()}
     out = {"machine": machine(), "load_average_start": load0, "load_average_end": load_average(),
            "command": "python -m benchmarks.teachers " + " ".join(sys.argv[1:] if argv is None else argv),
-           "budget": {"n_train": args.n_train, "epochs": args.epochs, "seeds": list(seeds), "val_split": "val (all)",
+           "budget": {"n_train": args.n_train, "epochs": args.epochs, "seeds": list(seeds),
                       "jobs": args.jobs, "threads_per_run": 1, "seconds_wall": seconds,
-                      "core_seconds": sum(r["seconds_train"] + r["seconds_eval"] for r in recs)},
+                      "core_seconds": sum(r["seconds_eval"] + (0 if r["reused"] else r["seconds_train"]) for r in recs),
+                      "n_val": int(st.select("val").size), "reused": sum(r["reused"] for r in recs)},
            "lambdas_soft_rank": default, "lambdas_no_soft_rank": dict(default, soft=0.0),
            "baselines": base, "teachers": profiles, "paper_table5": {f"{s}/{v}/{'soft' if r else 'hard'}": x
                                                                     for (s, v, r), x in PAPER.items()},
@@ -226,9 +230,10 @@ Machine: {out['machine']}; one torch thread per student, {b['jobs']} side by sid
 Command: `{out['command']}`
 
 Budget per student (the same for all): the first {b['n_train']} train samples (identical for the four
-teachers, checked), {b['epochs']} epochs, best epoch and `tau_rho` on the whole val split, seeds {b['seeds']}.
+teachers, checked), {b['epochs']} epochs, best epoch and `tau_rho` on the first {b['n_val']} val samples, seeds
+{b['seeds']}; {b['reused']} of the students reused the router of an identical earlier training (the lambda search's).
 Lambdas (hard, soft, distill, rho, prior, center) = ({', '.join(f'{lam[k]:g}' for k in lam)}); Soft Rank No:
-soft = 0 (the hard branch alone). Test split: Raw NDCG@10 {base['test']['raw']:.4f}, best fixed
+soft = 0 (the hard branch alone). Test split (all {base['test']['n']} samples): Raw NDCG@10 {base['test']['raw']:.4f}, best fixed
 ({base['test']['best_fixed_name']}) {base['test']['best_fixed']:.4f}; val Raw {base['val']['raw']:.4f}.
 
 ## Table 5 (test NDCG@10 of the hard Top-1 student)

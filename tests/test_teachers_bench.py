@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from benchmarks import router_lambdas, teachers
-from benchmarks._students import run_student, seed_spread, subset_targets
+from benchmarks._students import run_student, seed_spread, subset_targets, with_val_subset
 from qmsr_oracle import load_stats, metrics, synth
 from qmsr_oracle.router import LossWeights, TrainConfig, train_router
 from qmsr_oracle.router.data import check_targets, fingerprint
@@ -135,28 +135,55 @@ def test_soft_zero_is_the_no_soft_rank_student(world):
         assert all(torch.equal(sa[k], sc[k]) for k in sa)
 
 
-def test_run_student_records_a_reproducible_student(world):
+def test_val_subset_keeps_the_first_val_samples_only(world):
+    d, cache, st = world
+    val = st.select("val")
+    sub = with_val_subset(st, 2)
+    assert np.array_equal(sub.select("val"), val[:2])
+    for split in ("train", "test"):
+        assert np.array_equal(sub.select(split), st.select(split))
+    assert with_val_subset(st, None) is st and with_val_subset(st, val.size) is st
+    assert np.array_equal(st.select("val"), val)                      # the original is untouched
+    with pytest.raises(ValueError, match="n-val"):
+        with_val_subset(st, 0)
+
+
+def test_run_student_records_a_reproducible_student_and_reuses_it(world, tmp_path):
     d, cache, st = world
     kw = dict(cache=cache, stats=cache, targets=d / "targets-single-surrogate-train.h5", n_train=6, epochs=1,
-              splits=("val", "test"))
-    r0, r0b, r1 = run_student(seed=0, **kw), run_student(seed=0, **kw), run_student(seed=1, **kw)
-    assert r0["n_train"] == 6 and r0["solver"] == "surrogate" and r0["space"] == "single"
+              splits=("val", "test"), n_val=3)
+    r0, r1 = run_student(seed=0, **kw), run_student(seed=1, **kw)
+    assert r0["n_train"] == 6 and r0["n_val"] == 3 and r0["solver"] == "surrogate" and r0["space"] == "single"
     assert r0["fingerprint"] == fingerprint(st, read_targets(kw["targets"]).index[:6])
     assert r0["val"]["ndcg@10"] == r0["val_ndcg@10"]              # re-scored = recorded at tau_rho
-    assert r0["test"] == r0b["test"] and r0["val_ndcg@10"] == r0b["val_ndcg@10"]
     assert r0["history"][0]["val_ndcg@10"] == r0["val_ndcg@10_tau0"]
-    assert r1["fingerprint"] == r0["fingerprint"]
+    assert r1["fingerprint"] == r0["fingerprint"] and r1["identity"] != r0["identity"]
+    # the store: a first run trains and stores, an identical one reuses; both score the same
+    store = tmp_path / "runs"
+    a = run_student(seed=0, runs_dir=store, **kw)
+    b = run_student(seed=0, runs_dir=store, **kw)
+    assert not a["reused"] and b["reused"] and a["identity"] == b["identity"] == r0["identity"]
+    for k in ("val", "test", "val_ndcg@10", "tau_rho"):
+        assert a[k] == b[k] == r0[k]
+    drop = lambda h: [{k: v for k, v in e.items() if k != "seconds"} for e in h]  # noqa: E731
+    assert drop(a["history"]) == drop(b["history"]) == drop(r0["history"]) and a["history"] == b["history"]
+    # another budget (lambdas, val subset, seed) is another identity: trained, not reused
+    for change in (dict(lambdas={"soft": 0.0}), dict(n_val=2), dict(seed=1)):
+        c = run_student(**{**kw, "seed": 0, "runs_dir": store, **change})
+        assert not c["reused"] and c["identity"] != a["identity"]
+    assert len(list(store.iterdir())) == 4
 
 
 def test_teachers_main_end_to_end(world, tmp_path, capsys):
     d, cache, st = world
     out = tmp_path / "teachers"
     rc = teachers.main(["--cache", str(cache), "--stats", str(cache), "--targets-dir", str(d), "--n-train", "5",
-                        "--epochs", "1", "--jobs", "1", "--seeds", "0,1", "--out", str(out)])
+                        "--n-val", "3", "--epochs", "1", "--jobs", "1", "--seeds", "0,1", "--out", str(out)])
     assert rc == 0
     res = json.loads(out.with_suffix(".json").read_text())
     md = out.with_suffix(".md").read_text()
     assert len(res["runs"]) == 4 * 2 * 2 and len(res["summary"]) == 8
+    assert all(r["n_val"] == 3 and r["n_train"] == 5 for r in res["runs"]) and res["budget"]["reused"] == 0
     assert len({r["fingerprint"] for r in res["runs"]}) == 1          # the same data for every student
     for key, s in res["summary"].items():
         space, solver, soft = key.split("/")
