@@ -116,6 +116,9 @@ def _split_metrics(stats, router, cache, split):
     tau = float(router.meta["tau_rho"])
     s, iou = hard_scores(data, expert, rho, tau)
     m = dict(metrics.evaluate(s, iou, data.pair_offsets).metrics)
+    # the same routing without the Raw fallback (tau_rho = 0): what the router itself learnt
+    s0, _ = hard_scores(data, expert, rho, 0.0)
+    m["ndcg@10_tau0"] = metrics.evaluate(s0, iou, data.pair_offsets).metrics["ndcg@10"]
     kept = rho >= tau if tau > 0 else rho > 0
     use = np.bincount(expert[kept], minlength=len(experts))
     m["raw_share"] = float(1.0 - kept.mean())
