@@ -164,6 +164,7 @@ def main(argv=None) -> int:
     for key, rs in groups.items():
         rs = sorted(rs, key=lambda r: r["seed"])
         summary[key] = {"test_ndcg@10": seed_spread([r["test"]["ndcg@10"] for r in rs]),
+                        "test_ndcg@10_tau0": seed_spread([r["test"]["ndcg@10_tau0"] for r in rs]),
                         "val_ndcg@10": seed_spread([r["val_ndcg@10"] for r in rs]),
                         "test_raw_share": seed_spread([r["test"]["raw_share"] for r in rs]),
                         "test_top_expert_share": seed_spread([r["test"]["top_expert_share"] for r in rs])}
@@ -211,7 +212,7 @@ def markdown(out) -> str:
             paper = out["paper_table5"].get(key)
             rows.append(f"| {label[f'{t[0]}/{t[1]}']} | {'Yes' if soft else 'No'} | {te['mean']:.4f} | {te['sd']:.4f} | "
                         + ", ".join(f"{v:.4f}" for v in te["values"])
-                        + f" | {te['mean'] - base['test']['raw']:+.4f} | {va['mean']:.4f} | "
+                        + f" | {te['mean'] - base['test']['raw']:+.4f} | {s['test_ndcg@10_tau0']['mean']:.4f} | {va['mean']:.4f} | "
                         f"{s['test_raw_share']['mean']:.2f} | {'' if paper is None else f'{paper:.5f}'} |")
     comp = "\n".join(f"| {c['a']} − {c['b']} | {c['diff']:+.4f} | {c['spread']:.4f} | "
                      f"{'yes' if c['claimed'] else 'no (within the spread)'} |" for c in out["comparisons"])
@@ -238,10 +239,11 @@ soft = 0 (the hard branch alone). Test split (all {base['test']['n']} samples): 
 
 ## Table 5 (test NDCG@10 of the hard Top-1 student)
 
-| Teacher | Soft Rank | mean | sd | per seed | vs Raw | val mean | at Raw | paper |
-|---|---|---|---|---|---|---|---|---|
+| Teacher | Soft Rank | mean | sd | per seed | vs Raw | tau 0 | val mean | at Raw | paper |
+|---|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
+"tau 0": test NDCG@10 of the same students without the Raw fallback (tau_rho = 0), mean over seeds.
 "at Raw": share of test candidates the student keeps at Raw (rho below its val `tau_rho`). "paper": the
 paper's Table 5 (its own benchmark and budget, one run each; not comparable in level).
 
