@@ -27,7 +27,9 @@ is re-computed from their stored scores.
     python -m benchmarks.teachers --cache /work/data/medium-seed0.h5 --targets-dir /work/data/teachers \
         [--n-train 2000] [--n-val 500] [--epochs 2] [--jobs 2] [--runs-dir /work/data/teachers/runs]
 
-``--targets-dir`` holds ``targets-{single,unrestricted}-{surrogate,exact}-train.h5``.
+``--targets-dir`` holds ``targets-{single,unrestricted}-{surrogate,exact}-train.h5`` (``solve --split
+train --out``); with ``--solve-missing`` a missing one is solved on the first ``--n-train`` train samples
+only and kept as ``targets-SPACE-SOLVER-train-first{N}.h5`` (what a student of that budget reads).
 """
 
 from __future__ import annotations
@@ -75,6 +77,27 @@ def teacher_profile(stats, tg) -> dict:
             "top_expert_use": {e: float(u) for e, u in zip(stats.experts, use)}}
 
 
+def targets_path(stats, tdir, space, solver, n_train, *, solve=False):
+    """The teacher's targets: ``targets-SPACE-SOLVER-train.h5`` (the whole train split), else
+    ``targets-SPACE-SOLVER-train-first{n_train}.h5`` (the first ``n_train`` train samples, seed 0),
+    solved and written when ``solve`` and absent; None when neither exists and ``solve`` is off."""
+    from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle.spaces import parse_space
+    from qmsr_oracle.targets import targets_of_run, write_targets
+
+    full = tdir / f"targets-{space}-{solver}-train.h5"
+    if full.is_file():
+        return full
+    part = tdir / f"targets-{space}-{solver}-train-first{n_train}.h5"
+    if part.is_file() or not solve:
+        return part if part.is_file() else None
+    rows = stats.select("train")[:n_train]
+    run = solve_space(stats, parse_space(space, stats.experts), solver=solver, split="train", samples=rows,
+                      rng=0)
+    write_targets(targets_of_run(run, cache_path=stats.cache_path), part)
+    return part
+
+
 def compare(summary, a, b, metric="test_ndcg@10") -> dict:
     """Gap of the seed means of rows ``a`` and ``b``; claimed only where it exceeds the larger seed sd."""
     x, y = summary[a][metric], summary[b][metric]
@@ -97,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n-val", type=int, default=500, help="first val samples used (early stopping, tau_rho)")
     ap.add_argument("--runs-dir", help="store of trained routers to reuse (benchmarks/_students.py); none: train all")
     ap.add_argument("--jobs", type=int, default=2, help="students side by side (one torch thread each)")
+    ap.add_argument("--solve-missing", action="store_true",
+                    help="solve a missing teacher on the first --n-train train samples only (seed 0)")
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (at least 2, for the spread)")
     ap.add_argument("--out", default=str(RESULTS / "teachers"))
     args = ap.parse_args(argv)
@@ -117,10 +142,14 @@ def main(argv=None) -> int:
     from benchmarks._students import with_val_subset
     st = with_val_subset(load_stats(stats_path), args.n_val)
     tdir = pathlib.Path(args.targets_dir)
-    paths = {t: tdir / f"targets-{t[0]}-{t[1]}-train.h5" for t in TEACHERS}
-    missing = [str(p) for p in paths.values() if not p.is_file()]
+    if not tdir.is_dir():
+        print(f"benchmarks.teachers: `--targets-dir` {tdir} is not a folder", file=sys.stderr)
+        return 2
+    paths = {t: targets_path(st, tdir, *t, args.n_train, solve=args.solve_missing) for t in TEACHERS}
+    missing = [str(tdir / f"targets-{t[0]}-{t[1]}-train.h5") for t, p in paths.items() if p is None]
     if missing:
-        print(f"benchmarks.teachers: `--targets-dir` lacks {', '.join(missing)}", file=sys.stderr)
+        print(f"benchmarks.teachers: `--targets-dir` lacks {', '.join(missing)} (or pass --solve-missing)",
+              file=sys.stderr)
         return 2
     subs = {t: subset_targets(read_targets(p), args.n_train) for t, p in paths.items()}
     ref = subs[TEACHERS[0]]

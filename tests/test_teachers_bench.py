@@ -177,9 +177,22 @@ def test_run_student_records_a_reproducible_student_and_reuses_it(world, tmp_pat
 def test_teachers_main_end_to_end(world, tmp_path, capsys):
     d, cache, st = world
     out = tmp_path / "teachers"
-    rc = teachers.main(["--cache", str(cache), "--stats", str(cache), "--targets-dir", str(d), "--n-train", "5",
-                        "--n-val", "3", "--epochs", "1", "--jobs", "1", "--seeds", "0,1", "--out", str(out)])
+    tdir = tmp_path / "targets"
+    tdir.mkdir()
+    for f in d.glob("targets-*-train.h5"):
+        if f.name != "targets-unrestricted-surrogate-train.h5":
+            (tdir / f.name).write_bytes(f.read_bytes())
+    rc = teachers.main(["--cache", str(cache), "--stats", str(cache), "--targets-dir", str(tdir), "--n-train", "5",
+                        "--n-val", "3", "--epochs", "1", "--jobs", "1", "--seeds", "0,1", "--out", str(out),
+                        "--solve-missing"])
     assert rc == 0
+    # the missing teacher was solved on the first 5 train samples only, as `solve` would (seed 0)
+    part = read_targets(tdir / "targets-unrestricted-surrogate-train-first5.h5")
+    whole = read_targets(d / "targets-unrestricted-surrogate-train.h5")
+    assert np.array_equal(part.index, st.select("train")[:5]) and (part.space, part.solver) == ("unrestricted", "surrogate")
+    assert np.array_equal(part.offsets, whole.offsets[:6])
+    rows, _ = st.pairs_of(part.index)
+    assert np.all(part.ndcg <= 1.0) and np.array_equal(check_targets(part, st), part.index)
     res = json.loads(out.with_suffix(".json").read_text())
     md = out.with_suffix(".md").read_text()
     assert len(res["runs"]) == 4 * 2 * 2 and len(res["summary"]) == 8
