@@ -6,8 +6,9 @@ the targets file, ``--epochs`` epochs, early stopping and ``tau_rho`` on the
 first ``--n-val`` val samples; the test split is never read):
 
 * **stage A** (seed 0): the current default, then one lambda at a time moved
-  away from it (off, and x10 or /10): soft 0; distill 0, 1; rho 0.1, 5;
-  prior 0, 0.5; center 0.1 (x10; the default 0.01 is nearly off). ``hard`` stays 1: it sets the scale of the
+  away from it: soft 0 (the soft-rank branch off); distill 0 and 1 (off,
+  x10); rho 5 (x5); prior 0.5 (x10); center 0.1 (x10; the default 0.01 is
+  nearly off). ``hard`` stays 1: it sets the scale of the
   loss, to which AdamW is invariant up to its epsilon and weight decay.
 * **stage B**: every stage-A move that beat the default, combined into one
   setting (seed 0); then the best setting of A and B and the default again
@@ -20,7 +21,7 @@ Checked inside: each trained router, re-scored on val by ``evaluate``'s hard
 actions, reproduces the val NDCG@10 recorded at its ``tau_rho`` exactly.
 
     python -m benchmarks.router_lambdas --cache /work/data/medium-seed0.h5 \
-        --targets /work/data/teachers/targets-single-exact-train.h5 [--n-train 2000] [--n-val 500] [--epochs 2] \
+        --targets /work/data/teachers/targets-single-exact-train.h5 [--n-train 2000] [--n-val 500] [--epochs 1] \
         [--jobs 2] [--runs-dir /work/data/teachers/runs]
 """
 
@@ -43,9 +44,7 @@ STAGE_A = (
     ("soft 0", {"soft": 0.0}),
     ("distill 0", {"distill": 0.0}),
     ("distill 1", {"distill": 1.0}),
-    ("rho 0.1", {"rho": 0.1}),
     ("rho 5", {"rho": 5.0}),
-    ("prior 0", {"prior": 0.0}),
     ("prior 0.5", {"prior": 0.5}),
     ("center 0.1", {"center": 0.1}),
 )
@@ -69,7 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--stats", help="its statistics file (default: CACHE with .stats.h5)")
     ap.add_argument("--targets", required=True, help="train-split targets (the default teacher: exact single)")
     ap.add_argument("--n-train", type=int, default=2000)
-    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=1)
     ap.add_argument("--n-val", type=int, default=500, help="first val samples used (early stopping, tau_rho)")
     ap.add_argument("--runs-dir", help="store of trained routers to reuse (benchmarks/_students.py); none: train all")
     ap.add_argument("--jobs", type=int, default=2, help="runs side by side (one torch thread each)")

@@ -25,7 +25,7 @@ NDCG@10 is reproduced by re-scoring it, and the teachers' own train NDCG@10
 is re-computed from their stored scores.
 
     python -m benchmarks.teachers --cache /work/data/medium-seed0.h5 --targets-dir /work/data/teachers \
-        [--n-train 2000] [--n-val 500] [--epochs 2] [--jobs 2] [--runs-dir /work/data/teachers/runs]
+        [--n-train 2000] [--n-val 500] [--epochs 1] [--jobs 2] [--runs-dir /work/data/teachers/runs]
 
 ``--targets-dir`` holds ``targets-{single,unrestricted}-{surrogate,exact}-train.h5`` (``solve --split
 train --out``); with ``--solve-missing`` a missing one is solved on the first ``--n-train`` train samples
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
     ap.add_argument("--stats", help="its statistics file (default: CACHE with .stats.h5)")
     ap.add_argument("--targets-dir", required=True, help="folder of targets-{space}-{solver}-train.h5")
     ap.add_argument("--n-train", type=int, default=2000)
-    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=1)
     ap.add_argument("--n-val", type=int, default=500, help="first val samples used (early stopping, tau_rho)")
     ap.add_argument("--runs-dir", help="store of trained routers to reuse (benchmarks/_students.py); none: train all")
     ap.add_argument("--jobs", type=int, default=2, help="students side by side (one torch thread each)")
