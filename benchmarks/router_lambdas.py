@@ -7,8 +7,9 @@ first ``--n-val`` val samples; the test split is never read):
 
 * **stage A** (seed 0): the current default, then one lambda at a time moved
   away from it: soft 0 (the soft-rank branch off); distill 0 and 1 (off,
-  x10); rho 5 (x5); prior 0.5 (x10); center 0.1 (x10; the default 0.01 is
-  nearly off). ``hard`` stays 1: it sets the scale of the
+  x10); rho 5 (x5); prior 0.5 (x10). ``center`` stays 0.01 (a small
+  regulariser of the logit offsets; the budget of the shared machine allowed
+  six settings). ``hard`` stays 1: it sets the scale of the
   loss, to which AdamW is invariant up to its epsilon and weight decay.
 * **stage B**: every stage-A move that beat the default, combined into one
   setting (seed 0); then the best setting of A and B and the default again
@@ -46,7 +47,6 @@ STAGE_A = (
     ("distill 1", {"distill": 1.0}),
     ("rho 5", {"rho": 5.0}),
     ("prior 0.5", {"prior": 0.5}),
-    ("center 0.1", {"center": 0.1}),
 )
 
 
