@@ -7,10 +7,10 @@ first ``--n-val`` val samples; the test split is never read):
 
 * **stage A** (seed 0): the current default, then one lambda at a time moved
   away from it: soft 0 (the soft-rank branch off); distill 0 and 1 (off,
-  x10: how much the student should imitate the teacher's expert choice).
-  ``rho``, ``prior`` and ``center`` stay at (1, 0.05, 0.01): the budget of
-  the shared machine (about a quarter of one core) allowed four settings;
-  the earlier 2-epoch comparison (README) moved distill and rho together. ``hard`` stays 1: it sets the scale of the
+  x10: how much the student should imitate the teacher's expert choice);
+  rho 5 (x5); prior 0.5 (x10). ``center`` stays 0.01 (a small regulariser
+  of the logit offsets): the budget of the shared machine (about a quarter
+  of one core for most of the run) allowed six settings. ``hard`` stays 1: it sets the scale of the
   loss, to which AdamW is invariant up to its epsilon and weight decay.
 * **stage B**: every stage-A move that beat the default, combined into one
   setting (seed 0); then the best setting of A and B and the default again
@@ -46,6 +46,8 @@ STAGE_A = (
     ("soft 0", {"soft": 0.0}),
     ("distill 0", {"distill": 0.0}),
     ("distill 1", {"distill": 1.0}),
+    ("rho 5", {"rho": 5.0}),
+    ("prior 0.5", {"prior": 0.5}),
 )
 
 
