@@ -65,16 +65,23 @@ def _combine(stage_a, base_val):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", required=True, help="the v1 cache (features)")
+    ap.add_argument("--cache", help="the v1 cache (features); required unless --render")
     ap.add_argument("--stats", help="its statistics file (default: CACHE with .stats.h5)")
-    ap.add_argument("--targets", required=True, help="train-split targets (the default teacher: exact single)")
+    ap.add_argument("--targets", help="train-split targets (the default teacher: exact single); required unless --render")
     ap.add_argument("--n-train", type=int, default=2000)
     ap.add_argument("--epochs", type=int, default=1)
     ap.add_argument("--n-val", type=int, default=500, help="first val samples used (early stopping, tau_rho)")
     ap.add_argument("--runs-dir", help="store of trained routers to reuse (benchmarks/_students.py); none: train all")
     ap.add_argument("--jobs", type=int, default=2, help="runs side by side (one torch thread each)")
     ap.add_argument("--out", default=str(RESULTS / "router_lambdas"))
+    ap.add_argument("--render", metavar="JSON", help="only re-write the Markdown of an earlier results JSON")
     args = ap.parse_args(argv)
+    if args.render:
+        out = json.loads(pathlib.Path(args.render).read_text())
+        pathlib.Path(args.render).with_suffix(".md").write_text(markdown(out))
+        return 0
+    if not args.cache or not args.targets:
+        ap.error("--cache and --targets are required")
     from qmsr_oracle import load_stats
     from qmsr_oracle.oracle import solve_space
     from qmsr_oracle.router import LossWeights
@@ -120,42 +127,56 @@ def main(argv=None) -> int:
            "command": "python -m benchmarks.router_lambdas " + " ".join(sys.argv[1:] if argv is None else argv),
            "budget": {"n_train": args.n_train, "epochs": args.epochs, "n_val": int(st.select("val").size),
                       "jobs": args.jobs, "threads_per_run": 1, "seconds_wall": seconds,
-                      "core_seconds": sum(r["seconds_eval"] + (0 if r["reused"] else r["seconds_train"])
-                                          for r in recs + [r for *_, r in stage_b] + more)},
+                      "run_seconds": sum(r["seconds_eval"] + (0 if r["reused"] else r["seconds_train"])
+                                         for r in recs + [r for *_, r in stage_b] + more)},
            "targets": args.targets, "raw_val_ndcg@10": raw_val, "default": default,
            "stage_a": [{"name": n, "override": o, **r} for n, o, r in stage_a],
            "stage_b": [{"name": n, "override": o, **r} for n, o, r in stage_b],
-           "confirm": [{"name": r["tag"], **r} for r in more],
+           "confirm": [{"name": r["tag"], "override": dict(confirm)[r["tag"]], **r} for r in more],
            "seed_spread": spread, "best": best_name, "adopted": adopt, "chosen": chosen}
     stem = pathlib.Path(args.out)
     stem.parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(str(stem) + ".json").write_text(json.dumps(out, indent=2, default=float) + "\n")
+    md = markdown(out)
+    pathlib.Path(str(stem) + ".md").write_text(md)
+    print(md)
+    return 0
+
+
+def markdown(out) -> str:
+    """The results Markdown, from the results JSON alone (``--render``)."""
+    b, raw_val, default = out["budget"], out["raw_val_ndcg@10"], out["default"]
     fmt = lambda lam: "(" + ", ".join(f"{lam[k]:g}" for k in LAMBDA_KEYS) + ")"  # noqa: E731
-    rows = [f"| {n} | {fmt(dict(default, **o))} | 0 | {r['val_ndcg@10']:.4f} | {r['val_ndcg@10_tau0']:.4f} | "
-            f"{r['tau_rho']:g} | {r['val_ndcg@10'] - raw_val:+.4f} | {r['val']['raw_share']:.2f} | "
-            f"{r['val']['top_expert_share']:.2f} |" for n, o, r in stage_a + stage_b]
-    rows += [f"| {r['tag']} | {fmt(dict(default, **(dict(confirm)[r['tag']])))} | {r['seed']} | {r['val_ndcg@10']:.4f} | "
-             f"{r['val_ndcg@10_tau0']:.4f} | {r['tau_rho']:g} | {r['val_ndcg@10'] - raw_val:+.4f} | "
-             f"{r['val']['raw_share']:.2f} | {r['val']['top_expert_share']:.2f} |" for r in more]
+    over = {e["name"]: e["override"] for e in out["stage_a"] + out["stage_b"]}
+    row = lambda r: (f"| {r['name']} | {fmt(dict(default, **r.get('override', over[r['name']])))} | {r['seed']} | {r['val_ndcg@10']:.4f} | "  # noqa: E731
+                     f"{r['val_ndcg@10_tau0']:.4f} | {r['tau_rho']:g} | {r['val_ndcg@10'] - raw_val:+.4f} | "
+                     f"{r['val']['raw_share']:.2f} | {r['val']['top_expert_share']:.2f} |")
+    entries = out["stage_a"] + out["stage_b"] + out["confirm"]
+    rows = "\n".join(row(r) for r in entries)
     sp = "\n".join(f"| {n} | {s['mean']:.4f} | {s['sd']:.4f} | {s['range']:.4f} | "
-                   + ", ".join(f"{v:.4f}" for v in s["values"]) + " |" for n, s in spread.items())
-    md = f"""# Loss weights (Eq. 16) on validation
+                   + ", ".join(f"{v:.4f}" for v in s["values"]) + " |" for n, s in out["seed_spread"].items())
+    run_s = b.get("run_seconds", b.get("core_seconds"))
+    return f"""# Loss weights (Eq. 16) on validation
 
-Machine: {machine()}; one torch thread per run, {args.jobs} runs side by side; load average
-{load0} at the start, {out['load_average_end']} at the end. {seconds / 60:.1f} min wall,
-{out['budget']['core_seconds'] / 60:.1f} core-min of training and scoring.
+Machine: {out['machine']}; one torch thread per run, {b['jobs']} run(s) side by side; load average
+{out['load_average_start']} at the start, {out['load_average_end']} at the end. {b['seconds_wall'] / 60:.1f} min wall;
+{run_s / 60:.1f} min of run time summed over the runs trained or scored here (wall clock, one thread each, on
+the shared machine: not CPU time).
 
-Budget per run: the first {args.n_train} train samples of `{args.targets}`, {args.epochs} epochs
-(no early stop inside them; the best epoch by val NDCG@10 kept), `tau_rho` from the val grid; val = the
-first {int(st.select('val').size)} val samples, Raw on them: NDCG@10 {raw_val:.4f}. Trained routers reused
-from an earlier identical training (bit-for-bit deterministic): {sum(r['reused'] for r in recs + [r for *_, r in stage_b] + more)}.
+Command: `{out['command']}`
+
+Budget per run: the first {b['n_train']} train samples of `{out['targets']}`, {b['epochs']} epoch(s)
+(the best epoch by val NDCG@10 kept), `tau_rho` from the val grid; val = the first {b['n_val']} val
+samples, Raw on them: NDCG@10 {raw_val:.4f}. The test split is never read. Runs whose router was reused
+from an identical earlier training (the teacher study's; training is deterministic bit for bit):
+{sum(r['reused'] for r in entries)} of {len(entries)}.
 Lambdas are (hard, soft, distill, rho, prior, center). "val N@10" is at the chosen `tau_rho`,
 "tau 0" at tau_rho = 0 (early stopping's number); "at Raw" the share of val candidates kept at Raw
 (rho below tau_rho); "top expert" the share of the routed ones sent to the most used expert.
 
 | setting | lambdas | seed | val N@10 | tau 0 | tau_rho | vs Raw | at Raw | top expert |
 |---|---|---|---|---|---|---|---|---|
-{chr(10).join(rows)}
+{rows}
 
 Seed-to-seed spread (seeds 0, 1, 2; val NDCG@10 at tau_rho):
 
@@ -163,12 +184,9 @@ Seed-to-seed spread (seeds 0, 1, 2; val NDCG@10 at tau_rho):
 |---|---|---|---|---|
 {sp}
 
-Best setting: **{best_name}**; adopted as the new default: **{adopt}** (rule: 3-seed mean above the
-default's by more than the larger seed sd). Chosen lambdas: {fmt(chosen)}.
+Best setting: **{out['best']}**; adopted as the new default: **{out['adopted']}** (rule: 3-seed mean above the
+default's by more than the larger seed sd). Chosen lambdas: {fmt(out['chosen'])}.
 """
-    pathlib.Path(str(stem) + ".md").write_text(md)
-    print(md)
-    return 0
 
 
 if __name__ == "__main__":

@@ -112,9 +112,9 @@ def _key(rec):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", required=True, help="the v1 cache (features)")
+    ap.add_argument("--cache", help="the v1 cache (features); required unless --render")
     ap.add_argument("--stats", help="its statistics file (default: CACHE with .stats.h5)")
-    ap.add_argument("--targets-dir", required=True, help="folder of targets-{space}-{solver}-train.h5")
+    ap.add_argument("--targets-dir", help="folder of targets-{space}-{solver}-train.h5; required unless --render")
     ap.add_argument("--n-train", type=int, default=2000)
     ap.add_argument("--epochs", type=int, default=1)
     ap.add_argument("--n-val", type=int, default=500, help="first val samples used (early stopping, tau_rho)")
@@ -124,7 +124,14 @@ def main(argv=None) -> int:
                     help="solve a missing teacher on the first --n-train train samples only (seed 0)")
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (at least 2, for the spread)")
     ap.add_argument("--out", default=str(RESULTS / "teachers"))
+    ap.add_argument("--render", metavar="JSON", help="only re-write the Markdown of an earlier results JSON")
     args = ap.parse_args(argv)
+    if args.render:
+        out = json.loads(pathlib.Path(args.render).read_text())
+        pathlib.Path(args.render).with_suffix(".md").write_text(markdown(out))
+        return 0
+    if not args.cache or not args.targets_dir:
+        ap.error("--cache and --targets-dir are required")
     try:
         seeds = tuple(int(x) for x in args.seeds.split(","))
     except ValueError:
@@ -213,7 +220,7 @@ def main(argv=None) -> int:
            "command": "python -m benchmarks.teachers " + " ".join(sys.argv[1:] if argv is None else argv),
            "budget": {"n_train": args.n_train, "epochs": args.epochs, "seeds": list(seeds),
                       "jobs": args.jobs, "threads_per_run": 1, "seconds_wall": seconds,
-                      "core_seconds": sum(r["seconds_eval"] + (0 if r["reused"] else r["seconds_train"]) for r in recs),
+                      "run_seconds": sum(r["seconds_eval"] + (0 if r["reused"] else r["seconds_train"]) for r in recs),
                       "n_val": int(st.select("val").size), "reused": sum(r["reused"] for r in recs)},
            "lambdas_soft_rank": default, "lambdas_no_soft_rank": dict(default, soft=0.0),
            "baselines": base, "teachers": profiles, "paper_table5": {f"{s}/{v}/{'soft' if r else 'hard'}": x
@@ -255,12 +262,13 @@ def markdown(out) -> str:
 
 Machine: {out['machine']}; one torch thread per student, {b['jobs']} side by side; load average
 {out['load_average_start']} at the start, {out['load_average_end']} at the end. {b['seconds_wall'] / 60:.1f} min wall,
-{b['core_seconds'] / 60:.1f} core-min of training and scoring ({len(out['runs'])} students).
+{b.get('run_seconds', b.get('core_seconds')) / 60:.1f} min of student run time summed ({len(out['runs'])} students; wall clock, one thread each,
+on the shared machine: not CPU time).
 
 Command: `{out['command']}`
 
 Budget per student (the same for all): the first {b['n_train']} train samples (identical for the four
-teachers, checked), {b['epochs']} epochs, best epoch and `tau_rho` on the first {b['n_val']} val samples, seeds
+teachers, checked), {b['epochs']} epoch(s), best epoch and `tau_rho` on the first {b['n_val']} val samples, seeds
 {b['seeds']}; {b['reused']} of the students reused the router of an identical earlier training (the lambda search's).
 Lambdas (hard, soft, distill, rho, prior, center) = ({', '.join(f'{lam[k]:g}' for k in lam)}); Soft Rank No:
 soft = 0 (the hard branch alone). Test split (all {base['test']['n']} samples): Raw NDCG@10 {base['test']['raw']:.4f}, best fixed
