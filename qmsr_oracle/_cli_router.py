@@ -30,7 +30,8 @@ def cmd_train(args) -> int:
             raise UserError(f"`--out` {out} is an input of this command; refusing to overwrite it")
     check_out_dir(out)
     _check_device(args.device)
-    cfg = TrainConfig(epochs=args.epochs, patience=args.patience, seed=args.seed, device=args.device)
+    cfg = TrainConfig(epochs=args.epochs, patience=args.patience, seed=args.seed, device=args.device,
+                      soft_rank=not args.no_soft_rank)
     t0 = time.perf_counter()
     res = train_router(args.cache, args.targets, config=cfg, val_split=args.val_split, progress=_progress(args),
                        log=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
@@ -72,6 +73,9 @@ def add_parsers(parser) -> None:
                    help="stop after this many epochs without a better val NDCG@10")
     q.add_argument("--seed", type=_SEED, default=0, help="seed (integer >= 0) of initialisation and batch order")
     q.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    q.add_argument("--no-soft-rank", action="store_true",
+                   help="train the hard (straight-through Top-1) branch alone: no soft-rank branch at any "
+                        "step (paper Table 5, \"Soft Rank: No\")")
     q.add_argument("--quiet", action="store_true", help="no progress bars and no per-epoch lines")
     q.set_defaults(func=cmd_train)
 

@@ -61,7 +61,8 @@ class TrainConfig:
     ``gamma`` is the pairwise scale of LambdaNDCG@10; ``tau_start``/``tau_end``
     the soft branch's temperature annealed geometrically over the first
     ``soft_fraction`` of the steps (its weight linearly to 0), after which the
-    branch is removed.
+    branch is removed. ``soft_rank=False`` trains the hard branch alone from
+    the first step (paper Table 5, "Soft Rank: No"; ``train --no-soft-rank``).
     """
 
     epochs: int = DEFAULT_EPOCHS
@@ -79,6 +80,7 @@ class TrainConfig:
     hidden: int = 256
     perspectives: int = 16
     lambdas: LossWeights = field(default_factory=LossWeights)
+    soft_rank: bool = True
 
     def __post_init__(self):
         for name in ("epochs", "patience", "batch_size", "hidden", "perspectives"):
@@ -89,6 +91,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"`{name}` must be a positive finite number; found {v!r}")
+        if not isinstance(self.soft_rank, bool):
+            raise ValueError(f"`soft_rank` must be True or False; found {self.soft_rank!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise ValueError(f"`--seed` must be an integer; found {self.seed!r}")
         if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
@@ -132,7 +136,7 @@ def _schedule(step, total, warmup):
 def _soft_state(step, total, cfg):
     """(weight factor, temperature) of the soft branch at ``step`` (weight 0: removed)."""
     end = cfg.soft_fraction * total
-    if cfg.lambdas.soft <= 0 or step >= end:
+    if not cfg.soft_rank or cfg.lambdas.soft <= 0 or step >= end:
         return 0.0, cfg.tau_end
     t = step / end
     return 1.0 - t, cfg.tau_start * (cfg.tau_end / cfg.tau_start) ** t
