@@ -31,7 +31,8 @@ def cmd_train(args) -> int:
     check_out_dir(out)
     _check_device(args.device)
     cfg = TrainConfig(epochs=args.epochs, patience=args.patience, seed=args.seed, device=args.device,
-                      soft_rank=not args.no_soft_rank)
+                      soft_rank=not args.no_soft_rank, variant=args.variant,
+                      category_disjoint=args.category_disjoint)
     t0 = time.perf_counter()
     res = train_router(args.cache, args.targets, config=cfg, val_split=args.val_split, progress=_progress(args),
                        log=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
@@ -48,7 +49,8 @@ def cmd_evaluate(args) -> int:
     from qmsr_oracle.router.evaluate import format_table
 
     router = load_router(args.router)
-    ev = evaluate_router(args.cache, router, split=args.split, progress=_progress(args))
+    ev = evaluate_router(args.cache, router, split=args.split, progress=_progress(args),
+                         by_category=args.by_category_split)
     print(json.dumps(clean_json(ev.as_json())) if args.json else format_table(ev))
     return 0
 
@@ -73,6 +75,13 @@ def add_parsers(parser) -> None:
                    help="stop after this many epochs without a better val NDCG@10")
     q.add_argument("--seed", type=_SEED, default=0, help="seed (integer >= 0) of initialisation and batch order")
     q.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    q.add_argument("--variant", default="mask", choices=["mask", "shared", "analysis"],
+                   help="router variant: mask (mask-wise, hard Top-1; the default), shared (image-query shared: "
+                        "one expert and one rho per sample, paper Table 1 \"Image-Query Shared\"), analysis "
+                        "(unrestricted: soft expert preference q_c and rho_c per candidate, no Top-1)")
+    q.add_argument("--category-disjoint", action="store_true",
+                   help="refuse targets of which a sample has one of the eight held-out labels (unseen-category "
+                        "protocol, paper Table 2)")
     q.add_argument("--no-soft-rank", action="store_true",
                    help="train the hard (straight-through Top-1) branch alone: no soft-rank branch at any "
                         "step (paper Table 5, \"Soft Rank: No\")")
@@ -88,5 +97,9 @@ def add_parsers(parser) -> None:
     q.add_argument("--router", required=True, help="router folder written by `train`")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to evaluate on")
     q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table")
+    q.add_argument("--by-category-split", action="store_true",
+                   help="also report seen-test and unseen-test (held-out labels) rows, paper Table 2; the best "
+                        "fixed expert chosen on the seen val split; needs a cache made with "
+                        "`synth --split-mode category-disjoint` (JSON keys `seen` and `unseen`)")
     q.add_argument("--quiet", action="store_true", help="no progress bars")
     q.set_defaults(func=cmd_evaluate)

@@ -18,7 +18,8 @@ import torch
 from qmsr_oracle import open_cache
 from solvers.intervals import score_of
 
-__all__ = ["SplitData", "load_split", "check_targets", "fingerprint", "TARGET_SCORE_TOL"]
+__all__ = ["SplitData", "load_split", "check_targets", "fingerprint", "TARGET_SCORE_TOL", "sample_labels",
+           "held_out_samples", "check_no_held_out"]
 
 # |recomputed - stored| score of a targets file made from this cache: both are
 # float64 cosines of the same weights (rounding ~1e-15); another cache's
@@ -211,3 +212,27 @@ def fingerprint(stats, samples) -> str:
     h.update(np.ascontiguousarray(stats.iou[rows], dtype=np.float32).tobytes())
     h.update(np.ascontiguousarray(stats.a[rows], dtype=np.float64).tobytes())
     return h.hexdigest()
+
+
+def sample_labels(stats, samples) -> np.ndarray:
+    """Query label (``queries/label``) of each of ``samples`` (rows of ``stats``)."""
+    samples = np.asarray(samples, dtype=np.int64)
+    return np.asarray(stats.query_labels)[stats.sample_query[samples]].astype(str)
+
+
+def held_out_samples(stats, samples) -> np.ndarray:
+    """Bool per sample: its query label is one of the eight held-out labels (:data:`qmsr_oracle.synth.HELD_OUT`)."""
+    from qmsr_oracle.synth.labels import HELD_OUT
+
+    return np.isin(sample_labels(stats, samples), np.array(HELD_OUT))
+
+
+def check_no_held_out(targets, stats, idx, *, path="--targets") -> None:
+    """Refuse targets of which a sample has a held-out label (issue 11 §2, category-disjoint training)."""
+    held = held_out_samples(stats, idx)
+    if held.any():
+        r = int(np.flatnonzero(held)[0])
+        raise ValueError(f"`{path}` row {r}: sample {idx[r]} has the held-out label "
+                         f"`{sample_labels(stats, idx[r:r + 1])[0]}` ({int(held.sum())} of its {idx.size} samples "
+                         "have one); category-disjoint training never sees the eight held-out labels "
+                         "(make the cache with `synth --split-mode category-disjoint`)")

@@ -12,6 +12,18 @@ oracle's gain the router captures is
          {\\mathrm{NDCG@10}_{exact\\ unrestricted} - \\mathrm{NDCG@10}_{Raw}}
 
 (the paper's student: (0.5786 - 0.4655) / (0.7548 - 0.4655) = 39 %).
+
+Any router variant is evaluated the same way (the ``analysis`` router's
+actions mix the experts by its soft preference, no Top-1).
+
+Unseen categories (paper Table 2, issue 11 §2): on a category-disjoint cache
+(``synth --split-mode category-disjoint``: no train or val sample carries one
+of the eight held-out labels, :data:`qmsr_oracle.synth.HELD_OUT`), the test
+split divides into *seen* samples (label seen in training) and *unseen* ones
+(held-out label). ``by_category=True`` reports every Table 1 row on each
+part, the best fixed expert chosen on the seen validation samples (not on
+test). Each sample's metrics depend on that sample alone, so a part's metric
+is the mean of the per-sample values over its scored samples.
 """
 
 from __future__ import annotations
@@ -64,6 +76,8 @@ class RouterEvaluation:
     expert_use: dict
     raw_share: float
     tau_rho: float
+    variant: str = "mask"
+    by_category: dict | None = None
 
     def as_json(self) -> dict:
         """The ``--json`` object of ``qmsr-oracle evaluate`` (contract keys first)."""
@@ -71,11 +85,79 @@ class RouterEvaluation:
         out["oracle_gain_share"] = self.oracle_gain_share
         out["oracle"] = dict(self.rows["oracle"])
         out.update(split=self.split, n_samples=self.n_samples, n_scored=self.n_scored,
-                   expert_use=dict(self.expert_use), raw_share=self.raw_share, tau_rho=self.tau_rho)
+                   expert_use=dict(self.expert_use), raw_share=self.raw_share, tau_rho=self.tau_rho,
+                   variant=self.variant)
+        if self.by_category is not None:
+            for part in ("seen", "unseen"):
+                out[part] = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.by_category[part].items()}
+            out["best_fixed_chosen_on"] = self.by_category["best_fixed_chosen_on"]
         return out
 
 
-def evaluate_router(cache, router, *, split="test", progress=False, cache_path=None) -> RouterEvaluation:
+def _category_parts(stats, router, samples, split):
+    """(seen, unseen) bool masks over the test ``samples``; ValueError unless the cache is category-disjoint."""
+    from qmsr_oracle.router.data import held_out_samples, sample_labels
+    from qmsr_oracle.synth.labels import HELD_OUT
+
+    where = stats.cache_path or "the cache"
+    if split != "test":
+        raise ValueError(f"`--by-category-split` reports the test split (seen and unseen labels); found `--split {split}`")
+    fit = np.concatenate([stats.select("train"), stats.select("val")])
+    held = held_out_samples(stats, fit)
+    if held.any():
+        r = int(np.flatnonzero(held)[0])
+        raise ValueError(f"`--by-category-split`: {where} is not category-disjoint: {int(held.sum())} train/val samples "
+                         f"carry a held-out label (sample {fit[r]}: `{sample_labels(stats, fit[r:r + 1])[0]}`); "
+                         "make it with `synth --split-mode category-disjoint`")
+    unseen = held_out_samples(stats, samples)
+    if not unseen.any():
+        raise ValueError(f"`--by-category-split`: {where} is not category-disjoint: no test sample has a held-out "
+                         f"label ({', '.join(HELD_OUT)}); make it with `synth --split-mode category-disjoint`")
+    if unseen.all():
+        raise ValueError(f"`--by-category-split`: every test sample of {where} has a held-out label; no seen-test part")
+    n_leak = int(router.meta.get("targets", {}).get("n_held_out", 0) or 0)
+    if n_leak:
+        raise ValueError(f"`--router` was trained on {n_leak} samples with a held-out label; its unseen-test "
+                         "numbers would not be unseen (train it on a category-disjoint cache)")
+    return ~unseen, unseen
+
+
+def _part_metrics(per_sample: dict, part: np.ndarray) -> tuple[dict, int]:
+    """Means over the scored samples of ``part`` of per-sample metrics (NaN = unscored)."""
+    keep = part & np.isfinite(per_sample["ndcg@10"])
+    n = int(keep.sum())
+    return {k: (float(per_sample[k][keep].mean()) if n else math.nan) for k in METRIC_KEYS}, n
+
+
+def _by_category(stats, router, samples, split, per_sample_rows):
+    from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle.router.data import held_out_samples
+    from qmsr_oracle.spaces import parse_space
+
+    seen, unseen = _category_parts(stats, router, samples, split)
+    val = stats.select("val")
+    val = val[~held_out_samples(stats, val)]
+    if val.size == 0:
+        raise ValueError("`--by-category-split`: the cache has no seen val samples to choose the best fixed expert on")
+    on_val = {e: solve_space(stats, parse_space(f"fixed:{e}", stats.experts), samples=val).summary.metrics["ndcg@10"]
+              for e in stats.experts}
+    best = max(on_val, key=lambda e: (on_val[e], e))
+    out = {"best_fixed_chosen_on": {"split": "val", "labels": "seen", "n_samples": int(val.size),
+                                    "ndcg@10": {e: float(v) for e, v in on_val.items()}}}
+    for name, part in (("seen", seen), ("unseen", unseen)):
+        rows = {}
+        for key in ("router", "raw", "uniform", "oracle"):
+            rows[key], n_scored = _part_metrics(per_sample_rows[key], part)
+        rows["best_fixed"] = dict(_part_metrics(per_sample_rows[f"fixed:{best}"], part)[0], name=best)
+        rows["oracle_gain_share"] = oracle_gain_share(rows["router"]["ndcg@10"], rows["raw"]["ndcg@10"],
+                                                      rows["oracle"]["ndcg@10"])
+        rows.update(n_samples=int(part.sum()), n_scored=n_scored)
+        out[name] = rows
+    return out
+
+
+def evaluate_router(cache, router, *, split="test", progress=False, cache_path=None,
+                    by_category=False) -> RouterEvaluation:
     """Score ``router`` on ``split`` of ``cache`` against the fixed baselines and the oracle.
 
     Parameters
@@ -85,13 +167,16 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     router : Router or path
         A loaded router (with ``meta``) or a router folder.
     split : {"test", "val", "train", "all"}
+    by_category : bool
+        Also report seen-test and unseen-test (Table 2; ``split`` must be
+        ``test`` and the cache category-disjoint, else ``ValueError``).
     """
     from qmsr_oracle import load_stats, metrics
     from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format
     from qmsr_oracle.oracle import solve_space
     from qmsr_oracle.router.data import load_split
     from qmsr_oracle.router.io import load_router
-    from qmsr_oracle.router.train import hard_scores, route_split
+    from qmsr_oracle.router.train import routed_scores
     from qmsr_oracle.spaces import parse_space
 
     if split not in ("test", "val", "train", "all"):
@@ -113,9 +198,11 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     data = load_split(stats, samples, cols=cols, cache_path=cache_path)
     if data.raw.shape[1] != router.config.dim:
         raise ValueError(f"`--router` expects D = {router.config.dim} features; the cache has D = {data.raw.shape[1]}")
+    if by_category:
+        _category_parts(stats, router, samples, split)          # refuse early, before any solve
     tau = float(router.meta["tau_rho"])
-    expert, rho = route_split(router, data)
-    scores, iou = hard_scores(data, expert, rho, tau)
+    scores, iou, q, rho = routed_scores(router, data, tau)
+    expert = q.argmax(axis=1) if q.size else np.zeros(0, dtype=np.int64)
     summary = metrics.evaluate(scores, iou, data.pair_offsets)
     rows = {"router": dict(summary.metrics)}
     runs = {name: solve_space(stats, parse_space(name, stats.experts), split=split).summary
@@ -130,9 +217,15 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     kept = rho >= tau if tau > 0 else rho > 0
     use = np.bincount(expert[kept], minlength=len(experts))
     share = oracle_gain_share(rows["router"]["ndcg@10"], rows["raw"]["ndcg@10"], rows["oracle"]["ndcg@10"])
+    parts = None
+    if by_category:
+        per_sample = {"router": summary.per_sample, "oracle": oracle.summary.per_sample,
+                      **{n: r.per_sample for n, r in runs.items()}}
+        parts = _by_category(stats, router, samples, split, per_sample)
     return RouterEvaluation(split=split, n_samples=summary.n_samples, n_scored=summary.n_scored, rows=rows,
                             oracle_gain_share=share, expert_use={e: int(c) for e, c in zip(experts, use)},
-                            raw_share=float(1.0 - kept.mean()) if kept.size else math.nan, tau_rho=tau)
+                            raw_share=float(1.0 - kept.mean()) if kept.size else math.nan, tau_rho=tau,
+                            variant=router.config.variant, by_category=parts)
 
 
 def format_table(ev: RouterEvaluation) -> str:
@@ -147,5 +240,20 @@ def format_table(ev: RouterEvaluation) -> str:
     lines.append(f"oracle gain share (router - Raw) / (oracle - Raw): {ev.oracle_gain_share:.1%}")
     total = sum(ev.expert_use.values())
     use = ", ".join(f"{e} {c} ({c / total:.1%})" if total else f"{e} 0" for e, c in ev.expert_use.items())
-    lines.append(f"kept at Raw (rho < tau_rho = {ev.tau_rho:g}): {ev.raw_share:.1%}; expert use of the others: {use}")
+    lines.append(f"kept at Raw (rho < tau_rho = {ev.tau_rho:g}): {ev.raw_share:.1%}; expert use of the others: {use}"
+                 + ("" if ev.variant == "mask" else f" (variant {ev.variant}"
+                    + (": argmax of its soft preference)" if ev.variant == "analysis" else ")")))
+    if ev.by_category is not None:
+        lines.append("")
+        lines.append(f"Table 2, unseen categories (best fixed chosen on the seen val split: "
+                     f"{ev.by_category['seen']['best_fixed']['name']})")
+        for part in ("seen", "unseen"):
+            p = ev.by_category[part]
+            lines.append(f"{part}-test: {p['n_samples']} samples ({p['n_scored']} scored)")
+            lines.append(head)
+            for key, label in labels:
+                if key == "best_fixed":
+                    label = f"{p['best_fixed']['name']} (best fixed, seen val)"
+                lines.append(f"{label:<28}" + "".join(f"{p[key][k]:>8.4f}" for k in METRIC_KEYS))
+            lines.append(f"oracle gain share: {p['oracle_gain_share']:.1%}")
     return "\n".join(lines)

@@ -67,7 +67,7 @@ def load_router(path) -> Router:
     try:
         arch = meta["architecture"]
         cfg = RouterConfig(dim=arch["dim"], experts=tuple(arch["experts"]), hidden=arch["hidden"],
-                           perspectives=arch["perspectives"])
+                           perspectives=arch["perspectives"], variant=arch.get("variant", "mask"))
         float(meta["tau_rho"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"`{cfg_path}`: invalid `architecture` or `tau_rho` ({type(exc).__name__}: {exc})") from None

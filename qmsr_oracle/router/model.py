@@ -25,6 +25,26 @@ features are l2-normalised inside the module and scaled by
 Padding is zeroed on entry and excluded from the pooled context, so the
 outputs of valid candidates do not depend on padding; the outputs at padded
 positions are zero.
+
+Variants (``RouterConfig.variant``, issue 11 §1; the same parameters, so the
+same initialisation for a seed):
+
+* ``mask`` (default): the mask-wise router above, hard Top-1 routing
+  :math:`e_c = \\arg\\max_e p_{c,e}` at inference (Eq. 6-8).
+* ``shared``: the image-query shared router (paper Table 1, "Image-Query
+  Shared"): one routing state per sample from the pooled inputs,
+  :math:`h^{route}_b = f_{route}([\\operatorname{mean}_c h^{local}_c;\\ g])`,
+  so every candidate of a sample gets the same logits (one expert) and the
+  same :math:`\\rho`.
+* ``analysis``: the unrestricted analysis router (used by the transfer
+  study): no Top-1; a soft expert preference :math:`q_c = p_c` and
+  :math:`\\rho_c` per candidate, scored as
+  :math:`S_c = \\cos((1 - \\rho_c) \\hat R_c + \\rho_c \\sum_e q_{c,e} \\hat E_{c,e},\\ \\hat T)`.
+
+:meth:`Router.routing` gives every variant's per-candidate routing
+:math:`(q, \\rho)` (the one-hot of the chosen expert for ``mask`` and
+``shared``), from which :func:`qmsr_oracle.router.scoring.fused_scores`
+computes the scores.
 """
 
 from __future__ import annotations
@@ -36,7 +56,10 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-__all__ = ["Router", "RouterConfig", "RouterOutput"]
+__all__ = ["Router", "RouterConfig", "RouterOutput", "VARIANTS"]
+
+#: Router variants (issue 11 §1): mask-wise (default), image-query shared, unrestricted analysis.
+VARIANTS = ("mask", "shared", "analysis")
 
 
 @dataclass(frozen=True)
@@ -53,18 +76,23 @@ class RouterConfig:
         Hidden size (256 in the paper).
     perspectives : int
         Number P of learned perspective vectors :math:`w_k` (Eq. 2).
+    variant : {"mask", "shared", "analysis"}
+        See the module docstring.
     """
 
     dim: int
     experts: tuple[str, ...]
     hidden: int = 256
     perspectives: int = 16
+    variant: str = "mask"
 
     def __post_init__(self):
         for name in ("dim", "hidden", "perspectives"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be a positive integer; found {v!r}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"`--variant` must be one of {', '.join(VARIANTS)}; found `{self.variant}`")
         if len(self.experts) < 1:
             raise ValueError("`experts` must name at least one expert")
         object.__setattr__(self, "experts", tuple(str(e) for e in self.experts))
@@ -182,7 +210,11 @@ class Router(nn.Module):
         state = torch.stack([s0, s0 - ctx0[:, 0], s0 - ctx0[:, 1]], dim=-1) * 10.0
         h_local = self.f_local(torch.cat([self.f_state(xr), state, h_rel], dim=-1))
         g = masked_mean_max(_pad(h_local, b_of, c_of, B, C), mask)            # permutation-invariant
-        h_route = self.f_route(torch.cat([h_local, g[b_of]], dim=-1))         # Eq. 3
+        if self.config.variant == "shared":
+            # one routing state per sample, from the pooled candidates (mean of h_local, then g)
+            h_route = self.f_route(torch.cat([g[:, :H], g], dim=-1))[b_of]
+        else:
+            h_route = self.f_route(torch.cat([h_local, g[b_of]], dim=-1))     # Eq. 3
         z_query = self.f_query(xt_s)
         dz_v = self.f_dz(h_route)
         z_v = z_query[b_of] + dz_v                                            # Eq. 4
@@ -190,6 +222,52 @@ class Router(nn.Module):
         return RouterOutput(z=_pad(z_v, b_of, c_of, B, C), p=_pad(torch.softmax(z_v, dim=-1), b_of, c_of, B, C),
                             rho=_pad(rho_v[:, None], b_of, c_of, B, C)[..., 0], z_query=z_query,
                             dz=_pad(dz_v, b_of, c_of, B, C))
+
+    def mixing(self, out: RouterOutput) -> torch.Tensor:
+        """Training-time expert mix of the main ranking branch [B, C, K].
+
+        ``mask``/``shared``: the straight-through Top-1 vector (Eq. 12, forward
+        one-hot, backward through p); ``analysis``: p itself (no Top-1).
+        """
+        from qmsr_oracle.router.scoring import ste_onehot
+
+        return out.p if self.config.variant == "analysis" else ste_onehot(out.p)
+
+    @torch.no_grad()
+    def routing(self, batch, *, tau_rho=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-candidate routing ``(q, rho)`` of any variant, as evaluated.
+
+        Parameters
+        ----------
+        batch : dict
+            With ``raw`` [B, C, D], ``text`` [B, D] and ``mask`` [B, C] bool
+            (as :func:`qmsr_oracle.router.data.batch` makes; other keys ignored).
+        tau_rho : float, optional
+            Raw fallback: ``rho`` below it is set to 0. Default: the trained
+            router's calibrated ``meta["tau_rho"]`` (0, no fallback, for a
+            router without ``meta``). Pass 0.0 for the raw strengths.
+
+        Returns
+        -------
+        q : Tensor [B, C, K]
+            Expert preference on the simplex: the one-hot of the chosen
+            expert (``mask``, ``shared``) or the soft ``p_c`` (``analysis``);
+            zeros at padded candidates.
+        rho : Tensor [B, C]
+            Strength in [0, 1] after the fallback; zeros at padding. The
+            score of candidate c is ``fused_scores(G, a, rho, q)`` (Eq. 8).
+        """
+        if tau_rho is None:
+            tau_rho = float(getattr(self, "meta", {}).get("tau_rho", 0.0))
+        out = self(batch["raw"], batch["text"], batch["mask"])
+        mask = batch["mask"]
+        if self.config.variant == "analysis":
+            q = out.p
+        else:
+            q = torch.nn.functional.one_hot(out.p.argmax(dim=-1), out.p.shape[-1]).to(out.p.dtype)
+            q = torch.where(mask[..., None], q, torch.zeros_like(q))
+        rho = torch.where(out.rho < tau_rho, torch.zeros_like(out.rho), out.rho)
+        return q, rho
 
 
 def _pad(v, b_of, c_of, B, C):

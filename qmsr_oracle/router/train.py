@@ -31,13 +31,13 @@ import torch
 
 from qmsr_oracle._progress import progress_bar
 from qmsr_oracle.router import losses as L
-from qmsr_oracle.router.data import batch, check_targets, fingerprint, load_split
+from qmsr_oracle.router.data import batch, check_no_held_out, check_targets, fingerprint, held_out_samples, load_split
 from qmsr_oracle.router.model import Router, RouterConfig
 from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE
-from qmsr_oracle.router.scoring import fused_scores, ste_onehot
+from qmsr_oracle.router.scoring import fused_scores
 
 __all__ = ["TrainConfig", "LossWeights", "TrainResult", "train_router", "DEFAULT_EPOCHS", "DEFAULT_PATIENCE",
-           "TAU_GRID", "route_split"]
+           "TAU_GRID", "route_split", "route_pairs", "action_scores"]
 
 TAU_GRID = tuple(round(0.05 * i, 2) for i in range(0, 13))   # 0, 0.05, ..., 0.6
 
@@ -63,6 +63,10 @@ class TrainConfig:
     ``soft_fraction`` of the steps (its weight linearly to 0), after which the
     branch is removed. ``soft_rank=False`` trains the hard branch alone from
     the first step (paper Table 5, "Soft Rank: No"; ``train --no-soft-rank``).
+    ``variant`` picks the router (:data:`~qmsr_oracle.router.model.VARIANTS`);
+    the ``analysis`` router's main branch ranks its soft scores (no Top-1).
+    ``category_disjoint`` refuses targets containing a held-out label
+    (:data:`qmsr_oracle.synth.HELD_OUT`; ``train --category-disjoint``).
     """
 
     epochs: int = DEFAULT_EPOCHS
@@ -81,6 +85,8 @@ class TrainConfig:
     perspectives: int = 16
     lambdas: LossWeights = field(default_factory=LossWeights)
     soft_rank: bool = True
+    variant: str = "mask"
+    category_disjoint: bool = False
 
     def __post_init__(self):
         for name in ("epochs", "patience", "batch_size", "hidden", "perspectives"):
@@ -91,8 +97,12 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"`{name}` must be a positive finite number; found {v!r}")
-        if not isinstance(self.soft_rank, bool):
-            raise ValueError(f"`soft_rank` must be True or False; found {self.soft_rank!r}")
+        for name in ("soft_rank", "category_disjoint"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"`{name}` must be True or False; found {getattr(self, name)!r}")
+        from qmsr_oracle.router.model import VARIANTS
+        if self.variant not in VARIANTS:
+            raise ValueError(f"`--variant` must be one of {', '.join(VARIANTS)}; found `{self.variant}`")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise ValueError(f"`--seed` must be an integer; found {self.seed!r}")
         if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
@@ -148,7 +158,7 @@ def step_losses(router, b, cfg, soft_weight, tau):
     mask, iou = b["mask"], b["iou"]
     lam = cfg.lambdas
     terms = {}
-    s_hard = fused_scores(b["G"], b["a"], out.rho, ste_onehot(out.p))          # Eq. 12, 7-8
+    s_hard = fused_scores(b["G"], b["a"], out.rho, router.mixing(out))         # Eq. 12, 7-8 (analysis: p)
     terms["rank_hard"] = L.rank_loss(s_hard, iou, mask, gamma=cfg.gamma)
     total = lam.hard * terms["rank_hard"]
     if soft_weight > 0:
@@ -166,8 +176,38 @@ def step_losses(router, b, cfg, soft_weight, tau):
 
 
 @torch.no_grad()
+def route_pairs(router, data, *, batch_size=64, device="cpu", tau_rho=0.0):
+    """Per pair (in ``data``'s pair order): the routing ``(q, rho)`` of :meth:`Router.routing`, float64.
+
+    ``q`` [n_pairs, K] is the one-hot of the chosen expert (``mask``,
+    ``shared``) or the soft preference (``analysis``); ``rho`` [n_pairs]
+    the strength, set to 0 below ``tau_rho`` (default 0: no fallback).
+    Fixed-size batches in sample order: the same inputs give the same numbers.
+    """
+    router.eval()
+    n_pairs = int(data.pair_offsets[-1])
+    K = len(router.config.experts)
+    q_all = np.zeros((n_pairs, K), dtype=np.float64)
+    rho_all = np.zeros(n_pairs, dtype=np.float64)
+    for s0 in range(0, data.n, batch_size):
+        which = np.arange(s0, min(s0 + batch_size, data.n))
+        b = batch(data, which, device=device)
+        q, r = router.routing(b, tau_rho=tau_rho)
+        q, r = q.to(torch.float64).cpu().numpy(), r.to(torch.float64).cpu().numpy()
+        for i, w in enumerate(which):
+            p0, p1 = data.pair_offsets[w], data.pair_offsets[w + 1]
+            q_all[p0:p1] = q[i, :p1 - p0]
+            rho_all[p0:p1] = r[i, :p1 - p0]
+    return q_all, rho_all
+
+
+@torch.no_grad()
 def route_split(router, data, *, batch_size=64, device="cpu"):
-    """Per pair (in ``data``'s pair order): chosen expert (position in the router's experts) and rho."""
+    """Per pair (in ``data``'s pair order): chosen expert (position in the router's experts) and rho.
+
+    The chosen expert is ``argmax p`` (for the ``analysis`` router, the
+    expert it prefers most; its scores mix them, see :func:`route_pairs`).
+    """
     router.eval()
     n_pairs = int(data.pair_offsets[-1])
     expert = np.zeros(n_pairs, dtype=np.int64)
@@ -200,10 +240,40 @@ def hard_scores(data, expert, rho, tau_rho):
     return score_of(st.gram[st.pair_candidate[rows]], st.a[rows], lam), st.iou[rows]
 
 
-def _val_ndcg(data, expert, rho, tau_rho):
+def action_scores(data, q, rho, tau_rho):
+    """Float64 scores (Eq. 8) of the actions ``(1 - rho, rho q)``, rho below ``tau_rho`` set to 0 (Raw).
+
+    ``q`` [n_pairs, K] mixes the router's experts (``data.cols[1:]``); for a
+    one-hot ``q`` this is :func:`hard_scores` (the same numbers bit for bit).
+    """
+    from solvers.intervals import score_of
+
+    st = data.stats
+    rows, _ = st.pairs_of(data.samples)
+    rho = np.where(rho < tau_rho, 0.0, rho)
+    lam = np.zeros((rows.size, st.K + 1))
+    lam[:, 0] = 1.0 - rho
+    lam[:, data.cols[1:]] = rho[:, None] * q
+    return score_of(st.gram[st.pair_candidate[rows]], st.a[rows], lam), st.iou[rows]
+
+
+def routed_scores(router, data, tau_rho, *, device="cpu"):
+    """Evaluated scores of ``router`` on ``data`` and its routing: (scores, iou, q, rho before the fallback)."""
+    if router.config.variant == "analysis":
+        q, rho = route_pairs(router, data, device=device)
+        s, iou = action_scores(data, q, rho, tau_rho)
+    else:
+        expert, rho = route_split(router, data, device=device)
+        s, iou = hard_scores(data, expert, rho, tau_rho)
+        q = np.zeros((expert.size, len(router.config.experts)))
+        q[np.arange(expert.size), expert] = 1.0
+    return s, iou, q, rho
+
+
+def _val_ndcg(data, q, rho, tau_rho):
     from qmsr_oracle import metrics
 
-    s, iou = hard_scores(data, expert, rho, tau_rho)
+    s, iou = action_scores(data, q, rho, tau_rho)
     return metrics.evaluate(s, iou, data.pair_offsets).metrics["ndcg@10"]
 
 
@@ -211,6 +281,8 @@ def _train_iv(stats, targets, val_split, cfg):
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"`config` must be a TrainConfig; found {type(cfg).__name__}")
     idx = check_targets(targets, stats)
+    if cfg.category_disjoint:
+        check_no_held_out(targets, stats, idx)
     if val_split not in ("val", "train", "test"):
         raise ValueError(f"`--val-split` must be val, train or test; found `{val_split}`")
     if val_split == "test":
@@ -275,7 +347,8 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     experts = tuple(stats.experts[c - 1] for c in cols[1:])
-    rcfg = RouterConfig(dim=int(train.raw.shape[1]), experts=experts, hidden=cfg.hidden, perspectives=cfg.perspectives)
+    rcfg = RouterConfig(dim=int(train.raw.shape[1]), experts=experts, hidden=cfg.hidden, perspectives=cfg.perspectives,
+                        variant=cfg.variant)
     router = Router(rcfg).to(device)
     opt = torch.optim.AdamW(router.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -302,8 +375,8 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
                 sums[k] = sums.get(k, 0.0) + v
             bar.update(1)
         bar.close()
-        expert, rho = route_split(router, val, device=device)
-        ndcg = _val_ndcg(val, expert, rho, 0.0)
+        _, _, q, rho = routed_scores(router, val, 0.0, device=device)
+        ndcg = _val_ndcg(val, q, rho, 0.0)
         rec = {"epoch": epoch, **{k: v / steps_per_epoch for k, v in sums.items()}, "val_ndcg@10": ndcg,
                "soft_weight": soft_w, "tau": tau, "seconds": time.perf_counter() - t0}
         history.append(rec)
@@ -322,8 +395,8 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
     router.load_state_dict(best_state)
     router.eval()
     # tau_rho on the validation split only (Sec. IV-A), smallest of equal bests
-    expert, rho = route_split(router, val, device=device)
-    grid = {t: _val_ndcg(val, expert, rho, t) for t in TAU_GRID}
+    _, _, q, rho = routed_scores(router, val, 0.0, device=device)
+    grid = {t: _val_ndcg(val, q, rho, t) for t in TAU_GRID}
     tau_rho = max(TAU_GRID, key=lambda t: (grid[t], -t))
     best_epoch = max(history, key=lambda r: (r["val_ndcg@10"], -r["epoch"]))["epoch"]
     log(f"best epoch {best_epoch} (val NDCG@10 {best:.4f}); tau_rho {tau_rho} (val NDCG@10 {grid[tau_rho]:.4f})")
@@ -336,8 +409,10 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
         "tau_grid": {str(t): v for t, v in grid.items()},
         "lambdas": asdict(cfg.lambdas),
         "training": {k: v for k, v in cfg.as_dict().items() if k != "lambdas"},
+        "variant": rcfg.variant,
         "targets": {"space": tg.space, "solver": tg.solver, "allowed": list(tg.allowed),
-                    "n_samples": int(idx.size), "cache": str(tg.attrs.get("cache", ""))},
+                    "n_samples": int(idx.size), "cache": str(tg.attrs.get("cache", "")),
+                    "n_held_out": int(held_out_samples(stats, idx).sum())},
         "fingerprint": fingerprint(stats, idx),
         "val_split": val_split, "n_val": int(val_rows.size),
         "best_epoch": best_epoch, "val_ndcg@10": best,
