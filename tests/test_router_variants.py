@@ -484,3 +484,17 @@ def test_by_category_split_against_a_direct_computation(cat, tmp_path, capsys):
     rc = main(["evaluate", "--cache", str(disjoint), "--router", str(rdir), "--by-category-split", "--quiet"])
     text = capsys.readouterr().out
     assert rc == 0 and "Table 2, unseen categories" in text and "unseen-test:" in text and "seen-test:" in text
+
+
+def test_evaluation_json_round_trip(cat):
+    """`evaluate --json` rebuilds the evaluation it printed (the Table 2 report files are made that way)."""
+    from qmsr_oracle._jsonutil import clean_json
+    from qmsr_oracle.router.evaluate import RouterEvaluation, format_table
+
+    _, disjoint, _, t_dis, _ = cat
+    res = train_router(disjoint, t_dis, config=_cfg(epochs=1, variant="shared"), log=None)
+    ev = evaluate_router_cached(disjoint, res.router, by_category=True)
+    obj = json.loads(json.dumps(clean_json(ev.as_json())))
+    back = RouterEvaluation.from_json(obj)
+    assert json.loads(json.dumps(clean_json(back.as_json()))) == obj
+    assert format_table(back) == format_table(ev) and "variant shared" in format_table(ev)

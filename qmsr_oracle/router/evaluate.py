@@ -79,6 +79,18 @@ class RouterEvaluation:
     variant: str = "mask"
     by_category: dict | None = None
 
+    @classmethod
+    def from_json(cls, obj: dict) -> "RouterEvaluation":
+        """Rebuild from the object of :meth:`as_json` (``evaluate --json``), e.g. to print its table again."""
+        parts = None
+        if "seen" in obj:
+            parts = {"seen": obj["seen"], "unseen": obj["unseen"], "best_fixed_chosen_on": obj.get("best_fixed_chosen_on")}
+        return cls(split=obj["split"], n_samples=obj["n_samples"], n_scored=obj["n_scored"],
+                   rows={k: obj[k] for k in ("router", "raw", "best_fixed", "uniform", "oracle")},
+                   oracle_gain_share=obj["oracle_gain_share"], expert_use=obj["expert_use"],
+                   raw_share=obj["raw_share"], tau_rho=obj["tau_rho"], variant=obj.get("variant", "mask"),
+                   by_category=parts)
+
     def as_json(self) -> dict:
         """The ``--json`` object of ``qmsr-oracle evaluate`` (contract keys first)."""
         out = {k: dict(self.rows[k]) for k in ("router", "raw", "best_fixed", "uniform")}
@@ -253,7 +265,7 @@ def format_table(ev: RouterEvaluation) -> str:
             lines.append(head)
             for key, label in labels:
                 if key == "best_fixed":
-                    label = f"{p['best_fixed']['name']} (best fixed, seen val)"
+                    label = f"{p['best_fixed']['name']} (best fixed)"
                 lines.append(f"{label:<28}" + "".join(f"{p[key][k]:>8.4f}" for k in METRIC_KEYS))
             lines.append(f"oracle gain share: {p['oracle_gain_share']:.1%}")
     return "\n".join(lines)
