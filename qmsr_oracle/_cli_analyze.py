@@ -1,4 +1,4 @@
-"""``qmsr-oracle analyze removal|shapley|complementarity`` and ``report all``: the analyses of the action space.
+"""``qmsr-oracle analyze removal|shapley|complementarity|transfer`` and ``report all``: the analyses.
 
 Each prints a table (or one JSON object with ``--json``) and, with
 ``--out DIR``, writes ``DIR/<analysis>.json`` and ``DIR/<analysis>.md``
@@ -177,6 +177,35 @@ def cmd_complementarity(args) -> int:
 
 
 # ----------------------------------------------------------------------------
+# transfer (issue 11 §3, paper Table 3)
+
+
+def cmd_transfer(args) -> int:
+    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle.analyses.router_report import table3_markdown
+    from qmsr_oracle.analyses.transfer import transfer_of_router
+    from qmsr_oracle.cli import _resolve_input
+
+    out = _out_dir(args)
+    src = _resolve_input(args)
+    t0 = time.perf_counter()
+    res = transfer_of_router(src, args.router, split=args.split, n_boot=args.bootstrap, seed=args.seed,
+                             progress=_bars(args))
+    data = res.as_json()
+    data.update(split=args.split, router=str(args.router), cache=str(src), seconds=time.perf_counter() - t0)
+    data = clean_json(data)
+    md = "\n".join(["# Routing transfer (Table 3)", "", f"`{_command()}`", ""] + table3_markdown(data)) + "\n"
+    if out is not None:   # written atomically, after every computation
+        out.mkdir(parents=True, exist_ok=True)
+        for name, text in (("transfer.json", json.dumps(data, indent=2) + "\n"), ("transfer.md", md)):
+            with atomic_output(out / name) as tmp:
+                tmp.write_text(text)
+        print(f"written: {out / 'transfer.json'}, {out / 'transfer.md'}", file=sys.stderr)
+    print(json.dumps(data) if args.json else md, end="\n" if args.json else "")
+    return 0
+
+
+# ----------------------------------------------------------------------------
 # report all
 
 
@@ -201,9 +230,11 @@ def cmd_report_all(args, src, out_dir) -> int:
 def add_analyze_parser(sub, parser) -> None:
     """Add the ``analyze`` subcommand and its three analyses to ``sub`` (``parser``: ``cli``'s factory)."""
     from qmsr_oracle.oracle import SOLVERS  # the registry: choices never go stale
-    from qmsr_oracle.cli import _HelpFormatter, _JOBS, _SEED
+    from qmsr_oracle.cli import _HelpFormatter, _JOBS, _SEED, _int_at_least
 
-    p = parser("analyze", "analyses of the action space: removal, shapley, complementarity",
+    _BOOT = _int_at_least(1, "the number of bootstrap replicates")
+
+    p = parser("analyze", "analyses: removal, shapley, complementarity (action space), transfer (router)",
                "Which experts the oracle needs, and together (paper Sec. IV-E). Each analysis prints a table "
                "(or one JSON object with --json) and writes <analysis>.json and <analysis>.md with --out.")
     which = p.add_subparsers(dest="analysis", required=True, metavar="ANALYSIS")
@@ -249,3 +280,21 @@ def add_analyze_parser(sub, parser) -> None:
     src.add_argument("--solver", choices=sorted(SOLVERS), help="solve the unrestricted targets first")
     q.add_argument("--min-weight", type=float, default=0.05, help="smallest weight W[c, e] that makes an event")
     q.set_defaults(func=cmd_complementarity)
+
+    q = analysis("transfer", "routing transfer (paper Table 3): cross-mask and cross-query, rho, q or both")
+    q.description = (
+        "Routing transfer (paper Table 3). Targets: candidates with IoU strictly above their sample's median "
+        "positive IoU. Each target's routing parameters (rho, q or both) are replaced by those of every other "
+        "candidate of the sample (cross-mask) or of the same mask under every other query of the same image "
+        "(cross-query); its features and the other candidates' scores stay. Reports the mean rank increase and "
+        "the share of events leaving the top 10, with image-grouped bootstrap 95% intervals.")
+    q.add_argument("--cache", help="v1 feature cache (or its statistics file; the Raw features are read from the "
+                   "cache it was reduced from) (default: the built-in `small` synthetic data in $QMSR_ORACLE_HOME)")
+    q.add_argument("--router", required=True, help="analysis router folder (`train --variant analysis`)")
+    q.add_argument("--split", default="test", choices=SPLITS, help="samples to analyse (and to draw donor queries from)")
+    q.add_argument("--bootstrap", type=_BOOT, default=1000, help="bootstrap replicates (images resampled)")
+    q.add_argument("--seed", type=_SEED, default=0, help="seed of the bootstrap's image draws")
+    q.add_argument("--out", help="folder for transfer.json and transfer.md (default: none written)")
+    q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table")
+    q.add_argument("--quiet", action="store_true", help="no progress bars")
+    q.set_defaults(func=cmd_transfer)

@@ -1,7 +1,7 @@
 """The ``qmsr-oracle`` command line.
 
 Subcommands: ``synth``, ``reduce``, ``solve``, ``report baselines``,
-``report coverage``, ``report all``, ``verify``, ``analyze`` (``_cli_analyze``),
+``report coverage``, ``report all``, ``report router``, ``verify``, ``analyze`` (``_cli_analyze``),
 ``train``, ``evaluate`` (the student router, ``_cli_router``).
 
 * Every user error (a bad argument, an invalid cache, an output path that
@@ -230,6 +230,12 @@ def cmd_report(args) -> int:
 
     out_dir = check_out_dir(args.out if args.out else "reports")
     kw = dict(n_jobs=args.jobs, progress=_progress(args), split=args.split)
+    router_only = [f"--{n}" for n in ("router", "shared", "analysis", "bootstrap", "seed")
+                   if getattr(args, n) is not None]
+    if args.which == "router":
+        return _cmd_report_router(args, out_dir)
+    if router_only:
+        raise UserError(f"`{router_only[0]}` applies to `report router` only")
     if args.which == "all":
         from qmsr_oracle._cli_analyze import cmd_report_all
         return cmd_report_all(args, _resolve_input(args), out_dir)
@@ -244,6 +250,24 @@ def cmd_report(args) -> int:
         paths = reports.coverage_report(src, out_dir, solvers=solvers, **kw)
     md = paths["markdown"]
     print(pathlib.Path(md).read_text(), end="")
+    print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+    return 0
+
+
+def _cmd_report_router(args, out_dir) -> int:
+    """``report router`` (issue 11 §5): Tables 1-3, expert use and rho (``analyses/router_report.py``)."""
+    from qmsr_oracle._cli_analyze import _command
+    from qmsr_oracle.analyses.router_report import router_report
+
+    if args.router is None:
+        raise UserError("`report router` needs `--router ROUTER` (a router folder written by `train`)")
+    if args.solvers is not None:
+        raise UserError("`--solvers` applies to `report coverage` only")
+    paths = router_report(_resolve_input(args), out_dir, router=args.router, shared=args.shared,
+                          analysis=args.analysis, split=args.split,
+                          n_boot=1000 if args.bootstrap is None else args.bootstrap,
+                          seed=0 if args.seed is None else args.seed, progress=_progress(args), command=_command())
+    print(pathlib.Path(paths["markdown"]).read_text(), end="")
     print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
     return 0
 
@@ -397,15 +421,24 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_synth)
 
     q = parser("report", "write a report (Markdown, JSON, PNG)")
-    q.add_argument("which", choices=["baselines", "coverage", "all"],
+    q.add_argument("which", choices=["baselines", "coverage", "all", "router"],
                    help="baselines: Table 1 rows (Raw, fixed experts, Uniform); coverage: Table 4 gain coverage; "
-                   "all: one self-contained HTML page with every table and the analyses")
+                   "all: one self-contained HTML page with every table and the analyses; router: a trained "
+                   "router's Tables 1-3, expert use and rho distribution (router.md, router.json, router.png)")
     q.add_argument("--cache", help=cache_help)
     q.add_argument("--out", help="output folder, created when the report is written (default: reports/)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to report on")
     q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
     q.add_argument("--solvers", help="coverage only: comma-separated solvers, from "
                    + ", ".join(sorted(SOLVERS)) + " (default: exact)")
+    q.add_argument("--router", help="router only: the router folder of Table 1 (required there)")
+    q.add_argument("--shared", help="router only: image-query shared router (`train --variant shared`) for "
+                   "Table 1's shared row (default: the row is reported missing)")
+    q.add_argument("--analysis", help="router only: analysis router (`train --variant analysis`) for Table 3 "
+                   "(default: Table 3 is reported missing)")
+    q.add_argument("--bootstrap", type=_int_at_least(1, "the number of bootstrap replicates"),
+                   help="router only: Table 3's image-grouped bootstrap replicates (default: 1000)")
+    q.add_argument("--seed", type=_SEED, help="router only: seed of Table 3's bootstrap (default: 0)")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_report)
 

@@ -70,7 +70,7 @@ from solvers.intervals import score_of
 
 __all__ = ["PARTS", "SETTINGS", "TOP_K", "TransferEvents", "TransferResult", "target_candidates",
            "soft_scores", "stable_ranks", "transfer_events", "cross_mask_events", "cross_query_events",
-           "grouped_bootstrap", "summarise", "routing_transfer", "router_routing", "transfer_of_router"]
+           "grouped_bootstrap", "summarise", "routing_transfer", "transfer_of_router"]
 
 PARTS = ("rho", "q", "rho+q")
 SETTINGS = ("cross_mask", "cross_query")
@@ -432,44 +432,23 @@ def routing_transfer(stats, samples, q, rho, *, cols=None, n_boot=1000, seed=0) 
 # from a trained router
 
 
-def router_routing(router, data, *, batch_size=64):
-    """Per pair of ``data`` (a :class:`~qmsr_oracle.router.data.SplitData`): soft preference q [n_pairs, K'] and rho.
-
-    Adapter for today's router: :math:`q_c = p_c = \\operatorname{softmax}(z_c)`
-    and its :math:`\\rho_c` (no Raw fall-back: the analysis router's soft
-    actions are used as they are).
-    """
-    import torch
-
-    from qmsr_oracle.router.data import batch
-
-    router.eval()
-    n_pairs = int(data.pair_offsets[-1])
-    K = len(router.config.experts)
-    q = np.zeros((n_pairs, K), dtype=np.float64)
-    rho = np.zeros(n_pairs, dtype=np.float64)
-    with torch.no_grad():
-        for s0 in range(0, data.n, batch_size):   # fixed batches in sample order: same inputs, same numbers
-            which = np.arange(s0, min(s0 + batch_size, data.n))
-            b = batch(data, which)
-            out = router(b["raw"], b["text"], b["mask"])
-            p = out.p.to(torch.float64).numpy()
-            r = out.rho.to(torch.float64).numpy()
-            for i, w in enumerate(which):
-                p0, p1 = data.pair_offsets[w], data.pair_offsets[w + 1]
-                q[p0:p1] = p[i, :p1 - p0]
-                rho[p0:p1] = r[i, :p1 - p0]
-    return q, rho
-
-
 def transfer_of_router(cache, router, *, split="test", n_boot=1000, seed=0, cache_path=None,
                        progress=False) -> TransferResult:
-    """:func:`routing_transfer` of a trained (analysis) router on ``split`` of ``cache``."""
+    """:func:`routing_transfer` of a trained analysis router on ``split`` of ``cache``.
+
+    The router's per-candidate ``(q, rho)`` come from
+    :func:`qmsr_oracle.router.train.route_pairs` (``Router.routing``): the soft
+    preference :math:`q_c = \\operatorname{softmax}(z_c)` and the raw strength
+    :math:`\\rho_c` (no Raw fall-back below ``tau_rho``: the analysis uses the
+    continuous parameters it transfers). Only ``variant == "analysis"``
+    routers are accepted (``ValueError`` otherwise).
+    """
     import pathlib
 
     from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format, load_stats
     from qmsr_oracle.router.data import load_split
     from qmsr_oracle.router.io import load_router
+    from qmsr_oracle.router.train import route_pairs
 
     if split not in ("test", "val", "train", "all"):
         raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
@@ -477,6 +456,10 @@ def transfer_of_router(cache, router, *, split="test", n_boot=1000, seed=0, cach
         raise ValueError(f"`--bootstrap` must be a positive integer; found {n_boot!r}")
     if not hasattr(router, "meta"):
         router = load_router(router)
+    variant = getattr(router.config, "variant", "mask")
+    if variant != "analysis":
+        raise ValueError(f"`--router` is a `{variant}` router; the transfer study needs the unrestricted analysis "
+                         "router (soft q and rho per candidate): `qmsr-oracle train --variant analysis`")
     # every row (as `evaluate`): the router's data loader indexes the cache's own rows
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
     if cache_path is None and not isinstance(cache, Stats) and file_format(cache) != STATS_FORMAT:
@@ -493,5 +476,5 @@ def transfer_of_router(cache, router, *, split="test", n_boot=1000, seed=0, cach
     data = load_split(stats, samples, cols=cols, cache_path=cache_path)
     if data.raw.shape[1] != router.config.dim:
         raise ValueError(f"`--router` expects D = {router.config.dim} features; the cache has D = {data.raw.shape[1]}")
-    q, rho = router_routing(router, data)
+    q, rho = route_pairs(router, data, tau_rho=0.0)     # raw strengths: no Raw fall-back in the analysis
     return routing_transfer(stats, samples, q, rho, cols=cols, n_boot=n_boot, seed=seed)
