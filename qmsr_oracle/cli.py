@@ -431,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
     q.add_argument("--solvers", help="coverage only: comma-separated solvers, from "
                    + ", ".join(sorted(SOLVERS)) + " (default: exact)")
-    q.add_argument("--router", help="router only: the router folder of Table 1 (required there)")
+    q.add_argument("--router", help="router only: the router folder of Table 1 (required by `report router`; default: none)")
     q.add_argument("--shared", help="router only: image-query shared router (`train --variant shared`) for "
                    "Table 1's shared row (default: the row is reported missing)")
     q.add_argument("--analysis", help="router only: analysis router (`train --variant analysis`) for Table 3 "

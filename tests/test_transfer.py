@@ -131,6 +131,7 @@ def test_routing_transfer_against_direct_computation(world):
     rows, off = stats.pairs_of(samples)
     co = arr["candidate_offsets"]
     ref = {"cross_mask": [], "cross_query": []}     # (sample, target, part) -> delta, lost
+    change = {"cross_mask": [], "cross_query": []}  # (|rho_d - rho_c|, total variation of q)
     for s in samples:
         img = arr["sample_image"][s]
         R, E = arr["raw"][co[img]:co[img + 1]], arr["expert_features"][co[img]:co[img + 1]]
@@ -154,6 +155,7 @@ def test_routing_transfer_against_direct_computation(world):
                         dq, dr = dq, dr
                     else:
                         dq, dr = dq[c], dr[c]
+                    change[setting].append((abs(dr - rs[c]), 0.5 * np.abs(dq - qs[c]).sum()))
                     for part in PARTS:
                         q2, r2 = qs.copy(), rs.copy()
                         if part in ("q", "rho+q"):
@@ -174,6 +176,10 @@ def test_routing_transfer_against_direct_computation(world):
             lost = [r[4] for r in ref[setting] if r[2] == part]
             assert res.settings[setting][part]["delta_rank"] == pytest.approx(sum(d) / n, rel=1e-15)
             assert res.settings[setting][part]["top10_loss"] == pytest.approx(sum(lost) / n, rel=1e-15)
+        assert res.settings[setting]["mean_rho_change"] == pytest.approx(np.mean([c[0] for c in change[setting]]),
+                                                                         rel=1e-12)
+        assert res.settings[setting]["mean_q_change"] == pytest.approx(np.mean([c[1] for c in change[setting]]),
+                                                                       rel=1e-12)
     # some events leave the top 10 and some do not (C up to 15): the loss column is exercised
     assert 0 < sum(r[4] for r in ref["cross_mask"]) < len(ref["cross_mask"])
     # groups: images with an event; the duplicate sample gives no cross-query event with its twin
@@ -320,7 +326,7 @@ def test_cli_json_contract_and_library(routers, capsys, tmp_path):
     assert CONTRACT <= set(data)
     for setting in CONTRACT:
         s = data[setting]
-        assert set(s) == {"rho", "q", "rho+q", "events", "groups"}
+        assert set(s) == {"rho", "q", "rho+q", "events", "groups", "mean_rho_change", "mean_q_change"}
         for part in PARTS:
             assert set(s[part]) == PART_KEYS
             lo, hi = s[part]["delta_rank_ci"]

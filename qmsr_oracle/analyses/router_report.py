@@ -64,6 +64,12 @@ def table3_markdown(data: dict) -> list[str]:
                          f"{_ci(p['delta_rank_ci'], d3)} | {_pct(p['top10_loss'])} | {_ci(p['top10_loss_ci'], _pct)} | "
                          f"{s['events']} | {s['groups']} |")
     extra = []
+    for setting in ("cross_mask", "cross_query"):
+        s = data[setting]
+        if s.get("mean_rho_change") is not None:
+            extra.append(f"{SETTING_LABEL[setting]}: the donors' rho differs from the target's by "
+                         f"{_f(s['mean_rho_change'])} on average, their q by a total variation of "
+                         f"{_f(s['mean_q_change'])}")
     if "n_samples" in data:
         extra.append(f"{data['n_samples']} samples, {data['n_targets']} targets (IoU above the sample's median "
                      "positive IoU)")

@@ -136,12 +136,18 @@ class TransferEvents:
         Per part (``rho``, ``q``, ``rho+q``): rank after minus rank before.
     lost : dict of str to ndarray bool
         Per part: in the top 10 before and not after.
+    rho_change : ndarray float64
+        :math:`|\rho_d - \rho_c|`, how far the transferred strength is from the target's.
+    q_change : ndarray float64
+        Total variation :math:`\tfrac12 \lVert q_d - q_c \rVert_1` between the preferences.
     """
 
     target: np.ndarray
     rank_before: np.ndarray
     delta: dict
     lost: dict
+    rho_change: np.ndarray
+    q_change: np.ndarray
 
     @property
     def n(self) -> int:
@@ -152,11 +158,13 @@ class TransferEvents:
         parts = list(parts)
         if not parts:
             z = np.zeros(0, dtype=np.int64)
-            return TransferEvents(z, z, {p: z for p in PARTS}, {p: z.astype(bool) for p in PARTS})
+            return TransferEvents(z, z, {p: z for p in PARTS}, {p: z.astype(bool) for p in PARTS},
+                                  z.astype(float), z.astype(float))
         cat = np.concatenate
         return TransferEvents(cat([e.target for e in parts]), cat([e.rank_before for e in parts]),
                               {p: cat([e.delta[p] for e in parts]) for p in PARTS},
-                              {p: cat([e.lost[p] for e in parts]) for p in PARTS})
+                              {p: cat([e.lost[p] for e in parts]) for p in PARTS},
+                              cat([e.rho_change for e in parts]), cat([e.q_change for e in parts]))
 
 
 def _rank_against(scores, target, new) -> np.ndarray:
@@ -224,7 +232,8 @@ def transfer_events(G, a, q, rho, target, donor_q, donor_rho, *, scores=None) ->
         after = _rank_against(scores, target, soft_scores(Gt, at, qq, rr)) if target.size else before
         delta[part] = after - before
         lost[part] = (before <= TOP_K) & (after > TOP_K)
-    return TransferEvents(target, before, delta, lost)
+    return TransferEvents(target, before, delta, lost, np.abs(donor_rho - rho[target]),
+                          0.5 * np.abs(donor_q - q[target]).sum(axis=1))
 
 
 def cross_mask_events(G, a, q, rho, iou) -> TransferEvents:
@@ -336,6 +345,9 @@ def summarise(events: TransferEvents, groups, *, n_boot=1000, seed=0) -> dict:
                      "top10_loss_ci": [float(ci[2 * i + 1, 0]), float(ci[2 * i + 1, 1])]}
     out["events"] = events.n
     out["groups"] = int(np.unique(groups).size)
+    # how different the transferred parameters are (optional keys, after the contract's)
+    out["mean_rho_change"] = float(np.mean(events.rho_change)) if events.n else math.nan
+    out["mean_q_change"] = float(np.mean(events.q_change)) if events.n else math.nan
     return out
 
 
