@@ -137,9 +137,9 @@ class TransferEvents:
     lost : dict of str to ndarray bool
         Per part: in the top 10 before and not after.
     rho_change : ndarray float64
-        :math:`|\rho_d - \rho_c|`, how far the transferred strength is from the target's.
+        :math:`|\\rho_d - \\rho_c|`, how far the transferred strength is from the target's.
     q_change : ndarray float64
-        Total variation :math:`\tfrac12 \lVert q_d - q_c \rVert_1` between the preferences.
+        Total variation :math:`\\tfrac12 \\lVert q_d - q_c \\rVert_1` between the preferences.
     """
 
     target: np.ndarray
