@@ -236,31 +236,36 @@ def transfer_events(G, a, q, rho, target, donor_q, donor_rho, *, scores=None) ->
                           0.5 * np.abs(donor_q - q[target]).sum(axis=1))
 
 
-def cross_mask_events(G, a, q, rho, iou) -> TransferEvents:
+def cross_mask_events(G, a, q, rho, iou, *, scores=None) -> TransferEvents:
     """Cross-mask events of one sample: every target gets every other candidate's parameters."""
     G, a, q, rho = _events_iv(G, a, q, rho)
     C = rho.shape[0]
     tg = target_candidates(iou)
     t = np.repeat(tg, C - 1)
     d = (np.arange(C - 1)[None, :] + (np.arange(C - 1)[None, :] >= tg[:, None])).reshape(-1)  # all j != t
-    return transfer_events(G, a, q, rho, t, q[d], rho[d])
+    return transfer_events(G, a, q, rho, t, q[d], rho[d], scores=scores)
 
 
-def cross_query_events(G, a, q, rho, iou, donor_q, donor_rho) -> TransferEvents:
-    """Cross-query events of one sample and one donor sample of the same image.
+def cross_query_events(G, a, q, rho, iou, donor_q, donor_rho, *, scores=None) -> TransferEvents:
+    """Cross-query events of one sample and its donor samples of the same image.
 
-    ``donor_q`` [C, K] and ``donor_rho`` [C] are the router's parameters of
-    the same candidates (same order) under the donor's query; each target
-    gets its own mask's parameters from the donor.
+    ``donor_q`` [C, K] and ``donor_rho`` [C] (or [n_donors, C, K] and
+    [n_donors, C]) are the router's parameters of the same candidates (same
+    order) under each donor's query; each target gets its own mask's
+    parameters from each donor (events ordered by donor, then target).
     """
     G, a, q, rho = _events_iv(G, a, q, rho)
     donor_q = np.asarray(donor_q, dtype=np.float64)
     donor_rho = np.asarray(donor_rho, dtype=np.float64)
-    if donor_q.shape != q.shape or donor_rho.shape != rho.shape:
+    if donor_q.shape == q.shape and donor_rho.shape == rho.shape:
+        donor_q, donor_rho = donor_q[None], donor_rho[None]
+    if donor_q.shape[1:] != q.shape or donor_rho.shape[1:] != rho.shape or donor_q.shape[0] != donor_rho.shape[0]:
         raise ValueError(f"the donor's routing must have the shapes {q.shape} and {rho.shape}; "
                          f"found {donor_q.shape} and {donor_rho.shape}")
     tg = target_candidates(iou)
-    return transfer_events(G, a, q, rho, tg, donor_q[tg], donor_rho[tg])
+    n = donor_q.shape[0]
+    return transfer_events(G, a, q, rho, np.tile(tg, n), donor_q[:, tg].reshape(-1, q.shape[1]),
+                           donor_rho[:, tg].reshape(-1), scores=scores)
 
 
 def grouped_bootstrap(values, groups, *, n_boot=1000, seed=0, level=LEVEL) -> np.ndarray:
@@ -422,14 +427,15 @@ def routing_transfer(stats, samples, q, rho, *, cols=None, n_boot=1000, seed=0) 
         iou = stats.iou[rows[p0:p1]]
         qi, ri = q[p0:p1], rho[p0:p1]
         n_targets += target_candidates(iou).size
-        ev = cross_mask_events(G, a, qi, ri, iou)
+        scores = soft_scores(G, a, qi, ri)                  # once per sample: the other candidates' scores
+        ev = cross_mask_events(G, a, qi, ri, iou, scores=scores)
         mask_ev.append(ev)
         mask_of.append(np.full(ev.n, i))
-        for j in by_image[int(image[i])]:
-            if j == i or query[j] == query[i]:
-                continue
-            d0, d1 = int(offsets[j]), int(offsets[j + 1])
-            ev = cross_query_events(G, a, qi, ri, iou, q[d0:d1], rho[d0:d1])
+        donors = [j for j in by_image[int(image[i])] if j != i and query[j] != query[i]]
+        if donors:
+            dq = np.stack([q[offsets[j]:offsets[j + 1]] for j in donors])
+            dr = np.stack([rho[offsets[j]:offsets[j + 1]] for j in donors])
+            ev = cross_query_events(G, a, qi, ri, iou, dq, dr, scores=scores)
             query_ev.append(ev)
             query_of.append(np.full(ev.n, i))
     events = {"cross_mask": TransferEvents.concat(mask_ev), "cross_query": TransferEvents.concat(query_ev)}
