@@ -49,21 +49,23 @@ import hashlib
 import os
 import pathlib
 import sys
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import h5py
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from qmsr_oracle._ragged import ragged_rows
 from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle._progress import progress_bar
+from solvers.exact_dots import certify_vectors, dtype_granule, exact_dots, exact_gram
 from solvers.rowsum import row_dots
 
 __all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows",
-           "candidate_gram", "image_dots", "cache_identity", "sibling_stats", "stale_reason", "SPLITS"]
+           "candidate_gram", "image_dots", "text_rows", "CandidateRows", "TextRows", "read_slab", "reduce_slab",
+           "reduce_images", "cache_identity", "sibling_stats", "stale_reason", "SPLITS"]
 
 STATS_FORMAT = "qmsr-stats"
 STATS_VERSION = 1
@@ -263,80 +265,92 @@ def _scope_refusal(scope, split, what=None) -> str:
             f"answer split '{split}'; pass the feature cache, or statistics of every sample")
 
 
-def candidate_gram(raw: np.ndarray, experts: np.ndarray):
+@dataclass(frozen=True, eq=False)
+class CandidateRows:
+    """The float64 features of a slab of candidates and what :func:`image_dots` needs of them.
+
+    ``v`` [n, K+1, D] (stored values, exactly), ``norm`` [n, K+1] their
+    norms, ``granule`` [n, K+1] the certified granule of each row
+    (:mod:`solvers.exact_dots`; 0: none).
+    """
+
+    v: np.ndarray
+    norm: np.ndarray
+    granule: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class TextRows:
+    """Text features as float64 ``t`` [m, D], their norms ``norm`` [m] and certified granules ``granule`` [m]."""
+
+    t: np.ndarray
+    norm: np.ndarray
+    granule: np.ndarray
+
+
+def _stack_features(raw, experts) -> np.ndarray:
+    """Raw and expert features (as stored) stacked into one float64 [n, K+1, D] array (exact)."""
+    n, D = raw.shape
+    out = np.empty((n, experts.shape[1] + 1, D), dtype=np.float64)
+    out[:, 0] = raw
+    out[:, 1:] = experts
+    return out
+
+
+def candidate_gram(raw: np.ndarray, experts: np.ndarray) -> tuple[np.ndarray, CandidateRows]:
     """Gram of each candidate's unit features, from its stored features.
 
-    Computed in float64 from the stored values: the Gram of the raw vectors,
-    then normalised, ``G_ij / (|v_i| |v_j|)`` (no pass over the D-vectors to
-    normalise them). Every dot product is summed in one fixed order
-    (:func:`solvers.rowsum.row_dots`; products of float16/float32 values are
-    exact in float64), so a candidate's Gram depends on its own features
-    only: bitwise-identical candidates get bitwise-identical Grams, wherever
-    they sit in the cache.
-    Returns ``(gram ndarray [n, K+1, K+1], v, norm)`` with ``v`` the float64
-    features [n, K+1, D] and ``norm`` [n, K+1] for :func:`image_dots`.
+    .. math::  G_{c,ij} = \\frac{\\sum_d v_{c,i,d}\\, v_{c,j,d}}{\\|v_{c,i}\\|\\, \\|v_{c,j}\\|}
+
+    The Gram of the stored (float16/float32) vectors is summed in float64
+    by batched BLAS where that sum is provably exact, in the fixed order of
+    :mod:`solvers.rowsum` elsewhere (:func:`solvers.exact_dots.exact_gram`;
+    proof in ``docs/exact-dots.md``): the same bits either way, so a
+    candidate's Gram depends on its own features only (bitwise-identical
+    candidates get bitwise-identical Grams, wherever they sit in the
+    cache). Then it is normalised, ``G_ij / (|v_i| |v_j|)`` with
+    ``|v_i| = sqrt(G_ii)``.
+    Returns ``(gram [n, K+1, K+1], rows)`` (:class:`CandidateRows`, for
+    :func:`image_dots`).
     """
-    n, D = raw.shape
-    k1 = experts.shape[1] + 1
-    vn = np.empty((n, k1, D), dtype=np.float64)
-    vn[:, 0] = raw
-    vn[:, 1:] = experts
-    g = _upper_gram(vn)
+    return _gram_of(_stack_features(raw, experts), _granule_hint(raw, experts))
+
+
+def _granule_hint(raw, experts) -> float:
+    """A granule of every stored feature value (that of the coarser-grained dtype's finest)."""
+    return min(dtype_granule(raw.dtype), dtype_granule(experts.dtype))
+
+
+def _gram_of(stacked: np.ndarray, hint: float) -> tuple[np.ndarray, CandidateRows]:
+    """:func:`candidate_gram` of features already stacked in float64, every value a multiple of ``hint``."""
+    res = exact_gram(stacked, granule_hint=hint)
+    g = res.gram
     norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
     g /= norm[:, :, None] * norm[:, None, :]
-    return g, vn, norm
+    return g, CandidateRows(res.x, norm, res.granule)
 
 
-def _upper_gram(v: np.ndarray, *, block: int = 1 << 18) -> np.ndarray:
-    """Gram ``v v^T`` [n, k, k] of float64 rows [n, k, D], row-deterministic and exactly symmetric.
+def text_rows(text: np.ndarray) -> TextRows:
+    """Stored text features [m, D] as :class:`TextRows` (norms summed in the fixed order)."""
+    t, gran = certify_vectors(text)
+    return TextRows(t, np.sqrt(row_dots(t, t)), gran)
 
-    The ``k (k + 1) / 2`` products of the upper triangle of a block of
-    candidates go into one reused buffer, then every entry is summed over D
-    in :func:`solvers.rowsum.fold_sum`'s fixed order (the fold is written
-    over the last axis here) and mirrored: the same numbers as
-    ``row_dots(v[:, :, None], v[:, None])`` at half the products.
+
+def image_dots(rows: CandidateRows, r0: int, r1: int, text: TextRows) -> np.ndarray:
+    """Cosines [r1 - r0, K+1, m] of candidates ``r0:r1``'s features with m texts.
+
+    .. math::  a_{c,i,q} = \\frac{\\sum_d v_{c,i,d}\\, t_{q,d}}{\\|v_{c,i}\\|\\, \\|t_q\\|}
+
+    The dot products of the stored values are exact matrix products where
+    provably exact, fixed-order sums elsewhere
+    (:func:`solvers.exact_dots.exact_dots`): a candidate's value depends
+    only on its features and the text, not on its position among the
+    image's candidates.
     """
-    n, k1, D = v.shape
-    iu, ju = np.triu_indices(k1)
-    g = np.empty((n, k1, k1))
-    if n == 0:
-        return g
-    if D == 0:
-        g[...] = 0.0
-        return g
-    starts = np.concatenate([[0], np.cumsum(np.arange(k1, 0, -1))])
-    step = max(1, block // (iu.size * D))
-    buf = np.empty((min(step, n), iu.size, D))
-    upper = np.empty((n, iu.size))
-    for r in range(0, n, step):
-        m = min(step, n - r)
-        p, vb = buf[:m], v[r:r + m]
-        for i in range(k1):  # row i of the upper triangle: pairs (i, i..k-1)
-            np.multiply(vb[:, i:i + 1], vb[:, i:], out=p[:, starts[i]:starts[i + 1]])
-        k = D
-        while k > 1:
-            h = (k + 1) // 2
-            p[..., : k - h] += p[..., h:k]
-            k = h
-        upper[r:r + m] = p[..., 0]
-    g[:, iu, ju] = upper
-    g[:, ju, iu] = upper
-    return g
-
-
-def image_dots(v, norm, r0: int, r1: int, text_unit: np.ndarray) -> np.ndarray:
-    """Dots [r1 - r0, K+1, m] of candidates ``r0:r1`` of ``v`` with m unit texts [m, D] (float64).
-
-    Each dot is summed in one fixed order (:func:`solvers.rowsum.row_dots`):
-    a candidate's value depends only on its features and the text, not on
-    its position among the image's candidates.
-    """
-    vi = np.asarray(v[r0:r1])
-    text_unit = np.asarray(text_unit, dtype=np.float64)
-    if vi.shape[0] == 0:  # an image without candidates
-        return np.zeros((0, vi.shape[1], text_unit.shape[0]))
-    dots = row_dots(vi[:, :, None, :], text_unit[None, None, :, :])
-    return dots / np.asarray(norm[r0:r1])[:, :, None]
+    if r1 <= r0:  # an image without candidates
+        return np.zeros((0, rows.v.shape[1], text.t.shape[0]))
+    e = exact_dots(rows.v[r0:r1], text.t, x_granule=rows.granule[r0:r1], t_granule=text.granule)
+    return e / (rows.norm[r0:r1, :, None] * text.norm[None, None, :])
 
 
 def _image_chunks(offsets: np.ndarray, max_candidates: int):
@@ -356,9 +370,128 @@ def _read_images(cache, images: np.ndarray):
     cuts = np.flatnonzero(np.diff(images) != 1) + 1
     parts = [cache.read_candidates(int(offs[run[0]]), int(offs[run[-1] + 1]), dtype=None)
              for run in np.split(images, cuts) if run.size]
+    if not parts:
+        return np.zeros((0, cache.D), np.float32), np.zeros((0, cache.K, cache.D), np.float32)
     if len(parts) == 1:
         return parts[0]
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+@dataclass(frozen=True, eq=False)
+class _Slab:
+    """What :func:`read_slab` read: a slab's stored features and the texts of its samples."""
+
+    images: np.ndarray
+    samples: np.ndarray
+    raw: np.ndarray
+    experts: np.ndarray
+    queries: np.ndarray
+    text: np.ndarray | None
+
+
+def _slab_iv(cache, images, samples):
+    images = np.asarray(images, dtype=np.int64)
+    samples = np.asarray(samples, dtype=np.int64)
+    if images.ndim != 1 or np.any(np.diff(images) <= 0) or np.any((images < 0) | (images >= cache.n_images)):
+        raise ValueError(f"`images` must be sorted unique image rows of {cache.path}")
+    if samples.ndim != 1 or np.any((samples < 0) | (samples >= cache.n_samples)):
+        raise ValueError(f"`samples` must be sample rows of {cache.path}")
+    img = cache.sample_image[samples]
+    pos = np.searchsorted(images, img)
+    if np.any(pos >= images.size) or not np.array_equal(images[pos], img):
+        raise ValueError("`samples`: every sample's image must be among `images`")
+    return images, samples
+
+
+def read_slab(cache, images, samples) -> _Slab:
+    """Read (and validate) the features of ``images``' candidates and the texts of ``samples``' queries."""
+    images, samples = _slab_iv(cache, images, samples)
+    raw, experts = _read_images(cache, images)
+    queries = np.unique(cache.sample_query[samples])
+    text = cache.read_text(queries) if samples.size else None
+    return _Slab(images, samples, raw, experts, queries, text)
+
+
+#: Candidates converted to float64 and reduced at a time inside a slab: a buffer that stays in the
+#: CPU's last-level cache for the Gram and the text dots (an image larger than this is alone).
+_BLOCK = 128
+
+
+def reduce_slab(cache, slab: _Slab, *, block: int = _BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """The statistics of a slab read by :func:`read_slab` (pure arithmetic: no file access).
+
+    Returns ``(gram, a)``: ``gram`` [candidates of ``slab.images`` in the
+    cache's order, K+1, K+1] and ``a`` [pairs of ``slab.samples``
+    concatenated in the given sample order, K+1]. Images are taken in
+    groups of at most ``block`` candidates, converted to float64 in one
+    reused buffer; one product per image with all its samples' (distinct)
+    queries. Every value depends on its own candidate and text only, so
+    ``block`` does not change a bit.
+    """
+    raw, experts = slab.raw, slab.experts
+    n, D = raw.shape
+    k1 = experts.shape[1] + 1
+    hint = _granule_hint(raw, experts)
+    samples = slab.samples
+    offs = cache.candidate_offsets
+    local = np.concatenate([[0], np.cumsum(offs[slab.images + 1] - offs[slab.images])])
+    pair_counts = cache.iou_offsets[samples + 1] - cache.iou_offsets[samples]
+    starts = np.concatenate([[0], np.cumsum(pair_counts)])
+    gram = np.empty((n, k1, k1), dtype=np.float64)
+    a = np.empty((int(starts[-1]), k1), dtype=np.float64)
+    text = text_rows(slab.text) if samples.size else None
+    img = np.searchsorted(slab.images, cache.sample_image[samples])
+    qpos = np.searchsorted(slab.queries, cache.sample_query[samples])
+    order = np.argsort(img, kind="stable")
+    # the samples of image j are order[first[j]:first[j + 1]]
+    first = np.searchsorted(img[order], np.arange(slab.images.size + 1))
+    groups = list(_image_chunks(local, block))
+    buf = np.empty((max([int(local[j1] - local[j0]) for j0, j1 in groups], default=0), k1, D))
+    for j0, j1 in groups:
+        r0, r1 = int(local[j0]), int(local[j1])
+        x = buf[:r1 - r0]
+        x[:, 0] = raw[r0:r1]
+        x[:, 1:] = experts[r0:r1]
+        gram[r0:r1], rows = _gram_of(x, hint)
+        for j in range(j0, j1):
+            grp = order[first[j]:first[j + 1]]
+            if not grp.size:
+                continue
+            qs, inv = np.unique(qpos[grp], return_inverse=True)
+            dots = image_dots(rows, int(local[j]) - r0, int(local[j + 1]) - r0,
+                              TextRows(text.t[qs], text.norm[qs], text.granule[qs]))
+            for s, col in zip(grp, inv):
+                a[starts[s]:starts[s + 1]] = dots[:, :, col]
+    return gram, a
+
+
+def reduce_images(cache, images, samples) -> tuple[np.ndarray, np.ndarray]:
+    """Sufficient statistics of one slab of a cache: the kernel :func:`reduce_cache` runs per chunk.
+
+    Parameters
+    ----------
+    cache : CacheReader
+        An open v1 cache (:func:`qmsr_oracle.cache.open_cache`).
+    images : array of int
+        Sorted, unique image rows of the cache.
+    samples : array of int
+        Sample rows of the cache whose images are among ``images`` (any
+        order; none is allowed).
+
+    Returns
+    -------
+    gram : ndarray [n, K+1, K+1]
+        The candidates of ``images``, in the cache's order (rows
+        ``candidate_offsets[images[0]]...`` when ``images`` is a range).
+    a : ndarray [n_pairs, K+1]
+        The pairs of ``samples``, concatenated in the given order (sample
+        s's rows are its ``iou_offsets[s+1] - iou_offsets[s]`` pairs).
+
+    Every value depends only on its own candidate's (and text's) stored
+    features, so any partition of the images into slabs gives the same
+    numbers, bit for bit.
+    """
+    return reduce_slab(cache, read_slab(cache, images, samples))
 
 
 def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int = 1,
@@ -376,16 +509,18 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         that subset (``Stats.scope``), with the same numbers, bit for bit,
         as the full reduction's rows of it.
     max_candidates : int
-        Memory bound: feature rows (in float64) reduced at a time.
+        Memory bound: feature rows reduced at a time (a slab).
     n_jobs : int
-        Threads reducing chunks in parallel (reads are serialised); each
-        chunk fills its own rows, so the result does not depend on it.
+        Threads reducing slabs in parallel; each slab fills its own rows,
+        so the result does not depend on it.
 
-    An image shared by several queries is reduced once (its Gram), and its
+    Reads are serialised in one thread that reads the next slab while the
+    current ones are reduced (:func:`read_slab`, :func:`reduce_slab`). An
+    image shared by several queries is reduced once (its Gram), and its
     dot products with all its queries' texts come from one product. Every
-    value depends only on its own candidate's (and text's) features, summed
-    in a fixed order (:func:`candidate_gram`, :func:`image_dots`), so a
-    subset's numbers equal the full reduction's.
+    value depends only on its own candidate's (and text's) features
+    (:func:`candidate_gram`, :func:`image_dots`), so a subset's numbers
+    equal the full reduction's.
     """
     split = _split_iv(split)
     with open_cache(path) as cache:
@@ -400,7 +535,6 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
             if samples.size == 0:
                 raise ValueError(f"`--split`: split '{split}' has no samples in {path}")
             sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples)
-        query = cache.sample_query[samples]
         gram = np.empty((sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
         a = np.empty((sub.pair_rows.shape[0], K + 1), dtype=np.float64)
         by_image = np.argsort(sub.sample_image, kind="stable")
@@ -408,42 +542,44 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         chunks = list(_image_chunks(sub.cand_offsets, max_candidates))
         bar = progress_bar(total=int(sub.cand_offsets[-1]), desc="reduce", unit="cand", enable=progress)
         t_start = time.perf_counter()
-        read_lock = threading.Lock()
 
-        def reduce_chunk(bounds):
+        def read(bounds):
             j0, j1 = bounds
-            c0, c1 = int(sub.cand_offsets[j0]), int(sub.cand_offsets[j1])
             t0 = time.perf_counter()
             lo, hi = np.searchsorted(image_sorted, [j0, j1])
             rows = by_image[lo:hi]  # this chunk's samples (rows of the subset), sorted by image
-            queries = np.unique(query[rows])
-            with read_lock:  # HDF5 reads are serialised; the arithmetic below runs in parallel
-                raw, experts = _read_images(cache, sub.images[j0:j1])
-                text = cache.read_text(queries) if rows.size else None
-            t_read = time.perf_counter() - t0
-            gram[c0:c1], v, norm = candidate_gram(raw, experts)
-            del raw, experts
-            if rows.size:
-                text = unit_rows(text)
-                qpos = np.searchsorted(queries, query[rows])
-                images = sub.sample_image[rows]
-                # one product per image with all its queries
-                cuts = np.flatnonzero(np.diff(images)) + 1
-                for grp in np.split(np.arange(rows.size), cuts):
-                    img = images[grp[0]]
-                    r0 = sub.cand_offsets[img] - c0
-                    r1 = sub.cand_offsets[img + 1] - c0
-                    dots = image_dots(v, norm, r0, r1, text[qpos[grp]])
-                    for j, s in enumerate(rows[grp]):
-                        a[sub.iou_offsets[s]:sub.iou_offsets[s + 1]] = dots[:, :, j]
-            return c1 - c0, t_read
+            slab = read_slab(cache, sub.images[j0:j1], sub.samples[rows])
+            return bounds, rows, slab, time.perf_counter() - t0
 
-        t_read = 0.0
-        with ThreadPoolExecutor(max_workers=max(1, int(n_jobs))) as pool:
-            # each chunk fills its own rows: the numbers do not depend on n_jobs
-            for n_done, t in pool.map(reduce_chunk, chunks):
-                t_read += t
-                bar.update(n_done)
+        def reduce(item):
+            (j0, j1), rows, slab, _ = item
+            t0 = time.perf_counter()
+            c0, c1 = int(sub.cand_offsets[j0]), int(sub.cand_offsets[j1])
+            gram[c0:c1], a_rows = reduce_slab(cache, slab)
+            a[ragged_rows(sub.iou_offsets, rows)[0]] = a_rows
+            return c1 - c0, time.perf_counter() - t0
+
+        t_read = t_reduce = 0.0
+        n_jobs = max(1, int(n_jobs))
+        # one reader thread, ahead of the reducers by at most n_jobs + 1 slabs (bounded memory), and
+        # one BLAS thread per reducer (the reader takes a core; oversubscribed BLAS threads spin);
+        # each slab fills its own rows: the numbers do not depend on n_jobs or on the timing
+        with ThreadPoolExecutor(max_workers=1) as reader, ThreadPoolExecutor(max_workers=n_jobs) as pool, \
+                threadpool_limits(limits=1, user_api="blas"):
+            reads = [reader.submit(read, c) for c in chunks[:n_jobs + 1]]
+            reducing = []
+            for i in range(len(chunks)):
+                item = reads[i].result()
+                t_read += item[3]
+                reads[i] = None
+                if i + n_jobs + 1 < len(chunks):
+                    reads.append(reader.submit(read, chunks[i + n_jobs + 1]))
+                reducing.append(pool.submit(reduce, item))
+                del item
+                while len(reducing) > n_jobs or (reducing and i == len(chunks) - 1):
+                    n_done, t = reducing.pop(0).result()
+                    t_reduce += t
+                    bar.update(n_done)
         bar.close()
         if split == "all":
             # every text row must be valid, also those no sample uses (the format's rule)
@@ -458,7 +594,7 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
             index = _subset_index(sub, split, cache.sample_query, cache.iou, cache.split, cache.source,
                                   cache.query_labels, sub.samples, sub.images, sub.cand_rows)
         return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=pathlib.Path(path).resolve(),
-                     timings={"read": t_read, "reduce": time.perf_counter() - t_start - t_read},
+                     timings={"read": t_read, "reduce": t_reduce, "reduce_wall": time.perf_counter() - t_start},
                      cache_identity=identity, **index)
 
 

@@ -260,13 +260,13 @@ def count_images(preset, *, seed: int = 0, split_mode: str = "random", splits=No
 
 def _chunk_stats(chunk: SynthChunk):
     """Gram [n_cand, K+1, K+1] and per-pair dots [n_pairs, K+1] of a chunk, as `reduce_cache` computes them."""
-    from qmsr_oracle._stats import candidate_gram, image_dots, unit_rows
+    from qmsr_oracle._stats import TextRows, candidate_gram, image_dots, text_rows
 
     K = chunk.experts.shape[1]
     # the stored dtype first, exactly as the cache holds the features
     dtype = np.float16 if chunk.raw.dtype == np.float16 else np.float32
-    gram, v, norm = candidate_gram(chunk.raw.astype(dtype, copy=False), chunk.experts.astype(dtype, copy=False))
-    text = unit_rows(chunk.queries.text.astype(dtype, copy=False))
+    gram, rows = candidate_gram(chunk.raw.astype(dtype, copy=False), chunk.experts.astype(dtype, copy=False))
+    text = text_rows(chunk.queries.text.astype(dtype, copy=False))
     starts = np.concatenate([[0], np.cumsum(chunk.counts)])
     a = np.empty((chunk.iou.shape[0], K + 1), dtype=np.float64)
     # as reduce_cache does: one product per image with its samples' queries, in sample order
@@ -276,7 +276,8 @@ def _chunk_stats(chunk: SynthChunk):
         if grp.size == 0:
             continue
         i = chunk.sample_image[grp[0]] - chunk.image_start
-        dots = image_dots(v, norm, starts[i], starts[i + 1], text[chunk.sample_query[grp]])
+        q = chunk.sample_query[grp]
+        dots = image_dots(rows, starts[i], starts[i + 1], TextRows(text.t[q], text.norm[q], text.granule[q]))
         for j, s in enumerate(grp):
             a[chunk.iou_offsets[s]:chunk.iou_offsets[s + 1]] = dots[:, :, j]
     return gram, a
