@@ -97,7 +97,7 @@ def granule(x) -> np.ndarray:
     _, lb = np.frexp(low.astype(np.float64))
     lowest = np.where(xs != 0, e.astype(np.int64) + lb.astype(np.int64) - 1 - 53, np.iinfo(np.int64).max)
     lo = lowest.min(axis=-1)
-    out = np.where(lo == np.iinfo(np.int64).max, np.inf, np.ldexp(1.0, np.clip(lo, -1100, 1100).astype(np.int32)))
+    out = np.where(lo == np.iinfo(np.int64).max, np.inf, np.ldexp(1.0, np.clip(lo, -1100, 1023).astype(np.int32)))
     return np.where(finite, out, 0.0)
 
 

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from qmsr_oracle._stats import _upper_gram, candidate_gram, image_dots
+from qmsr_oracle._stats import candidate_gram, image_dots, text_rows
+from solvers.exact_dots import upper_gram
 from solvers.rowsum import fold_sum, row_dots, tree_sum
 
 
@@ -52,10 +53,9 @@ def test_duplicate_candidates_get_bitwise_identical_statistics(dtype):
     raw = rng.standard_normal((40, 96)).astype(dtype)
     ex = (raw[:, None] + 0.3 * rng.standard_normal((40, 4, 96))).astype(dtype)
     pick = np.concatenate([np.arange(40), rng.integers(0, 40, 160)])
-    g, v, norm = candidate_gram(raw[pick], ex[pick])
-    text = rng.standard_normal((3, 96))
-    text /= np.linalg.norm(text, axis=1, keepdims=True)
-    dots = image_dots(v, norm, 0, pick.size, text)
+    g, rows = candidate_gram(raw[pick], ex[pick])
+    text = rng.standard_normal((3, 96)).astype(dtype)
+    dots = image_dots(rows, 0, pick.size, text_rows(text))
     for j in range(40, pick.size):
         i = pick[j]
         assert g[j].tobytes() == g[i].tobytes() and dots[j].tobytes() == dots[i].tobytes()
@@ -64,11 +64,12 @@ def test_duplicate_candidates_get_bitwise_identical_statistics(dtype):
     V = np.concatenate([raw[pick][:, None], ex[pick]], axis=1).astype(np.float64)
     V /= np.linalg.norm(V, axis=-1, keepdims=True)
     np.testing.assert_allclose(g, V @ np.swapaxes(V, 1, 2), rtol=0, atol=1e-14)
-    np.testing.assert_allclose(dots, V @ text.T, rtol=0, atol=1e-14)
+    T = text.astype(np.float64) / np.linalg.norm(text.astype(np.float64), axis=1, keepdims=True)
+    np.testing.assert_allclose(dots, V @ T.T, rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("shape", [(0, 3, 5), (1, 1, 1), (7, 4, 33), (50, 10, 64), (5, 3, 0)])
 def test_upper_gram_equals_the_full_fixed_order_product(shape):
     v = np.random.default_rng(1).standard_normal(shape)
     ref = row_dots(v[:, :, None, :], v[:, None, :, :])
-    np.testing.assert_array_equal(_upper_gram(v, block=500), ref)
+    np.testing.assert_array_equal(upper_gram(v, block=500), ref)
