@@ -1,13 +1,16 @@
-"""Speed of the row-deterministic reduction against the batched-BLAS one it replaced.
+"""Speed of the reduction with exact batched products against the element-wise fixed order it replaced.
 
-``reduce_cache`` sums every dot product in one fixed order
-(``solvers.rowsum``), so bitwise-identical candidates get bitwise-identical
-statistics. The baseline, timed in the same run on the same cache, is the
-former reduction: ``torch.bmm`` for the Grams and one numpy matrix product per
-image for the dots (identical rows could differ by an ulp there). Both runs
-follow a warm-up read of the cache; the answer is checked (the two agree to
-1e-14, and the row-deterministic Grams of duplicated candidates are bitwise
-equal).
+``reduce_cache`` computes every Gram entry and text dot with BLAS where that
+sum is provably exact, which gives the fixed order's bits
+(``solvers.exact_dots``, ``docs/exact-dots.md``). The baseline, timed in the
+same run on the same cache through the same pipeline, is the former
+arithmetic: every Gram summed element-wise in the fixed order
+(``solvers.exact_dots.upper_gram``) and every dot with the *unit* text
+(``solvers.rowsum.row_dots``). Both runs follow a warm-up read of the cache;
+the answer is checked: the Grams are bitwise equal (both are the fixed
+order's sums), the text dots agree to 1e-14 (the new ones use the stored
+text, then divide by its norm: a few ulps apart), and the Grams of
+duplicated candidates are bitwise equal.
 
     python -m benchmarks.reduce_speed [--cache FILE] [--repeats 1]
 
@@ -23,34 +26,28 @@ import time
 
 import numpy as np
 
-from benchmarks._common import machine
+from benchmarks._common import load_average, machine
 import qmsr_oracle._stats as stats_mod
 from qmsr_oracle._defaults import default_cache
+from solvers.exact_dots import upper_gram
+from solvers.rowsum import row_dots
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 
 
-def _bmm_gram(raw, experts):
-    """The former ``candidate_gram``: torch's batched product on a float64 slab."""
-    import torch
-
-    n, D = raw.shape
-    vn = np.empty((n, experts.shape[1] + 1, D), dtype=np.float64)
-    vn[:, 0] = raw
-    vn[:, 1:] = experts
-    v = torch.from_numpy(vn)
-    g = torch.bmm(v, v.transpose(1, 2))
-    norm = torch.sqrt(torch.diagonal(g, dim1=1, dim2=2))
+def _former_gram_of(stacked, hint):
+    """The former ``candidate_gram``: the fixed order element-wise, then normalised."""
+    g = upper_gram(stacked)
+    norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
     g /= norm[:, :, None] * norm[:, None, :]
-    return g.numpy(), vn, norm.numpy()
+    return g, stats_mod.CandidateRows(stacked, norm, np.zeros(norm.shape))
 
 
-def _matmul_dots(v, norm, r0, r1, text_unit):
-    """The former ``image_dots``: one matrix product for all the queries of an image."""
-    vi = np.asarray(v[r0:r1])
-    n, k1, d = vi.shape
-    dots = (vi.reshape(n * k1, d) @ np.asarray(text_unit, np.float64).T).reshape(n, k1, text_unit.shape[0])
-    return dots / np.asarray(norm[r0:r1])[:, :, None]
+def _former_image_dots(rows, r0, r1, text):
+    """The former ``image_dots``: fixed-order dots with the unit text, divided by the candidates' norms."""
+    vi = rows.v[r0:r1]
+    unit = text.t / text.norm[:, None]
+    return row_dots(vi[:, :, None, :], unit[None, None]) / rows.norm[r0:r1, :, None]
 
 
 def _timed(path):
@@ -65,31 +62,35 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=1, help="timed runs of each (default 1; the best is kept)")
     args = p.parse_args(argv)
     path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)
+    load_before = load_average()
     with open(path, "rb") as f:  # warm-up: the file in the page cache for both
         while f.read(1 << 24):
             pass
     new_t, new = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
-    gram, dots = stats_mod.candidate_gram, stats_mod.image_dots
-    stats_mod.candidate_gram, stats_mod.image_dots = _bmm_gram, _matmul_dots
+    saved = stats_mod._gram_of, stats_mod.image_dots
+    stats_mod._gram_of, stats_mod.image_dots = _former_gram_of, _former_image_dots
     try:
         old_t, old = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
     finally:
-        stats_mod.candidate_gram, stats_mod.image_dots = gram, dots
-    # the answer: the same statistics to rounding, and exact symmetry of the new Grams
-    err_g = float(np.abs(new.gram - old.gram).max())
+        stats_mod._gram_of, stats_mod.image_dots = saved
+    if new.gram.tobytes() != old.gram.tobytes():
+        raise SystemExit("reduce_speed: the Grams differ from the element-wise fixed order's bits")
     err_a = float(np.abs(new.a - old.a).max())
-    if not (err_g <= 1e-14 and err_a <= 1e-14):
-        raise SystemExit(f"reduce_speed: the reductions disagree (gram {err_g:.1e}, dots {err_a:.1e})")
+    if not err_a <= 1e-14:
+        raise SystemExit(f"reduce_speed: the text dots disagree with the former ones by {err_a:.1e}")
     if not np.array_equal(new.gram, np.swapaxes(new.gram, 1, 2)):
-        raise SystemExit("reduce_speed: the row-deterministic Gram is not exactly symmetric")
+        raise SystemExit("reduce_speed: the Gram is not exactly symmetric")
     out = {"cache": str(path), "n_candidates": int(new.gram.shape[0]), "n_pairs": int(new.a.shape[0]),
-           "row_deterministic_s": new_t, "batched_blas_s": old_t, "ratio": new_t / old_t,
-           "max_abs_diff_gram": err_g, "max_abs_diff_dots": err_a, "machine": machine()}
+           "exact_batched_s": new_t, "elementwise_fixed_order_s": old_t, "speedup": old_t / new_t,
+           "gram_bitwise_equal": True, "max_abs_diff_dots": err_a, "machine": machine(),
+           "load_average_before": load_before, "load_average_after": load_average(),
+           "command": "python -m benchmarks.reduce_speed" + (f" --cache {args.cache}" if args.cache else "")}
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "reduce_speed.json").write_text(json.dumps(out, indent=2) + "\n")
-    print(f"| reduction | seconds |\n|---|---|\n| row-deterministic (fixed-order sums) | {new_t:.2f} |\n"
-          f"| batched BLAS (former) | {old_t:.2f} |\n\nratio {new_t / old_t:.2f}x on {path.name} "
-          f"({out['n_candidates']} candidates, {out['n_pairs']} pairs); max |diff| gram {err_g:.1e}, dots {err_a:.1e}")
+    print(f"| reduction | seconds |\n|---|---|\n| exact batched products (BLAS where exact) | {new_t:.2f} |\n"
+          f"| element-wise fixed order (former) | {old_t:.2f} |\n\nspeed-up {old_t / new_t:.2f}x on {path.name} "
+          f"({out['n_candidates']} candidates, {out['n_pairs']} pairs); Grams bitwise equal, "
+          f"max |diff| dots {err_a:.1e}; load average {load_before} -> {out['load_average_after']}")
     return 0
 
 

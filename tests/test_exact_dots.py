@@ -247,3 +247,29 @@ def test_reduce_images_is_the_per_chunk_kernel(tmp_path):
             reduce_images(c, np.array([3, 2]), np.array([], dtype=np.int64))
         with pytest.raises(ValueError, match=re.escape("`samples`: every sample's image must be among `images`")):
             reduce_images(c, np.array([0]), np.flatnonzero(c.sample_image == 1))
+
+
+# -- the floor benchmark's answer check
+
+
+def test_floor_check_passes_on_the_statistics_and_fails_on_a_flipped_bit(tmp_path):
+    import h5py
+
+    from benchmarks.floor import AnswerMismatch, check_statistics, floor
+    from qmsr_oracle._stats import write_stats
+
+    path = _hostile_cache(tmp_path, "float16", 1.0)
+    stats = write_stats(reduce_cache(path), tmp_path / "s.stats.h5")
+    for backend in ("torch.bmm", "numpy.matmul"):
+        first = floor(path, 6, backend=backend)["_first"]
+        out = check_statistics(path, stats, n_images=7, seed=0, first_gram=first, reference=stats)
+        assert out["images"] == 7 and out["floor_slab_bitwise_equal"] and out["a_max_abs_diff_to_reference"] == 0
+    for name, row in (("stats/gram", 3), ("stats/a", 5)):
+        bad = tmp_path / f"bad-{name.replace('/', '-')}.h5"
+        bad.write_bytes(stats.read_bytes())
+        with h5py.File(bad, "r+") as f:
+            x = f[name][()]
+            x.reshape(x.shape[0], -1)[row, 0] = np.nextafter(x.reshape(x.shape[0], -1)[row, 0], 2.0)  # one ulp
+            f[name][...] = x
+        with pytest.raises(AnswerMismatch, match="differ"):
+            check_statistics(path, bad, n_images=7, seed=0, first_gram=first)
