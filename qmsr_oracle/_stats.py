@@ -12,7 +12,15 @@ retrieval score (paper Eq. 7-10) is
 with :math:`V_c` the (K+1) x D matrix of unit features. So the
 (K+1) x (K+1) Gram ``G`` per candidate (it depends only on the image) and
 the K+1 dot products ``a`` per (sample, candidate) pair are all the oracle
-needs: no D-dimensional work after this reduction.
+needs: no D-dimensional work after this reduction. Both are computed from
+the stored values, ``G_ij = <v_i, v_j> / (|v_i| |v_j|)`` and ``a_i = <v_i,
+t> / (|v_i| |t|)``, every dot product with the bits of the fixed-order sum
+(:mod:`solvers.rowsum`), by batched BLAS where that sum is provably exact
+(:mod:`solvers.exact_dots`, ``docs/exact-dots.md``).
+
+The kernel per slab of images is :func:`reduce_images` (``cache``, sorted
+image rows, sample rows of those images): what :func:`reduce_cache` runs per
+chunk, reading the next chunk in a thread while it reduces the current one.
 
 Statistics of a split (``reduce_cache(path, split="test")``, ``reduce
 --split test``) hold only that split's samples and the images they use,
@@ -63,7 +71,7 @@ from qmsr_oracle._progress import progress_bar
 from solvers.exact_dots import certify_vectors, dtype_granule, exact_dots, exact_gram
 from solvers.rowsum import row_dots
 
-__all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows",
+__all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats",
            "candidate_gram", "image_dots", "text_rows", "CandidateRows", "TextRows", "read_slab", "reduce_slab",
            "reduce_images", "cache_identity", "sibling_stats", "stale_reason", "SPLITS"]
 
@@ -72,12 +80,6 @@ STATS_VERSION = 1
 
 #: The ``split`` arguments: one split, or ``"all"`` (every sample).
 SPLITS = ("test", "train", "val", "all")
-
-
-def unit_rows(x: np.ndarray) -> np.ndarray:
-    """l2-normalise the last axis in float64 (rows are known to be non-zero)."""
-    x = np.asarray(x, dtype=np.float64)
-    return x / np.sqrt(row_dots(x, x))[..., None]
 
 
 def _split_iv(split, *, allow_none=False):
