@@ -129,7 +129,7 @@ def user_run(cache, out_dir, env) -> dict:
     out["reduce_s"], _ = _cli(args, env)
     out["commands"].append(shlex.join(["qmsr-oracle", *args]))
     for space in ("single", "unrestricted"):
-        args = ["solve", "--cache", str(stats), "--space", space, "--split", "all", "--out",
+        args = ["solve", "--cache", str(stats), "--space", space, "--out",
                 str(out_dir / f"targets-{space}.h5"), "--json", "--quiet"]
         dt, proc = _cli(args, env)
         res = json.loads(proc.stdout)
