@@ -54,8 +54,9 @@ from qmsr_oracle._ragged import ragged_rows
 from qmsr_oracle.degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.spaces import Space
 from solvers.topk import separation_targets, solve_top_k_batch
-from solvers.intervals import STATUS_OPTIMAL, hull_intervals, score_of, segment_intervals
-from solvers.realise import hit_scores
+from solvers.topk.separation_batch import separation_batch
+from solvers.intervals import STATUS_OPTIMAL, _score, hull_intervals, score_of, segment_intervals
+from solvers.realise import hit_points
 
 __all__ = ["OracleRun", "SOLVERS", "solve_space", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
 
@@ -315,9 +316,13 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     with np.errstate(invalid="ignore", divide="ignore"):
         bound = np.where(scored, upper / np.where(scored, idcg, 1.0), np.nan)
     t0 = _tick(timings, "search", t0)
-    targets = raw.copy()
     margin = np.full(n, np.nan)
-    for s in np.flatnonzero(scored & ~left_out):
+    todo = np.flatnonzero(scored & ~left_out)
+    # every list without a tight pair at once (`separation_batch`: the same
+    # numbers as `separation_targets`); the others one by one below
+    done, targets, margin_done = separation_batch(lo, hi, raw, offsets, order, top.order_offsets, todo, k=k)
+    margin[todo[done]] = margin_done[done]
+    for s in todo[~done]:
         r0, r1 = offsets[s], offsets[s + 1]
         listed = order[top.order_offsets[s]:top.order_offsets[s + 1]]
         sep = separation_targets(lo[r0:r1], hi[r0:r1], listed, preferred=raw[r0:r1], k=k)
@@ -352,10 +357,9 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     lam[at] = 0.0
     lam[at, vertex[at]] = 1.0
     moved = (targets != raw) & (vertex == 0)
-    if np.any(moved):
-        hit = hit_scores(G[moved], a[moved], lam[moved], lam_to[moved], targets[moved])
-        lam[moved] = hit.solution
-    scores = score_of(G, a, lam)
+    if np.any(moved):  # G and a were validated by the intervals' call
+        lam[moved] = hit_points(G[moved], a[moved], lam[moved], lam_to[moved], targets[moved])
+    scores = _score(G, a, lam)
     weights = lam[:, 1:].copy()
     weights[weights < 0] = 0.0
     # certified: the bound is proven optimal AND the realised weights, re-scored, reach it

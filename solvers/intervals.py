@@ -184,7 +184,8 @@ def _validate_gram_batch(G, a, a_name: str, extra=()):
         if bad.any():
             raise ValueError(f"`{name}` must be finite; row {int(np.argmax(bad))} is not")
         out.append(x)
-    bad = ~np.isfinite(G).all(axis=(1, 2))
+    finite, asym = _gram_row_checks(G)
+    bad = ~finite
     if bad.any():
         raise ValueError(f"`G` must be finite; row {int(np.argmax(bad))} is not")
     diag = np.diagonal(G, axis1=1, axis2=2)
@@ -193,12 +194,34 @@ def _validate_gram_batch(G, a, a_name: str, extra=()):
         r = int(np.argmax(bad))
         raise ValueError(f"`G` must have a positive diagonal; row {r} has min {float(diag[r].min())!r}")
     scale = np.abs(diag).max(axis=1)
-    asym = np.abs(G - np.swapaxes(G, 1, 2)).max(axis=(1, 2))
     bad = asym > 1e-6 * scale  # catches transposed or wrong inputs, tolerates float32 rounding
     if bad.any():
         r = int(np.argmax(bad))
         raise ValueError(f"`G` must be symmetric; row {r} has |G - G.T| max {float(asym[r])!r}")
     return (G, *out)
+
+
+#: Rows per block of the element-wise kernels (:func:`_bilinear`,
+#: :func:`_gram_row_checks`): a block of Gram matrices (4096 x 100 doubles,
+#: 3.3 MB) stays in cache while its K+1 squared entries are visited. Blocking
+#: changes no number: every operation is element-wise over the rows.
+_BLOCK = 4096
+
+
+def _gram_row_checks(G: np.ndarray):
+    """Per row of ``G`` [N, n, n]: all entries finite, and ``max |G - G^T|``.
+
+    Block by block (``_BLOCK`` rows), so the temporaries stay small; the
+    values are those of the whole-array expressions.
+    """
+    N = G.shape[0]
+    finite = np.empty(N, dtype=bool)
+    asym = np.empty(N)
+    for s in range(0, N, _BLOCK):
+        g = G[s:s + _BLOCK]
+        finite[s:s + g.shape[0]] = np.isfinite(g).all(axis=(1, 2))
+        asym[s:s + g.shape[0]] = np.abs(g - np.swapaxes(g, 1, 2)).max(axis=(1, 2))
+    return finite, asym
 
 
 def _allowed_batch(allowed, N: int, n: int, *, raw_required: bool) -> np.ndarray:
@@ -271,14 +294,32 @@ def _quad(G: np.ndarray, lam: np.ndarray) -> np.ndarray:
 
 
 def _bilinear(G: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Row-wise ``y @ G @ x`` in the fixed order of :func:`_quad`."""
-    n = x.shape[-1]
-    out = np.zeros(x.shape[0])
-    for i in range(n):
-        inner = G[:, i, 0] * x[:, 0]
-        for j in range(1, n):
-            inner = inner + G[:, i, j] * x[:, j]
-        out = out + y[:, i] * inner
+    """Row-wise ``y @ G @ x`` in the fixed order of :func:`_quad`.
+
+    Computed block by block (``_BLOCK`` rows, each block transposed to
+    ``[n, n, rows]`` so every step reads contiguous memory); the operations
+    and their order per row are those of
+    ``out = sum_i y_i * (sum_j G_ij x_j)`` with both sums left to right, so
+    the numbers do not depend on the blocking (issue 12: 3-4x faster than
+    the strided whole-batch loop, bit for bit the same).
+    """
+    N, n = x.shape
+    out = np.empty(N)
+    for s in range(0, N, _BLOCK):
+        e = min(s + _BLOCK, N)
+        g = np.ascontiguousarray(G[s:e].transpose(1, 2, 0))
+        xs = np.ascontiguousarray(x[s:e].T)
+        ys = xs if y is x else np.ascontiguousarray(y[s:e].T)
+        acc = np.zeros(e - s)
+        tmp = np.empty(e - s)
+        for i in range(n):
+            inner = g[i, 0] * xs[0]
+            for j in range(1, n):
+                np.multiply(g[i, j], xs[j], out=tmp)
+                inner += tmp
+            np.multiply(ys[i], inner, out=tmp)
+            acc += tmp
+        out[s:e] = acc
     return out
 
 

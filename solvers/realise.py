@@ -42,6 +42,7 @@ __all__ = [
     "STATUS_ENDPOINT",
     "STATUS_HIT",
     "STATUS_MAX_ITER",
+    "hit_points",
     "hit_scores",
 ]
 
@@ -93,8 +94,23 @@ def _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol):
         raise ValueError(f"`target` must be finite; row {int(np.argmax(bad))} is not")
     max_iter = check_int(max_iter, "max_iter", low=1)
     tol = check_real(tol, "tol", low=0.0)
-    s_from = _score(G, a, lam_from)
-    s_to = _score(G, a, lam_to)
+    return G, a, lam_from, lam_to, target, max_iter, tol
+
+
+def _segment_scalars(G, a, lam_from, lam_to, target, tol):
+    """The segment's scalars and endpoint scores; the endpoint and target checks of :func:`hit_scores`.
+
+    ``N(t) = n0 + t (n1 - n0)`` and ``Q(t) = q00 (1-t)^2 + 2 q01 t (1-t) +
+    q11 t^2`` (fixed-order sums: a row's numbers depend on that row only);
+    the endpoint scores are ``n / sqrt(q)`` exactly as ``_score`` computes
+    them (NaN where ``q <= 0``).
+    """
+    n0 = _dot(a, lam_from)
+    n1 = _dot(a, lam_to)
+    q00 = _quad(G, lam_from)
+    q11 = _quad(G, lam_to)
+    s_from = _ratio(n0, q00)
+    s_to = _ratio(n1, q11)
     for s, name in ((s_from, "lam_from"), (s_to, "lam_to")):
         bad = np.isnan(s)
         if bad.any():
@@ -108,7 +124,15 @@ def _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol):
             f"`target` must lie between the endpoint scores; row {r} has target {float(target[r])!r} "
             f"outside [{float(s_from[r])!r}, {float(s_to[r])!r}]"
         )
-    return G, a, lam_from, lam_to, target, s_from, s_to, max_iter, tol
+    return n0, n1, q00, q11, s_from, s_to
+
+
+def _ratio(num, quad):
+    """``num / sqrt(quad)`` where ``quad > 0``, else NaN (the arithmetic of ``intervals._score``)."""
+    out = np.full(num.shape, np.nan)
+    ok = quad > 0
+    out[ok] = num[ok] / np.sqrt(quad[ok])
+    return out
 
 
 def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> RealiseResult:
@@ -170,17 +194,32 @@ def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> Re
     >>> str(res.status[0]), float(res.t[0])
     ('endpoint', 0.0)
     """
-    G, a, lam_from, lam_to, target, s_from, s_to, max_iter, tol = _hit_scores_iv(
-        G, a, lam_from, lam_to, target, max_iter, tol
-    )
+    G, a, lam_from, lam_to, target, max_iter, tol = _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol)
+    t, lam, status = _hit_core(G, a, lam_from, lam_to, target, max_iter, tol)
+    return RealiseResult(status=status, value=_score(G, a, lam), solution=lam, t=t)
+
+
+def hit_points(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> np.ndarray:
+    """:func:`hit_scores`' ``solution`` for inputs already validated (the oracle's fast path).
+
+    ``G`` [N, n, n] and ``a`` [N, n] must be float64 arrays that passed the
+    checks of :func:`solvers.intervals.hull_intervals` (finite, symmetric,
+    positive diagonal); the endpoints and targets are still checked (a
+    target outside the endpoint scores raises as in :func:`hit_scores`).
+    The same numbers as ``hit_scores(...).solution``, bit for bit, without
+    re-validating ``G`` and without scoring the result.
+    """
     N = a.shape[0]
-    # scalars of the segment: N(t) = n0 + t (n1 - n0), Q(t) = q00 (1-t)^2 + 2 q01 t (1-t) + q11 t^2
-    # (fixed-order sums: a row's numbers depend on that row only)
-    n0 = _dot(a, lam_from)
-    n1 = _dot(a, lam_to)
-    q00 = _quad(G, lam_from)
+    target = np.broadcast_to(np.asarray(target, dtype=np.float64), (N,))
+    return _hit_core(G, a, np.asarray(lam_from, dtype=np.float64), np.asarray(lam_to, dtype=np.float64),
+                     target, max_iter, tol)[1]
+
+
+def _hit_core(G, a, lam_from, lam_to, target, max_iter, tol):
+    """Bisection of :func:`hit_scores` on checked arrays: ``(t, lam, status)``."""
+    N = a.shape[0]
+    n0, n1, q00, q11, s_from, s_to = _segment_scalars(G, a, lam_from, lam_to, target, tol)
     q01 = _bilinear(G, lam_from, lam_to)
-    q11 = _quad(G, lam_to)
 
     status = np.full(N, STATUS_MAX_ITER, dtype="<U8")
     t = np.zeros(N)
@@ -198,9 +237,13 @@ def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> Re
         t_hi = np.ones(rows.size)
         best_t = np.where(np.abs(s_from[rows] - tg) <= np.abs(s_to[rows] - tg), 0.0, 1.0)
         best_err = np.minimum(np.abs(s_from[rows] - tg), np.abs(s_to[rows] - tg))
-        live = np.ones(rows.size, dtype=bool)
+        # bisection on the rows still live only (a finished row leaves the
+        # arrays; every operation is element-wise, so the numbers are those
+        # of the whole-batch loop)
+        idx = np.arange(rows.size)
+        cur_t, cur_err = best_t.copy(), best_err.copy()
         for _ in range(max_iter):
-            if not live.any():
+            if idx.size == 0:
                 break
             mid = 0.5 * (t_lo + t_hi)
             collapsed = (mid <= t_lo) | (mid >= t_hi)  # no float left between the ends
@@ -210,17 +253,26 @@ def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> Re
             score = np.where(quad > 0, score, np.nan)
             g = sign * (score - tg)
             err = np.abs(score - tg)
-            closer = live & (err < best_err)
-            best_t = np.where(closer, mid, best_t)
-            best_err = np.where(closer, err, best_err)
-            up = live & (g >= 0)
+            closer = err < cur_err
+            cur_t = np.where(closer, mid, cur_t)
+            cur_err = np.where(closer, err, cur_err)
+            up = g >= 0
             t_hi = np.where(up, mid, t_hi)
-            t_lo = np.where(live & ~up, mid, t_lo)
-            live &= ~((err <= tol) | collapsed)
+            t_lo = np.where(~up, mid, t_lo)
+            done = (err <= tol) | collapsed
+            if done.any():
+                best_t[idx[done]] = cur_t[done]
+                best_err[idx[done]] = cur_err[done]
+                keep = ~done
+                idx = idx[keep]
+                t_lo, t_hi, cur_t, cur_err = t_lo[keep], t_hi[keep], cur_t[keep], cur_err[keep]
+                sign, tg, r0, r1, p00, p01, p11 = (x[keep] for x in (sign, tg, r0, r1, p00, p01, p11))
+        best_t[idx] = cur_t
+        best_err[idx] = cur_err
         t[rows] = best_t
         status[rows] = np.where(best_err <= tol, STATUS_HIT, STATUS_MAX_ITER)
 
     lam = (1.0 - t)[:, None] * lam_from + t[:, None] * lam_to
     lam[at_from] = lam_from[at_from]
     lam[at_to] = lam_to[at_to]
-    return RealiseResult(status=status, value=_score(G, a, lam), solution=lam, t=t)
+    return t, lam, status
