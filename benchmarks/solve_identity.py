@@ -11,6 +11,8 @@ with ``numpy.array_equal`` (NaN equal to NaN, nothing else tolerated).
     python -m benchmarks.solve_identity record --out /work/data/solvespeed/ref
     # with the new code
     python -m benchmarks.solve_identity compare --ref /work/data/solvespeed/ref
+    # two targets files (`solve --out`), every dataset and attribute
+    python -m benchmarks.solve_identity files OLD.h5 NEW.h5 [OLD2.h5 NEW2.h5 ...]
 
 The cases: the default ``small`` statistics (every sample, every space, an
 expert subset), the ``stress`` and ``tiny`` presets (``synth_stats``, in
@@ -99,7 +101,48 @@ def _arrays(run):
     return out
 
 
+def _same_bits(a, b) -> bool:
+    """Equal dtype, shape and bytes (NaN payloads and signed zeros included)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype != b.dtype or a.shape != b.shape:
+        return False
+    if a.dtype.kind in "fiub":
+        return a.tobytes() == b.tobytes()
+    return np.array_equal(a, b)
+
+
+def compare_files(old, new) -> list[str]:
+    """Datasets and attributes of two HDF5 files that differ (empty: identical)."""
+    import h5py
+
+    diff = []
+    with h5py.File(old, "r") as f, h5py.File(new, "r") as g:
+        names_f, names_g = [], []
+        f.visit(names_f.append)
+        g.visit(names_g.append)
+        diff += [f"only in one: {n}" for n in sorted(set(names_f) ^ set(names_g))]
+        for n in sorted(set(names_f) & set(names_g)):
+            if isinstance(f[n], h5py.Dataset) and not _same_bits(f[n][()], g[n][()]):
+                diff.append(n)
+        for key in sorted(set(f.attrs) | set(g.attrs)):
+            if key not in f.attrs or key not in g.attrs or not _same_bits(f.attrs[key], g.attrs[key]):
+                diff.append(f"attrs/{key}")
+    return diff
+
+
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["files"]:
+        pairs = argv[1:]
+        if not pairs or len(pairs) % 2:
+            print("files: give OLD NEW pairs", file=sys.stderr)
+            return 2
+        bad = 0
+        for old, new in zip(pairs[::2], pairs[1::2]):
+            diff = compare_files(old, new)
+            bad += bool(diff)
+            print(f"{'SAME' if not diff else 'DIFF'} {old} {new}" + (f"  differs: {', '.join(diff)}" if diff else ""))
+        return 1 if bad else 0
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("mode", choices=("record", "compare"))
     p.add_argument("--out", help="record: directory for the .npz files")

@@ -150,38 +150,105 @@ def run_json(run, *, seconds, cache) -> dict:
     return clean_json(out)
 
 
+def _solve_spaces_arg(text: str) -> list[str]:
+    """``--space A[,B,...]``: the space names, in order (one at least, none twice).
+
+    A name without a comma is returned as given (one space: today's checks and messages).
+    """
+    if "," not in text:
+        return [text]
+    names = [t.strip() for t in text.split(",")]
+    if any(not t for t in names):
+        raise UserError(f"`--space`: empty name in `{text}`; give one space or a comma-separated list, "
+                        "e.g. single,unrestricted")
+    seen = set()
+    for t in names:
+        if t in seen:
+            raise UserError(f"`--space`: `{t}` is given twice in `{text}`")
+        seen.add(t)
+    return names
+
+
+def space_file_name(name: str) -> str:
+    """A space's name as a file-name part: ``fixed:UColor`` -> ``fixed-UColor``."""
+    return name.replace(":", "-").replace("/", "-")
+
+
+def _solve_outs(out, names, *inputs) -> list:
+    """The targets file of each space of ``solve`` (None: none written), checked before any work.
+
+    * one space: ``--out FILE`` as always (``{space}`` in it, if any, is
+      replaced by the space's file name);
+    * several spaces: ``--out`` is an existing folder (``DIR/targets-{space}.h5``)
+      or a template containing ``{space}``; the files must differ.
+    """
+    from qmsr_oracle._atomic import check_out_dir
+
+    if out is None:
+        return [None] * len(names)
+    text = str(out)
+    if "{space}" in text:
+        paths = [text.replace("{space}", space_file_name(n)) for n in names]
+    elif len(names) == 1:
+        paths = [text]
+    elif pathlib.Path(text).is_dir():
+        folder = check_out_dir(text)
+        paths = [str(folder / f"targets-{space_file_name(n)}.h5") for n in names]
+    else:
+        raise UserError(f"`--out` {text}: several spaces ({', '.join(names)}) need an existing folder "
+                        "(files targets-SPACE.h5 in it) or a file name containing {space}")
+    if len({str(pathlib.Path(p_).resolve()) for p_ in paths}) != len(paths):
+        raise UserError(f"`--out` {text}: the spaces {', '.join(names)} would write the same file")
+    return [_check_out(p_, *inputs) for p_ in paths]
+
+
 def cmd_solve(args) -> int:
     from qmsr_oracle._stats import load_stats
-    from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
+    from qmsr_oracle.oracle import SEPARATION_TOL, solve_spaces
     from qmsr_oracle.spaces import parse_space
     from qmsr_oracle.targets import targets_of_run, write_targets
 
     t_start = time.perf_counter()
-    _check_space_args(args)
+    names = _solve_spaces_arg(args.space)
+    for name in names:
+        _check_space_args(argparse.Namespace(space=name, experts=args.experts))
     _check_device(args.device)
-    _check_out(args.out, args.cache)
+    _solve_outs(args.out, names, args.cache)
     src = _resolve_input(args)
-    out = _check_out(args.out, src)
+    outs = _solve_outs(args.out, names, src)
     t0 = time.perf_counter()
     stats = load_stats(src, split=args.split, progress=_progress(args))  # only the split's rows
     t_read = time.perf_counter() - t0
     _check_split(stats, args.split, src)
-    space = parse_space(args.space, stats.experts, experts=args.experts)
+    spaces = [parse_space(name, stats.experts, experts=args.experts) for name in names]
     options = {}
     if args.solver == "surrogate":
         options.update(device=args.device)
-    run = solve_space(stats, space, solver=args.solver, split=args.split, n_jobs=args.jobs,
-                      progress=_progress(args), rng=args.seed, **options)
-    run.timings.update(stats.timings)
-    run.timings["load"] = t_read
-    if out is not None:
-        t0 = time.perf_counter()
-        write_targets(targets_of_run(run, cache_path=stats.cache_path), out)
-        run.timings["write"] = time.perf_counter() - t0
-    seconds = time.perf_counter() - t_start
+    runs = solve_spaces(stats, spaces, solver=args.solver, split=args.split, n_jobs=args.jobs,
+                        progress=_progress(args), rng=args.seed, **options)
+    shared = dict(stats.timings, load=t_read)
+    seconds = []
+    for run, out in zip(runs, outs):
+        if len(runs) == 1:
+            run.timings.update(shared)
+        if out is not None:
+            t0 = time.perf_counter()
+            write_targets(targets_of_run(run, cache_path=stats.cache_path), out)
+            run.timings["write"] = time.perf_counter() - t0
+        seconds.append(sum(run.timings.values()))
+    total = time.perf_counter() - t_start
     if args.json:
-        print(json.dumps(run_json(run, seconds=seconds, cache=src)))
-    else:
+        if len(runs) == 1:
+            print(json.dumps(run_json(runs[0], seconds=total, cache=src)))
+        else:
+            print(json.dumps(clean_json({
+                "runs": [run_json(run, seconds=sec, cache=src) for run, sec in zip(runs, seconds)],
+                "seconds": total,
+                "timings": {k: round(v, 6) for k, v in shared.items()},
+                "cache": str(src),
+            })))
+        return 0
+    for run, out in zip(runs, outs):
         m = run.summary.metrics
         print(f"space {run.space.label}  solver {run.solver}  split {run.split}  "
               f"samples {run.summary.n_samples} (scored {run.summary.n_scored})")
@@ -197,7 +264,7 @@ def cmd_solve(args) -> int:
             print(f"warning: {run.n_degenerate} degenerate samples kept Raw (origin in the hull)")
         if out is not None:
             print(f"targets written to {out}")
-        print(f"solved in {seconds:.2f} s")
+    print(f"solved in {total:.2f} s")
     return 0
 
 
@@ -359,14 +426,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = parser("solve", "solve the oracle of an action space (or score a fixed one)")
     q.add_argument("--cache", help=cache_help)
-    q.add_argument("--space", required=True, help="action space: one of " + ", ".join(space_names()))
+    q.add_argument("--space", required=True, help="action space: one of " + ", ".join(space_names())
+                   + "; or several, comma-separated (e.g. single,unrestricted: one statistics load, "
+                   "one targets file per space)")
     q.add_argument("--solver", default="exact", choices=sorted(SOLVERS),
                    help="exact (certified optimum) or surrogate (the paper's LambdaNDCG method)")
     q.add_argument("--experts", help="comma-separated subset of experts that single, unrestricted or uniform "
                    "may use; not allowed with raw or fixed:NAME (default: all experts)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to solve (`all`: every sample)")
-    q.add_argument("--out", help="targets file to write (HDF5), replaced atomically (default: none written)")
-    q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table")
+    q.add_argument("--out", help="targets file to write (HDF5), replaced atomically (default: none written); "
+                   "with several spaces an existing folder (DIR/targets-SPACE.h5) or a name containing "
+                   "{space} (replaced by the space, fixed:NAME as fixed-NAME)")
+    q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table "
+                   "(several spaces: {\"runs\": [one object per space], \"seconds\", \"timings\", \"cache\"})")
     q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
     q.add_argument("--seed", type=_SEED, default=0, help="seed (integer >= 0) of the surrogate's restarts")
     q.add_argument("--device", default="cpu", help="torch device of the surrogate (cpu, cuda, cuda:1)")

@@ -58,7 +58,7 @@ from solvers.topk.separation_batch import separation_batch
 from solvers.intervals import STATUS_OPTIMAL, _score, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_points
 
-__all__ = ["OracleRun", "SOLVERS", "solve_space", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
+__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
 
 #: Separations below this may not survive re-scoring in floating point.
 SEPARATION_TOL = 1e-9
@@ -400,17 +400,43 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
         Explicit sample rows of ``stats`` (overrides ``split``; for statistics
         of every sample, the cache's rows).
     """
+    return solve_spaces(stats, [space], solver=solver, split=split, k=k, n_jobs=n_jobs, progress=progress,
+                        rng=rng, samples=samples, **options)[0]
+
+
+def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k: int = 10,
+                 n_jobs: int = 1, progress: bool = False, rng=None, samples=None, **options) -> list[OracleRun]:
+    """:func:`solve_space` for several spaces over the same samples (``solve --space A,B``).
+
+    The samples' statistics are gathered once and every space is solved on
+    them in turn; each run is the one :func:`solve_space` returns for that
+    space alone, bit for bit (the same arrays enter the same code). The
+    gather's time is counted in the first run's ``timings["gather"]``.
+    """
+    spaces = list(spaces)
     if solver not in SOLVERS:
         raise ValueError(f"`--solver`: unknown solver `{solver}`; choose one of {', '.join(sorted(SOLVERS))}")
     if split not in ("test", "train", "val", "all"):
         raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
-    if tuple(space.experts) != tuple(stats.experts):
-        raise ValueError("`space` was parsed against other experts than the statistics'")
+    for space in spaces:
+        if tuple(space.experts) != tuple(stats.experts):
+            raise ValueError("`space` was parsed against other experts than the statistics'")
     rows = stats.select(split) if samples is None else np.asarray(samples, dtype=np.int64)
-    timings: dict = {}
     t0 = time.perf_counter()
     G, a, iou, offsets, cache_rows = _gather(stats, rows)
-    _tick(timings, "gather", t0)
+    t_gather = time.perf_counter() - t0
+    runs = []
+    for i, space in enumerate(spaces):
+        timings: dict = {"gather": t_gather if i == 0 else 0.0}
+        runs.append(_run_space(space, G, a, iou, offsets, rows, cache_rows, timings, solver=solver,
+                               split=split if samples is None else "custom", k=k, n_jobs=n_jobs,
+                               progress=progress, rng=rng, **options))
+    return runs
+
+
+def _run_space(space, G, a, iou, offsets, rows, cache_rows, timings, *, solver, split, k, n_jobs, progress, rng,
+               **options) -> OracleRun:
+    """One space's run on gathered arrays (the body of :func:`solve_space`)."""
     if space.kind == "fixed":
         used = "fixed"
         out = _solve_fixed(space, G, a, iou, offsets, timings=timings)
@@ -430,7 +456,7 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
         status = "solved"
     else:
         status = "degenerate" if n_deg else "uncertified" if n_unc else "bounded" if n_bounded else "optimal"
-    return OracleRun(status=status, space=space, solver=used, split=split if samples is None else "custom",
+    return OracleRun(status=status, space=space, solver=used, split=split,
                      samples=rows, pair_offsets=offsets, weights=out["weights"], scores=out["scores"], iou=iou,
                      ndcg=ndcg, bound=out["bound"], margin=out["margin"], summary=summary,
                      n_tight=out["n_tight"], n_degenerate=n_deg, timings=timings, options=dict(options, k=k),
