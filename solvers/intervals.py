@@ -420,15 +420,25 @@ def _nnls_core(G, b, allowed, max_iter: int, tol: float) -> NNLSResult:
     # |w| rounding scale: |b| + |G| * sum(lam)
     b_scale = np.abs(b).max(axis=1)
     g_scale = np.abs(np.diagonal(G, axis1=1, axis2=2)).max(axis=1)
+    # G @ lam is computed on a working set W of rows (a superset of the
+    # active ones, rows W of G held contiguously in Gw) and compacted only
+    # when fewer than half of W are still active: no copy of the active rows
+    # of G in every iteration. einsum's rows are independent of the batch
+    # (tests/test_intervals.py checks it), so the numbers do not change.
+    W, Gw = np.arange(N), G
     for it in range(max_iter + 1):  # the last pass only checks the KKT conditions
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
+        if 2 * idx.size < W.size:
+            keep = active[W]
+            W, Gw = W[keep], Gw[keep]
         bi, li, Pi = b[idx], lam[idx], P[idx]
         rows = np.arange(idx.size)
-        Gi = G if idx.size == N else G[idx]
-        w = bi - np.einsum("nij,nj->ni", Gi, li)
-        del Gi
+        if W.size == idx.size:
+            w = bi - np.einsum("nij,nj->ni", Gw, li)
+        else:
+            w = bi - np.einsum("nij,nj->ni", Gw, lam[W])[np.searchsorted(W, idx)]
         thr = tol * (b_scale[idx] + g_scale[idx] * li.sum(axis=1))
         cand = allowed[idx] & ~Pi & ~blocked[idx]
         wc = np.where(cand, w, -np.inf)
@@ -567,20 +577,26 @@ def _cone_extreme(G, a, allowed, vertex_best, vertex_lam, sign: float, max_iter:
     status = np.full(a.shape[0], STATUS_OPTIMAL, dtype=_STATUS_DTYPE)
     need = np.flatnonzero(sign * vertex_best > 0)
     if need.size:
-        res = _nnls_core(G[need], sign * a[need], allowed[need], max_iter, 1e-12)
+        Gn = G if need.size == G.shape[0] else G[need]  # every row: no copy (the kernels are row-wise)
+        res = _nnls_core(Gn, sign * a[need], allowed[need], max_iter, 1e-12)
         sol = res.solution
         total = sol.sum(axis=1)
         ok = total > 0
         cand = np.where(ok[:, None], sol / np.where(ok, total, 1.0)[:, None], vertex_lam[need])
-        better = sign * _score(G[need], a[need], cand) >= sign * vertex_best[need]
+        better = sign * _score(Gn, a[need], cand) >= sign * vertex_best[need]
+        del Gn
         lam[need] = np.where(better[:, None], cand, vertex_lam[need])
         status[need] = res.status
     return lam, status
 
 
-def _hull_degenerate(G, allowed, tol: float, max_iter: int):
-    """Rows whose allowed-feature hull is within ``tol`` of the origin."""
-    N, n = allowed.shape
+def _hull_certificate(G, allowed):
+    """A lower bound of the distance from the origin to each row's allowed-feature hull (from ``G`` alone).
+
+    ``max`` of the certificates ``min_i G[k, i] / ||f_k||`` (direction
+    ``f_k``) and ``min_k (sum_i G[k, i]) / ||u||`` (direction ``u`` = the sum
+    of the allowed features), over allowed indices.
+    """
     diag = np.diagonal(G, axis1=1, axis2=2)
     both = allowed[:, :, None] & allowed[:, None, :]
     # certificate 1: direction f_k; dist >= min_i G[k, i] / ||f_k||
@@ -591,7 +607,16 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
     total = np.where(allowed, row_sum, 0.0).sum(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         cert2 = np.where(allowed, row_sum, np.inf).min(axis=1) / np.sqrt(total)
-    cert = np.fmax(cert, np.where(total > 0, cert2, -np.inf))
+    return np.fmax(cert, np.where(total > 0, cert2, -np.inf))
+
+
+def _hull_degenerate(G, allowed, tol: float, max_iter: int):
+    """Rows whose allowed-feature hull is within ``tol`` of the origin."""
+    N, n = allowed.shape
+    cert = np.empty(N)
+    for s in range(0, N, _BLOCK):  # block by block: the temporaries stay in cache
+        e = min(s + _BLOCK, N)
+        cert[s:e] = _hull_certificate(G[s:e], allowed[s:e])
     degenerate = np.zeros(N, dtype=bool)
     status = np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE)
     unsure = np.flatnonzero(~(cert > tol))
