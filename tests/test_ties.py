@@ -323,8 +323,8 @@ def test_realised_weights_short_of_the_bound_are_bounded_not_certified(worlds, t
     path, _, _, stats = worlds[13]
     space = parse_space("single", stats.experts)
     full = solve_space(stats, space, split="all")
-    real = oracle.hit_scores
-    monkeypatch.setattr(oracle, "hit_scores", lambda *a, **kw: real(*a, **dict(kw, max_iter=2)))
+    real = oracle.hit_points
+    monkeypatch.setattr(oracle, "hit_points", lambda *a, **kw: real(*a, **dict(kw, max_iter=2)))
     cut = solve_space(stats, space, split="all")
     short = np.isfinite(cut.ndcg) & (cut.ndcg < cut.bound - CERTIFY_TOL)
     assert short.any()
