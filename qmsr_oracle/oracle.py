@@ -258,12 +258,12 @@ def _spread_equal_gains(listed, gain, lo, hi):
     return out
 
 
-def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, **_):
+def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, checked=False, **_):
     t0 = time.perf_counter()
     n = offsets.size - 1
     mask = space.vertex_mask
     intervals = segment_intervals if space.kind == "single" else hull_intervals
-    iv = intervals(G, a, allowed=mask, tol=DEGENERATE_TOL)
+    iv = intervals(G, a, allowed=mask, tol=DEGENERATE_TOL, _checked=checked)
     sample_of = np.repeat(np.arange(n), np.diff(offsets))
     gain = _normalised_gains(iou, offsets)
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
@@ -426,24 +426,31 @@ def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k
     G, a, iou, offsets, cache_rows = _gather(stats, rows)
     t_gather = time.perf_counter() - t0
     runs = []
+    # G and a are validated once, by the first exact space's intervals, for all
+    # (float64 arrays only: the validation is also their conversion)
+    checked = False
+    plain = G.dtype == np.float64 and a.dtype == np.float64
     for i, space in enumerate(spaces):
         timings: dict = {"gather": t_gather if i == 0 else 0.0}
+        exact = space.kind != "fixed" and solver == "exact"
         runs.append(_run_space(space, G, a, iou, offsets, rows, cache_rows, timings, solver=solver,
                                split=split if samples is None else "custom", k=k, n_jobs=n_jobs,
-                               progress=progress, rng=rng, **options))
+                               progress=progress, rng=rng, checked=checked and exact, **options))
+        checked |= exact and plain
     return runs
 
 
 def _run_space(space, G, a, iou, offsets, rows, cache_rows, timings, *, solver, split, k, n_jobs, progress, rng,
-               **options) -> OracleRun:
-    """One space's run on gathered arrays (the body of :func:`solve_space`)."""
+               checked=False, **options) -> OracleRun:
+    """One space's run on gathered arrays (the body of :func:`solve_space`); ``checked``: G and a already validated."""
     if space.kind == "fixed":
         used = "fixed"
         out = _solve_fixed(space, G, a, iou, offsets, timings=timings)
     else:
         used = solver
+        extra = {"checked": True} if checked else {}
         out = SOLVERS[solver](space, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs,
-                              progress=progress, rng=rng, **options)
+                              progress=progress, rng=rng, **options, **extra)
     t0 = time.perf_counter()
     ndcg = metrics.ndcg_at_k(out["scores"], iou, offsets, k=k)
     summary = metrics.evaluate(out["scores"], iou, offsets)

@@ -260,15 +260,15 @@ def _check_max_iter(max_iter, n) -> int:
     return check_int(10 * n if max_iter is None else max_iter, "max_iter", low=1)
 
 
-def _hull_intervals_iv(G, a, allowed, tol, max_iter):
-    G, a = _validate_gram_batch(G, a, "a")
+def _hull_intervals_iv(G, a, allowed, tol, max_iter, checked=False):
+    G, a = (G, a) if checked else _validate_gram_batch(G, a, "a")
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol), _check_max_iter(max_iter, n)
 
 
-def _segment_intervals_iv(G, a, allowed, tol):
-    G, a = _validate_gram_batch(G, a, "a")
+def _segment_intervals_iv(G, a, allowed, tol, checked=False):
+    G, a = (G, a) if checked else _validate_gram_batch(G, a, "a")
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol)
@@ -634,7 +634,7 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
     return degenerate, status
 
 
-def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalResult:
+def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=False) -> IntervalResult:
     """Score interval over the unrestricted space or a subset of vertices.
 
     With the allowed vertices :math:`\\mathcal{A} \\ni 0` (Raw) and
@@ -674,6 +674,10 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalRe
         ``tol`` well above that.
     max_iter : int, optional
         Passed to the NNLS solves (default ``10 (K+1)``).
+    _checked : bool, default False
+        Internal (the oracle's several spaces): ``G`` [N, n, n] and ``a``
+        [N, n] are float64 arrays that already passed these checks, which
+        are then skipped (the same numbers).
 
     Returns
     -------
@@ -701,7 +705,7 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalRe
     >>> float(res.lo[0]), float(res.hi[0]), bool(res.degenerate[0])
     (-0.3, 0.3, True)
     """
-    G, a, allowed, tol, max_iter = _hull_intervals_iv(G, a, allowed, tol, max_iter)
+    G, a, allowed, tol, max_iter = _hull_intervals_iv(G, a, allowed, tol, max_iter, _checked)
     N, n = a.shape
     vcos = a / np.sqrt(np.diagonal(G, axis1=1, axis2=2))
     i_hi = np.argmax(np.where(allowed, vcos, -np.inf), axis=1)
@@ -723,7 +727,7 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalRe
     )
 
 
-def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
+def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False) -> IntervalResult:
     """Score interval over the single-expert space (paper Eqs. 7-8).
 
     The action set is the union of the segments
@@ -760,6 +764,8 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
         A row is ``degenerate`` when some allowed segment passes within
         ``tol`` of the origin (for unit features: :math:`G_{0k} \\le -1 +
         2\\,tol^2`, e.g. an expert equal to ``-Raw``).
+    _checked : bool, default False
+        Internal, as in :func:`hull_intervals`.
 
     Returns
     -------
@@ -778,7 +784,7 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
     >>> round(float(res.lo[0]), 12), int(res.expert_lo[0])
     (0.0, 2)
     """
-    G, a, allowed, tol = _segment_intervals_iv(G, a, allowed, tol)
+    G, a, allowed, tol = _segment_intervals_iv(G, a, allowed, tol, _checked)
     N, n = a.shape
     rows = np.arange(N)
     g00 = G[:, 0, 0][:, None]
