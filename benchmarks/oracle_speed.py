@@ -34,7 +34,7 @@ from benchmarks._checks import AnswerMismatch, check_exact_answer
 from benchmarks._common import load_average, machine, peak_rss_gb, plain_paper_baseline, surrogate_defaults, write_results
 from qmsr_oracle.cache import open_cache
 from qmsr_oracle._stats import reduce_cache
-from qmsr_oracle.oracle import solve_space
+from qmsr_oracle.oracle import solve_space, solve_spaces
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run, write_targets
 
@@ -89,10 +89,13 @@ def main(argv=None):
         solve_space(stats, parse_space(sp, stats.experts), samples=warm)
 
     rows, runs, paths = {}, {}, {}
-    for sp in ("single", "unrestricted"):
-        t0 = time.perf_counter()
-        run = solve_space(stats, parse_space(sp, stats.experts), split=args.split, n_jobs=args.jobs)
-        t_solve = time.perf_counter() - t0
+    # both spaces as `solve --space single,unrestricted` runs them: one gather, the Gram checks once
+    t0 = time.perf_counter()
+    both = solve_spaces(stats, [parse_space(sp, stats.experts) for sp in ("single", "unrestricted")],
+                        split=args.split, n_jobs=args.jobs)
+    t_both = time.perf_counter() - t0
+    for sp, run in zip(("single", "unrestricted"), both):
+        t_solve = sum(v for key, v in run.timings.items())  # its share of t_both
         t0 = time.perf_counter()
         paths[sp] = write_targets(targets_of_run(run, cache_path=cache), out_dir / f"targets-{sp}.h5")
         t_write = time.perf_counter() - t0
@@ -131,7 +134,8 @@ def main(argv=None):
     report = {
         "machine": machine(), "command": "python -m benchmarks.oracle_speed " + shlex.join(argv),
         "cache": str(cache), "n_samples_cache": n_total, "dim": dim, "split": args.split,
-        "n_samples": n_split, "total_seconds_both_spaces": total, "stages_shared": stage, "spaces": rows,
+        "n_samples": n_split, "total_seconds_both_spaces": total, "solve_seconds_both_spaces": t_both,
+        "stages_shared": stage, "spaces": rows,
         "peak_rss_gb": peak, "checks": checks,
         "verify_single": {"command": f"qmsr-oracle verify --cache {cache.name} --targets {paths['single'].name}",
                           "output": v["verdict"], "seconds": v["seconds"]},
@@ -150,7 +154,8 @@ def main(argv=None):
           f"`{report['command']}`", "",
           f"cache `{cache}`, split `{args.split}`: {n_split} samples; both spaces from the HDF5 cache to both "
           f"targets files in **{total:.1f} s** (warm-up included); peak RSS {peak:.2f} GB", "",
-          f"shared stages: read {stage['read']:.1f} s, reduce {stage['reduce']:.1f} s", "",
+          f"shared stages: read {stage['read']:.1f} s, reduce {stage['reduce']:.1f} s; exact solve of both spaces "
+          f"(`solve_spaces`, one gather) {t_both:.1f} s", "",
           "| space | gather | intervals | search | realise | evaluate | write | NDCG@10 realised | bound | certified | bounded | status |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for sp, r in rows.items():
