@@ -786,14 +786,40 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False) -> Interv
     """
     G, a, allowed, tol = _segment_intervals_iv(G, a, allowed, tol, _checked)
     N, n = a.shape
-    rows = np.arange(N)
-    g00 = G[:, 0, 0][:, None]
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
-    lam_raw = _one_hot(np.zeros(N, dtype=np.int64), n)
     if n == 1:
+        lam_raw = _one_hot(np.zeros(N, dtype=np.int64), n)
         z = np.zeros(N, dtype=np.int64)
         return IntervalResult(np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE), raw.copy(), raw.copy(), lam_raw, lam_raw.copy(),
                               np.zeros(N, bool), z, z.copy())
+    # block by block (the [rows, K, 3] temporaries stay in cache); every step is row-wise
+    lam_lo, lam_hi = np.empty((N, n)), np.empty((N, n))
+    expert_lo, expert_hi = np.empty(N, dtype=np.int64), np.empty(N, dtype=np.int64)
+    degenerate = np.empty(N, dtype=bool)
+    lo, hi = np.empty(N), np.empty(N)
+    for s in range(0, N, _BLOCK):
+        e = min(s + _BLOCK, N)
+        (lam_lo[s:e], lam_hi[s:e], expert_lo[s:e], expert_hi[s:e], degenerate[s:e], lo[s:e],
+         hi[s:e]) = _segment_block(G[s:e], a[s:e], allowed[s:e], raw[s:e], tol)
+    return IntervalResult(
+        status=np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE),
+        lo=lo,
+        hi=hi,
+        lam_lo=lam_lo,
+        lam_hi=lam_hi,
+        degenerate=degenerate,
+        expert_lo=expert_lo,
+        expert_hi=expert_hi,
+    )
+
+
+def _segment_block(G, a, allowed, raw, tol):
+    """:func:`segment_intervals` on validated rows: ``(lam_lo, lam_hi, expert_lo, expert_hi, degenerate, lo, hi)``."""
+    N, n = a.shape
+    rows = np.arange(N)
+    g00 = G[:, 0, 0][:, None]
+    lam_raw = _one_hot(np.zeros(N, dtype=np.int64), n)
+
     g0k = G[:, 0, 1:]
     gkk = np.diagonal(G, axis1=1, axis2=2)[:, 1:]
     a0 = a[:, :1]
@@ -838,16 +864,8 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False) -> Interv
     lam_hi, expert_hi = extreme(1.0)
     lam_lo, expert_lo = extreme(-1.0)
     degenerate = (exp_ok & (segment_origin_dist2(G) <= tol**2)).any(axis=1)
-    return IntervalResult(
-        status=np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE),
-        lo=_score(G, a, lam_lo),
-        hi=_score(G, a, lam_hi),
-        lam_lo=lam_lo,
-        lam_hi=lam_hi,
-        degenerate=degenerate,
-        expert_lo=expert_lo,
-        expert_hi=expert_hi,
-    )
+    return lam_lo, lam_hi, expert_lo, expert_hi, degenerate, _score(G, a, lam_lo), _score(G, a, lam_hi)
+
 
 
 def segment_origin_dist2(G) -> np.ndarray:
