@@ -565,6 +565,29 @@ def nnls_gram_batch(G, b, *, allowed=None, max_iter=None, tol=1e-12) -> NNLSResu
     return _nnls_core(G, b, allowed, max_iter, tol)
 
 
+#: Rows per NNLS batch in :func:`_nnls_blocked`: the working arrays of a
+#: batch stay in cache, and a batch's rows leave it as they finish.
+_NNLS_BLOCK = 16384
+
+
+def _nnls_blocked(G, b, allowed, max_iter: int, tol: float) -> NNLSResult:
+    """:func:`_nnls_core` on consecutive batches of ``_NNLS_BLOCK`` rows.
+
+    A row's solve depends on that row alone (the passive-set solves and
+    products are row-wise: ``tests/test_solve_speed.py`` checks batch =
+    alone), so the result is that of one batch, bit for bit.
+    """
+    N = b.shape[0]
+    if N <= _NNLS_BLOCK:
+        return _nnls_core(G, b, allowed, max_iter, tol)
+    parts = [_nnls_core(G[s:s + _NNLS_BLOCK], b[s:s + _NNLS_BLOCK], allowed[s:s + _NNLS_BLOCK], max_iter, tol)
+             for s in range(0, N, _NNLS_BLOCK)]
+    return NNLSResult(status=np.concatenate([p.status for p in parts]),
+                      value=np.concatenate([p.value for p in parts]),
+                      solution=np.concatenate([p.solution for p in parts]),
+                      n_iter=np.concatenate([p.n_iter for p in parts]))
+
+
 def _one_hot(idx: np.ndarray, n: int) -> np.ndarray:
     out = np.zeros((idx.size, n))
     out[np.arange(idx.size), idx] = 1.0
@@ -578,7 +601,7 @@ def _cone_extreme(G, a, allowed, vertex_best, vertex_lam, sign: float, max_iter:
     need = np.flatnonzero(sign * vertex_best > 0)
     if need.size:
         Gn = G if need.size == G.shape[0] else G[need]  # every row: no copy (the kernels are row-wise)
-        res = _nnls_core(Gn, sign * a[need], allowed[need], max_iter, 1e-12)
+        res = _nnls_blocked(Gn, sign * a[need], allowed[need], max_iter, 1e-12)
         sol = res.solution
         total = sol.sum(axis=1)
         ok = total > 0
@@ -624,7 +647,7 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
         # min ||V lam||^2 + (1 - sum lam)^2 over lam >= 0: its minimiser is a
         # positive multiple of the minimum-norm point of the hull
         Gu = G[unsure] + 1.0
-        res = _nnls_core(Gu, np.ones((unsure.size, n)), allowed[unsure], max_iter, 1e-12)
+        res = _nnls_blocked(Gu, np.ones((unsure.size, n)), allowed[unsure], max_iter, 1e-12)
         lam = res.solution
         s = lam.sum(axis=1)
         quad = _quad(G[unsure], lam)
