@@ -57,7 +57,7 @@ from solvers.topk import separation_targets, solve_top_k_batch
 from solvers.intervals import STATUS_OPTIMAL, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_scores
 
-__all__ = ["OracleRun", "SOLVERS", "solve_space", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
+__all__ = ["OracleRun", "SOLVERS", "solve_space", "space_intervals", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
 
 #: Separations below this may not survive re-scoring in floating point.
 SEPARATION_TOL = 1e-9
@@ -257,12 +257,25 @@ def _spread_equal_gains(listed, gain, lo, hi):
     return out
 
 
-def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, **_):
+def space_intervals(space, G, a):
+    """The per-candidate score intervals the exact solver searches over (``space``'s allowed vertices).
+
+    ``segment_intervals`` for ``single``, ``hull_intervals`` otherwise, with
+    ``tol=DEGENERATE_TOL``: the one call behind :func:`solve_space`, so a
+    caller computing intervals itself (``solve_space(..., intervals=...)``)
+    gets the same arrays bit for bit.
+    """
+    intervals = segment_intervals if space.kind == "single" else hull_intervals
+    return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL)
+
+
+def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, intervals=None, **_):
     t0 = time.perf_counter()
     n = offsets.size - 1
     mask = space.vertex_mask
-    intervals = segment_intervals if space.kind == "single" else hull_intervals
-    iv = intervals(G, a, allowed=mask, tol=DEGENERATE_TOL)
+    iv = space_intervals(space, G, a) if intervals is None else intervals
+    if iv.lo.shape != (G.shape[0],):
+        raise ValueError(f"`intervals` must hold one row per candidate pair ({G.shape[0]}); found {iv.lo.shape}")
     sample_of = np.repeat(np.arange(n), np.diff(offsets))
     gain = _normalised_gains(iou, offsets)
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
@@ -380,7 +393,8 @@ SOLVERS = {"exact": _solve_exact, "surrogate": _solve_surrogate}
 
 
 def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "test", k: int = 10,
-                n_jobs: int = 1, progress: bool = False, rng=None, samples=None, **options) -> OracleRun:
+                n_jobs: int = 1, progress: bool = False, rng=None, samples=None, intervals=None,
+                **options) -> OracleRun:
     """Solve the oracle of ``space`` on the samples of ``split``.
 
     Parameters
@@ -395,7 +409,14 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
     samples : array of int, optional
         Explicit sample rows of ``stats`` (overrides ``split``; for statistics
         of every sample, the cache's rows).
+    intervals : IntervalResult, optional
+        Exact solver only: the intervals of the run's candidate pairs (in
+        pair order), equal to what :func:`space_intervals` returns for them;
+        they are trusted, not recomputed (the analyses' reuse across expert
+        subsets, ``qmsr_oracle.analyses._game``).
     """
+    if intervals is not None and (solver != "exact" or space.kind == "fixed"):
+        raise ValueError("`intervals` applies to the exact solver of a searched space only")
     if solver not in SOLVERS:
         raise ValueError(f"`--solver`: unknown solver `{solver}`; choose one of {', '.join(sorted(SOLVERS))}")
     if split not in ("test", "train", "val", "all"):
@@ -412,8 +433,9 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
         out = _solve_fixed(space, G, a, iou, offsets, timings=timings)
     else:
         used = solver
+        extra = {} if intervals is None else {"intervals": intervals}
         out = SOLVERS[solver](space, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs,
-                              progress=progress, rng=rng, **options)
+                              progress=progress, rng=rng, **extra, **options)
     t0 = time.perf_counter()
     ndcg = metrics.ndcg_at_k(out["scores"], iou, offsets, k=k)
     summary = metrics.evaluate(out["scores"], iou, offsets)

@@ -8,20 +8,42 @@ values (:mod:`.shapley`) are functions of this game.
 
 Reuse across subsets (exact solver)
 -----------------------------------
-If a solved superset :math:`T \\supseteq S` realised a sample's optimum with
+Two rules, both exact (``tests/test_analyses.py`` checks every subset's
+values against fresh runs, bitwise). Subsets are best evaluated from the
+largest down.
+
+*Candidates* (issue 9 §1). A candidate's ``hi`` over :math:`S` is its
+``hi`` over a solved superset :math:`T` when :math:`S` keeps every expert
+active at the point attaining it (the cone projection, or the best vertex),
+and its ``lo`` likewise (the argmin vertex, or the projection of
+:math:`-\\hat T`): the extreme over :math:`T` is feasible over :math:`S`
+and no point of :math:`S` beats it. ``single``: ``hi``/``lo`` over
+:math:`S` are the best/worst of the per-expert segment extremes over the
+experts of :math:`S` (first best on ties), so the segment attaining them
+over :math:`T`, if kept, attains them over :math:`S` with the same point;
+``unrestricted``: the NNLS optimum supported in :math:`S` is the optimum
+over :math:`S` (its KKT conditions over :math:`S` are a subset of those
+over :math:`T`). The reused row carries the same point (``lam_lo``,
+``lam_hi``), hence the same score, bit for bit. Degenerate rows (their
+inner intervals depend on every allowed expert) and rows whose NNLS stopped
+at its iteration limit are always recomputed. A sample none of whose
+candidates' intervals changed is not searched again (its search and
+realisation depend on its rows' intervals only: it keeps its value over
+:math:`T`); the others are searched with the reused intervals and fresh
+ones for the candidates that lost an expert
+(``solve_space(..., intervals=...)``). Sources: the full set and the last
+``SOURCES`` subsets solved or looked up.
+
+*Samples*. If a solved superset :math:`T` realised a sample's optimum with
 weights that use only experts of :math:`S`, that solution is feasible over
 :math:`S`; the optimum over :math:`S` is at most the optimum over :math:`T`
 (a smaller action set), so it is attained and the sample's value over
-:math:`S` is the one over :math:`T`. Only the other samples are solved again
-(``solve_space(..., samples=...)``). This is the sample-level form of the
-interval argument (a candidate's ``hi`` over :math:`S` equals its ``hi``
-over :math:`T` when :math:`S` keeps every expert active at the point
-attaining it, and likewise for ``lo``): the realised weights lie on the
-segment from Raw to those points. A sample is reused only from a run that
-certified it with a separation of at least ``SEPARATION_TOL`` (so its
-realised NDCG@10 is its optimum), and subsets are best evaluated from the
-largest down. ``tests/test_analyses.py`` checks the reused values against
-fresh runs, bitwise.
+:math:`S` is the one over :math:`T`. A sample is reused so only from a run
+that certified it with a separation of at least ``SEPARATION_TOL`` (so its
+realised NDCG@10 is its optimum).
+
+``interval_solves`` counts the candidate rows whose interval was computed,
+``search_solves`` the samples searched (all subsets together).
 """
 
 from __future__ import annotations
@@ -30,10 +52,16 @@ import time
 
 import numpy as np
 
-from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
+from qmsr_oracle._ragged import ragged_rows
+from qmsr_oracle.oracle import SEPARATION_TOL, solve_space, space_intervals
 from qmsr_oracle.spaces import parse_space
+from solvers.intervals import STATUS_OPTIMAL, IntervalResult
 
-__all__ = ["SubsetGame", "GAME_SPACES"]
+__all__ = ["SubsetGame", "GAME_SPACES", "SOURCES"]
+
+#: Interval sources kept besides the full set (the most recently solved or
+#: looked-up subsets); each holds the intervals of every candidate pair.
+SOURCES = 4
 
 #: The spaces a game may restrict (the ones with a search over expert weights).
 GAME_SPACES = ("single", "unrestricted")
@@ -52,6 +80,35 @@ def _game_iv(stats, space, solver, split):
     return rows
 
 
+class _Source:
+    """Intervals of every candidate pair of the split over one solved subset, and its sample values.
+
+    ``sup``: players active at ``lam_lo`` or ``lam_hi`` (bit mask); ``ok``:
+    the row is known (computed or reused over this subset), not degenerate,
+    and its NNLS finished: only such rows are reused.
+    """
+
+    __slots__ = ("mask", "lo", "hi", "lam_lo", "lam_hi", "sup", "ok", "ndcg", "need")
+
+    def __init__(self, mask, n_pairs, n_vertices, ndcg, need):
+        self.mask, self.ndcg, self.need = mask, ndcg, need
+        self.lo = np.zeros(n_pairs)
+        self.hi = np.zeros(n_pairs)
+        self.lam_lo = np.zeros((n_pairs, n_vertices))
+        self.lam_hi = np.zeros((n_pairs, n_vertices))
+        self.sup = np.zeros(n_pairs, dtype=np.int64)
+        self.ok = np.zeros(n_pairs, dtype=bool)
+
+    def take(self, pairs, other, other_pairs):
+        """Copy rows ``other_pairs`` of source ``other`` into rows ``pairs``."""
+        for name in ("lo", "hi", "lam_lo", "lam_hi", "sup", "ok"):
+            getattr(self, name)[pairs] = getattr(other, name)[other_pairs]
+
+    def reusable(self, mask):
+        """Rows whose interval over the subset ``mask`` (of this one) is this source's."""
+        return self.ok & (self.sup & ~np.int64(mask) == 0)
+
+
 class SubsetGame:
     """:math:`v(S)`, memoised, with the solves it needed counted.
 
@@ -65,8 +122,8 @@ class SubsetGame:
         The experts of the game (default: all of the cache's); the others are
         never used.
     reuse : bool
-        Reuse the all-players solution on the samples it still solves (exact
-        solver only; see the module docstring). The values do not depend on it.
+        Reuse intervals and sample values of solved supersets (exact solver
+        only; see the module docstring). The values do not depend on it.
     n_jobs, rng
         Passed to :func:`~qmsr_oracle.oracle.solve_space` (``rng``: the
         surrogate's seed, the same for every subset).
@@ -108,11 +165,19 @@ class SubsetGame:
         self.scored = np.isfinite(raw.ndcg)
         self._memo[0] = float(raw.summary.metrics["ndcg@10"])
         self._solved: list = []  # (mask, ndcg [n], players used [n]) of the solved subsets, in order
-        full = self._solve(self._full, None)
-        self._memo[self._full] = float(full.summary.metrics["ndcg@10"])
+        self._sources: list = []  # interval sources, most recent first (the full set apart)
         if self.reuse:
-            self._record(self._full, full, np.arange(self.rows.size), full.ndcg.copy(),
-                         np.full(self.rows.size, -1, dtype=np.int64))
+            self._pairs, self._offsets = stats.pairs_of(self.rows)
+            self._sample_of = np.repeat(np.arange(self.rows.size), np.diff(self._offsets))
+            self._cols = np.array([1 + stats.experts.index(p) for p in self.players], dtype=np.int64)
+            self._bits = np.int64(1) << np.arange(self.K, dtype=np.int64)
+            ndcg = np.full(self.rows.size, np.nan)
+            need = np.full(self.rows.size, -1, dtype=np.int64)
+            self._full_source = self._solve_reusing(self._full, np.arange(self.rows.size), [], ndcg, need)
+            v = float(ndcg[self.scored].mean()) if self.scored.any() else float("nan")
+        else:
+            v = float(self._solve(self._full, None).summary.metrics["ndcg@10"])
+        self._memo[self._full] = v
         self.seconds += time.perf_counter() - t0
 
     # ------------------------------------------------------------------
@@ -147,6 +212,7 @@ class SubsetGame:
         return parse_space(self.space, self.stats.experts, experts=list(self.names_of(mask)))
 
     def _solve(self, mask, samples):
+        """Fresh run of subset ``mask`` on ``samples`` (indices into ``rows``; None: all)."""
         rows = self.rows if samples is None else self.rows[samples]
         run = solve_space(self.stats, self._space(mask), solver=self.solver, split=self.split, n_jobs=self.n_jobs,
                           rng=self.rng, samples=None if samples is None else rows)
@@ -155,20 +221,63 @@ class SubsetGame:
         self.search_solves += int(rows.size)
         return run
 
-    def _record(self, mask, run, samples, ndcg, need):
-        """Store the per-sample solution of subset ``mask``: values and the players they use (-1: never reuse)."""
-        fresh = np.full(samples.size, -1, dtype=np.int64)
-        if run.bound is not None:  # exact: reusable where certified and separated
-            cols = np.array([1 + self.stats.experts.index(p) for p in self.players])
-            used = (run.weights[:, cols - 1] > 0).astype(np.int64) @ (np.int64(1) << np.arange(self.K, dtype=np.int64))
-            sample_of = np.repeat(np.arange(samples.size), np.diff(run.pair_offsets))
-            uses = np.zeros(samples.size, dtype=np.int64)
-            np.bitwise_or.at(uses, sample_of, used)
-            ok = np.isfinite(run.bound) & (run.margin >= SEPARATION_TOL)
-            fresh = np.where(ok, uses, -1)
-        fresh = np.where(self.scored[samples], fresh, 0)  # unscored samples: NaN whatever the subset
-        need[samples] = fresh
+    def _solve_reusing(self, mask, again, sources, ndcg, need):
+        """Search the samples ``again`` over ``mask`` with the intervals of ``sources`` where they hold.
+
+        Fills ``ndcg`` and ``need`` at ``again``; returns the new source of
+        ``mask`` (rows of ``again``; the caller copies the rows it reused).
+        """
+        space = self._space(mask)
+        pairs, sub = ragged_rows(self._offsets, again)
+        m = pairs.size
+        src = _Source(mask, self._pairs.size, len(self.stats.experts) + 1, ndcg, need)
+        lo, hi = np.empty(m), np.empty(m)
+        lam_lo, lam_hi = np.empty((m, src.lam_lo.shape[1])), np.empty((m, src.lam_hi.shape[1]))
+        status = np.full(m, STATUS_OPTIMAL, dtype="<U8")
+        degenerate = np.zeros(m, dtype=bool)
+        have = np.zeros(m, dtype=bool)
+        for t in sources:  # the first source that holds a row gives it
+            r = np.flatnonzero(~have & t.reusable(mask)[pairs])
+            lo[r], hi[r], lam_lo[r], lam_hi[r] = t.lo[pairs[r]], t.hi[pairs[r]], t.lam_lo[pairs[r]], t.lam_hi[pairs[r]]
+            have[r] = True
+        new = np.flatnonzero(~have)
+        if new.size:
+            p = self._pairs[pairs[new]]
+            iv = space_intervals(space, self.stats.gram[self.stats.pair_candidate[p]], self.stats.a[p])
+            lo[new], hi[new], lam_lo[new], lam_hi[new] = iv.lo, iv.hi, iv.lam_lo, iv.lam_hi
+            status[new], degenerate[new] = iv.status, iv.degenerate
+            self.interval_solves += int(new.size)
+        ivs = IntervalResult(status=status, lo=lo, hi=hi, lam_lo=lam_lo, lam_hi=lam_hi, degenerate=degenerate)
+        run = solve_space(self.stats, space, solver="exact", split=self.split, n_jobs=self.n_jobs,
+                          samples=self.rows[again], intervals=ivs)
+        if not np.array_equal(run.pair_offsets, sub):  # the statistics' pair order is the game's
+            raise RuntimeError("the oracle's pairs differ from the game's")
+        self.search_solves += int(again.size)
+        ndcg[again] = run.ndcg
+        self._record(run, again, need)
+        src.lo[pairs], src.hi[pairs], src.lam_lo[pairs], src.lam_hi[pairs] = lo, hi, lam_lo, lam_hi
+        nz = (lam_lo[:, self._cols] != 0) | (lam_hi[:, self._cols] != 0)
+        src.sup[pairs] = (nz * self._bits).sum(axis=1)
+        src.ok[pairs] = (status == STATUS_OPTIMAL) & ~degenerate
         self._solved.append((mask, ndcg, need))
+        return src
+
+    def _record(self, run, samples, need):
+        """``need`` at ``samples``: the players their realised weights use (-1: never reuse the value)."""
+        cols = self._cols
+        used = (run.weights[:, cols - 1] > 0).astype(np.int64) @ self._bits
+        sample_of = np.repeat(np.arange(samples.size), np.diff(run.pair_offsets))
+        uses = np.zeros(samples.size, dtype=np.int64)
+        np.bitwise_or.at(uses, sample_of, used)
+        ok = np.isfinite(run.bound) & (run.margin >= SEPARATION_TOL)
+        fresh = np.where(ok, uses, -1)
+        need[samples] = np.where(self.scored[samples], fresh, 0)  # unscored samples: NaN whatever the subset
+
+    def _touch(self, src):
+        """Put ``src`` first among the kept sources (dropping the oldest beyond ``SOURCES``)."""
+        if src is self._full_source:
+            return
+        self._sources = [src] + [s for s in self._sources if s is not src][:SOURCES - 1]
 
     # ------------------------------------------------------------------
     def value(self, mask: int) -> float:
@@ -177,33 +286,55 @@ class SubsetGame:
         if not 0 <= mask <= self._full:
             raise ValueError(f"`mask` must be in [0, {self._full}]; found {mask}")
         if mask in self._memo:
+            if self.reuse:
+                for src in self._sources:
+                    if src.mask == mask:
+                        self._touch(src)
+                        break
             return self._memo[mask]
         t0 = time.perf_counter()
         if not self.reuse:
             v = float(self._solve(mask, None).summary.metrics["ndcg@10"])
         else:
-            ndcg = np.full(self.rows.size, np.nan)
-            need = np.full(self.rows.size, -1, dtype=np.int64)
-            todo = np.ones(self.rows.size, dtype=bool)
-            for t_mask, t_ndcg, t_need in self._solved:  # supersets, in the order they were solved
-                if t_mask & mask != mask:
-                    continue
-                take = todo & (t_need >= 0) & (t_need & ~mask == 0)
-                ndcg[take], need[take] = t_ndcg[take], t_need[take]
-                todo &= ~take
-            again = np.flatnonzero(todo)
-            run = None
-            if again.size:
-                run = self._solve(mask, again)
-                ndcg[again] = run.ndcg
-                self._record(mask, run, again, ndcg, need)
-            else:
-                self._solved.append((mask, ndcg, need))
-            # the same reduction as metrics.evaluate: mean over the scored samples, in sample order
-            v = float(ndcg[self.scored].mean()) if self.scored.any() else float("nan")
+            v = self._value_reusing(mask)
         self._memo[mask] = v
         self.seconds += time.perf_counter() - t0
         return v
+
+    def _value_reusing(self, mask):
+        n = self.rows.size
+        ndcg = np.full(n, np.nan)
+        need = np.full(n, -1, dtype=np.int64)
+        todo = np.ones(n, dtype=bool)
+        for t_mask, t_ndcg, t_need in self._solved:  # sample rule: supersets, in the order they were solved
+            if t_mask & mask != mask:
+                continue
+            take = todo & (t_need >= 0) & (t_need & ~mask == 0)
+            ndcg[take], need[take] = t_ndcg[take], t_need[take]
+            todo &= ~take
+        sources = [t for t in self._sources + [self._full_source] if t.mask & mask == mask]
+        kept = []  # (source, its samples whose every interval holds over mask)
+        for t in sources:  # candidate rule: samples none of whose intervals changed
+            if not todo.any():
+                break
+            changed = np.bincount(self._sample_of, weights=~t.reusable(mask), minlength=n) > 0
+            whole = np.flatnonzero(todo & ~changed)
+            if whole.size:
+                ndcg[whole], need[whole] = t.ndcg[whole], t.need[whole]
+                todo[whole] = False
+                kept.append((t, whole))
+        again = np.flatnonzero(todo)
+        if again.size:
+            src = self._solve_reusing(mask, again, sources, ndcg, need)
+        else:
+            src = _Source(mask, self._pairs.size, len(self.stats.experts) + 1, ndcg, need)
+            self._solved.append((mask, ndcg, need))
+        for t, whole in kept:
+            p, _ = ragged_rows(self._offsets, whole)
+            src.take(p, t, p)
+        self._touch(src)
+        # the same reduction as metrics.evaluate: mean over the scored samples, in sample order
+        return float(ndcg[self.scored].mean()) if self.scored.any() else float("nan")
 
     def value_of(self, names) -> float:
         """:math:`v(S)` for a collection of player names."""
