@@ -121,9 +121,10 @@ class SubsetGame:
     players : sequence of str, optional
         The experts of the game (default: all of the cache's); the others are
         never used.
-    reuse : bool
+    reuse : bool or "samples"
         Reuse intervals and sample values of solved supersets (exact solver
-        only; see the module docstring). The values do not depend on it.
+        only; see the module docstring); ``"samples"``: the sample rule only
+        (the benchmark's baseline). The values do not depend on it.
     n_jobs, rng
         Passed to :func:`~qmsr_oracle.oracle.solve_space` (``rng``: the
         surrogate's seed, the same for every subset).
@@ -154,7 +155,10 @@ class SubsetGame:
         self.players = parse_space(space, stats.experts, experts=players).allowed
         if not self.players:
             raise ValueError("`--experts`: the game needs at least one expert; found none")
+        if reuse not in (True, False, "samples"):
+            raise ValueError(f"`reuse` must be True, False or 'samples'; found {reuse!r}")
         self.reuse = bool(reuse) and solver == "exact"
+        self._candidates = reuse is True  # the candidate rule (interval sources)
         self.interval_solves = 0
         self.search_solves = 0
         self.seconds = 0.0
@@ -275,7 +279,7 @@ class SubsetGame:
 
     def _touch(self, src):
         """Put ``src`` first among the kept sources (dropping the oldest beyond ``SOURCES``)."""
-        if src is self._full_source:
+        if src is self._full_source or not self._candidates:
             return
         self._sources = [src] + [s for s in self._sources if s is not src][:SOURCES - 1]
 
@@ -312,7 +316,7 @@ class SubsetGame:
             take = todo & (t_need >= 0) & (t_need & ~mask == 0)
             ndcg[take], need[take] = t_ndcg[take], t_need[take]
             todo &= ~take
-        sources = [t for t in self._sources + [self._full_source] if t.mask & mask == mask]
+        sources = [t for t in self._sources + [self._full_source] if t.mask & mask == mask] if self._candidates else []
         kept = []  # (source, its samples whose every interval holds over mask)
         for t in sources:  # candidate rule: samples none of whose intervals changed
             if not todo.any():
