@@ -188,7 +188,13 @@ def cmd_report_all(args, src, out_dir) -> int:
     if args.solvers is not None:
         raise ValueError("`--solvers` applies to `report coverage` only (`report all` uses exact and surrogate)")
     stats = load_stats(src, split=args.split, progress=_bars(args))  # only the split's rows
+    budget, orders = getattr(args, "shapley_budget", None), getattr(args, "shapley_permutations", None)
+    if budget is not None and not budget > 0:
+        raise ValueError(f"`--shapley-budget` must be a positive number of seconds; found {budget!r}")
+    if orders is not None and orders < 2:
+        raise ValueError(f"`--shapley-permutations` must be an integer >= 2; found {orders!r}")
     paths = full_report(stats, src, out_dir, split=args.split, n_jobs=args.jobs, progress=_bars(args),
+                        shapley_budget=900.0 if budget is None else budget, shapley_permutations=orders,
                         command=_command(), log=lambda line: print(line, file=sys.stderr))
     print(pathlib.Path(paths["markdown"]).read_text())
     print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)

@@ -230,6 +230,8 @@ def cmd_report(args) -> int:
 
     out_dir = check_out_dir(args.out if args.out else "reports")
     kw = dict(n_jobs=args.jobs, progress=_progress(args), split=args.split)
+    if args.which != "all" and (args.shapley_budget is not None or args.shapley_permutations is not None):
+        raise UserError("`--shapley-budget` and `--shapley-permutations` apply to `report all` only")
     if args.which == "all":
         from qmsr_oracle._cli_analyze import cmd_report_all
         return cmd_report_all(args, _resolve_input(args), out_dir)
@@ -406,6 +408,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
     q.add_argument("--solvers", help="coverage only: comma-separated solvers, from "
                    + ", ".join(sorted(SOLVERS)) + " (default: exact)")
+    q.add_argument("--shapley-budget", type=float, metavar="SECONDS",
+                   help="all only: seconds for the Shapley values (auto: exact if predicted to fit, else "
+                   "sampled orders; default 900)")
+    q.add_argument("--shapley-permutations", type=int, metavar="N",
+                   help="all only: sample exactly N orders for the Shapley values (reproducible; overrides the budget)")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_report)
 

@@ -151,3 +151,36 @@ def test_report_all_cli_writes_the_page(capsys, tmp_path):
     assert (tmp_path / "r" / "report.html").read_text().startswith("<!DOCTYPE html>")
     data = json.loads((tmp_path / "r" / "report.json").read_text())
     assert set(data["complementarity"]) == {"exact", "surrogate"}
+
+
+def test_report_all_shapley_on_the_removal_game_equals_a_standalone_run(capsys, tmp_path):
+    """`--shapley-permutations N`: the report plays the removal's game (its subsets reused, none solved
+    twice) and gets the standalone `analyze shapley --permutations N` values, bit for bit."""
+    from qmsr_oracle.analyses import expert_shapley
+
+    rng = np.random.default_rng(79)
+    arrays = build_arrays(rng, n_images=4, K=3, dim=8, n_queries=3, samples_per_image=2, split=False)
+    path = write_h5_cache(tmp_path / "c.h5", arrays)
+    assert main(["report", "all", "--cache", str(path), "--split", "all", "--out", str(tmp_path / "r"),
+                 "--shapley-permutations", "3", "--quiet"]) == 0
+    capsys.readouterr()
+    sh = json.loads((tmp_path / "r" / "report.json").read_text())["shapley"]
+    alone = expert_shapley(load_stats(path), split="all", method="permutation", n_permutations=3).as_dict()
+    assert sh["method"] == "permutation" and sh["n_permutations"] == 3
+    assert sh["values"] == alone["values"] and sh["ci"] == alone["ci"]
+    assert sh["subsets_shared"] == 2 ** 3  # K = 3: removal's curves visit every subset
+    assert sh["search_solves"] == 0 < alone["search_solves"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["report", "baselines", "--shapley-budget", "60"], "apply to `report all` only"),
+    (["report", "all", "--shapley-permutations", "1"], "`--shapley-permutations` must be an integer >= 2"),
+    (["report", "all", "--shapley-budget", "0"], "`--shapley-budget` must be a positive number"),
+])
+def test_report_shapley_flags_refuse_bad_use(capsys, tmp_path, argv, message):
+    rng = np.random.default_rng(80)
+    path = write_h5_cache(tmp_path / "c.h5", build_arrays(rng, n_images=2, K=2, dim=6, n_queries=2, split=False))
+    assert main(argv + ["--cache", str(path), "--out", str(tmp_path / "r"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "r" / "report.html").exists()

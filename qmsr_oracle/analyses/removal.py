@@ -99,8 +99,15 @@ def removal_curves(game: SubsetGame, *, progress=None) -> RemovalCurves:
 
 
 def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=GAME_SPACES, reuse=True,
-                   n_jobs=1, rng=0, progress=False) -> dict:
+                   n_jobs=1, rng=0, progress=False, games=None) -> dict:
     """Removal curves of each space in ``spaces`` (``analyze removal``).
+
+    Parameters
+    ----------
+    games : dict, optional
+        Receives the :class:`SubsetGame` of each space (keyed by space), to
+        play on (``report all`` computes the Shapley values on the
+        ``unrestricted`` one, its memoised subsets included).
 
     Returns
     -------
@@ -120,4 +127,6 @@ def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=
             curves = removal_curves(game, progress=bar.update)
         curves.counts["seconds"] = time.perf_counter() - t0
         out[space] = curves
+        if games is not None:
+            games[space] = game
     return out

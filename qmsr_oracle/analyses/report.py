@@ -223,7 +223,8 @@ def _fig7(stats, run, n):
     return out
 
 
-def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, solvers, min_weight, log):
+def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, shapley_permutations, solvers,
+             min_weight, log):
     from qmsr_oracle import reports
     from qmsr_oracle.analyses.complementarity import complementarity
     from qmsr_oracle.analyses.removal import expert_removal
@@ -244,12 +245,17 @@ def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, 
     timings["coverage"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     log("report: expert removal (exact)")
-    rem = expert_removal(stats, split=split, n_jobs=n_jobs, progress=progress)
+    games = {}
+    rem = expert_removal(stats, split=split, n_jobs=n_jobs, progress=progress, games=games)
     removal = {space: c.as_dict() for space, c in rem.items()}
     timings["removal"] = time.perf_counter() - t0
+    del games["single"]  # its intervals' memory back; Shapley plays the unrestricted game
     t0 = time.perf_counter()
-    log(f"report: Shapley values (budget {shapley_budget:g} s)")
-    shap = expert_shapley(stats, split=split, budget=shapley_budget, n_jobs=n_jobs, progress=progress, log=log).as_dict()
+    what = f"{shapley_permutations} orders" if shapley_permutations else f"budget {shapley_budget:g} s"
+    log(f"report: Shapley values ({what}; the removal's {games['unrestricted'].subsets_solved} subsets reused)")
+    shap = expert_shapley(stats, split=split, budget=shapley_budget, n_permutations=shapley_permutations,
+                          method="permutation" if shapley_permutations else "auto", progress=progress, log=log,
+                          game=games.pop("unrestricted")).as_dict()
     timings["shapley"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     comp, use = {}, {}
@@ -407,8 +413,13 @@ def _render(data, images, command):
 
 
 def full_report(stats, cache, out_dir, *, split="test", n_jobs=1, progress=False, shapley_budget=900.0,
-                solvers=("exact", "surrogate"), min_weight=0.05, command="qmsr-oracle report all", log=None) -> dict:
+                shapley_permutations=None, solvers=("exact", "surrogate"), min_weight=0.05,
+                command="qmsr-oracle report all", log=None) -> dict:
     """Write ``report.html`` (self-contained), ``report.md``, ``report.json`` and the PNGs to ``out_dir``.
+
+    The Shapley values play the removal analysis' ``unrestricted`` game (its
+    subsets are not solved twice): ``auto`` within ``shapley_budget``
+    seconds, or exactly ``shapley_permutations`` sampled orders.
 
     Returns
     -------
@@ -419,7 +430,8 @@ def full_report(stats, cache, out_dir, *, split="test", n_jobs=1, progress=False
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     data = clean_json(_collect(stats, cache, out_dir, split=split, n_jobs=n_jobs, progress=progress,
-                               shapley_budget=shapley_budget, solvers=tuple(solvers), min_weight=min_weight, log=log))
+                               shapley_budget=shapley_budget, shapley_permutations=shapley_permutations,
+                               solvers=tuple(solvers), min_weight=min_weight, log=log))
     images = {"coverage": (out_dir / "coverage.png").read_bytes(), "removal": _plot_removal(data),
               "shapley": _plot_shapley(data), "complementarity": _plot_complementarity(data), "use": _plot_use(data),
               "fig7": _plot_fig7(data)}

@@ -194,12 +194,14 @@ class ShapleyResult:
         out.update(v_all=self.v_all, v_raw=self.v_raw, subsets_solved=self.subsets_solved, seconds=self.seconds,
                    n_permutations=self.n_permutations, choice=self.choice,
                    interval_solves=self.counts.get("interval_solves"), search_solves=self.counts.get("search_solves"))
+        if self.counts.get("subsets_shared"):
+            out["subsets_shared"] = self.counts["subsets_shared"]
         return out
 
 
 def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test", experts=None, method="auto",
                    budget=900.0, n_permutations=None, seed=0, reuse=True, n_jobs=1, progress=False,
-                   log=None) -> ShapleyResult:
+                   log=None, game=None) -> ShapleyResult:
     """Shapley values of the experts for the oracle's mean NDCG@10.
 
     Parameters
@@ -219,6 +221,12 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
         Seed of the pilot's subsets and of the orders.
     log : callable, optional
         Receives one line stating the method chosen and why.
+    game : SubsetGame, optional
+        An existing game to play (its memoised subsets are reused, e.g. the
+        removal analysis' in ``report all``); ``space``, ``solver``,
+        ``split``, ``experts``, ``reuse`` and ``n_jobs`` are then its own.
+        ``seconds`` counts this call only; ``counts`` holds the game's work
+        during it and ``subsets_shared`` the subsets it already knew.
     """
     from qmsr_oracle._progress import progress_bar
 
@@ -227,8 +235,12 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
     if not (isinstance(budget, (int, float)) and budget > 0):
         raise ValueError(f"`--budget` must be a positive number of seconds; found {budget!r}")
     t0 = time.perf_counter()
-    game = SubsetGame(stats, space=space, solver=solver, split=split, players=experts, reuse=reuse,
-                      n_jobs=n_jobs, rng=seed)
+    if game is None:
+        game = SubsetGame(stats, space=space, solver=solver, split=split, players=experts, reuse=reuse,
+                          n_jobs=n_jobs, rng=seed)
+        before = {"subsets_solved": 0, "interval_solves": 0, "search_solves": 0}
+    else:
+        before = game.counts()
     K = game.K
     choice = "requested"
     if method == "auto":
@@ -270,4 +282,7 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
     return ShapleyResult(method=method, players=game.players,
                          values={p: float(phi[i]) for i, p in enumerate(game.players)}, ci=ci,
                          v_all=game.v_all, v_raw=game.v_raw, subsets_solved=game.subsets_solved,
-                         seconds=time.perf_counter() - t0, n_permutations=n_perm, choice=choice, counts=game.counts())
+                         seconds=time.perf_counter() - t0, n_permutations=n_perm, choice=choice,
+                         counts={"interval_solves": game.interval_solves - before["interval_solves"],
+                                 "search_solves": game.search_solves - before["search_solves"],
+                                 "subsets_shared": before["subsets_solved"]})
