@@ -195,6 +195,7 @@ def cmd_report_all(args, src, out_dir) -> int:
         raise ValueError(f"`--shapley-permutations` must be an integer >= 2; found {orders!r}")
     paths = full_report(stats, src, out_dir, split=args.split, n_jobs=args.jobs, progress=_bars(args),
                         shapley_budget=900.0 if budget is None else budget, shapley_permutations=orders,
+                        removal_from=getattr(args, "removal", None), coverage_from=getattr(args, "coverage", None),
                         command=_command(), log=lambda line: print(line, file=sys.stderr))
     print(pathlib.Path(paths["markdown"]).read_text())
     print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)

@@ -230,8 +230,10 @@ def cmd_report(args) -> int:
 
     out_dir = check_out_dir(args.out if args.out else "reports")
     kw = dict(n_jobs=args.jobs, progress=_progress(args), split=args.split)
-    if args.which != "all" and (args.shapley_budget is not None or args.shapley_permutations is not None):
-        raise UserError("`--shapley-budget` and `--shapley-permutations` apply to `report all` only")
+    if args.which != "all" and any(getattr(args, k) is not None for k in
+                                   ("shapley_budget", "shapley_permutations", "removal", "coverage")):
+        raise UserError("`--shapley-budget`, `--shapley-permutations`, `--removal` and `--coverage` apply to "
+                        "`report all` only")
     if args.which == "all":
         from qmsr_oracle._cli_analyze import cmd_report_all
         return cmd_report_all(args, _resolve_input(args), out_dir)
@@ -413,6 +415,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "sampled orders; default 900)")
     q.add_argument("--shapley-permutations", type=int, metavar="N",
                    help="all only: sample exactly N orders for the Shapley values (reproducible; overrides the budget)")
+    q.add_argument("--removal", metavar="FILE",
+                   help="all only: removal.json of an earlier `analyze removal --out` on this cache and split "
+                   "(checked), instead of solving the curves again")
+    q.add_argument("--coverage", metavar="FILE",
+                   help="all only: coverage.json of an earlier `report coverage --solvers exact,surrogate --out` "
+                   "on this cache and split (checked; coverage.png beside it)")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_report)
 

@@ -173,7 +173,7 @@ def test_report_all_shapley_on_the_removal_game_equals_a_standalone_run(capsys, 
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["report", "baselines", "--shapley-budget", "60"], "apply to `report all` only"),
+    (["report", "baselines", "--shapley-budget", "60"], "to `report all` only"),
     (["report", "all", "--shapley-permutations", "1"], "`--shapley-permutations` must be an integer >= 2"),
     (["report", "all", "--shapley-budget", "0"], "`--shapley-budget` must be a positive number"),
 ])
@@ -184,3 +184,45 @@ def test_report_shapley_flags_refuse_bad_use(capsys, tmp_path, argv, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not (tmp_path / "r" / "report.html").exists()
+
+
+def test_report_all_takes_earlier_removal_and_coverage_results(capsys, tmp_path):
+    """`--removal`/`--coverage`: the sections are the earlier runs' numbers, the Shapley values those of a
+    standalone run (the removal's subsets seeded into the game); a result of another cache is refused."""
+    from qmsr_oracle.analyses import expert_shapley
+
+    rng = np.random.default_rng(81)
+    arrays = build_arrays(rng, n_images=4, K=3, dim=8, n_queries=3, samples_per_image=2, split=False)
+    path = write_h5_cache(tmp_path / "c.h5", arrays)
+    other = write_h5_cache(tmp_path / "o.h5", build_arrays(np.random.default_rng(82), n_images=3, K=3, dim=8,
+                                                             n_queries=2, split=False))
+    e = tmp_path / "earlier"
+    assert main(["analyze", "removal", "--cache", str(path), "--split", "all", "--out", str(e), "--quiet"]) == 0
+    assert main(["report", "coverage", "--cache", str(path), "--split", "all", "--solvers", "exact,surrogate",
+                 "--out", str(e), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["report", "all", "--cache", str(path), "--split", "all", "--out", str(tmp_path / "r"),
+                 "--removal", str(e / "removal.json"), "--coverage", str(e / "coverage.json"),
+                 "--shapley-permutations", "3", "--quiet"]) == 0
+    capsys.readouterr()
+    data = json.loads((tmp_path / "r" / "report.json").read_text())
+    rem = json.loads((e / "removal.json").read_text())
+    assert data["removal"]["unrestricted"]["backward"] == rem["backward"]
+    assert data["removal"]["single"]["forward"] == rem["single"]["forward"]
+    assert data["coverage"] == json.loads((e / "coverage.json").read_text())
+    assert (tmp_path / "r" / "coverage.png").read_bytes() == (e / "coverage.png").read_bytes()
+    alone = expert_shapley(load_stats(path), split="all", method="permutation", n_permutations=3).as_dict()
+    assert data["shapley"]["values"] == alone["values"] and data["shapley"]["ci"] == alone["ci"]
+    assert data["shapley"]["subsets_shared"] > 2
+    # another cache's result, a tampered value: one line, exit 2, no page
+    assert main(["report", "all", "--cache", str(other), "--split", "all", "--out", str(tmp_path / "x"),
+                 "--removal", str(e / "removal.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "`--removal`" in err[0] and "o.h5" in err[0], err
+    rem["full"] += 1e-12
+    (e / "removal.json").write_text(json.dumps(rem))
+    assert main(["report", "all", "--cache", str(path), "--split", "all", "--out", str(tmp_path / "y"),
+                 "--removal", str(e / "removal.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "v(all)" in err[0], err
+    assert not (tmp_path / "x" / "report.html").exists() and not (tmp_path / "y" / "report.html").exists()

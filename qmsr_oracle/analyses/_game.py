@@ -340,6 +340,20 @@ class SubsetGame:
         # the same reduction as metrics.evaluate: mean over the scored samples, in sample order
         return float(ndcg[self.scored].mean()) if self.scored.any() else float("nan")
 
+    def seed(self, mask: int, value: float) -> None:
+        """Record :math:`v(S)` computed elsewhere (an earlier run's result on the same cache): memo only.
+
+        A subset already known must have exactly this value.
+        """
+        mask = int(mask)
+        if not 0 <= mask <= self._full:
+            raise ValueError(f"`mask` must be in [0, {self._full}]; found {mask}")
+        value = float(value)
+        if mask in self._memo and self._memo[mask] != value:
+            raise ValueError(f"v({', '.join(self.names_of(mask)) or 'Raw'}) = {self._memo[mask]!r} here, "
+                             f"{value!r} in the earlier result")
+        self._memo[mask] = value
+
     def value_of(self, names) -> float:
         """:math:`v(S)` for a collection of player names."""
         return self.value(self.mask_of(names))

@@ -223,9 +223,77 @@ def _fig7(stats, run, n):
     return out
 
 
+def _earlier(path, what, *, cache, split, check):
+    """The JSON of an earlier ``what`` result for this cache and split (``check(data)``: more conditions)."""
+    import os
+
+    path = pathlib.Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"`--{what}`: cannot read `{path}` as JSON ({exc.__class__.__name__})") from None
+    if not isinstance(data, dict) or "cache" not in data or "split" not in data:
+        raise ValueError(f"`--{what}`: `{path}` is not the JSON of `{check.__doc__}` (no `cache`/`split`)")
+    same = os.path.exists(data["cache"]) and os.path.samefile(data["cache"], cache)
+    if not same or data["split"] != split:
+        raise ValueError(f"`--{what}`: `{path}` is of cache `{data['cache']}`, split `{data['split']}`; "
+                         f"this report is of `{cache}`, split `{split}`")
+    problem = check(data)
+    if problem:
+        raise ValueError(f"`--{what}`: `{path}`: {problem}")
+    return data
+
+
+def earlier_removal(path, stats, cache, split):
+    """``analyze removal --out`` JSON (exact, every expert) as the report's ``removal`` section."""
+    def check(d):
+        """qmsr-oracle analyze removal --out DIR"""
+        if d.get("solver") != "exact" or d.get("experts") != list(stats.experts) or "single" not in d:
+            return "it is not an exact removal over every expert of this cache"
+        return None
+
+    d = _earlier(path, "removal", cache=cache, split=split, check=check)
+    keys = ("full", "leave_one_out", "backward", "forward", "raw", "subsets_solved", "interval_solves",
+            "search_solves", "seconds")
+    return {"unrestricted": {k: d[k] for k in keys}, "single": {k: d["single"][k] for k in keys},
+            "from": str(path), "seconds_total": d.get("seconds_total")}
+
+
+def earlier_coverage(path, cache, split, solvers):
+    """``report coverage --out`` JSON (with ``coverage.png`` beside it) as the report's Table 4."""
+    def check(d):
+        """qmsr-oracle report coverage --out DIR"""
+        if list(d.get("solvers", {})) != list(solvers):
+            return f"its solvers are {', '.join(d.get('solvers', {})) or 'none'}; the report needs {', '.join(solvers)}"
+        if not (pathlib.Path(path).parent / "coverage.png").is_file():
+            return "no coverage.png beside it"
+        return None
+
+    return _earlier(path, "coverage", cache=cache, split=split, check=check)
+
+
+def _seed_game(game, removal):
+    """The removal curves' subsets (all, Raw, leave-one-out, both greedy chains) as known values of ``game``."""
+    d = removal["unrestricted"]
+    for mask, v in ((game._full, d["full"]), (0, d["raw"])):
+        if v != game.value(mask):  # the earlier result must be this cache's oracle, bit for bit
+            raise ValueError(f"`--removal`: its v({'all' if mask else 'Raw'}) = {v!r}, this oracle's {game.value(mask)!r}")
+    for e, v in d["leave_one_out"].items():
+        game.seed(game._full & ~game.mask_of([e]), v)
+    cur = game._full
+    for step in d["backward"]:
+        cur &= ~game.mask_of([step["removed"]])
+        game.seed(cur, step["ndcg@10"])
+    cur = 0
+    for step in d["forward"]:
+        cur |= game.mask_of([step["added"]])
+        game.seed(cur, step["ndcg@10"])
+
+
 def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, shapley_permutations, solvers,
-             min_weight, log):
+             min_weight, log, removal_from=None, coverage_from=None):
     from qmsr_oracle import reports
+    from qmsr_oracle.analyses._game import SubsetGame
     from qmsr_oracle.analyses.complementarity import complementarity
     from qmsr_oracle.analyses.removal import expert_removal
     from qmsr_oracle.analyses.shapley import expert_shapley
@@ -235,21 +303,39 @@ def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, 
 
     timings = {}
     t0 = time.perf_counter()
+    # earlier results first: a wrong file stops the report before any work
+    cov_earlier = None if coverage_from is None else earlier_coverage(coverage_from, cache, split, solvers)
+    games = {}
+    if removal_from is not None:
+        removal = earlier_removal(removal_from, stats, cache, split)
+        games["unrestricted"] = SubsetGame(stats, space="unrestricted", split=split, n_jobs=n_jobs)
+        _seed_game(games["unrestricted"], removal)
+    timings["earlier"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     log("report: Table 1 baselines")
     base = json.loads(pathlib.Path(reports.baselines_report(cache, out_dir, split=split, n_jobs=n_jobs)["json"]).read_text())
     timings["baselines"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    log(f"report: Table 4 gain coverage ({', '.join(solvers)})")
-    cov = json.loads(pathlib.Path(reports.coverage_report(cache, out_dir, solvers=",".join(solvers), split=split,
-                                                          n_jobs=n_jobs, progress=progress)["json"]).read_text())
+    if coverage_from is not None:
+        log(f"report: Table 4 gain coverage from {coverage_from}")
+        cov = cov_earlier
+        png = pathlib.Path(coverage_from).parent / "coverage.png"
+        if png.resolve() != (out_dir / "coverage.png").resolve():
+            (out_dir / "coverage.png").write_bytes(png.read_bytes())
+    else:
+        log(f"report: Table 4 gain coverage ({', '.join(solvers)})")
+        cov = json.loads(pathlib.Path(reports.coverage_report(cache, out_dir, solvers=",".join(solvers), split=split,
+                                                              n_jobs=n_jobs, progress=progress)["json"]).read_text())
     timings["coverage"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    log("report: expert removal (exact)")
-    games = {}
-    rem = expert_removal(stats, split=split, n_jobs=n_jobs, progress=progress, games=games)
-    removal = {space: c.as_dict() for space, c in rem.items()}
+    if removal_from is not None:
+        log(f"report: expert removal (exact) from {removal_from}")
+    else:
+        log("report: expert removal (exact)")
+        rem = expert_removal(stats, split=split, n_jobs=n_jobs, progress=progress, games=games)
+        removal = {space: c.as_dict() for space, c in rem.items()}
+        del games["single"]  # its intervals' memory back; Shapley plays the unrestricted game
     timings["removal"] = time.perf_counter() - t0
-    del games["single"]  # its intervals' memory back; Shapley plays the unrestricted game
     t0 = time.perf_counter()
     what = f"{shapley_permutations} orders" if shapley_permutations else f"budget {shapley_budget:g} s"
     log(f"report: Shapley values ({what}; the removal's {games['unrestricted'].subsets_solved} subsets reused)")
@@ -340,7 +426,8 @@ def _sections(data):
     intro = (f"Exact oracle. All experts: unrestricted {_f(r['unrestricted']['full'])}, single "
              f"{_f(r['single']['full'])}; Raw alone {_f(r['unrestricted']['raw'])}. Row i of the curves is step i. "
              f"Work: {r['unrestricted']['interval_solves'] + r['single']['interval_solves']} interval solves, "
-             f"{r['unrestricted']['search_solves'] + r['single']['search_solves']} search solves.")
+             f"{r['unrestricted']['search_solves'] + r['single']['search_solves']} search solves"
+             + (f" (in the earlier run {r['from']})." if r.get("from") else "."))
     out.append(("Expert removal", intro,
                 ["Expert"] + [f"{h} ({sp})" for sp in ("unrestricted", "single")
                               for h in ("without it", "backward: removed", "after", "forward: added", "after")],
@@ -353,8 +440,11 @@ def _sections(data):
             cells += [_cell(data, ("shapley", "ci", e, 0)), _cell(data, ("shapley", "ci", e, 1))]
         rows.append((e, cells))
     intro = (f"Game v(S) = oracle NDCG@10 (unrestricted) with the experts S; v(all) {_f(sh['v_all'])}, v(Raw) "
-             f"{_f(sh['v_raw'])}. Method: {sh['method']} ({sh.get('choice', '')}); {sh['subsets_solved']} subsets, "
-             f"{sh['seconds']:.1f} s.")
+             f"{_f(sh['v_raw'])}. Method: {sh['method']} ({sh.get('choice', '')})"
+             + (f", {sh['n_permutations']} orders" if sh.get("n_permutations") else "")
+             + f"; {sh['subsets_solved']} subsets"
+             + (f" ({sh['subsets_shared']} known from the removal curves)" if sh.get("subsets_shared") else "")
+             + f", {sh['seconds']:.1f} s.")
     out.append(("Shapley values of the experts", intro,
                 ["Expert", "Shapley value"] + (["95% low", "95% high"] if sh.get("ci") else []), rows, "shapley"))
     comp = data["complementarity"]
@@ -414,12 +504,19 @@ def _render(data, images, command):
 
 def full_report(stats, cache, out_dir, *, split="test", n_jobs=1, progress=False, shapley_budget=900.0,
                 shapley_permutations=None, solvers=("exact", "surrogate"), min_weight=0.05,
-                command="qmsr-oracle report all", log=None) -> dict:
+                command="qmsr-oracle report all", log=None, removal_from=None, coverage_from=None) -> dict:
     """Write ``report.html`` (self-contained), ``report.md``, ``report.json`` and the PNGs to ``out_dir``.
 
     The Shapley values play the removal analysis' ``unrestricted`` game (its
     subsets are not solved twice): ``auto`` within ``shapley_budget``
     seconds, or exactly ``shapley_permutations`` sampled orders.
+
+    ``removal_from`` / ``coverage_from``: the JSON of an earlier ``analyze
+    removal --out`` / ``report coverage --out`` run on the same cache and
+    split (checked: cache, split, exact solver and every expert, solvers;
+    the removal's v(all) and v(Raw) must equal this oracle's bit for bit),
+    used instead of computing the section again; the removal's subsets are
+    then known values of the Shapley game.
 
     Returns
     -------
@@ -431,7 +528,8 @@ def full_report(stats, cache, out_dir, *, split="test", n_jobs=1, progress=False
     out_dir.mkdir(parents=True, exist_ok=True)
     data = clean_json(_collect(stats, cache, out_dir, split=split, n_jobs=n_jobs, progress=progress,
                                shapley_budget=shapley_budget, shapley_permutations=shapley_permutations,
-                               solvers=tuple(solvers), min_weight=min_weight, log=log))
+                               solvers=tuple(solvers), min_weight=min_weight, log=log, removal_from=removal_from,
+                               coverage_from=coverage_from))
     images = {"coverage": (out_dir / "coverage.png").read_bytes(), "removal": _plot_removal(data),
               "shapley": _plot_shapley(data), "complementarity": _plot_complementarity(data), "use": _plot_use(data),
               "fig7": _plot_fig7(data)}
