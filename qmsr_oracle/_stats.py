@@ -727,8 +727,11 @@ def write_stats(stats: Stats, out) -> pathlib.Path:
             if stats.cache_identity is not None:
                 for key, attr in _IDENTITY_ATTRS.items():
                     f.attrs[attr] = stats.cache_identity[key]
-            f.create_dataset("stats/gram", data=stats.gram, chunks=True, compression="gzip", compression_opts=1)
-            f.create_dataset("stats/a", data=stats.a, chunks=True, compression="gzip", compression_opts=1)
+            # uncompressed: float64 statistics gzip to only ~84 % of their size, and on paper-test's
+            # (183 MB, load average 15) gzip level 1 took 20.6 s against 0.22 s to write, 4.7 s against
+            # 0.16 s to read back (every `solve --cache X.stats.h5` reads them); readers see no difference
+            f.create_dataset("stats/gram", data=stats.gram)
+            f.create_dataset("stats/a", data=stats.a)
             for name, attr in _INDEX.items():
                 f.create_dataset(name, data=getattr(stats, attr))
             for name, attr in _STRINGS.items():
