@@ -10,7 +10,8 @@ Measured in one run, on one cache (``paper-test``):
     ``matmul`` is timed beside it (``reduce`` uses numpy's);
 (c) what a user runs, each a whole process through the CLI (start-up
     included): ``qmsr-oracle reduce`` to a statistics file, then the exact
-    ``solve`` of ``single`` and of ``unrestricted`` on it.
+    ``solve --space single,unrestricted`` on it (one process, one load,
+    both targets files).
 
 Reported: every stage, and (c) / (b). The answer is checked: the
 statistics ``reduce`` wrote equal, bit for bit, an independent fixed-order
@@ -122,23 +123,26 @@ def _cli(args, env) -> tuple[float, subprocess.CompletedProcess]:
 
 
 def user_run(cache, out_dir, env) -> dict:
-    """(c): reduce + exact solve of both spaces, each a whole CLI process."""
+    """(c): reduce, then the exact solve of both spaces in one process (one statistics load), each a CLI process."""
     stats = out_dir / f"{cache.stem}.stats.h5"
     out = {"commands": []}
     args = ["reduce", "--cache", str(cache), "--out", str(stats), "--quiet"]
     out["reduce_s"], _ = _cli(args, env)
     out["commands"].append(shlex.join(["qmsr-oracle", *args]))
-    for space in ("single", "unrestricted"):
-        args = ["solve", "--cache", str(stats), "--space", space, "--out",
-                str(out_dir / f"targets-{space}.h5"), "--json", "--quiet"]
-        dt, proc = _cli(args, env)
-        res = json.loads(proc.stdout)
-        out[f"solve_{space}_s"] = dt
-        out[f"solve_{space}_timings"] = res.get("timings", {})
-        out[f"solve_{space}_status"] = res.get("status")
-        out[f"solve_{space}_bound@10"] = res.get("bound@10")
-        out["commands"].append(shlex.join(["qmsr-oracle", *args]))
-    out["seconds"] = out["reduce_s"] + out["solve_single_s"] + out["solve_unrestricted_s"]
+    args = ["solve", "--cache", str(stats), "--space", "single,unrestricted", "--out", str(out_dir),
+            "--json", "--quiet"]
+    out["solve_s"], proc = _cli(args, env)
+    res = json.loads(proc.stdout)
+    out["solve_shared_timings"] = res.get("timings", {})
+    for run in res["runs"]:
+        space = run["space"]
+        out[f"solve_{space}_timings"] = run.get("timings", {})
+        out[f"solve_{space}_status"] = run.get("status")
+        out[f"solve_{space}_bound@10"] = run.get("bound@10")
+        if run.get("status") != "optimal":
+            raise AnswerMismatch(f"floor: the exact solve of {space} is {run.get('status')!r}, not optimal")
+    out["commands"].append(shlex.join(["qmsr-oracle", *args]))
+    out["seconds"] = out["reduce_s"] + out["solve_s"]
     out["stats"] = str(stats)
     return out
 
@@ -248,10 +252,9 @@ def main(argv=None) -> int:
              f"| (b') the same with numpy `matmul` | {b_np['seconds']:.2f} | read {b_np['read_s']:.2f}, "
              f"float64 {b_np['float64_s']:.2f}, matmul {b_np['gram_s']:.2f} |",
              f"| (c) `reduce` (whole process) | {c['reduce_s']:.2f} | |",
-             f"| (c) `solve --space single` (whole process) | {c['solve_single_s']:.2f} | "
-             f"{_stages(c['solve_single_timings'])} |",
-             f"| (c) `solve --space unrestricted` (whole process) | {c['solve_unrestricted_s']:.2f} | "
-             f"{_stages(c['solve_unrestricted_timings'])} |",
+             f"| (c) `solve --space single,unrestricted` (whole process) | {c['solve_s']:.2f} | "
+             f"{_stages(c['solve_shared_timings'])}; single: {_stages(c['solve_single_timings'])}; "
+             f"unrestricted: {_stages(c['solve_unrestricted_timings'])} |",
              f"| **(c) total** | **{c['seconds']:.2f}** | |", "",
              f"**(c) / (b) = {ratio:.2f}**; `reduce` alone / (b) = {c['reduce_s'] / b['seconds']:.2f}.", "",
              "Commands of (c):", "", *[f"    {cmd}" for cmd in c["commands"]], "",
