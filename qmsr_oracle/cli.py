@@ -519,13 +519,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="all only: seconds for the Shapley values (auto: exact if predicted to fit, else "
                    "sampled orders; default 900)")
     q.add_argument("--shapley-permutations", type=int, metavar="N",
-                   help="all only: sample exactly N orders for the Shapley values (reproducible; overrides the budget)")
+                   help="all only: sample exactly N orders for the Shapley values (reproducible; overrides the budget; "
+                   "default: none, the budget decides)")
     q.add_argument("--removal", metavar="FILE",
                    help="all only: removal.json of an earlier `analyze removal --out` on this cache and split "
-                   "(checked), instead of solving the curves again")
+                   "(checked), instead of solving the curves again (default: solve them)")
     q.add_argument("--coverage", metavar="FILE",
                    help="all only: coverage.json of an earlier `report coverage --solvers exact,surrogate --out` "
-                   "on this cache and split (checked; coverage.png beside it)")
+                   "on this cache and split (checked; coverage.png beside it) (default: solve it)")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_report)
 
