@@ -49,9 +49,20 @@ def dcg(gain: np.ndarray, order: np.ndarray) -> float:
     The sum runs in position order with Python floats, so every solver that
     uses it gives bitwise the same value for the same list.
     """
-    d = discounts(order.size)
+    d = _discount_floats(order.size)
     total = 0.0
     for p in range(order.size):
-        total += float(gain[order[p]]) * float(d[p])
+        total += float(gain[order[p]]) * d[p]
     return total
+
+
+_FLOATS: dict[int, tuple[float, ...]] = {}
+
+
+def _discount_floats(m: int) -> tuple[float, ...]:
+    """``discounts(m)`` as Python floats, computed once per ``m`` (the same doubles)."""
+    out = _FLOATS.get(m)
+    if out is None:
+        out = _FLOATS[m] = tuple(discounts(m).tolist())
+    return out
 

@@ -32,8 +32,11 @@ __all__ = []
 
 def _dominance(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """``D[y, x]``: ``y`` dominates ``x`` (must rank above it in every ranking)."""
-    idx = np.arange(lo.size)
-    return (lo[:, None] > hi[None, :]) | ((lo[:, None] == hi[None, :]) & (idx[:, None] < idx[None, :]))
+    out = lo[:, None] > hi[None, :]
+    eq = lo[:, None] == hi[None, :]
+    if eq.any():  # ties (rare): the earlier index dominates
+        out |= np.triu(eq, 1)
+    return out
 
 
 

@@ -38,6 +38,17 @@ __all__ = ["solve_top_k", "solve_top_k_batch"]
 _STRICT = 1e-12
 
 
+_DISCOUNT_LISTS: dict[int, list[float]] = {}
+
+
+def _discount_list(m: int) -> list[float]:
+    """``discounts(m).tolist()``, computed once per ``m``."""
+    out = _DISCOUNT_LISTS.get(m)
+    if out is None:
+        out = _DISCOUNT_LISTS[m] = discounts(m).tolist()
+    return list(out)
+
+
 def _masks_from_bool(rows: np.ndarray) -> list[int]:
     """Bitmask (Python int, bit j = column j) of each row of a 2-D bool array."""
     if rows.shape[1] == 0:
@@ -67,16 +78,16 @@ def _solve_one(lo: np.ndarray, hi: np.ndarray, gain: np.ndarray, k: int, max_nod
     # their dominators
     sup = np.flatnonzero(n - right < m)
     dom = _dominance(lo[sup], hi[sup])
-    keep = dom.sum(axis=0) < m
+    keep = np.flatnonzero(dom.sum(axis=0) < m)
     cand = sup[keep]
-    dom = dom[np.ix_(keep, keep)]
     # local index = rank by gain (descending, ties by index)
     rank = np.lexsort((cand, -gain[cand]))
     cand = cand[rank]
-    dc = dom[np.ix_(rank, rank)]
+    sel = keep[rank]
+    dc = dom[sel[:, None], sel[None, :]]  # the kept rows and columns, in rank order
     pred = _masks_from_bool(np.ascontiguousarray(dc.T))  # pred[x]: dominators of x
     gains = gain[cand].tolist()
-    disc = discounts(m).tolist()
+    disc = _discount_list(m)
     fill = np.lexsort((cand, -lo[cand])).tolist()  # local indices by (-lo, index)
     # a tie: some candidate's upper end equals another item's lower end
     n_equal = right[cand] - np.searchsorted(lo_sorted, hi[cand], side="left")
