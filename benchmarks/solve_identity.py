@@ -19,6 +19,13 @@ expert subset), the ``stress`` and ``tiny`` presets (``synth_stats``, in
 memory: negative cosines, wide intervals), the surrogate on a slice of
 ``small``, and optionally ``--paper-test STATS`` (the exact solver, both
 spaces, test split).
+
+The ``stress`` and ``tiny`` cases reduce in memory with the running code, so
+they compare the solve only while the reduction is unchanged (after issue
+12's floor work the text cosines differ from the older reduction's by up to
+1.7e-16: record again, or compare targets files solved from one statistics
+file with ``files``); the ``small`` and ``paper-test`` cases read
+statistics files and compare the solve alone.
 """
 
 from __future__ import annotations
