@@ -58,7 +58,8 @@ from solvers.topk.separation_batch import separation_batch
 from solvers.intervals import STATUS_OPTIMAL, _score, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_points
 
-__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
+__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "space_intervals", "SEPARATION_TOL", "DEGENERATE_TOL",
+           "CERTIFY_TOL"]
 
 #: Separations below this may not survive re-scoring in floating point.
 SEPARATION_TOL = 1e-9
@@ -258,12 +259,26 @@ def _spread_equal_gains(listed, gain, lo, hi):
     return out
 
 
-def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, checked=False, **_):
+def space_intervals(space, G, a, *, checked=False):
+    """The per-candidate score intervals the exact solver searches over (``space``'s allowed vertices).
+
+    ``segment_intervals`` for ``single``, ``hull_intervals`` otherwise, with
+    ``tol=DEGENERATE_TOL``: the one call behind :func:`solve_space`, so a
+    caller computing intervals itself (``solve_space(..., intervals=...)``)
+    gets the same arrays bit for bit. ``checked``: G and a already validated.
+    """
+    intervals = segment_intervals if space.kind == "single" else hull_intervals
+    return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL, _checked=checked)
+
+
+def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, checked=False,
+                 intervals=None, **_):
     t0 = time.perf_counter()
     n = offsets.size - 1
     mask = space.vertex_mask
-    intervals = segment_intervals if space.kind == "single" else hull_intervals
-    iv = intervals(G, a, allowed=mask, tol=DEGENERATE_TOL, _checked=checked)
+    iv = space_intervals(space, G, a, checked=checked) if intervals is None else intervals
+    if iv.lo.shape != (G.shape[0],):
+        raise ValueError(f"`intervals` must hold one row per candidate pair ({G.shape[0]}); found {iv.lo.shape}")
     sample_of = np.repeat(np.arange(n), np.diff(offsets))
     gain = _normalised_gains(iou, offsets)
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
@@ -384,7 +399,8 @@ SOLVERS = {"exact": _solve_exact, "surrogate": _solve_surrogate}
 
 
 def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "test", k: int = 10,
-                n_jobs: int = 1, progress: bool = False, rng=None, samples=None, **options) -> OracleRun:
+                n_jobs: int = 1, progress: bool = False, rng=None, samples=None, intervals=None,
+                **options) -> OracleRun:
     """Solve the oracle of ``space`` on the samples of ``split``.
 
     Parameters
@@ -399,21 +415,32 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
     samples : array of int, optional
         Explicit sample rows of ``stats`` (overrides ``split``; for statistics
         of every sample, the cache's rows).
+    intervals : IntervalResult, optional
+        Exact solver only: the intervals of the run's candidate pairs (in
+        pair order), equal to what :func:`space_intervals` returns for them;
+        they are trusted, not recomputed (the analyses' reuse across expert
+        subsets, ``qmsr_oracle.analyses._game``).
     """
+    if intervals is not None and (solver != "exact" or space.kind == "fixed"):
+        raise ValueError("`intervals` applies to the exact solver of a searched space only")
     return solve_spaces(stats, [space], solver=solver, split=split, k=k, n_jobs=n_jobs, progress=progress,
-                        rng=rng, samples=samples, **options)[0]
+                        rng=rng, samples=samples, intervals=intervals, **options)[0]
 
 
 def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k: int = 10,
-                 n_jobs: int = 1, progress: bool = False, rng=None, samples=None, **options) -> list[OracleRun]:
+                 n_jobs: int = 1, progress: bool = False, rng=None, samples=None, intervals=None,
+                 **options) -> list[OracleRun]:
     """:func:`solve_space` for several spaces over the same samples (``solve --space A,B``).
 
     The samples' statistics are gathered once and every space is solved on
     them in turn; each run is the one :func:`solve_space` returns for that
     space alone, bit for bit (the same arrays enter the same code). The
     gather's time is counted in the first run's ``timings["gather"]``.
+    ``intervals``: as in :func:`solve_space`, for one space only.
     """
     spaces = list(spaces)
+    if intervals is not None and len(spaces) != 1:
+        raise ValueError("`intervals` applies to one space at a time")
     if solver not in SOLVERS:
         raise ValueError(f"`--solver`: unknown solver `{solver}`; choose one of {', '.join(sorted(SOLVERS))}")
     if split not in ("test", "train", "val", "all"):
@@ -435,13 +462,14 @@ def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k
         exact = space.kind != "fixed" and solver == "exact"
         runs.append(_run_space(space, G, a, iou, offsets, rows, cache_rows, timings, solver=solver,
                                split=split if samples is None else "custom", k=k, n_jobs=n_jobs,
-                               progress=progress, rng=rng, checked=checked and exact, **options))
+                               progress=progress, rng=rng, checked=checked and exact, intervals=intervals,
+                               **options))
         checked |= exact and plain
     return runs
 
 
 def _run_space(space, G, a, iou, offsets, rows, cache_rows, timings, *, solver, split, k, n_jobs, progress, rng,
-               checked=False, **options) -> OracleRun:
+               checked=False, intervals=None, **options) -> OracleRun:
     """One space's run on gathered arrays (the body of :func:`solve_space`); ``checked``: G and a already validated."""
     if space.kind == "fixed":
         used = "fixed"
@@ -449,6 +477,8 @@ def _run_space(space, G, a, iou, offsets, rows, cache_rows, timings, *, solver, 
     else:
         used = solver
         extra = {"checked": True} if checked else {}
+        if intervals is not None:
+            extra["intervals"] = intervals
         out = SOLVERS[solver](space, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs,
                               progress=progress, rng=rng, **options, **extra)
     t0 = time.perf_counter()
