@@ -184,7 +184,8 @@ def _validate_gram_batch(G, a, a_name: str, extra=()):
         if bad.any():
             raise ValueError(f"`{name}` must be finite; row {int(np.argmax(bad))} is not")
         out.append(x)
-    bad = ~np.isfinite(G).all(axis=(1, 2))
+    finite, asym = _gram_row_checks(G)
+    bad = ~finite
     if bad.any():
         raise ValueError(f"`G` must be finite; row {int(np.argmax(bad))} is not")
     diag = np.diagonal(G, axis1=1, axis2=2)
@@ -193,12 +194,34 @@ def _validate_gram_batch(G, a, a_name: str, extra=()):
         r = int(np.argmax(bad))
         raise ValueError(f"`G` must have a positive diagonal; row {r} has min {float(diag[r].min())!r}")
     scale = np.abs(diag).max(axis=1)
-    asym = np.abs(G - np.swapaxes(G, 1, 2)).max(axis=(1, 2))
     bad = asym > 1e-6 * scale  # catches transposed or wrong inputs, tolerates float32 rounding
     if bad.any():
         r = int(np.argmax(bad))
         raise ValueError(f"`G` must be symmetric; row {r} has |G - G.T| max {float(asym[r])!r}")
     return (G, *out)
+
+
+#: Rows per block of the element-wise kernels (:func:`_bilinear`,
+#: :func:`_gram_row_checks`): a block of Gram matrices (4096 x 100 doubles,
+#: 3.3 MB) stays in cache while its K+1 squared entries are visited. Blocking
+#: changes no number: every operation is element-wise over the rows.
+_BLOCK = 4096
+
+
+def _gram_row_checks(G: np.ndarray):
+    """Per row of ``G`` [N, n, n]: all entries finite, and ``max |G - G^T|``.
+
+    Block by block (``_BLOCK`` rows), so the temporaries stay small; the
+    values are those of the whole-array expressions.
+    """
+    N = G.shape[0]
+    finite = np.empty(N, dtype=bool)
+    asym = np.empty(N)
+    for s in range(0, N, _BLOCK):
+        g = G[s:s + _BLOCK]
+        finite[s:s + g.shape[0]] = np.isfinite(g).all(axis=(1, 2))
+        asym[s:s + g.shape[0]] = np.abs(g - np.swapaxes(g, 1, 2)).max(axis=(1, 2))
+    return finite, asym
 
 
 def _allowed_batch(allowed, N: int, n: int, *, raw_required: bool) -> np.ndarray:
@@ -237,15 +260,15 @@ def _check_max_iter(max_iter, n) -> int:
     return check_int(10 * n if max_iter is None else max_iter, "max_iter", low=1)
 
 
-def _hull_intervals_iv(G, a, allowed, tol, max_iter):
-    G, a = _validate_gram_batch(G, a, "a")
+def _hull_intervals_iv(G, a, allowed, tol, max_iter, checked=False):
+    G, a = (G, a) if checked else _validate_gram_batch(G, a, "a")
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol), _check_max_iter(max_iter, n)
 
 
-def _segment_intervals_iv(G, a, allowed, tol):
-    G, a = _validate_gram_batch(G, a, "a")
+def _segment_intervals_iv(G, a, allowed, tol, checked=False):
+    G, a = (G, a) if checked else _validate_gram_batch(G, a, "a")
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol)
@@ -271,14 +294,32 @@ def _quad(G: np.ndarray, lam: np.ndarray) -> np.ndarray:
 
 
 def _bilinear(G: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Row-wise ``y @ G @ x`` in the fixed order of :func:`_quad`."""
-    n = x.shape[-1]
-    out = np.zeros(x.shape[0])
-    for i in range(n):
-        inner = G[:, i, 0] * x[:, 0]
-        for j in range(1, n):
-            inner = inner + G[:, i, j] * x[:, j]
-        out = out + y[:, i] * inner
+    """Row-wise ``y @ G @ x`` in the fixed order of :func:`_quad`.
+
+    Computed block by block (``_BLOCK`` rows, each block transposed to
+    ``[n, n, rows]`` so every step reads contiguous memory); the operations
+    and their order per row are those of
+    ``out = sum_i y_i * (sum_j G_ij x_j)`` with both sums left to right, so
+    the numbers do not depend on the blocking (issue 12: 3-4x faster than
+    the strided whole-batch loop, bit for bit the same).
+    """
+    N, n = x.shape
+    out = np.empty(N)
+    for s in range(0, N, _BLOCK):
+        e = min(s + _BLOCK, N)
+        g = np.ascontiguousarray(G[s:e].transpose(1, 2, 0))
+        xs = np.ascontiguousarray(x[s:e].T)
+        ys = xs if y is x else np.ascontiguousarray(y[s:e].T)
+        acc = np.zeros(e - s)
+        tmp = np.empty(e - s)
+        for i in range(n):
+            inner = g[i, 0] * xs[0]
+            for j in range(1, n):
+                np.multiply(g[i, j], xs[j], out=tmp)
+                inner += tmp
+            np.multiply(ys[i], inner, out=tmp)
+            acc += tmp
+        out[s:e] = acc
     return out
 
 
@@ -379,15 +420,25 @@ def _nnls_core(G, b, allowed, max_iter: int, tol: float) -> NNLSResult:
     # |w| rounding scale: |b| + |G| * sum(lam)
     b_scale = np.abs(b).max(axis=1)
     g_scale = np.abs(np.diagonal(G, axis1=1, axis2=2)).max(axis=1)
+    # G @ lam is computed on a working set W of rows (a superset of the
+    # active ones, rows W of G held contiguously in Gw) and compacted only
+    # when fewer than half of W are still active: no copy of the active rows
+    # of G in every iteration. einsum's rows are independent of the batch
+    # (tests/test_intervals.py checks it), so the numbers do not change.
+    W, Gw = np.arange(N), G
     for it in range(max_iter + 1):  # the last pass only checks the KKT conditions
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
+        if 2 * idx.size < W.size:
+            keep = active[W]
+            W, Gw = W[keep], Gw[keep]
         bi, li, Pi = b[idx], lam[idx], P[idx]
         rows = np.arange(idx.size)
-        Gi = G if idx.size == N else G[idx]
-        w = bi - np.einsum("nij,nj->ni", Gi, li)
-        del Gi
+        if W.size == idx.size:
+            w = bi - np.einsum("nij,nj->ni", Gw, li)
+        else:
+            w = bi - np.einsum("nij,nj->ni", Gw, lam[W])[np.searchsorted(W, idx)]
         thr = tol * (b_scale[idx] + g_scale[idx] * li.sum(axis=1))
         cand = allowed[idx] & ~Pi & ~blocked[idx]
         wc = np.where(cand, w, -np.inf)
@@ -514,6 +565,29 @@ def nnls_gram_batch(G, b, *, allowed=None, max_iter=None, tol=1e-12) -> NNLSResu
     return _nnls_core(G, b, allowed, max_iter, tol)
 
 
+#: Rows per NNLS batch in :func:`_nnls_blocked`: the working arrays of a
+#: batch stay in cache, and a batch's rows leave it as they finish.
+_NNLS_BLOCK = 16384
+
+
+def _nnls_blocked(G, b, allowed, max_iter: int, tol: float) -> NNLSResult:
+    """:func:`_nnls_core` on consecutive batches of ``_NNLS_BLOCK`` rows.
+
+    A row's solve depends on that row alone (the passive-set solves and
+    products are row-wise: ``tests/test_solve_speed.py`` checks batch =
+    alone), so the result is that of one batch, bit for bit.
+    """
+    N = b.shape[0]
+    if N <= _NNLS_BLOCK:
+        return _nnls_core(G, b, allowed, max_iter, tol)
+    parts = [_nnls_core(G[s:s + _NNLS_BLOCK], b[s:s + _NNLS_BLOCK], allowed[s:s + _NNLS_BLOCK], max_iter, tol)
+             for s in range(0, N, _NNLS_BLOCK)]
+    return NNLSResult(status=np.concatenate([p.status for p in parts]),
+                      value=np.concatenate([p.value for p in parts]),
+                      solution=np.concatenate([p.solution for p in parts]),
+                      n_iter=np.concatenate([p.n_iter for p in parts]))
+
+
 def _one_hot(idx: np.ndarray, n: int) -> np.ndarray:
     out = np.zeros((idx.size, n))
     out[np.arange(idx.size), idx] = 1.0
@@ -526,20 +600,26 @@ def _cone_extreme(G, a, allowed, vertex_best, vertex_lam, sign: float, max_iter:
     status = np.full(a.shape[0], STATUS_OPTIMAL, dtype=_STATUS_DTYPE)
     need = np.flatnonzero(sign * vertex_best > 0)
     if need.size:
-        res = _nnls_core(G[need], sign * a[need], allowed[need], max_iter, 1e-12)
+        Gn = G if need.size == G.shape[0] else G[need]  # every row: no copy (the kernels are row-wise)
+        res = _nnls_blocked(Gn, sign * a[need], allowed[need], max_iter, 1e-12)
         sol = res.solution
         total = sol.sum(axis=1)
         ok = total > 0
         cand = np.where(ok[:, None], sol / np.where(ok, total, 1.0)[:, None], vertex_lam[need])
-        better = sign * _score(G[need], a[need], cand) >= sign * vertex_best[need]
+        better = sign * _score(Gn, a[need], cand) >= sign * vertex_best[need]
+        del Gn
         lam[need] = np.where(better[:, None], cand, vertex_lam[need])
         status[need] = res.status
     return lam, status
 
 
-def _hull_degenerate(G, allowed, tol: float, max_iter: int):
-    """Rows whose allowed-feature hull is within ``tol`` of the origin."""
-    N, n = allowed.shape
+def _hull_certificate(G, allowed):
+    """A lower bound of the distance from the origin to each row's allowed-feature hull (from ``G`` alone).
+
+    ``max`` of the certificates ``min_i G[k, i] / ||f_k||`` (direction
+    ``f_k``) and ``min_k (sum_i G[k, i]) / ||u||`` (direction ``u`` = the sum
+    of the allowed features), over allowed indices.
+    """
     diag = np.diagonal(G, axis1=1, axis2=2)
     both = allowed[:, :, None] & allowed[:, None, :]
     # certificate 1: direction f_k; dist >= min_i G[k, i] / ||f_k||
@@ -550,7 +630,16 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
     total = np.where(allowed, row_sum, 0.0).sum(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         cert2 = np.where(allowed, row_sum, np.inf).min(axis=1) / np.sqrt(total)
-    cert = np.fmax(cert, np.where(total > 0, cert2, -np.inf))
+    return np.fmax(cert, np.where(total > 0, cert2, -np.inf))
+
+
+def _hull_degenerate(G, allowed, tol: float, max_iter: int):
+    """Rows whose allowed-feature hull is within ``tol`` of the origin."""
+    N, n = allowed.shape
+    cert = np.empty(N)
+    for s in range(0, N, _BLOCK):  # block by block: the temporaries stay in cache
+        e = min(s + _BLOCK, N)
+        cert[s:e] = _hull_certificate(G[s:e], allowed[s:e])
     degenerate = np.zeros(N, dtype=bool)
     status = np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE)
     unsure = np.flatnonzero(~(cert > tol))
@@ -558,7 +647,7 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
         # min ||V lam||^2 + (1 - sum lam)^2 over lam >= 0: its minimiser is a
         # positive multiple of the minimum-norm point of the hull
         Gu = G[unsure] + 1.0
-        res = _nnls_core(Gu, np.ones((unsure.size, n)), allowed[unsure], max_iter, 1e-12)
+        res = _nnls_blocked(Gu, np.ones((unsure.size, n)), allowed[unsure], max_iter, 1e-12)
         lam = res.solution
         s = lam.sum(axis=1)
         quad = _quad(G[unsure], lam)
@@ -568,7 +657,7 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
     return degenerate, status
 
 
-def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalResult:
+def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=False) -> IntervalResult:
     """Score interval over the unrestricted space or a subset of vertices.
 
     With the allowed vertices :math:`\\mathcal{A} \\ni 0` (Raw) and
@@ -608,6 +697,10 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalRe
         ``tol`` well above that.
     max_iter : int, optional
         Passed to the NNLS solves (default ``10 (K+1)``).
+    _checked : bool, default False
+        Internal (the oracle's several spaces): ``G`` [N, n, n] and ``a``
+        [N, n] are float64 arrays that already passed these checks, which
+        are then skipped (the same numbers).
 
     Returns
     -------
@@ -635,7 +728,7 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalRe
     >>> float(res.lo[0]), float(res.hi[0]), bool(res.degenerate[0])
     (-0.3, 0.3, True)
     """
-    G, a, allowed, tol, max_iter = _hull_intervals_iv(G, a, allowed, tol, max_iter)
+    G, a, allowed, tol, max_iter = _hull_intervals_iv(G, a, allowed, tol, max_iter, _checked)
     N, n = a.shape
     vcos = a / np.sqrt(np.diagonal(G, axis1=1, axis2=2))
     i_hi = np.argmax(np.where(allowed, vcos, -np.inf), axis=1)
@@ -657,7 +750,7 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None) -> IntervalRe
     )
 
 
-def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
+def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False) -> IntervalResult:
     """Score interval over the single-expert space (paper Eqs. 7-8).
 
     The action set is the union of the segments
@@ -694,6 +787,8 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
         A row is ``degenerate`` when some allowed segment passes within
         ``tol`` of the origin (for unit features: :math:`G_{0k} \\le -1 +
         2\\,tol^2`, e.g. an expert equal to ``-Raw``).
+    _checked : bool, default False
+        Internal, as in :func:`hull_intervals`.
 
     Returns
     -------
@@ -712,16 +807,42 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
     >>> round(float(res.lo[0]), 12), int(res.expert_lo[0])
     (0.0, 2)
     """
-    G, a, allowed, tol = _segment_intervals_iv(G, a, allowed, tol)
+    G, a, allowed, tol = _segment_intervals_iv(G, a, allowed, tol, _checked)
     N, n = a.shape
-    rows = np.arange(N)
-    g00 = G[:, 0, 0][:, None]
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
-    lam_raw = _one_hot(np.zeros(N, dtype=np.int64), n)
     if n == 1:
+        lam_raw = _one_hot(np.zeros(N, dtype=np.int64), n)
         z = np.zeros(N, dtype=np.int64)
         return IntervalResult(np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE), raw.copy(), raw.copy(), lam_raw, lam_raw.copy(),
                               np.zeros(N, bool), z, z.copy())
+    # block by block (the [rows, K, 3] temporaries stay in cache); every step is row-wise
+    lam_lo, lam_hi = np.empty((N, n)), np.empty((N, n))
+    expert_lo, expert_hi = np.empty(N, dtype=np.int64), np.empty(N, dtype=np.int64)
+    degenerate = np.empty(N, dtype=bool)
+    lo, hi = np.empty(N), np.empty(N)
+    for s in range(0, N, _BLOCK):
+        e = min(s + _BLOCK, N)
+        (lam_lo[s:e], lam_hi[s:e], expert_lo[s:e], expert_hi[s:e], degenerate[s:e], lo[s:e],
+         hi[s:e]) = _segment_block(G[s:e], a[s:e], allowed[s:e], raw[s:e], tol)
+    return IntervalResult(
+        status=np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE),
+        lo=lo,
+        hi=hi,
+        lam_lo=lam_lo,
+        lam_hi=lam_hi,
+        degenerate=degenerate,
+        expert_lo=expert_lo,
+        expert_hi=expert_hi,
+    )
+
+
+def _segment_block(G, a, allowed, raw, tol):
+    """:func:`segment_intervals` on validated rows: ``(lam_lo, lam_hi, expert_lo, expert_hi, degenerate, lo, hi)``."""
+    N, n = a.shape
+    rows = np.arange(N)
+    g00 = G[:, 0, 0][:, None]
+    lam_raw = _one_hot(np.zeros(N, dtype=np.int64), n)
+
     g0k = G[:, 0, 1:]
     gkk = np.diagonal(G, axis1=1, axis2=2)[:, 1:]
     a0 = a[:, :1]
@@ -766,16 +887,8 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6) -> IntervalResult:
     lam_hi, expert_hi = extreme(1.0)
     lam_lo, expert_lo = extreme(-1.0)
     degenerate = (exp_ok & (segment_origin_dist2(G) <= tol**2)).any(axis=1)
-    return IntervalResult(
-        status=np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE),
-        lo=_score(G, a, lam_lo),
-        hi=_score(G, a, lam_hi),
-        lam_lo=lam_lo,
-        lam_hi=lam_hi,
-        degenerate=degenerate,
-        expert_lo=expert_lo,
-        expert_hi=expert_hi,
-    )
+    return lam_lo, lam_hi, expert_lo, expert_hi, degenerate, _score(G, a, lam_lo), _score(G, a, lam_hi)
+
 
 
 def segment_origin_dist2(G) -> np.ndarray:
