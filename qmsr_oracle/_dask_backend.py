@@ -1,0 +1,219 @@
+"""Run chunk tasks on a Dask distributed cluster (issue 12 §3, ``--backend dask``).
+
+:func:`dask_map` is the Dask side of :func:`qmsr_oracle._chunks.map_chunks`
+(the shared interface of ``engine-spec``): the same module-level function
+over the same small, picklable tasks (a cache path, chunk bounds, options;
+workers read their own chunk from the HDF5 file), the results in task order.
+Dask is the engine: this module builds no scheduler of its own.
+
+* ``scheduler=None``: a :class:`distributed.LocalCluster` is started for the
+  run (worker processes, one thread each, ``n_workers`` of them, default 2,
+  no dashboard) and closed afterwards, also when a task fails or on Ctrl-C.
+* ``scheduler="tcp://host:8786"``: the tasks run on that existing cluster
+  (``dask scheduler`` / ``dask worker tcp://host:8786``) through a
+  :class:`distributed.Client`; the cluster is left running, the run's
+  unfinished tasks are cancelled when it ends early. Its workers need the
+  package importable (installed) and read access to the cache path as the
+  tasks name it.
+
+The numbers do not depend on where a task runs: each chunk's values are
+computed from its own rows with a fixed number of threads (the task function
+pins them, see ``_chunks``), so a Dask run gives the serial run's numbers bit
+for bit. ``on_result(i, result)`` is called in the parent as each task
+finishes, in completion order (the journal's ``put``).
+
+Failures are one line (:class:`DaskBackendError`, a ``ValueError`` so that
+the command line prints it without a traceback and exits with status 2): a
+scheduler that cannot be reached names ``--scheduler`` and the address; a
+task that raises names its chunk (index and bounds) and the error; a worker
+that dies on a chunk (killed, out of memory) names the chunk too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+
+__all__ = ["DaskBackendError", "dask_map", "DEFAULT_WORKERS", "CONNECT_TIMEOUT"]
+
+#: Worker processes of the LocalCluster started when no ``--scheduler`` is given.
+DEFAULT_WORKERS = 2
+#: Seconds to wait for ``--scheduler`` to answer before giving up (one line).
+CONNECT_TIMEOUT = 10.0
+
+
+class DaskBackendError(ValueError):
+    """A Dask run that failed: printed by the command line as one line (exit 2)."""
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+def describe_task(i: int, n: int, task) -> str:
+    """``chunk 3 of 12 [4096, 6144)`` when the task carries bounds, ``chunk 3 of 12`` otherwise.
+
+    Bounds are looked up as ``task.start``/``task.stop``, ``task["start"]``/
+    ``task["stop"]``, ``task.bounds`` / ``task["bounds"]``, or a leading
+    ``(start, stop)`` pair of a tuple task.
+    """
+    bounds = None
+    get = task.get if isinstance(task, dict) else (lambda k, d=None: getattr(task, k, d))
+    with contextlib.suppress(Exception):
+        if get("start") is not None and get("stop") is not None:
+            bounds = (get("start"), get("stop"))
+        elif get("bounds") is not None:
+            bounds = tuple(get("bounds"))[:2]
+        elif isinstance(task, tuple):
+            for item in task:
+                if (isinstance(item, tuple) and len(item) == 2
+                        and all(isinstance(v, int) and not isinstance(v, bool) for v in item)):
+                    bounds = item
+                    break
+    where = f"chunk {i + 1} of {n}"
+    if bounds is not None:
+        where += f" [{int(bounds[0])}, {int(bounds[1])})"
+    return where
+
+
+def _probe(address: str, timeout: float) -> None:
+    """Open and close one connection to ``address`` (raises what the comm layer raises)."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def once():
+        comm = await connect(address, timeout=timeout)
+        await comm.close()
+
+    asyncio.run(once())
+
+
+def _connect(scheduler: str, timeout: float):
+    """A Client of the cluster at ``scheduler``; one line naming ``--scheduler`` when it cannot be reached.
+
+    The address is probed with one plain connection first: a Client whose
+    constructor failed would still try to close itself at garbage collection
+    and print a traceback.
+    """
+    from distributed import Client
+
+    address = str(scheduler).strip()
+    if not address:
+        raise DaskBackendError("`--scheduler`: empty address (expected e.g. tcp://host:8786)")
+    try:
+        _probe(address, timeout)
+    except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, ValueError (bad address), ...
+        reason = _one_line(exc) or type(exc).__name__
+        raise DaskBackendError(f"`--scheduler`: cannot reach the Dask scheduler at {address} "
+                               f"({type(exc).__name__}: {reason})") from None
+    return Client(address, timeout=timeout, set_as_default=False)
+
+
+@contextlib.contextmanager
+def _client(scheduler, n_workers, timeout):
+    """The run's Client: of ``scheduler``, or of a LocalCluster started here and always closed."""
+    if scheduler is not None:
+        client = _connect(scheduler, timeout)
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    from distributed import Client, LocalCluster
+
+    n = DEFAULT_WORKERS if n_workers is None else int(n_workers)
+    if n < 1:
+        raise DaskBackendError(f"`n_workers` must be >= 1; found {n_workers!r}")
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.CRITICAL, host="127.0.0.1")
+    try:
+        client = Client(cluster, set_as_default=False)
+        try:
+            yield client
+        finally:
+            client.close()
+    finally:
+        cluster.close()
+
+
+def _hint(exc) -> str:
+    """What a worker needs, when the error says it lacks it."""
+    if isinstance(exc, ModuleNotFoundError):
+        return " (Dask workers need the qmsr-oracle package installed)"
+    if isinstance(exc, (FileNotFoundError, PermissionError)):
+        return " (Dask workers need read access to the cache path)"
+    return ""
+
+
+def dask_map(fn, tasks, *, scheduler=None, n_workers=None, on_result=None, connect_timeout=CONNECT_TIMEOUT,
+             describe=None) -> list:
+    """``[fn(t) for t in tasks]`` as tasks of a Dask distributed cluster; results in task order.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level (picklable) function of one task.
+    tasks : iterable
+        Small picklable tasks (cache path, chunk bounds, options).
+    scheduler : str or None
+        Address of an existing scheduler (``tcp://host:8786``); None starts a
+        LocalCluster of ``n_workers`` processes (default 2), one thread each,
+        closed afterwards (also on error or Ctrl-C).
+    on_result : callable or None
+        ``on_result(i, result)``, called in the parent as task ``i`` finishes
+        (completion order).
+    connect_timeout : float
+        Seconds to wait for ``scheduler``.
+    describe : callable or None
+        ``describe(i, n, task) -> str`` naming a chunk in errors (default
+        :func:`describe_task`).
+
+    Raises
+    ------
+    DaskBackendError
+        One line: the scheduler cannot be reached, a task raised (its chunk
+        and the error are named; the other tasks are cancelled), or a worker
+        died running a chunk.
+    """
+    tasks = list(tasks)
+    if not tasks:
+        return []
+    describe = describe_task if describe is None else describe
+    n = len(tasks)
+    from distributed import as_completed
+
+    results = [None] * n
+    with _client(scheduler, n_workers, connect_timeout) as client:
+        futures = client.map(fn, tasks, pure=False)
+        pending = {f.key: (i, f) for i, f in enumerate(futures)}
+        done = as_completed(futures, loop=client.loop)
+        del futures  # a finished task's result is dropped from the cluster once collected here
+        try:
+            for fut in done:
+                i, _ = pending.pop(fut.key)
+                if fut.status != "finished":
+                    _raise_failed(fut, describe(i, n, tasks[i]))
+                results[i] = fut.result()
+                del fut
+                if on_result is not None:
+                    on_result(i, results[i])
+        finally:
+            # on success nothing is left; on error or Ctrl-C the rest is cancelled before the client closes
+            if pending:
+                with contextlib.suppress(Exception):
+                    client.cancel([f for _, f in pending.values()])
+    return results
+
+
+def _raise_failed(fut, where: str):
+    from distributed import KilledWorker
+
+    exc = fut.exception()
+    if isinstance(exc, KilledWorker):
+        raise DaskBackendError(f"{where}: the Dask worker running it died (killed or out of memory); "
+                               f"{_one_line(exc)}") from None
+    if exc is None:  # cancelled, e.g. by a scheduler that went away
+        raise DaskBackendError(f"{where}: the Dask task was {fut.status} (scheduler or workers gone?)")
+    msg = _one_line(exc) or "(no message)"
+    raise DaskBackendError(f"{where} failed on a Dask worker: {type(exc).__name__}: {msg}{_hint(exc)}") from None
