@@ -1,0 +1,137 @@
+"""Chunked execution: fixed chunks, run in-process, by joblib (loky) or on Dask (issue 12 §3, §5).
+
+A long command (``reduce``, ``solve``, the analyses) cuts its images or
+samples into chunks whose boundaries depend on ``--chunk-size`` alone
+(:func:`plan_chunks`), never on ``--jobs`` or the backend, and runs one
+small picklable task per chunk (:func:`map_chunks`): a task names the file
+and the rows it covers, and its worker reads them from the HDF5 file
+itself. Each task runs with a fixed number of threads (one torch thread,
+BLAS pinned to one thread with threadpoolctl), and every value a task
+computes depends on its own rows only, so the results are the same, bit for
+bit, for ``--jobs 1``, ``--jobs N`` and ``--backend dask``.
+
+``journal`` (:class:`qmsr_oracle._journal.Journal`, or any object with
+``get(i)`` and ``put(i, result)``) lets a killed run resume: finished tasks
+are taken from it and not run again, and each new result is handed to it in
+the parent as soon as its task finishes (in any order).
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+
+__all__ = ["DEFAULT_CHUNK_SIZE", "BACKENDS", "plan_chunks", "map_chunks", "run_pinned"]
+
+#: ``--chunk-size`` when none is given: images per chunk for ``reduce``, samples per chunk for the solvers.
+DEFAULT_CHUNK_SIZE = 512
+
+BACKENDS = ("loky", "dask")
+
+
+def plan_chunks(n: int, chunk_size: int) -> list[tuple[int, int]]:
+    """Fixed ``[start, stop)`` boundaries covering ``range(n)`` in chunks of ``chunk_size`` (the last may be short).
+
+    >>> plan_chunks(5, 2)
+    [(0, 2), (2, 4), (4, 5)]
+    >>> plan_chunks(0, 3)
+    []
+    """
+    n, chunk_size = int(n), int(chunk_size)
+    if n < 0:
+        raise ValueError(f"cannot plan chunks over {n} rows")
+    if chunk_size < 1:
+        raise ValueError(f"`--chunk-size` must be an integer >= 1; found {chunk_size}")
+    return [(s, min(s + chunk_size, n)) for s in range(0, n, chunk_size)]
+
+
+def run_pinned(fn, task):
+    """``fn(task)`` with one torch thread (if torch is loaded) and one BLAS/OpenMP thread, restored afterwards."""
+    from threadpoolctl import threadpool_limits
+
+    torch = sys.modules.get("torch")
+    threads = torch.get_num_threads() if torch is not None else None
+    try:
+        if torch is not None:
+            torch.set_num_threads(1)
+        with threadpool_limits(limits=1):
+            return fn(task)
+    finally:
+        if torch is not None and threads is not None:
+            torch.set_num_threads(threads)
+
+
+def _indexed(fn, i, task):
+    return i, run_pinned(fn, task)
+
+
+def map_chunks(fn, tasks, *, jobs: int = 1, backend: str = "loky", scheduler=None, journal=None,
+               progress: bool = False, label: str = "") -> list:
+    """``[fn(t) for t in tasks]``, in task order, run by ``jobs`` workers of ``backend``.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level (picklable) function of one task.
+    tasks : sequence
+        Small picklable tasks (file paths, row bounds, options).
+    jobs : int
+        ``1``: in this process; more: ``joblib.Parallel(n_jobs=jobs,
+        backend="loky")``, or Dask workers (``backend="dask"``, ``jobs``
+        local workers when no ``scheduler`` is given).
+    backend : {"loky", "dask"}
+    scheduler : str or None
+        Dask only: address of an existing scheduler (``tcp://host:8786``).
+    journal : object with ``get(i)`` and ``put(i, result)``, or None
+        Tasks it already holds are not run; every new result is ``put`` in
+        this process as its task finishes.
+    progress : bool
+        A bar (tasks, with rate and ETA) on stderr.
+    """
+    tasks = list(tasks)
+    if backend not in BACKENDS:
+        raise ValueError(f"`--backend` must be one of {', '.join(BACKENDS)}; found `{backend}`")
+    if scheduler is not None and backend != "dask":
+        raise ValueError("`--scheduler` needs `--backend dask`")
+    jobs = max(1, int(jobs))
+    results: list = [None] * len(tasks)
+    todo = []
+    for i in range(len(tasks)):
+        got = journal.get(i) if journal is not None else None
+        if got is None:
+            todo.append(i)
+        else:
+            results[i] = got
+    from qmsr_oracle._progress import progress_bar
+
+    bar = progress_bar(total=len(tasks), desc=label or "chunks", unit="chunk", enable=progress)
+    bar.update(len(tasks) - len(todo))
+
+    def finished(i, result):
+        if journal is not None:
+            journal.put(i, result)
+        results[i] = result
+        bar.update(1)
+
+    try:
+        if not todo:
+            pass
+        elif backend == "dask":
+            from qmsr_oracle._dask_backend import dask_map
+
+            pinned = functools.partial(run_pinned, fn)
+            dask_map(pinned, [tasks[i] for i in todo], scheduler=scheduler,
+                     n_workers=jobs if scheduler is None else None,
+                     on_result=lambda j, r: finished(todo[j], r))
+        elif jobs == 1 or len(todo) == 1:
+            for i in todo:
+                finished(i, run_pinned(fn, tasks[i]))
+        else:
+            from joblib import Parallel, delayed
+
+            par = Parallel(n_jobs=min(jobs, len(todo)), backend="loky", return_as="generator_unordered")
+            for i, result in par(delayed(_indexed)(fn, i, tasks[i]) for i in todo):
+                finished(i, result)
+    finally:
+        bar.close()
+    return results
