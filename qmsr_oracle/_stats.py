@@ -49,9 +49,7 @@ import hashlib
 import os
 import pathlib
 import sys
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import h5py
@@ -59,7 +57,6 @@ import numpy as np
 
 from qmsr_oracle._ragged import ragged_rows
 from qmsr_oracle.cache import CacheError, open_cache
-from qmsr_oracle._progress import progress_bar
 from solvers.rowsum import row_dots
 
 __all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats", "unit_rows",
@@ -361,9 +358,70 @@ def _read_images(cache, images: np.ndarray):
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
+def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates: int = 4096):
+    """Gram of the candidates of ``images`` and dots of ``samples``, read from ``cache`` (one chunk).
+
+    ``images`` are sorted cache rows; ``samples`` are cache sample rows whose
+    images are among them, in any order. Returns ``(gram [n_cand, K+1, K+1],
+    a [n_pairs, K+1], read_seconds)``: the candidates of ``images`` in
+    order, and the pairs of ``samples`` concatenated in the order given.
+    Features are read and reduced ``max_candidates`` rows at a time (the
+    memory bound); every value depends on its own candidate and text only
+    (:func:`candidate_gram`, :func:`image_dots`), so any chunking of a
+    cache gives the same numbers, bit for bit.
+    """
+    images = np.asarray(images, dtype=np.int64)
+    samples = np.asarray(samples, dtype=np.int64)
+    K1 = cache.K + 1
+    cand_rows, cand_off = ragged_rows(cache.candidate_offsets, images)
+    pair_count = cache.iou_offsets[samples + 1] - cache.iou_offsets[samples]
+    pair_off = np.zeros(samples.size + 1, dtype=np.int64)
+    np.cumsum(pair_count, out=pair_off[1:])
+    gram = np.empty((cand_rows.size, K1, K1), dtype=np.float64)
+    a = np.empty((int(pair_off[-1]), K1), dtype=np.float64)
+    local = np.searchsorted(images, cache.sample_image[samples]).astype(np.int64)
+    query = cache.sample_query[samples]
+    by_image = np.argsort(local, kind="stable")
+    local_sorted = local[by_image]
+    t_read = 0.0
+    for j0, j1 in _image_chunks(cand_off, max_candidates):
+        c0, c1 = int(cand_off[j0]), int(cand_off[j1])
+        lo, hi = np.searchsorted(local_sorted, [j0, j1])
+        rows = by_image[lo:hi]  # positions in `samples` of this block's samples, sorted by image
+        queries = np.unique(query[rows])
+        t0 = time.perf_counter()
+        raw, experts = _read_images(cache, images[j0:j1])
+        text = cache.read_text(queries) if rows.size else None
+        t_read += time.perf_counter() - t0
+        gram[c0:c1], v, norm = candidate_gram(raw, experts)
+        del raw, experts
+        if rows.size:
+            text = unit_rows(text)
+            qpos = np.searchsorted(queries, query[rows])
+            imgs = local[rows]
+            # one product per image with all its queries
+            cuts = np.flatnonzero(np.diff(imgs)) + 1
+            for grp in np.split(np.arange(rows.size), cuts):
+                img = imgs[grp[0]]
+                r0, r1 = cand_off[img] - c0, cand_off[img + 1] - c0
+                dots = image_dots(v, norm, r0, r1, text[qpos[grp]])
+                for j, s in enumerate(rows[grp]):
+                    a[pair_off[s]:pair_off[s + 1]] = dots[:, :, j]
+    return gram, a, t_read
+
+
+def _reduce_task(task: dict) -> dict:
+    """One chunk of :func:`reduce_cache` in a worker: reads its own images from the cache file."""
+    t0 = time.perf_counter()
+    with open_cache(task["path"]) as cache:  # opened per task: no file is held open between tasks
+        gram, a, t_read = _reduce_part(cache, task["images"], task["samples"], task["max_candidates"])
+    return {"gram": gram, "a": a, "read": t_read, "seconds": time.perf_counter() - t0}
+
+
 def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int = 1,
+                 chunk_size: int | None = None, backend: str = "loky", scheduler=None, journal=None,
                  progress: bool = False) -> Stats:
-    """Reduce a v1 cache to its sufficient statistics, streaming over images.
+    """Reduce a v1 cache to its sufficient statistics, chunk by chunk of images.
 
     Parameters
     ----------
@@ -376,10 +434,15 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         that subset (``Stats.scope``), with the same numbers, bit for bit,
         as the full reduction's rows of it.
     max_candidates : int
-        Memory bound: feature rows (in float64) reduced at a time.
-    n_jobs : int
-        Threads reducing chunks in parallel (reads are serialised); each
-        chunk fills its own rows, so the result does not depend on it.
+        Memory bound: feature rows (in float64) reduced at a time in a worker.
+    n_jobs, chunk_size, backend, scheduler, journal
+        The chunks (:func:`qmsr_oracle._chunks.plan_chunks`: ``chunk_size``
+        images each, default ``DEFAULT_CHUNK_SIZE``) and how they run
+        (:func:`qmsr_oracle._chunks.map_chunks`: ``n_jobs`` loky workers or
+        Dask; each worker reads its images from the file itself). The
+        numbers depend on none of them. ``journal``: a
+        :class:`qmsr_oracle._journal.Journal`, opened here with the run's
+        manifest (cache identity, split, chunk plan).
 
     An image shared by several queries is reduced once (its Gram), and its
     dot products with all its queries' texts come from one product. Every
@@ -387,7 +450,11 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
     in a fixed order (:func:`candidate_gram`, :func:`image_dots`), so a
     subset's numbers equal the full reduction's.
     """
+    from qmsr_oracle._chunks import DEFAULT_CHUNK_SIZE, map_chunks, plan_chunks
+
     split = _split_iv(split)
+    chunk_size = DEFAULT_CHUNK_SIZE if chunk_size is None else int(chunk_size)
+    path = pathlib.Path(path)
     with open_cache(path) as cache:
         identity = cache_identity(path)
         K = cache.K
@@ -400,51 +467,30 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
             if samples.size == 0:
                 raise ValueError(f"`--split`: split '{split}' has no samples in {path}")
             sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples)
-        query = cache.sample_query[samples]
-        gram = np.empty((sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
-        a = np.empty((sub.pair_rows.shape[0], K + 1), dtype=np.float64)
+        plan = plan_chunks(sub.images.size, chunk_size)
+        if journal is not None:
+            journal.open({"command": "reduce", "cache": str(path.resolve()), "cache_identity": identity,
+                          "split": split, "chunk_size": chunk_size, "max_candidates": int(max_candidates),
+                          "n_tasks": len(plan), "plan": plan})
         by_image = np.argsort(sub.sample_image, kind="stable")
         image_sorted = sub.sample_image[by_image]
-        chunks = list(_image_chunks(sub.cand_offsets, max_candidates))
-        bar = progress_bar(total=int(sub.cand_offsets[-1]), desc="reduce", unit="cand", enable=progress)
-        t_start = time.perf_counter()
-        read_lock = threading.Lock()
-
-        def reduce_chunk(bounds):
-            j0, j1 = bounds
-            c0, c1 = int(sub.cand_offsets[j0]), int(sub.cand_offsets[j1])
-            t0 = time.perf_counter()
+        tasks, chunk_rows = [], []
+        for j0, j1 in plan:
             lo, hi = np.searchsorted(image_sorted, [j0, j1])
-            rows = by_image[lo:hi]  # this chunk's samples (rows of the subset), sorted by image
-            queries = np.unique(query[rows])
-            with read_lock:  # HDF5 reads are serialised; the arithmetic below runs in parallel
-                raw, experts = _read_images(cache, sub.images[j0:j1])
-                text = cache.read_text(queries) if rows.size else None
-            t_read = time.perf_counter() - t0
-            gram[c0:c1], v, norm = candidate_gram(raw, experts)
-            del raw, experts
-            if rows.size:
-                text = unit_rows(text)
-                qpos = np.searchsorted(queries, query[rows])
-                images = sub.sample_image[rows]
-                # one product per image with all its queries
-                cuts = np.flatnonzero(np.diff(images)) + 1
-                for grp in np.split(np.arange(rows.size), cuts):
-                    img = images[grp[0]]
-                    r0 = sub.cand_offsets[img] - c0
-                    r1 = sub.cand_offsets[img + 1] - c0
-                    dots = image_dots(v, norm, r0, r1, text[qpos[grp]])
-                    for j, s in enumerate(rows[grp]):
-                        a[sub.iou_offsets[s]:sub.iou_offsets[s + 1]] = dots[:, :, j]
-            return c1 - c0, t_read
-
-        t_read = 0.0
-        with ThreadPoolExecutor(max_workers=max(1, int(n_jobs))) as pool:
-            # each chunk fills its own rows: the numbers do not depend on n_jobs
-            for n_done, t in pool.map(reduce_chunk, chunks):
-                t_read += t
-                bar.update(n_done)
-        bar.close()
+            rows = by_image[lo:hi]  # the chunk's samples (rows of the subset), sorted by image
+            chunk_rows.append(rows)
+            tasks.append({"path": str(path.resolve()), "images": sub.images[j0:j1], "samples": sub.samples[rows],
+                          "max_candidates": int(max_candidates)})
+        t_start = time.perf_counter()
+        results = map_chunks(_reduce_task, tasks, jobs=n_jobs, backend=backend, scheduler=scheduler,
+                             journal=journal, progress=progress, label="reduce")
+        gram = np.empty((sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
+        a = np.empty((sub.pair_rows.shape[0], K + 1), dtype=np.float64)
+        for (j0, j1), rows, res in zip(plan, chunk_rows, results):
+            gram[int(sub.cand_offsets[j0]):int(sub.cand_offsets[j1])] = res["gram"]
+            a[ragged_rows(sub.iou_offsets, rows)[0]] = res["a"]
+        t_read = float(sum(r["read"] for r in results))
+        t_work = float(sum(r["seconds"] for r in results))
         if split == "all":
             # every text row must be valid, also those no sample uses (the format's rule)
             unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
@@ -457,8 +503,9 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         else:
             index = _subset_index(sub, split, cache.sample_query, cache.iou, cache.split, cache.source,
                                   cache.query_labels, sub.samples, sub.images, sub.cand_rows)
-        return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=pathlib.Path(path).resolve(),
-                     timings={"read": t_read, "reduce": time.perf_counter() - t_start - t_read},
+        return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=path.resolve(),
+                     timings={"read": t_read, "reduce": max(0.0, t_work - t_read),
+                              "reduce_wall": time.perf_counter() - t_start},
                      cache_identity=identity, **index)
 
 
@@ -612,6 +659,38 @@ def _take_rows(ds, rows: np.ndarray, *, slab: int = 1 << 16) -> np.ndarray:
         out[i:j] = ds[lo:hi][rows[i:j] - lo]
         i = j
     return out
+
+
+def read_rows(path, rows, *, index_only: bool = False):
+    """The pairs of the sample rows ``rows`` of a statistics file: ``(G [pairs, K+1, K+1], a, iou, offsets)``.
+
+    Reads only the Gram and dot rows of those samples (a chunk's worker,
+    :mod:`qmsr_oracle._solve_chunks`); the values are those of
+    :func:`read_stats`, bit for bit. ``index_only``: a dict of the file's
+    ``experts``, ``split``, ``iou``, ``iou_offsets`` and ``sample_index``
+    (None when the file holds every sample in the cache's order).
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != STATS_FORMAT:
+                raise CacheError("not a qmsr-stats file", path=path, dataset="format")
+            iou_offsets, iou = f["samples/iou_offsets"][()], f["samples/iou"][()]
+            if index_only:
+                split = np.array([s.decode() if isinstance(s, bytes) else str(s) for s in f["samples/split"][()]],
+                                 dtype=object)
+                return {"experts": tuple(str(e) for e in f.attrs["experts"]), "split": split, "iou": iou,
+                        "iou_offsets": iou_offsets,
+                        "sample_index": f["samples/cache_index"][()] if "samples/cache_index" in f else None}
+            rows = np.asarray(rows, dtype=np.int64)
+            sub = _subset(f["images/candidate_offsets"][()], f["samples/image"][()], iou_offsets, rows)
+            gram, a = _take_rows(f["stats/gram"], sub.cand_rows), _take_rows(f["stats/a"], sub.pair_rows)
+    except CacheError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise CacheError(f"unreadable statistics file ({type(exc).__name__}: {exc})".replace("\n", " "), path=path) from None
+    counts = np.diff(sub.iou_offsets)
+    cand = np.repeat(sub.cand_offsets[sub.sample_image] - sub.iou_offsets[:-1], counts) + np.arange(sub.iou_offsets[-1])
+    return gram[cand], a, iou[sub.pair_rows], sub.iou_offsets
 
 
 def read_stats(path, *, split: str | None = None) -> Stats:

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from qmsr_oracle._ragged import ragged_rows
 from qmsr_oracle._progress import progress_bar
 from solvers.intervals import score_of
 from solvers.surrogate import solve_surrogate
 
-__all__ = ["run_surrogate"]
+__all__ = ["run_surrogate", "surrogate_groups", "group_seed", "solve_group", "GROUP"]
 
 GROUP = 512
 
@@ -31,36 +32,79 @@ def run_surrogate(space, G, a, iou, offsets, *, rng=None, progress=False, device
         torch.set_num_threads(threads)
 
 
+def surrogate_groups(counts: np.ndarray) -> list[np.ndarray]:
+    """The run's groups: positions of its samples sorted by candidate count, ``GROUP`` at a time.
+
+    Group ``g`` is solved with the seed ``SeedSequence(seed).spawn(n_groups)[g]``
+    (:func:`group_seed`): a sample's result depends on its group and the run's
+    seed only, so any chunking of whole groups gives the same numbers.
+    """
+    counts = np.asarray(counts)
+    order = np.argsort(counts, kind="stable")
+    return [order[s:s + GROUP] for s in range(0, counts.size, GROUP)]
+
+
+def group_seed(seed, g: int) -> np.random.SeedSequence:
+    """The seed of group ``g``: ``SeedSequence(seed).spawn(n)[g]`` for any ``n > g``."""
+    return np.random.SeedSequence(0 if seed is None else int(seed), spawn_key=(int(g),))
+
+
+def solve_group(space, G, a, iou, offsets, idx, seed_seq, *, device="cpu", **options) -> np.ndarray:
+    """Surrogate weights [rows of ``idx``'s samples, K] of one group (sample positions ``idx``, in its order).
+
+    Returns the weights of the pairs of ``idx``'s samples, concatenated in
+    the order of ``idx`` (unclipped, as the kernel returns them).
+    """
+    K1 = a.shape[1]
+    counts = np.diff(offsets)
+    c = int(counts[idx].max()) if idx.size else 0
+    if c == 0:
+        return np.zeros((0, K1 - 1))
+    b = idx.size
+    Gp = np.tile(np.eye(K1), (b, c, 1, 1))
+    ap = np.zeros((b, c, K1))
+    yp = np.zeros((b, c))
+    mask = np.zeros((b, c), dtype=bool)
+    for j, s in enumerate(idx):
+        r0, r1 = offsets[s], offsets[s + 1]
+        m = r1 - r0
+        Gp[j, :m], ap[j, :m], yp[j, :m], mask[j, :m] = G[r0:r1], a[r0:r1], iou[r0:r1], True
+    res = solve_surrogate(Gp, ap, yp, mask, space=space.kind,
+                          allowed=space.vertex_mask, rng=np.random.default_rng(seed_seq), device=device, **options)
+    return np.concatenate([res.solution[j, :counts[s]] for j, s in enumerate(idx)], axis=0)
+
+
 def _run(space, G, a, iou, offsets, *, rng, progress, device, **options):
     n = offsets.size - 1
     K1 = a.shape[1]
     counts = np.diff(offsets)
-    order = np.argsort(counts, kind="stable")
     weights = np.zeros((a.shape[0], K1 - 1))
-    seeds = np.random.SeedSequence(0 if rng is None else int(rng)).spawn(max(1, -(-n // GROUP)))
     bar = progress_bar(total=n, desc=f"surrogate {space.name}", unit="sample", enable=progress)
-    for g, start in enumerate(range(0, n, GROUP)):
-        idx = order[start:start + GROUP]
-        c = int(counts[idx].max()) if idx.size else 0
-        if c == 0:
-            bar.update(idx.size)
-            continue
-        b = idx.size
-        Gp = np.tile(np.eye(K1), (b, c, 1, 1))
-        ap = np.zeros((b, c, K1))
-        yp = np.zeros((b, c))
-        mask = np.zeros((b, c), dtype=bool)
-        for j, s in enumerate(idx):
-            r0, r1 = offsets[s], offsets[s + 1]
-            m = r1 - r0
-            Gp[j, :m], ap[j, :m], yp[j, :m], mask[j, :m] = G[r0:r1], a[r0:r1], iou[r0:r1], True
-        res = solve_surrogate(Gp, ap, yp, mask, space=space.kind,
-                              allowed=space.vertex_mask, rng=np.random.default_rng(seeds[g]), device=device, **options)
-        for j, s in enumerate(idx):
-            r0, r1 = offsets[s], offsets[s + 1]
-            weights[r0:r1] = res.solution[j, :r1 - r0]
-        bar.update(b)
+    for g, idx in enumerate(surrogate_groups(counts)):
+        w = solve_group(space, G, a, iou, offsets, idx, group_seed(rng, g), device=device, **options)
+        if w.shape[0]:
+            weights[ragged_rows(offsets, idx)[0]] = w
+        bar.update(idx.size)
     bar.close()
+    return _finish(G, a, weights, n)
+
+
+def run_surrogate_groups(space, G, a, iou, offsets, groups, seed, *, device="cpu", **options) -> np.ndarray:
+    """Weights [pairs, K] of the samples of ``groups`` (``[(g, positions)]``: groups of a run seeded ``seed``).
+
+    The numbers of those groups in :func:`run_surrogate` over the whole run,
+    bit for bit (each group is seeded by its index ``g`` in the run).
+    """
+    weights = np.zeros((a.shape[0], a.shape[1] - 1))
+    for g, idx in groups:
+        idx = np.asarray(idx, dtype=np.int64)
+        w = solve_group(space, G, a, iou, offsets, idx, group_seed(seed, g), device=device, **options)
+        if w.shape[0]:
+            weights[ragged_rows(offsets, idx)[0]] = w
+    return weights
+
+
+def _finish(G, a, weights, n):
     weights[weights < 0] = 0.0
     lam = np.concatenate([(1.0 - weights.sum(axis=1))[:, None], weights], axis=1)
     scores = score_of(G, a, lam)

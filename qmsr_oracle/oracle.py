@@ -57,7 +57,7 @@ from solvers.topk import separation_targets, solve_top_k_batch
 from solvers.intervals import STATUS_OPTIMAL, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_scores
 
-__all__ = ["OracleRun", "SOLVERS", "solve_space", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
+__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_arrays", "finish_run", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
 
 #: Separations below this may not survive re-scoring in floating point.
 SEPARATION_TOL = 1e-9
@@ -403,17 +403,34 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
     if tuple(space.experts) != tuple(stats.experts):
         raise ValueError("`space` was parsed against other experts than the statistics'")
     rows = stats.select(split) if samples is None else np.asarray(samples, dtype=np.int64)
+    used = "fixed" if space.kind == "fixed" else solver
+    split_name = split if samples is None else "custom"
+    if int(n_jobs) > 1:
+        # fixed chunks of samples, solved by n_jobs worker processes (the same numbers as below)
+        from qmsr_oracle._solve_chunks import solve_in_memory
+
+        return solve_in_memory(stats, rows, space, solver=used, split=split_name, k=k, jobs=int(n_jobs),
+                               progress=progress, rng=rng, **options)
     timings: dict = {}
     t0 = time.perf_counter()
     G, a, iou, offsets, cache_rows = _gather(stats, rows)
     _tick(timings, "gather", t0)
+    out = solve_arrays(space, used, G, a, iou, offsets, timings=timings, k=k, progress=progress, rng=rng, **options)
+    return finish_run(out, space=space, solver=used, split=split_name, rows=rows, iou=iou, offsets=offsets,
+                      timings=timings, options=options, k=k, cache_rows=cache_rows)
+
+
+def solve_arrays(space: Space, solver: str, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False,
+                 rng=None, **options) -> dict:
+    """The solver's per-pair and per-sample results for the gathered pairs of some samples (no summary)."""
     if space.kind == "fixed":
-        used = "fixed"
-        out = _solve_fixed(space, G, a, iou, offsets, timings=timings)
-    else:
-        used = solver
-        out = SOLVERS[solver](space, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs,
-                              progress=progress, rng=rng, **options)
+        return _solve_fixed(space, G, a, iou, offsets, timings=timings)
+    return SOLVERS[solver](space, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs,
+                           progress=progress, rng=rng, **options)
+
+
+def finish_run(out: dict, *, space, solver, split, rows, iou, offsets, timings, options, k, cache_rows) -> OracleRun:
+    """The :class:`OracleRun` of a solver's results ``out`` over the samples ``rows`` (metrics, status)."""
     t0 = time.perf_counter()
     ndcg = metrics.ndcg_at_k(out["scores"], iou, offsets, k=k)
     summary = metrics.evaluate(out["scores"], iou, offsets)
@@ -422,11 +439,11 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
     n_unc = int(out.get("n_uncertified", 0))
     certified = out.get("certified")
     n_bounded = int(np.sum(np.isfinite(ndcg) & ~certified)) if certified is not None else 0
-    if used != "exact":
+    if solver != "exact":
         status = "solved"
     else:
         status = "degenerate" if n_deg else "uncertified" if n_unc else "bounded" if n_bounded else "optimal"
-    return OracleRun(status=status, space=space, solver=used, split=split if samples is None else "custom",
+    return OracleRun(status=status, space=space, solver=solver, split=split,
                      samples=rows, pair_offsets=offsets, weights=out["weights"], scores=out["scores"], iou=iou,
                      ndcg=ndcg, bound=out["bound"], margin=out["margin"], summary=summary,
                      n_tight=out["n_tight"], n_degenerate=n_deg, timings=timings, options=dict(options, k=k),

@@ -1,0 +1,164 @@
+"""The journal of a long run: finished chunks kept beside the output, so that ``--resume`` continues it (issue 12 §5).
+
+A run writing ``OUT`` (a file or a report folder) keeps ``OUT.journal/``
+while it runs:
+
+* ``manifest.json``: what the run is (command, the input's path and
+  identity, :func:`qmsr_oracle._stats.cache_identity`, the options that
+  change its numbers, and the chunk plan);
+* ``chunk-NNNNNN.pkl``: the result of task N, written to a temporary name
+  and renamed (``os.replace``) once complete, so a chunk file is whole or
+  absent, whatever killed the run (SIGKILL, power loss).
+
+The final output is written atomically (:mod:`qmsr_oracle._atomic`) once
+every chunk is done, and the journal is removed after it. Without
+``--resume`` an existing journal is reported and the run refuses to start
+(one line); with ``--resume`` the journal must record the same manifest,
+else the run is refused (one line naming what differs); ``--resume`` with
+no journal starts afresh (a notice on stderr). A write error while
+journalling fails the run with one line and leaves the chunks already
+written usable by ``--resume``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import pickle
+import shutil
+import sys
+
+from qmsr_oracle._atomic import OutputError, _reason
+
+__all__ = ["Journal", "JournalError", "journal_path"]
+
+JOURNAL_VERSION = 1
+
+
+class JournalError(ValueError):
+    """A journal that does not belong to this run, or one found without ``--resume`` (one line, exit 2)."""
+
+
+def journal_path(out) -> pathlib.Path:
+    """``OUT.journal`` beside ``OUT``."""
+    out = pathlib.Path(out)
+    return out.with_name(out.name + ".journal")
+
+
+def _canonical(obj):
+    """``obj`` as JSON would give it back (tuples as lists, numpy scalars as numbers)."""
+    return json.loads(json.dumps(obj, sort_keys=True, default=_default))
+
+
+def _default(x):
+    import numpy as np
+
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, pathlib.Path):
+        return str(x)
+    raise TypeError(f"not JSON: {type(x).__name__}")
+
+
+class Journal:
+    """The journal of the run writing ``out``; ``get``/``put`` per task index (the hook of ``map_chunks``).
+
+    ``Journal(out, resume=...)`` checks at once, before any work, that a
+    journal found beside ``out`` may be used (``resume``); :meth:`open`
+    then records or compares the manifest.
+    """
+
+    def __init__(self, out, *, resume: bool, command: str = "qmsr-oracle"):
+        self.out = pathlib.Path(out)
+        self.path = journal_path(self.out)
+        self.resume = bool(resume)
+        self.command = command
+        self.manifest = None
+        self._done: set[int] = set()
+        if self.path.exists() and not self.resume:
+            raise JournalError(f"{self.path} holds the journal of an unfinished run writing {self.out}: pass "
+                               f"--resume to continue it, or remove {self.path} to start over")
+
+    # -- set-up
+
+    def open(self, manifest: dict) -> "Journal":
+        """Start the journal with ``manifest``, or check that the existing one records the same (``--resume``)."""
+        manifest = _canonical(dict(manifest, journal_version=JOURNAL_VERSION))
+        self.manifest = manifest
+        mfile = self.path / "manifest.json"
+        if self.path.exists():
+            try:
+                recorded = json.loads(mfile.read_text())
+            except (OSError, ValueError):
+                recorded = None
+            if recorded is None:
+                raise JournalError(f"`--resume`: {self.path} has no readable manifest.json; remove {self.path} "
+                                   "to start over")
+            if recorded != manifest:
+                keys = sorted(k for k in set(recorded) | set(manifest) if recorded.get(k) != manifest.get(k))
+                raise JournalError(f"`--resume`: the journal {self.path} belongs to another run (it differs in "
+                                   f"{', '.join(keys)}); rerun with the same inputs and options, or remove "
+                                   f"{self.path} to start over")
+            self._done = {int(p.name[6:12]) for p in self.path.glob("chunk-[0-9][0-9][0-9][0-9][0-9][0-9].pkl")}
+            print(f"{self.command}: resuming from {self.path} ({len(self._done)} of {manifest.get('n_tasks', '?')} "
+                  "chunks done)", file=sys.stderr)
+            return self
+        if self.resume:
+            print(f"{self.command}: no journal at {self.path}; starting afresh", file=sys.stderr)
+        try:
+            self.path.mkdir()
+            self._write_atomic(mfile, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+        except OSError as exc:
+            raise OutputError(f"journal {self.path}: cannot create it ({_reason(exc)})") from None
+        return self
+
+    # -- the map_chunks hook
+
+    def _chunk(self, i: int) -> pathlib.Path:
+        return self.path / f"chunk-{int(i):06d}.pkl"
+
+    def get(self, i: int):
+        """The journalled result of task ``i``, or None (not done, or unreadable: it is run again)."""
+        if int(i) not in self._done:
+            return None
+        try:
+            with open(self._chunk(i), "rb") as fh:
+                return pickle.load(fh)
+        except (OSError, EOFError, pickle.UnpicklingError, ValueError, AttributeError):
+            return None
+
+    def put(self, i: int, result) -> None:
+        """Record the result of task ``i`` (whole or not at all)."""
+        try:
+            self._write_atomic(self._chunk(i), pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
+        except OSError as exc:
+            raise OutputError(f"journal {self.path}: cannot write chunk {i} ({_reason(exc)}); the chunks written "
+                              "so far are kept: rerun the same command with --resume") from None
+        self._done.add(int(i))
+
+    @property
+    def n_done(self) -> int:
+        return len(self._done)
+
+    def remove(self) -> None:
+        """Delete the journal (after the output is complete)."""
+        shutil.rmtree(self.path, ignore_errors=True)
+
+    @staticmethod
+    def _write_atomic(path: pathlib.Path, data: bytes) -> None:
+        tmp = path.with_name(f".{path.name}.tmp")
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            raise

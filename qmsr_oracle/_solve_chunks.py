@@ -1,0 +1,252 @@
+"""The solvers over fixed chunks of samples (issue 12 §3, §5): ``solve --jobs N``, journalled and resumable.
+
+A chunk is a task naming its source and its sample rows; the worker reads
+those samples itself and solves them:
+
+* ``("stats", path)``: a statistics file; the worker reads its samples'
+  Gram and dot rows (``_stats.read_rows``);
+* ``("cache", path)``: a feature cache; the worker reduces its samples'
+  images itself (``_stats._reduce_part``), so reading, reducing and solving
+  all run in the workers;
+* ``("arrays", ...)``: statistics already in memory (the analyses, which
+  solve many subsets of one reduction): the chunk's arrays travel with the
+  task (joblib memory-maps large ones for its workers).
+
+Chunks: the exact solver and fixed spaces take ``chunk_size`` consecutive
+samples (each sample's result depends on its own pairs only, so any
+chunking gives the same numbers); the surrogate takes whole groups of its
+run (:func:`qmsr_oracle._surrogate_run.surrogate_groups`, sorted by
+candidate count, seeded by group index), ``max(1, chunk_size // GROUP)``
+groups per chunk, so its numbers are those of the unchunked run whatever
+``--jobs`` and ``--chunk-size``. Metrics and summaries are computed once,
+in the parent, over the assembled arrays (the same sums as ``--jobs 1``).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+
+import numpy as np
+
+from qmsr_oracle._ragged import ragged_rows
+
+__all__ = ["solve_task", "solve_chunked", "solve_in_memory", "resolve_source", "Source"]
+
+_PAIR = ("weights", "scores")
+_SAMPLE = ("bound", "margin", "degenerate", "certified")
+
+
+# ----------------------------------------------------------------------------
+# workers
+
+
+def _read_source(source, rows):
+    """``(G [pairs, K+1, K+1], a, iou, offsets)`` of the samples ``rows`` of ``source``."""
+    kind, what = source
+    if kind == "arrays":
+        return what["G"], what["a"], what["iou"], what["offsets"]
+    from qmsr_oracle import _stats
+
+    if kind == "stats":
+        return _stats.read_rows(what, rows)
+    from qmsr_oracle.cache import open_cache
+
+    with open_cache(what) as cache:
+        sub = _stats._subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, rows)
+        gram, a, _ = _stats._reduce_part(cache, sub.images, rows)
+        pair_rows = sub.pair_rows
+        offsets = sub.iou_offsets
+        counts = np.diff(offsets)
+        cand = np.repeat(sub.cand_offsets[sub.sample_image] - offsets[:-1], counts) + np.arange(offsets[-1])
+        return gram[cand], a, cache.iou[pair_rows], offsets
+
+
+def solve_task(task: dict) -> dict:
+    """Solve one chunk: read its samples from ``task["source"]`` and run its solver on them."""
+    from qmsr_oracle.oracle import solve_arrays
+
+    t0 = time.perf_counter()
+    G, a, iou, offsets = _read_source(task["source"], task["rows"])
+    timings = {"read": time.perf_counter() - t0}
+    space, solver = task["space"], task["solver"]
+    if solver == "surrogate" and space.kind != "fixed":
+        from qmsr_oracle._surrogate_run import _finish, run_surrogate_groups
+
+        t1 = time.perf_counter()
+        weights = run_surrogate_groups(space, G, a, iou, offsets, task["groups"], task["rng"], **task["options"])
+        out = _finish(G, a, weights, offsets.size - 1)
+        timings["search"] = time.perf_counter() - t1
+    else:
+        out = solve_arrays(space, solver, G, a, iou, offsets, timings=timings, k=task["k"], rng=task["rng"],
+                           **task["options"])
+    out = {key: out.get(key) for key in (*_PAIR, *_SAMPLE, "n_tight", "n_uncertified")}
+    out["timings"] = timings
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+# ----------------------------------------------------------------------------
+# the parent
+
+
+def _plan(space, solver, counts, chunk_size):
+    """``[(positions of the chunk's samples, groups or None)]``: the chunk plan over the run's samples."""
+    from qmsr_oracle._chunks import plan_chunks
+
+    n = counts.size
+    if solver == "surrogate" and space.kind != "fixed":
+        from qmsr_oracle._surrogate_run import GROUP, surrogate_groups
+
+        groups = surrogate_groups(counts)
+        plan = []
+        for g0, g1 in plan_chunks(len(groups), max(1, int(chunk_size) // GROUP)):
+            pos = np.sort(np.concatenate(groups[g0:g1]))
+            # each group as positions among the chunk's (sorted) samples, in the group's order
+            plan.append((pos, [(g, np.searchsorted(pos, groups[g])) for g in range(g0, g1)]))
+        return plan
+    return [(np.arange(s, e, dtype=np.int64), None) for s, e in plan_chunks(n, chunk_size)]
+
+
+def _assemble(plan, results, rows, pair_offsets, n_pairs, K):
+    """The per-pair and per-sample arrays of the whole run from its chunks' results."""
+    n = rows.size
+    out = {"weights": np.zeros((n_pairs, K)), "scores": np.zeros(n_pairs)}
+    first = results[0] if results else {}
+    for key in _SAMPLE:
+        if first.get(key) is not None:
+            out[key] = np.empty(n, dtype=np.asarray(first[key]).dtype)
+        else:
+            out[key] = np.zeros(n, dtype=bool) if key == "degenerate" else None
+    out["n_tight"] = 0
+    out["n_uncertified"] = 0
+    for (pos, _), res in zip(plan, results):
+        dest = ragged_rows(pair_offsets, pos)[0]
+        for key in _PAIR:
+            out[key][dest] = res[key]
+        for key in _SAMPLE:
+            if res.get(key) is not None and out[key] is not None:
+                out[key][pos] = res[key]
+        out["n_tight"] += int(res["n_tight"] or 0)
+        out["n_uncertified"] += int(res["n_uncertified"] or 0)
+    return out
+
+
+def solve_chunked(source, rows, space, *, solver, split, iou, iou_offsets, cache_rows, k=10, rng=None,
+                  chunk_size=None, jobs=1, backend="loky", scheduler=None, journal=None, manifest=None,
+                  progress=False, task_arrays=None, **options):
+    """Solve ``space`` on the samples ``rows`` of ``source`` in chunks; an :class:`~qmsr_oracle.oracle.OracleRun`.
+
+    ``iou`` and ``iou_offsets`` are the source's index (all its pairs);
+    ``cache_rows`` the cache's rows of ``rows``. ``journal`` is opened with
+    ``manifest`` plus the chunk plan. The result equals
+    :func:`qmsr_oracle.oracle.solve_space` on the same samples, bit for bit.
+    """
+    from qmsr_oracle._chunks import DEFAULT_CHUNK_SIZE, map_chunks
+    from qmsr_oracle.oracle import finish_run
+
+    chunk_size = DEFAULT_CHUNK_SIZE if chunk_size is None else int(chunk_size)
+    rows = np.asarray(rows, dtype=np.int64)
+    pair_rows, offsets = ragged_rows(iou_offsets, rows)
+    run_iou = np.asarray(iou)[pair_rows]
+    plan = _plan(space, solver, np.diff(offsets), chunk_size)
+    if journal is not None:
+        journal.open(dict(manifest or {}, solver=solver, space=space.label, k=int(k), rng=rng,
+                          chunk_size=chunk_size, n_tasks=len(plan),
+                          plan=[[int(p[0]), int(p[-1]), int(p.size)] if p.size else [] for p, _ in plan]))
+    tasks = []
+    for pos, groups in plan:
+        task = {"rows": rows[pos], "space": space, "solver": solver, "k": int(k), "rng": rng,
+                "groups": groups, "options": dict(options)}
+        task["source"] = source if task_arrays is None else task_arrays(pos)
+        tasks.append(task)
+    t0 = time.perf_counter()
+    results = map_chunks(solve_task, tasks, jobs=jobs, backend=backend, scheduler=scheduler, journal=journal,
+                         progress=progress, label=f"{solver} {space.name}")
+    out = _assemble(plan, results, rows, offsets, int(offsets[-1]), len(space.experts))
+    timings: dict = {}
+    for res in results:
+        for key, value in res["timings"].items():
+            timings[key] = timings.get(key, 0.0) + value
+    timings["chunks_wall"] = time.perf_counter() - t0
+    return finish_run(out, space=space, solver=solver, split=split, rows=rows, iou=run_iou, offsets=offsets,
+                      timings=timings, options=options, k=k, cache_rows=cache_rows)
+
+
+def solve_in_memory(stats, rows, space, *, solver, split, k=10, jobs=2, progress=False, rng=None,
+                    chunk_size=None, **options):
+    """:func:`solve_chunked` over statistics in memory (``solve_space(..., n_jobs > 1)``)."""
+    rows = np.asarray(rows, dtype=np.int64)
+    pair_rows, offsets = ragged_rows(stats.iou_offsets, rows)
+
+    def task_arrays(pos):
+        r, sub = ragged_rows(offsets, pos)
+        pr = pair_rows[r]
+        return ("arrays", {"G": stats.gram[stats.pair_candidate[pr]], "a": stats.a[pr], "iou": stats.iou[pr],
+                           "offsets": sub})
+
+    return solve_chunked(None, rows, space, solver=solver, split=split, iou=stats.iou, iou_offsets=stats.iou_offsets,
+                         cache_rows=stats.cache_samples(rows), k=k, rng=rng, chunk_size=chunk_size, jobs=jobs,
+                         progress=progress, task_arrays=task_arrays, **options)
+
+
+# ----------------------------------------------------------------------------
+# where a command's samples are read from
+
+
+class Source:
+    """What a ``solve`` reads: ``kind`` ("stats" or "cache"), ``path``, the split's ``rows`` and the index."""
+
+    def __init__(self, kind, path, rows, experts, iou, iou_offsets, cache_rows, cache_path, identity):
+        self.kind, self.path, self.rows, self.experts = kind, pathlib.Path(path), rows, tuple(experts)
+        self.iou, self.iou_offsets, self.cache_rows = iou, iou_offsets, cache_rows
+        self.cache_path, self.identity = cache_path, identity
+
+    @property
+    def task_source(self):
+        return (self.kind, str(self.path))
+
+    def manifest(self) -> dict:
+        return {"input": str(self.path.resolve()), "input_kind": self.kind, "input_identity": self.identity}
+
+
+def resolve_source(src, split: str, *, progress=False) -> Source:
+    """The file ``solve`` reads ``split`` from: a statistics file, the valid ``X.stats.h5`` beside a cache, or the cache.
+
+    The same choices as :func:`qmsr_oracle._stats.load_stats` (a stale
+    statistics file beside the cache is rebuilt first, with its notice).
+    """
+    from qmsr_oracle import _stats
+    from qmsr_oracle.cache import open_cache
+
+    src = pathlib.Path(src)
+    path = None
+    if _stats.file_format(src) == _stats.STATS_FORMAT:
+        _stats._refuse_stale(src)
+        path, cache_path = src, None
+    else:
+        sib = _stats.sibling_stats(src)
+        if sib.is_file():
+            scope = _stats._scope_of(sib) or "all"
+            if scope == "all" or scope == split:
+                if _stats.stale_reason(sib, src) is not None:
+                    _stats.load_stats(src, split=split, progress=progress)  # rebuilds it, with its notice
+                if _stats.stale_reason(sib, src) is None:
+                    path, cache_path = sib, src.resolve()
+    if path is not None:
+        head = _stats._header(path)
+        if not (head["split"] == "all" or head["split"] == split):
+            raise _stats._ScopeError(_stats._scope_refusal(head["split"], split, f"statistics file {path}"))
+        st = _stats.read_rows(path, None, index_only=True)
+        splits = st["split"]
+        rows = np.arange(splits.size, dtype=np.int64) if split == "all" else np.flatnonzero(splits == split)
+        rows = rows.astype(np.int64)
+        cache_rows = rows.copy() if st["sample_index"] is None else st["sample_index"][rows]
+        if cache_path is None:
+            cache_path = pathlib.Path(head["cache"]) if head["cache"] else None
+        return Source("stats", path, rows, st["experts"], st["iou"], st["iou_offsets"], cache_rows, cache_path,
+                      _stats.cache_identity(path))
+    with open_cache(src) as cache:
+        rows = (np.arange(cache.n_samples) if split == "all" else np.flatnonzero(cache.split == split)).astype(np.int64)
+        return Source("cache", src.resolve(), rows, cache.experts, cache.iou.copy(), cache.iou_offsets.copy(),
+                      rows.copy(), src.resolve(), _stats.cache_identity(src))
