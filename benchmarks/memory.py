@@ -14,9 +14,9 @@ page cache) on a slab of the first cache, and each reduction's sustained read
 rate is set against it: *needed* = the bytes of the features of the images S
 uses (what a reduction must read), *storage* = the bytes the process read from
 the block device (``/usr/bin/time``'s file-system inputs; less than needed
-where the file is in the page cache). ``--drop-cache`` evicts the cache file
-from the page cache (``posix_fadvise(DONTNEED)``, that file only) before each
-reduction, so every reduction reads from disk.
+where the file is in the page cache). ``--cold CACHE`` evicts that cache
+file from the page cache (``posix_fadvise(DONTNEED)``, that file only) before
+each of its reductions, so they read from disk.
 
 Memory is bounded by the chunk size when the peak RSS stays flat while time
 grows linearly with the samples: the report gives the peak RSS's range
@@ -25,7 +25,7 @@ with its largest relative residual. A warm-up process (``qmsr-oracle --help``)
 runs first so that the first timed run does not pay for a cold interpreter.
 
     python -m benchmarks.memory --cache /work/data/paper-test.h5 --cache /work/data/paper.h5 \\
-        --splits test,val,train,all --drop-cache [--solve-args "--jobs 2"] [--name memory]
+        --splits test,val,train,all --cold /work/data/paper.h5 [--solve-args "--jobs 2"] [--name memory]
 
 Writes ``benchmarks/results/NAME.json``, ``NAME.md`` (the printed report) and
 ``NAME.png`` (the curves: peak RSS and time against samples).
@@ -172,7 +172,8 @@ def main(argv=None) -> int:
     p.add_argument("--splits", default="test,val,train,all", help="splits to run where the cache has them")
     p.add_argument("--space", default="single")
     p.add_argument("--work-dir", default=None, help="where the statistics files go (default: a temporary folder)")
-    p.add_argument("--drop-cache", action="store_true", help="evict each cache file from the page cache first")
+    p.add_argument("--cold", action="append", default=[],
+                   help="a cache to evict from the page cache before each of its reductions (repeat)")
     p.add_argument("--reduce-args", default="", help="extra arguments of reduce (e.g. \"--jobs 2\")")
     p.add_argument("--solve-args", default="", help="extra arguments of solve")
     p.add_argument("--name", default="memory", help="results file stem (default memory)")
@@ -181,6 +182,7 @@ def main(argv=None) -> int:
     for c in caches:
         if not c.is_file():
             raise SystemExit(f"memory: `--cache` {c} is not a file")
+    cold = {pathlib.Path(c).resolve() for c in args.cold}
     wanted = [s.strip() for s in args.splits.split(",") if s.strip()]
     work = pathlib.Path(args.work_dir) if args.work_dir else pathlib.Path(tempfile.mkdtemp(prefix="qmsr-memory-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -198,7 +200,7 @@ def main(argv=None) -> int:
                 continue
             info = sizes[split]
             stats_path = work / f"{name}-{split}.stats.h5"
-            if args.drop_cache:
+            if cache in cold:
                 drop_from_page_cache(cache)
             red = timed(_cli("reduce", "--cache", cache, "--split", split, "--out", stats_path,
                              *shlex.split(args.reduce_args)))
@@ -219,6 +221,13 @@ def main(argv=None) -> int:
                   f"{red['peak_rss_gb']:.2f} GB, solve {sol['seconds']:.1f} s {sol['peak_rss_gb']:.2f} GB",
                   file=sys.stderr, flush=True)
             stats_path.unlink(missing_ok=True)
+            _report(args, argv, caches, disk, load_start, runs, final=False)
+    _report(args, argv, caches, disk, load_start, runs, final=True)
+    return 0
+
+
+def _report(args, argv, caches, disk, load_start, runs, *, final) -> None:
+    """Write the results files (after every run, so that an interrupted benchmark keeps what it measured)."""
     rss = [max(r["reduce"]["peak_rss_gb"], r["solve"]["peak_rss_gb"]) for r in runs]
     fit = linear_fit([r["samples"] for r in runs], [r["reduce"]["seconds"] + r["solve"]["seconds"] for r in runs])
     report = {"command": "python -m benchmarks.memory " + shlex.join(argv if argv is not None else sys.argv[1:]),
@@ -250,9 +259,12 @@ def main(argv=None) -> int:
     RESULTS.mkdir(exist_ok=True)
     plot(runs, out_png)
     lines += ["", f"![peak RSS and time against samples]({out_png.name})"]
+    report["complete"] = final
+    if not final:
+        lines += ["", "(partial: the benchmark was still running)"]
     write_results(args.name, report, lines)
-    print("\n".join(lines))
-    return 0
+    if final:
+        print("\n".join(lines))
 
 
 if __name__ == "__main__":
