@@ -18,15 +18,45 @@ the parent as soon as its task finishes (in any order).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import sys
 
-__all__ = ["DEFAULT_CHUNK_SIZE", "BACKENDS", "plan_chunks", "map_chunks", "run_pinned"]
+__all__ = ["DEFAULT_CHUNK_SIZE", "BACKENDS", "plan_chunks", "map_chunks", "run_pinned", "settings", "current"]
 
 #: ``--chunk-size`` when none is given: images per chunk for ``reduce``, samples per chunk for the solvers.
 DEFAULT_CHUNK_SIZE = 512
 
 BACKENDS = ("loky", "dask")
+
+
+_SETTINGS = {"jobs": 1, "chunk_size": DEFAULT_CHUNK_SIZE, "backend": "loky", "scheduler": None, "journal": None}
+
+
+def current() -> dict:
+    """The chunk settings in force: ``jobs``, ``chunk_size``, ``backend``, ``scheduler``, ``journal``."""
+    return dict(_SETTINGS)
+
+
+@contextlib.contextmanager
+def settings(**kw):
+    """Set the defaults of :func:`map_chunks` and of the chunked solvers for a command (``None``: keep).
+
+    The command line wraps each command in it (``--jobs``, ``--chunk-size``,
+    ``--backend``, ``--scheduler``), so library code reached from a command
+    (the analyses' many solves) runs its chunks the same way without
+    passing the options down every call.
+    """
+    unknown = set(kw) - set(_SETTINGS)
+    if unknown:
+        raise TypeError(f"unknown chunk settings: {', '.join(sorted(unknown))}")
+    old = dict(_SETTINGS)
+    _SETTINGS.update({k: v for k, v in kw.items() if v is not None})
+    try:
+        yield current()
+    finally:
+        _SETTINGS.clear()
+        _SETTINGS.update(old)
 
 
 def plan_chunks(n: int, chunk_size: int) -> list[tuple[int, int]]:
@@ -65,7 +95,7 @@ def _indexed(fn, i, task):
     return i, run_pinned(fn, task)
 
 
-def map_chunks(fn, tasks, *, jobs: int = 1, backend: str = "loky", scheduler=None, journal=None,
+def map_chunks(fn, tasks, *, jobs: int | None = None, backend: str | None = None, scheduler=None, journal=None,
                progress: bool = False, label: str = "") -> list:
     """``[fn(t) for t in tasks]``, in task order, run by ``jobs`` workers of ``backend``.
 
@@ -75,11 +105,12 @@ def map_chunks(fn, tasks, *, jobs: int = 1, backend: str = "loky", scheduler=Non
         A module-level (picklable) function of one task.
     tasks : sequence
         Small picklable tasks (file paths, row bounds, options).
-    jobs : int
-        ``1``: in this process; more: ``joblib.Parallel(n_jobs=jobs,
+    jobs : int or None
+        None: the command's setting (:func:`settings`; 1 by default). ``1``: in this process; more: ``joblib.Parallel(n_jobs=jobs,
         backend="loky")``, or Dask workers (``backend="dask"``, ``jobs``
         local workers when no ``scheduler`` is given).
-    backend : {"loky", "dask"}
+    backend : {"loky", "dask"} or None
+        None: the command's setting (``"loky"`` by default).
     scheduler : str or None
         Dask only: address of an existing scheduler (``tcp://host:8786``).
     journal : object with ``get(i)`` and ``put(i, result)``, or None
@@ -89,6 +120,9 @@ def map_chunks(fn, tasks, *, jobs: int = 1, backend: str = "loky", scheduler=Non
         A bar (tasks, with rate and ETA) on stderr.
     """
     tasks = list(tasks)
+    jobs = _SETTINGS["jobs"] if jobs is None else jobs
+    backend = _SETTINGS["backend"] if backend is None else backend
+    scheduler = _SETTINGS["scheduler"] if scheduler is None and backend == "dask" else scheduler
     if backend not in BACKENDS:
         raise ValueError(f"`--backend` must be one of {', '.join(BACKENDS)}; found `{backend}`")
     if scheduler is not None and backend != "dask":

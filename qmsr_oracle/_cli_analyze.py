@@ -52,13 +52,53 @@ def _command() -> str:
     return "qmsr-oracle " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "qmsr-oracle analyze"
 
 
-def _emit(args, name: str, data: dict, md: str) -> None:
+def _journal(args, name: str):
+    """The journal of ``analyze NAME`` in ``--out`` (``DIR/NAME.journal/``; None without ``--out``), checked now."""
+    from qmsr_oracle.cli import UserError
+
+    out = _out_dir(args)
+    if out is None:
+        if getattr(args, "resume", False):
+            raise UserError("`--resume` needs `--out`: the journal of a run is kept beside its output")
+        return None
+    from qmsr_oracle._journal import Journal
+
+    return Journal(out / name, resume=getattr(args, "resume", False), command="qmsr-oracle")
+
+
+def _open_journal(journal, args, name: str, src, **options):
+    """Record (or, with ``--resume``, check) what this analysis is: input, its identity and the options."""
+    if journal is None:
+        return None
+    from qmsr_oracle._chunks import current
+    from qmsr_oracle._stats import cache_identity
+
+    journal.path.parent.mkdir(parents=True, exist_ok=True)
+    return journal.open({"command": f"analyze {name}", "input": str(pathlib.Path(src).resolve()),
+                         "input_identity": cache_identity(src), "split": args.split,
+                         "seed": getattr(args, "seed", None), "chunk_size": current()["chunk_size"], **options})
+
+
+def _journalled(journal):
+    """The chunk settings of an analysis: its solves are the steps of ``journal``."""
+    from qmsr_oracle._chunks import settings
+
+    return settings(journal=journal)
+
+
+def _emit(args, name: str, data: dict, md: str, journal=None) -> None:
+    from qmsr_oracle._atomic import atomic_output
+
     data = clean_json(data)
     out = _out_dir(args)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
-        (out / f"{name}.md").write_text(md)
+        with atomic_output(out / f"{name}.json") as tmp:
+            tmp.write_text(json.dumps(data, indent=2) + "\n")
+        with atomic_output(out / f"{name}.md") as tmp:
+            tmp.write_text(md)
+        if journal is not None:
+            journal.remove()
         print(f"written: {out / (name + '.json')}, {out / (name + '.md')}", file=sys.stderr)
     if args.json:
         print(json.dumps(data))
@@ -91,16 +131,19 @@ def removal_markdown(data: dict, *, experts, command: str) -> str:
 def cmd_removal(args) -> int:
     from qmsr_oracle.analyses.removal import expert_removal
 
-    _out_dir(args)
+    journal = _journal(args, "removal")
     src, stats = _load(args)
+    _open_journal(journal, args, "removal", src, solver=args.solver, experts=args.experts, reuse=not args.no_reuse)
     t0 = time.perf_counter()
-    curves = expert_removal(stats, solver=args.solver, split=args.split, experts=args.experts,
-                            reuse=not args.no_reuse, n_jobs=args.jobs, rng=args.seed, progress=_bars(args))
+    with _journalled(journal):
+        curves = expert_removal(stats, solver=args.solver, split=args.split, experts=args.experts,
+                                reuse=not args.no_reuse, n_jobs=args.jobs, rng=args.seed, progress=_bars(args))
     data = curves["unrestricted"].as_dict()
     data["single"] = curves["single"].as_dict()
     data.update(solver=args.solver, split=args.split, experts=list(curves["unrestricted"].players),
                 seconds_total=time.perf_counter() - t0, cache=str(src))
-    _emit(args, "removal", data, removal_markdown(data, experts=curves["unrestricted"].players, command=_command()))
+    _emit(args, "removal", data, removal_markdown(data, experts=curves["unrestricted"].players, command=_command()),
+          journal)
     return 0
 
 
@@ -126,15 +169,23 @@ def shapley_markdown(data: dict, *, command: str) -> str:
 def cmd_shapley(args) -> int:
     from qmsr_oracle.analyses.shapley import expert_shapley
 
-    _out_dir(args)
+    from qmsr_oracle.cli import UserError
+
+    if args.resume and args.method != "exact" and args.permutations is None:
+        raise UserError("`--resume`: a Shapley run bounded by --budget is not reproducible (how far it gets depends "
+                        "on time); give --permutations N or --method exact to journal it")
+    journal = _journal(args, "shapley") if (args.method == "exact" or args.permutations is not None) else None
     src, stats = _load(args)
-    res = expert_shapley(stats, space=args.space, solver=args.solver, split=args.split, experts=args.experts,
-                         method=args.method, budget=args.budget, n_permutations=args.permutations, seed=args.seed,
-                         reuse=not args.no_reuse, n_jobs=args.jobs, progress=_bars(args),
-                         log=lambda line: print(line, file=sys.stderr))
+    _open_journal(journal, args, "shapley", src, solver=args.solver, experts=args.experts, space=args.space,
+                  method=args.method, permutations=args.permutations, reuse=not args.no_reuse)
+    with _journalled(journal):
+        res = expert_shapley(stats, space=args.space, solver=args.solver, split=args.split, experts=args.experts,
+                             method=args.method, budget=args.budget, n_permutations=args.permutations, seed=args.seed,
+                             reuse=not args.no_reuse, n_jobs=args.jobs, progress=_bars(args),
+                             log=lambda line: print(line, file=sys.stderr))
     data = res.as_dict()
     data.update(space=args.space, solver=args.solver, split=args.split, budget=args.budget, cache=str(src))
-    _emit(args, "shapley", data, shapley_markdown(data, command=_command()))
+    _emit(args, "shapley", data, shapley_markdown(data, command=_command()), journal)
     return 0
 
 
@@ -159,6 +210,12 @@ def cmd_complementarity(args) -> int:
     from qmsr_oracle.targets import read_targets, targets_of_run
 
     _out_dir(args)
+    journal = _journal(args, "complementarity") if args.targets is None else None
+    if args.targets is not None and args.resume:
+        from qmsr_oracle.cli import UserError
+
+        raise UserError("`--resume` applies to complementarity with --solver (it solves first); with --targets "
+                        "there is nothing long to resume")
     targets = None if args.targets is None else read_targets(args.targets)
     # a targets file's samples are those of its split (every sample where it names none of them)
     split = args.split if targets is None else targets.attrs.get("split")
@@ -167,12 +224,14 @@ def cmd_complementarity(args) -> int:
         from qmsr_oracle.oracle import solve_space
         from qmsr_oracle.spaces import parse_space
 
-        run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=args.solver, split=args.split,
-                          n_jobs=args.jobs, rng=args.seed, progress=_bars(args))
+        _open_journal(journal, args, "complementarity", src, solver=args.solver)
+        with _journalled(journal):
+            run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=args.solver,
+                              split=args.split, n_jobs=args.jobs, rng=args.seed, progress=_bars(args))
         targets = targets_of_run(run)
     data = complementarity(stats, targets, min_weight=args.min_weight)
     data.update(targets=args.targets, cache=str(src))
-    _emit(args, "complementarity", data, complementarity_markdown(data, command=_command()))
+    _emit(args, "complementarity", data, complementarity_markdown(data, command=_command()), journal)
     return 0
 
 
@@ -201,7 +260,7 @@ def cmd_report_all(args, src, out_dir) -> int:
 def add_analyze_parser(sub, parser) -> None:
     """Add the ``analyze`` subcommand and its three analyses to ``sub`` (``parser``: ``cli``'s factory)."""
     from qmsr_oracle.oracle import SOLVERS  # the registry: choices never go stale
-    from qmsr_oracle.cli import _HelpFormatter, _JOBS, _SEED
+    from qmsr_oracle.cli import _HelpFormatter, _SEED, add_chunk_options
 
     p = parser("analyze", "analyses of the action space: removal, shapley, complementarity",
                "Which experts the oracle needs, and together (paper Sec. IV-E). Each analysis prints a table "
@@ -220,7 +279,7 @@ def add_analyze_parser(sub, parser) -> None:
         q.add_argument("--split", default="test", choices=SPLITS, help="samples to analyse")
         q.add_argument("--out", help="folder for <analysis>.json and <analysis>.md (default: none written)")
         q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table")
-        q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
+        add_chunk_options(q)
         q.add_argument("--seed", type=_SEED, default=0, help="seed of the surrogate (and of Shapley's sampling)")
         q.add_argument("--quiet", action="store_true", help="no progress bars")
 

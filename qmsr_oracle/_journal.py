@@ -77,7 +77,8 @@ class Journal:
         self.resume = bool(resume)
         self.command = command
         self.manifest = None
-        self._done: set[int] = set()
+        self._done: set[str] = set()
+        self._parts = 0
         if self.path.exists() and not self.resume:
             raise JournalError(f"{self.path} holds the journal of an unfinished run writing {self.out}: pass "
                                f"--resume to continue it, or remove {self.path} to start over")
@@ -102,9 +103,11 @@ class Journal:
                 raise JournalError(f"`--resume`: the journal {self.path} belongs to another run (it differs in "
                                    f"{', '.join(keys)}); rerun with the same inputs and options, or remove "
                                    f"{self.path} to start over")
-            self._done = {int(p.name[6:12]) for p in self.path.glob("chunk-[0-9][0-9][0-9][0-9][0-9][0-9].pkl")}
-            print(f"{self.command}: resuming from {self.path} ({len(self._done)} of {manifest.get('n_tasks', '?')} "
-                  "chunks done)", file=sys.stderr)
+            self._done = {p.name for p in self.path.iterdir() if p.name.endswith((".pkl", ".json")) and not p.name.startswith(".")}
+            total = manifest.get("n_tasks")
+            n_chunks = sum(name.startswith("chunk-") for name in self._done)
+            print(f"{self.command}: resuming from {self.path} ({n_chunks}"
+                  + (f" of {total}" if total is not None else "") + " chunks done)", file=sys.stderr)
             return self
         if self.resume:
             print(f"{self.command}: no journal at {self.path}; starting afresh", file=sys.stderr)
@@ -117,27 +120,40 @@ class Journal:
 
     # -- the map_chunks hook
 
-    def _chunk(self, i: int) -> pathlib.Path:
-        return self.path / f"chunk-{int(i):06d}.pkl"
+    prefix = "chunk"
+
+    def _name(self, i: int) -> str:
+        return f"{self.prefix}-{int(i):06d}.pkl"
 
     def get(self, i: int):
         """The journalled result of task ``i``, or None (not done, or unreadable: it is run again)."""
-        if int(i) not in self._done:
+        return self._get(self._name(i))
+
+    def put(self, i: int, result) -> None:
+        """Record the result of task ``i`` (whole or not at all)."""
+        self._put(self._name(i), result, f"chunk {i}")
+
+    def _get(self, name: str):
+        if name not in self._done:
             return None
         try:
-            with open(self._chunk(i), "rb") as fh:
+            with open(self.path / name, "rb") as fh:
                 return pickle.load(fh)
         except (OSError, EOFError, pickle.UnpicklingError, ValueError, AttributeError):
             return None
 
-    def put(self, i: int, result) -> None:
-        """Record the result of task ``i`` (whole or not at all)."""
+    def _put(self, name: str, result, what: str) -> None:
         try:
-            self._write_atomic(self._chunk(i), pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
+            self._write_atomic(self.path / name, pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
         except OSError as exc:
-            raise OutputError(f"journal {self.path}: cannot write chunk {i} ({_reason(exc)}); the chunks written "
+            raise OutputError(f"journal {self.path}: cannot write {what} ({_reason(exc)}); the chunks written "
                               "so far are kept: rerun the same command with --resume") from None
-        self._done.add(int(i))
+        self._done.add(name)
+
+    def next_part(self) -> "JournalPart":
+        """The journal of the next chunked step of a run made of many (an analysis: one per solve, in order)."""
+        self._parts += 1
+        return JournalPart(self, self._parts - 1)
 
     @property
     def n_done(self) -> int:
@@ -162,3 +178,46 @@ class Journal:
             except OSError:
                 pass
             raise
+
+
+class JournalPart:
+    """Step ``n`` of a journalled run made of many chunked steps (the ``map_chunks`` hook for that step).
+
+    An analysis solves many subsets one after the other, always in the same
+    order for the same inputs; step ``n`` keeps its chunks as
+    ``chunk-NNNN-IIIIII.pkl`` and its own manifest (``part-NNNN.json``), which
+    ``--resume`` checks like the run's.
+    """
+
+    def __init__(self, journal: Journal, n: int):
+        self.journal, self.n = journal, int(n)
+
+    def _name(self, i: int) -> str:
+        return f"chunk-{self.n:04d}-{int(i):06d}.pkl"
+
+    def open(self, manifest: dict) -> "JournalPart":
+        j = self.journal
+        manifest = _canonical(manifest)
+        name = f"part-{self.n:04d}.json"
+        if name in j._done:
+            try:
+                recorded = json.loads((j.path / name).read_text())
+            except (OSError, ValueError):
+                recorded = None
+            if recorded != manifest:
+                raise JournalError(f"`--resume`: step {self.n} of the journal {j.path} belongs to another run; "
+                                   f"remove {j.path} to start over")
+            return self
+        try:
+            j._write_atomic(j.path / name, json.dumps(manifest, sort_keys=True).encode())
+        except OSError as exc:
+            raise OutputError(f"journal {j.path}: cannot write {name} ({_reason(exc)}); the chunks written "
+                              "so far are kept: rerun the same command with --resume") from None
+        j._done.add(name)
+        return self
+
+    def get(self, i: int):
+        return self.journal._get(self._name(i))
+
+    def put(self, i: int, result) -> None:
+        self.journal._put(self._name(i), result, f"chunk {i} of step {self.n}")

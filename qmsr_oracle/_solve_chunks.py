@@ -133,7 +133,7 @@ def _assemble(plan, results, rows, pair_offsets, n_pairs, K):
 
 
 def solve_chunked(source, rows, space, *, solver, split, iou, iou_offsets, cache_rows, k=10, rng=None,
-                  chunk_size=None, jobs=1, backend="loky", scheduler=None, journal=None, manifest=None,
+                  chunk_size=None, jobs=None, backend=None, scheduler=None, journal=None, manifest=None,
                   progress=False, task_arrays=None, **options):
     """Solve ``space`` on the samples ``rows`` of ``source`` in chunks; an :class:`~qmsr_oracle.oracle.OracleRun`.
 
@@ -142,10 +142,10 @@ def solve_chunked(source, rows, space, *, solver, split, iou, iou_offsets, cache
     ``manifest`` plus the chunk plan. The result equals
     :func:`qmsr_oracle.oracle.solve_space` on the same samples, bit for bit.
     """
-    from qmsr_oracle._chunks import DEFAULT_CHUNK_SIZE, map_chunks
+    from qmsr_oracle._chunks import current, map_chunks
     from qmsr_oracle.oracle import finish_run
 
-    chunk_size = DEFAULT_CHUNK_SIZE if chunk_size is None else int(chunk_size)
+    chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
     rows = np.asarray(rows, dtype=np.int64)
     pair_rows, offsets = ragged_rows(iou_offsets, rows)
     run_iou = np.asarray(iou)[pair_rows]
@@ -173,9 +173,17 @@ def solve_chunked(source, rows, space, *, solver, split, iou, iou_offsets, cache
                       timings=timings, options=options, k=k, cache_rows=cache_rows)
 
 
-def solve_in_memory(stats, rows, space, *, solver, split, k=10, jobs=2, progress=False, rng=None,
+def solve_in_memory(stats, rows, space, *, solver, split, k=10, jobs=None, progress=False, rng=None,
                     chunk_size=None, **options):
-    """:func:`solve_chunked` over statistics in memory (``solve_space(..., n_jobs > 1)``)."""
+    """:func:`solve_chunked` over statistics in memory (``solve_space(..., n_jobs > 1)``, or a journalled command).
+
+    When the command keeps a journal (:func:`qmsr_oracle._chunks.settings`),
+    this solve is its next step (:meth:`qmsr_oracle._journal.Journal.next_part`).
+    """
+    from qmsr_oracle._chunks import current
+
+    journal = current()["journal"]
+    part = journal.next_part() if journal is not None else None
     rows = np.asarray(rows, dtype=np.int64)
     pair_rows, offsets = ragged_rows(stats.iou_offsets, rows)
 
@@ -187,7 +195,8 @@ def solve_in_memory(stats, rows, space, *, solver, split, k=10, jobs=2, progress
 
     return solve_chunked(None, rows, space, solver=solver, split=split, iou=stats.iou, iou_offsets=stats.iou_offsets,
                          cache_rows=stats.cache_samples(rows), k=k, rng=rng, chunk_size=chunk_size, jobs=jobs,
-                         progress=progress, task_arrays=task_arrays, **options)
+                         progress=progress, task_arrays=task_arrays, journal=part,
+                         manifest={"samples": [int(rows.size), int(rows.sum()) if rows.size else 0]}, **options)
 
 
 # ----------------------------------------------------------------------------

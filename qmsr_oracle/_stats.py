@@ -418,8 +418,8 @@ def _reduce_task(task: dict) -> dict:
     return {"gram": gram, "a": a, "read": t_read, "seconds": time.perf_counter() - t0}
 
 
-def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int = 1,
-                 chunk_size: int | None = None, backend: str = "loky", scheduler=None, journal=None,
+def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int | None = None,
+                 chunk_size: int | None = None, backend: str | None = None, scheduler=None, journal=None,
                  progress: bool = False) -> Stats:
     """Reduce a v1 cache to its sufficient statistics, chunk by chunk of images.
 
@@ -439,7 +439,8 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         The chunks (:func:`qmsr_oracle._chunks.plan_chunks`: ``chunk_size``
         images each, default ``DEFAULT_CHUNK_SIZE``) and how they run
         (:func:`qmsr_oracle._chunks.map_chunks`: ``n_jobs`` loky workers or
-        Dask; each worker reads its images from the file itself). The
+        Dask; each worker reads its images from the file itself); None:
+        the command's settings (:func:`qmsr_oracle._chunks.settings`). The
         numbers depend on none of them. ``journal``: a
         :class:`qmsr_oracle._journal.Journal`, opened here with the run's
         manifest (cache identity, split, chunk plan).
@@ -450,10 +451,10 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
     in a fixed order (:func:`candidate_gram`, :func:`image_dots`), so a
     subset's numbers equal the full reduction's.
     """
-    from qmsr_oracle._chunks import DEFAULT_CHUNK_SIZE, map_chunks, plan_chunks
+    from qmsr_oracle._chunks import current, map_chunks, plan_chunks
 
     split = _split_iv(split)
-    chunk_size = DEFAULT_CHUNK_SIZE if chunk_size is None else int(chunk_size)
+    chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
     path = pathlib.Path(path)
     with open_cache(path) as cache:
         identity = cache_identity(path)

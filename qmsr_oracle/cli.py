@@ -151,8 +151,8 @@ def run_json(run, *, seconds, cache) -> dict:
 
 
 def cmd_solve(args) -> int:
-    from qmsr_oracle._stats import load_stats
-    from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
+    from qmsr_oracle._solve_chunks import resolve_source, solve_chunked
+    from qmsr_oracle.oracle import SEPARATION_TOL
     from qmsr_oracle.spaces import parse_space
     from qmsr_oracle.targets import targets_of_run, write_targets
 
@@ -162,22 +162,28 @@ def cmd_solve(args) -> int:
     _check_out(args.out, args.cache)
     src = _resolve_input(args)
     out = _check_out(args.out, src)
+    journal = _journal(args, out)
     t0 = time.perf_counter()
-    stats = load_stats(src, split=args.split, progress=_progress(args))  # only the split's rows
+    source = resolve_source(src, args.split, progress=_progress(args))  # the split's rows and index only
     t_read = time.perf_counter() - t0
-    _check_split(stats, args.split, src)
-    space = parse_space(args.space, stats.experts, experts=args.experts)
+    if source.rows.size == 0:
+        raise UserError(f"`--split`: split '{args.split}' has no samples in {src}")
+    space = parse_space(args.space, source.experts, experts=args.experts)
+    solver = "fixed" if space.kind == "fixed" else args.solver
     options = {}
-    if args.solver == "surrogate":
+    if solver == "surrogate":
         options.update(device=args.device)
-    run = solve_space(stats, space, solver=args.solver, split=args.split, n_jobs=args.jobs,
-                      progress=_progress(args), rng=args.seed, **options)
-    run.timings.update(stats.timings)
+    manifest = dict(source.manifest(), command="solve", split=args.split, experts=args.experts, options=options)
+    run = solve_chunked(source.task_source, source.rows, space, solver=solver, split=args.split, iou=source.iou,
+                        iou_offsets=source.iou_offsets, cache_rows=source.cache_rows, rng=args.seed,
+                        journal=journal, manifest=manifest, progress=_progress(args), **options)
     run.timings["load"] = t_read
     if out is not None:
         t0 = time.perf_counter()
-        write_targets(targets_of_run(run, cache_path=stats.cache_path), out)
+        write_targets(targets_of_run(run, cache_path=source.cache_path), out)
         run.timings["write"] = time.perf_counter() - t0
+    if journal is not None:
+        journal.remove()
     seconds = time.perf_counter() - t_start
     if args.json:
         print(json.dumps(run_json(run, seconds=seconds, cache=src)))
@@ -205,13 +211,48 @@ def cmd_reduce(args) -> int:
     from qmsr_oracle._stats import reduce_cache, write_stats
 
     out = _check_out(args.out, args.cache)
+    journal = _journal(args, out)
     t0 = time.perf_counter()
-    stats = reduce_cache(args.cache, split=args.split, progress=_progress(args))
+    stats = reduce_cache(args.cache, split=args.split, progress=_progress(args), journal=journal)
     write_stats(stats, out)
+    journal.remove()
     what = "" if args.split == "all" else f" (split '{args.split}' only)"
     print(f"statistics of {stats.n_samples} samples{what} written to {out} ({time.perf_counter() - t0:.2f} s)",
           file=sys.stderr)
     return 0
+
+
+def _journal(args, out):
+    """The journal of this run beside ``out`` (``--resume``; None without an output), checked before any work."""
+    from qmsr_oracle._journal import Journal
+
+    resume = getattr(args, "resume", False)
+    if out is None:
+        if resume:
+            raise UserError("`--resume` needs `--out`: the journal of a run is kept beside its output")
+        return None
+    return Journal(out, resume=resume, command="qmsr-oracle")
+
+
+def _chunk_settings(args) -> dict:
+    """The chunk options of a command (``qmsr_oracle._chunks.settings``); absent options keep the defaults."""
+    return {"jobs": getattr(args, "jobs", None), "chunk_size": getattr(args, "chunk_size", None),
+            "backend": getattr(args, "backend", None), "scheduler": getattr(args, "scheduler", None)}
+
+
+def add_chunk_options(q, *, resume: bool = True) -> None:
+    """``--jobs``, ``--chunk-size`` and (``resume``) ``--resume`` of a command that runs over chunks."""
+    from qmsr_oracle._chunks import DEFAULT_CHUNK_SIZE
+
+    q.add_argument("--jobs", type=_JOBS, default=1,
+                   help="worker processes over the chunks (results do not depend on it, bit for bit)")
+    q.add_argument("--chunk-size", type=_CHUNK, default=DEFAULT_CHUNK_SIZE, metavar="N",
+                   help="images (reduce) or samples (solvers) per chunk: the unit of work, of memory and of the "
+                   "journal; chunk boundaries depend on it alone, and the numbers on neither it nor --jobs")
+    if resume:
+        q.add_argument("--resume", action="store_true",
+                       help="continue a killed run from the journal beside --out (OUT.journal/); without it, "
+                       "a run refuses to start over an existing journal")
 
 
 def cmd_synth(args) -> int:
@@ -338,6 +379,7 @@ def _tolerance(text: str) -> float:
 
 
 _JOBS = _int_at_least(1, "the number of workers")
+_CHUNK = _int_at_least(1, "the chunk size")
 _SEED = _int_at_least(0, "the seed")  # one rule for `solve` and `synth` (numpy seeds are >= 0)
 
 
@@ -367,7 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to solve (`all`: every sample)")
     q.add_argument("--out", help="targets file to write (HDF5), replaced atomically (default: none written)")
     q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table")
-    q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
+    add_chunk_options(q)
     q.add_argument("--seed", type=_SEED, default=0, help="seed (integer >= 0) of the surrogate's restarts")
     q.add_argument("--device", default="cpu", help="torch device of the surrogate (cpu, cuda, cuda:1)")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
@@ -381,6 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--split", default="all", choices=SPLITS,
                    help="samples to reduce: one split (only its images are read; the file then answers that "
                    "split only) or all")
+    add_chunk_options(q)
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_reduce)
 
@@ -403,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--cache", help=cache_help)
     q.add_argument("--out", help="output folder, created when the report is written (default: reports/)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to report on")
-    q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
+    add_chunk_options(q, resume=False)
     q.add_argument("--solvers", help="coverage only: comma-separated solvers, from "
                    + ", ".join(sorted(SOLVERS)) + " (default: exact)")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
@@ -455,8 +498,11 @@ def main(argv=None) -> int:
         raise
     from qmsr_oracle.cache import CacheError  # h5py: not needed for `--help` or an argument error
 
+    from qmsr_oracle._chunks import settings
+
     try:
-        code = args.func(args)
+        with settings(**_chunk_settings(args)):
+            code = args.func(args)
         sys.stdout.flush()
         return code
     except BrokenPipeError:

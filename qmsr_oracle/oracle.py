@@ -405,8 +405,11 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
     rows = stats.select(split) if samples is None else np.asarray(samples, dtype=np.int64)
     used = "fixed" if space.kind == "fixed" else solver
     split_name = split if samples is None else "custom"
-    if int(n_jobs) > 1:
-        # fixed chunks of samples, solved by n_jobs worker processes (the same numbers as below)
+    from qmsr_oracle._chunks import current
+
+    if int(n_jobs) > 1 or current()["journal"] is not None:
+        # fixed chunks of samples, solved by n_jobs worker processes, journalled when the
+        # command keeps a journal (the same numbers as below)
         from qmsr_oracle._solve_chunks import solve_in_memory
 
         return solve_in_memory(stats, rows, space, solver=used, split=split_name, k=k, jobs=int(n_jobs),
