@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     rows = {}
     with tempfile.TemporaryDirectory(prefix="qmsr-dask-overhead-") as tmp:
         t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=args.jobs, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=args.jobs, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                                silence_logs=logging.CRITICAL, host="127.0.0.1")
         cluster_start = time.perf_counter() - t0
         try:

@@ -8,7 +8,9 @@ Dask is the engine: this module builds no scheduler of its own.
 
 * ``scheduler=None``: a :class:`distributed.LocalCluster` is started for the
   run (worker processes, one thread each, ``n_workers`` of them, default 2,
-  no dashboard) and closed afterwards, also when a task fails or on Ctrl-C.
+  HTTP endpoint on a free loopback port) and closed afterwards, also when a task fails or on Ctrl-C;
+  within :func:`keep_cluster` (a command's whole run) it is started once,
+  on first use, and closed when the command ends.
 * ``scheduler="tcp://host:8786"``: the tasks run on that existing cluster
   (``dask scheduler`` / ``dask worker tcp://host:8786``) through a
   :class:`distributed.Client`; the cluster is left running, the run's
@@ -34,7 +36,7 @@ from __future__ import annotations
 import contextlib
 import logging
 
-__all__ = ["DaskBackendError", "dask_map", "DEFAULT_WORKERS", "CONNECT_TIMEOUT"]
+__all__ = ["DaskBackendError", "dask_map", "keep_cluster", "describe_task", "DEFAULT_WORKERS", "CONNECT_TIMEOUT"]
 
 #: Worker processes of the LocalCluster started when no ``--scheduler`` is given.
 DEFAULT_WORKERS = 2
@@ -110,9 +112,45 @@ def _connect(scheduler: str, timeout: float):
     return Client(address, timeout=timeout, set_as_default=False)
 
 
+def _local_cluster(n: int):
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
+                        silence_logs=logging.CRITICAL, host="127.0.0.1")
+
+
+#: The state of :func:`keep_cluster` (``n_workers`` and the ``cluster`` once started), or None outside it.
+_KEPT: dict | None = None
+
+
+@contextlib.contextmanager
+def keep_cluster(n_workers=None):
+    """Within: one LocalCluster serves every :func:`dask_map` without ``scheduler``.
+
+    A command that runs many maps (an analysis solves dozens of subsets, a
+    solve may reduce first) then starts one LocalCluster of ``n_workers``
+    processes (the command's ``--jobs``; default: the first map's), on first
+    use, instead of one per map; it is closed when the block ends, also on
+    error or Ctrl-C. Nested blocks share the outermost one's cluster. The
+    numbers do not depend on the number of workers, so every map may use it.
+    """
+    global _KEPT
+    if _KEPT is not None:
+        yield
+        return
+    _KEPT = {"n_workers": n_workers, "cluster": None}
+    try:
+        yield
+    finally:
+        kept, _KEPT = _KEPT, None
+        if kept["cluster"] is not None:
+            with contextlib.suppress(Exception):
+                kept["cluster"].close()
+
+
 @contextlib.contextmanager
 def _client(scheduler, n_workers, timeout):
-    """The run's Client: of ``scheduler``, or of a LocalCluster started here and always closed."""
+    """The run's Client: of ``scheduler``, or of a LocalCluster started here and closed (unless kept)."""
     if scheduler is not None:
         client = _connect(scheduler, timeout)
         try:
@@ -120,13 +158,19 @@ def _client(scheduler, n_workers, timeout):
         finally:
             client.close()
         return
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
+    kept = _KEPT is not None
+    if kept and _KEPT["n_workers"] is not None:
+        n_workers = _KEPT["n_workers"]
     n = DEFAULT_WORKERS if n_workers is None else int(n_workers)
     if n < 1:
         raise DaskBackendError(f"`n_workers` must be >= 1; found {n_workers!r}")
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                           silence_logs=logging.CRITICAL, host="127.0.0.1")
+    cluster = _KEPT["cluster"] if kept else None
+    if cluster is None:
+        cluster = _local_cluster(n)
+        if kept:
+            _KEPT["cluster"] = cluster
     try:
         client = Client(cluster, set_as_default=False)
         try:
@@ -134,7 +178,8 @@ def _client(scheduler, n_workers, timeout):
         finally:
             client.close()
     finally:
-        cluster.close()
+        if not kept:
+            cluster.close()
 
 
 def _hint(exc) -> str:

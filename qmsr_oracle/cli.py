@@ -236,19 +236,39 @@ def _journal(args, out):
 
 def _chunk_settings(args) -> dict:
     """The chunk options of a command (``qmsr_oracle._chunks.settings``); absent options keep the defaults."""
+    if getattr(args, "scheduler", None) is not None and getattr(args, "backend", None) != "dask":
+        raise UserError(f"`--scheduler` {args.scheduler} needs `--backend dask`")
     return {"jobs": getattr(args, "jobs", None), "chunk_size": getattr(args, "chunk_size", None),
             "backend": getattr(args, "backend", None), "scheduler": getattr(args, "scheduler", None)}
 
 
+def _dask_cluster(args):
+    """With ``--backend dask`` and no ``--scheduler``: one LocalCluster for the whole command (started on first use)."""
+    import contextlib
+
+    if getattr(args, "backend", None) != "dask" or getattr(args, "scheduler", None) is not None:
+        return contextlib.nullcontext()
+    from qmsr_oracle._dask_backend import keep_cluster
+
+    return keep_cluster(n_workers=getattr(args, "jobs", None))
+
+
 def add_chunk_options(q, *, resume: bool = True) -> None:
     """``--jobs``, ``--chunk-size`` and (``resume``) ``--resume`` of a command that runs over chunks."""
-    from qmsr_oracle._chunks import DEFAULT_CHUNK_SIZE
+    from qmsr_oracle._chunks import BACKENDS, DEFAULT_CHUNK_SIZE
 
     q.add_argument("--jobs", type=_JOBS, default=1,
                    help="worker processes over the chunks (results do not depend on it, bit for bit)")
     q.add_argument("--chunk-size", type=_CHUNK, default=DEFAULT_CHUNK_SIZE, metavar="N",
                    help="images (reduce) or samples (solvers) per chunk: the unit of work, of memory and of the "
                    "journal; chunk boundaries depend on it alone, and the numbers on neither it nor --jobs")
+    q.add_argument("--backend", choices=BACKENDS, default="loky",
+                   help="how chunks run: `loky` (joblib worker processes on this machine, with --jobs > 1) or "
+                   "`dask` (tasks on a Dask distributed cluster: a LocalCluster of --jobs worker processes started "
+                   "for the command and closed after it, or the cluster of --scheduler); the same numbers, bit for bit")
+    q.add_argument("--scheduler", metavar="ADDRESS",
+                   help="with --backend dask: an existing Dask scheduler (e.g. tcp://host:8786, from `dask scheduler`); "
+                   "its workers need qmsr-oracle installed and read access to the cache path")
     if resume:
         q.add_argument("--resume", action="store_true",
                        help="continue a killed run from the journal beside --out (OUT.journal/); without it, "
@@ -501,7 +521,7 @@ def main(argv=None) -> int:
     from qmsr_oracle._chunks import settings
 
     try:
-        with settings(**_chunk_settings(args)):
+        with settings(**_chunk_settings(args)), _dask_cluster(args):
             code = args.func(args)
         sys.stdout.flush()
         return code

@@ -407,8 +407,8 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
     split_name = split if samples is None else "custom"
     from qmsr_oracle._chunks import current
 
-    if int(n_jobs) > 1 or current()["journal"] is not None:
-        # fixed chunks of samples, solved by n_jobs worker processes, journalled when the
+    if int(n_jobs) > 1 or current()["journal"] is not None or current()["backend"] == "dask":
+        # fixed chunks of samples, solved by n_jobs worker processes (or Dask's), journalled when the
         # command keeps a journal (the same numbers as below)
         from qmsr_oracle._solve_chunks import solve_in_memory
 

@@ -60,7 +60,7 @@ def _wait_gone(timeout=10.0) -> list[int]:
 
 @contextlib.contextmanager
 def _cluster():
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                                        silence_logs=logging.CRITICAL, host="127.0.0.1")
     try:
         yield cluster
@@ -189,3 +189,29 @@ def test_unreachable_scheduler_prints_nothing_else(capfd):
 ])
 def test_describe_task(task, where):
     assert describe_task(1, 5, task) == where
+
+
+def test_keep_cluster_serves_every_map_with_one_cluster_and_closes_it():
+    from qmsr_oracle import _dask_backend
+
+    starts = []
+    original = _dask_backend._local_cluster
+
+    def counted(n):
+        starts.append(n)
+        return original(n)
+
+    _dask_backend._local_cluster = counted
+    try:
+        with _dask_backend.keep_cluster(n_workers=2):
+            first = dask_map(_dask_tasks.square_late, [{"x": i, "delay": 0.02} for i in range(6)])
+            alive = set(_worker_processes())
+            # a map asking for another worker count still uses the command's cluster
+            second = dask_map(_dask_tasks.square_late, [{"x": i, "delay": 0.02} for i in range(6)], n_workers=1)
+            assert set(_worker_processes()) == alive and len(alive) == 2
+    finally:
+        _dask_backend._local_cluster = original
+    assert starts == [2]
+    assert [r for r, _ in first] == [r for r, _ in second] == [i * i for i in range(6)]
+    assert {pid for _, pid in first + second} <= alive
+    assert _wait_gone() == []
