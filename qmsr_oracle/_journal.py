@@ -6,9 +6,11 @@ while it runs:
 * ``manifest.json``: what the run is (command, the input's path and
   identity, :func:`qmsr_oracle._stats.cache_identity`, the options that
   change its numbers, and the chunk plan);
-* ``chunk-NNNNNN.pkl``: the result of task N, written to a temporary name
-  and renamed (``os.replace``) once complete, so a chunk file is whole or
-  absent, whatever killed the run (SIGKILL, power loss).
+* ``chunk-NNNNNN.npz``: the result of task N (its arrays, and its other
+  values as JSON; no pickle: ``np.load(allow_pickle=False)`` reads it back),
+  written to a temporary name, flushed to disk and renamed (``os.replace``)
+  once complete, so a chunk file is whole or absent, whatever killed the
+  run (SIGKILL, power loss).
 
 The final output is written atomically (:mod:`qmsr_oracle._atomic`) once
 every chunk is done, and the journal is removed after it. Without
@@ -22,16 +24,18 @@ written usable by ``--resume``.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import pathlib
-import pickle
 import shutil
 import sys
 
+import numpy as np
+
 from qmsr_oracle._atomic import OutputError, _reason
 
-__all__ = ["Journal", "JournalError", "journal_path"]
+__all__ = ["Journal", "JournalError", "journal_path", "encode_result", "decode_result"]
 
 JOURNAL_VERSION = 1
 
@@ -52,8 +56,6 @@ def _canonical(obj):
 
 
 def _default(x):
-    import numpy as np
-
     if isinstance(x, np.ndarray):
         return x.tolist()
     if isinstance(x, np.generic):
@@ -61,6 +63,29 @@ def _default(x):
     if isinstance(x, pathlib.Path):
         return str(x)
     raise TypeError(f"not JSON: {type(x).__name__}")
+
+
+def encode_result(result: dict) -> bytes:
+    """A task's result (a dict of arrays and JSON values) as ``.npz`` bytes, without pickle."""
+    arrays, other = {}, {}
+    for key, value in result.items():
+        if isinstance(value, np.ndarray):
+            if value.dtype.hasobject:
+                raise TypeError(f"journal: result `{key}` is an object array")
+            arrays["a_" + key] = value
+        else:
+            other[key] = value
+    buf = io.BytesIO()
+    np.savez(buf, __json__=np.array(json.dumps(other, default=_default)), **arrays)
+    return buf.getvalue()
+
+
+def decode_result(data) -> dict:
+    """The dict :func:`encode_result` wrote (arrays bit for bit; ``allow_pickle=False``)."""
+    with np.load(data, allow_pickle=False) as z:
+        out = json.loads(str(z["__json__"]))
+        out.update({name[2:]: z[name] for name in z.files if name.startswith("a_")})
+    return out
 
 
 class Journal:
@@ -103,7 +128,7 @@ class Journal:
                 raise JournalError(f"`--resume`: the journal {self.path} belongs to another run (it differs in "
                                    f"{', '.join(keys)}); rerun with the same inputs and options, or remove "
                                    f"{self.path} to start over")
-            self._done = {p.name for p in self.path.iterdir() if p.name.endswith((".pkl", ".json")) and not p.name.startswith(".")}
+            self._done = {p.name for p in self.path.iterdir() if p.name.endswith((".npz", ".json")) and not p.name.startswith(".")}
             total = manifest.get("n_tasks")
             n_chunks = sum(name.startswith("chunk-") for name in self._done)
             print(f"{self.command}: resuming from {self.path} ({n_chunks}"
@@ -123,7 +148,7 @@ class Journal:
     prefix = "chunk"
 
     def _name(self, i: int) -> str:
-        return f"{self.prefix}-{int(i):06d}.pkl"
+        return f"{self.prefix}-{int(i):06d}.npz"
 
     def get(self, i: int):
         """The journalled result of task ``i``, or None (not done, or unreadable: it is run again)."""
@@ -138,13 +163,13 @@ class Journal:
             return None
         try:
             with open(self.path / name, "rb") as fh:
-                return pickle.load(fh)
-        except (OSError, EOFError, pickle.UnpicklingError, ValueError, AttributeError):
+                return decode_result(fh)
+        except (OSError, EOFError, ValueError, KeyError):
             return None
 
     def _put(self, name: str, result, what: str) -> None:
         try:
-            self._write_atomic(self.path / name, pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))
+            self._write_atomic(self.path / name, encode_result(result))
         except OSError as exc:
             raise OutputError(f"journal {self.path}: cannot write {what} ({_reason(exc)}); the chunks written "
                               "so far are kept: rerun the same command with --resume") from None
@@ -185,7 +210,7 @@ class JournalPart:
 
     An analysis solves many subsets one after the other, always in the same
     order for the same inputs; step ``n`` keeps its chunks as
-    ``chunk-NNNN-IIIIII.pkl`` and its own manifest (``part-NNNN.json``), which
+    ``chunk-NNNN-IIIIII.npz`` and its own manifest (``part-NNNN.json``), which
     ``--resume`` checks like the run's.
     """
 
@@ -193,7 +218,7 @@ class JournalPart:
         self.journal, self.n = journal, int(n)
 
     def _name(self, i: int) -> str:
-        return f"chunk-{self.n:04d}-{int(i):06d}.pkl"
+        return f"chunk-{self.n:04d}-{int(i):06d}.npz"
 
     def open(self, manifest: dict) -> "JournalPart":
         j = self.journal
