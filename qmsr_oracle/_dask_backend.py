@@ -14,9 +14,10 @@ Dask is the engine: this module builds no scheduler of its own.
 * ``scheduler="tcp://host:8786"``: the tasks run on that existing cluster
   (``dask scheduler`` / ``dask worker tcp://host:8786``) through a
   :class:`distributed.Client`; the cluster is left running, the run's
-  unfinished tasks are cancelled when it ends early. Its workers need the
-  package importable (installed) and read access to the cache path as the
-  tasks name it.
+  unfinished tasks are cancelled when it ends early. Its scheduler and
+  workers need the package importable (installed, the same version: the
+  scheduler unpickles the tasks too) and its workers read access to the
+  cache path as the tasks name it (absolute paths).
 
 The numbers do not depend on where a task runs: each chunk's values are
 computed from its own rows with a fixed number of threads (the task function
@@ -184,8 +185,8 @@ def _client(scheduler, n_workers, timeout):
 
 def _hint(exc) -> str:
     """What a worker needs, when the error says it lacks it."""
-    if isinstance(exc, ModuleNotFoundError):
-        return " (Dask workers need the qmsr-oracle package installed)"
+    if isinstance(exc, ModuleNotFoundError) or "deserializ" in str(exc):
+        return " (the Dask scheduler and workers need this qmsr-oracle installed, the same version)"
     if isinstance(exc, (FileNotFoundError, PermissionError)):
         return " (Dask workers need read access to the cache path)"
     return ""

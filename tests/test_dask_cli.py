@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import pathlib
 import signal
 import time
 
@@ -200,3 +201,45 @@ def test_scheduler_without_the_dask_backend_is_refused(cache, capsys):
     code, stdout, err = run(capsys, "reduce", "--cache", cache, "--out", "never.h5", "--scheduler", "tcp://127.0.0.1:1")
     assert code == 2
     assert err.strip() == "qmsr-oracle: error: `--scheduler` tcp://127.0.0.1:1 needs `--backend dask`"
+
+
+def test_existing_cluster_started_with_the_dask_command_line(cache, tmp_path, capsys):
+    """`dask scheduler` / `dask worker tcp://...` (the README's recipe) in their own processes, then --scheduler."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    root = str(pathlib.Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)  # "installed"
+    sched_file = tmp_path / "scheduler.json"
+    procs = []
+    try:
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                       "--port", "0", "--no-dashboard", "--scheduler-file", str(sched_file)],
+                                      env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        t0 = time.monotonic()
+        while not sched_file.exists() and time.monotonic() - t0 < 60:
+            time.sleep(0.2)
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "2",
+                                       "--nthreads", "1", "--no-dashboard"],
+                                      env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        with distributed.Client(address, timeout=60, set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=60)
+        ref, dsk = tmp_path / "ref.h5", tmp_path / "dask.h5"
+        code, _, err = run(capsys, "reduce", "--cache", cache, "--out", ref, "--quiet")
+        assert code == 0, err
+        code, _, err = run(capsys, "reduce", "--cache", cache, "--out", dsk, "--quiet", "--backend", "dask",
+                           "--scheduler", address, "--chunk-size", "4")
+        assert code == 0, err
+        assert_same_h5(ref, dsk)
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
