@@ -213,7 +213,7 @@ class Source:
 
     @property
     def task_source(self):
-        return (self.kind, str(self.path))
+        return (self.kind, str(self.path.resolve()))  # absolute: a Dask worker may run in another folder
 
     def manifest(self) -> dict:
         return {"input": str(self.path.resolve()), "input_kind": self.kind, "input_identity": self.identity}

@@ -243,3 +243,20 @@ def test_existing_cluster_started_with_the_dask_command_line(cache, tmp_path, ca
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+
+
+def test_relative_paths_reach_workers_running_in_another_folder(cache, scheduler, tmp_path, capsys, monkeypatch):
+    # the module's cluster was started in another working directory: tasks must carry absolute paths
+    import shutil
+
+    shutil.copy(cache, tmp_path / "rel.h5")
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run(capsys, "reduce", "--cache", "rel.h5", "--out", "rel.stats.h5", "--quiet",
+                       "--backend", "dask", "--scheduler", scheduler, "--chunk-size", "6")
+    assert code == 0, err
+    code, _, err = run(capsys, "solve", "--cache", "rel.stats.h5", "--space", "single", "--out", "t-dask.h5",
+                       "--quiet", "--backend", "dask", "--scheduler", scheduler, "--chunk-size", "5")
+    assert code == 0, err
+    code, _, err = run(capsys, "solve", "--cache", "rel.stats.h5", "--space", "single", "--out", "t-ref.h5", "--quiet")
+    assert code == 0, err
+    assert_same_h5("t-ref.h5", "t-dask.h5", skip=("@created", "@seconds"))
