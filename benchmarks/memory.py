@@ -168,7 +168,7 @@ def plot(runs, out_png) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cache", action="append", required=True, help="a v1 cache (repeat for several)")
+    p.add_argument("--cache", action="append", default=[], help="a v1 cache (repeat for several)")
     p.add_argument("--splits", default="test,val,train,all", help="splits to run where the cache has them")
     p.add_argument("--space", default="single")
     p.add_argument("--work-dir", default=None, help="where the statistics files go (default: a temporary folder)")
@@ -177,8 +177,19 @@ def main(argv=None) -> int:
     p.add_argument("--reduce-args", default="", help="extra arguments of reduce (e.g. \"--jobs 2\")")
     p.add_argument("--solve-args", default="", help="extra arguments of solve")
     p.add_argument("--name", default="memory", help="results file stem (default memory)")
+    p.add_argument("--from-json", help="rewrite the report, table and plot of a results file (no runs)")
     args = p.parse_args(argv)
+    if args.from_json:
+        old = json.loads(pathlib.Path(args.from_json).read_text())
+        args.command, args.machine, args.load_end = old["command"], old["machine"], old["load_average_end"]
+        args.space = old["space"]
+        caches = list(dict.fromkeys(r["cache"] for r in old["runs"]))
+        _report(args, argv, caches, old["disk_sequential_read"], old["load_average_start"], old["runs"],
+                final=old.get("complete", True))
+        return 0
     caches = [pathlib.Path(c).resolve() for c in args.cache]
+    if not caches:
+        raise SystemExit("memory: give at least one `--cache`")
     for c in caches:
         if not c.is_file():
             raise SystemExit(f"memory: `--cache` {c} is not a file")
@@ -229,16 +240,23 @@ def main(argv=None) -> int:
 def _report(args, argv, caches, disk, load_start, runs, *, final) -> None:
     """Write the results files (after every run, so that an interrupted benchmark keeps what it measured)."""
     rss = [max(r["reduce"]["peak_rss_gb"], r["solve"]["peak_rss_gb"]) for r in runs]
-    fit = linear_fit([r["samples"] for r in runs], [r["reduce"]["seconds"] + r["solve"]["seconds"] for r in runs])
-    report = {"command": "python -m benchmarks.memory " + shlex.join(argv if argv is not None else sys.argv[1:]),
-              "machine": machine(), "load_average_start": load_start, "load_average_end": load_average(),
+    fits = {}
+    for cache in dict.fromkeys(r["cache_name"] for r in runs):
+        rs = [r for r in runs if r["cache_name"] == cache]
+        fits[cache] = linear_fit([r["samples"] for r in rs], [r["reduce"]["seconds"] + r["solve"]["seconds"] for r in rs])
+    command = getattr(args, "command", None) or \
+        "python -m benchmarks.memory " + shlex.join(argv if argv is not None else sys.argv[1:])
+    end_load = getattr(args, "load_end", None) or load_average()
+    report = {"command": command, "machine": getattr(args, "machine", None) or machine(),
+              "load_average_start": load_start, "load_average_end": end_load,
               "disk_sequential_read": disk, "space": args.space, "runs": runs,
               "peak_rss_gb_min": min(rss), "peak_rss_gb_max": max(rss), "peak_rss_ratio": max(rss) / min(rss),
-              "time_vs_samples": fit}
+              "time_vs_samples": fits}
     lines = [f"# Peak memory and time against samples processed ({args.space}, exact)", "",
-             f"`{report['command']}`", "", f"{machine()}; load average {load_start} at the start, "
+             f"`{report['command']}`", "", f"{report['machine']}; load average {load_start} at the start, "
              f"{report['load_average_end']} at the end.", "",
-             f"Disk sequential read (`dd iflag=direct`, {disk['bytes'] / 2**30:.1f} GiB of {caches[-1].name}): "
+             f"Disk sequential read (`dd iflag=direct`, {disk['bytes'] / 2**30:.1f} GiB of "
+             f"{pathlib.Path(caches[-1]).name}): "
              f"**{disk['mb_per_s']:.0f} MB/s**.", "",
              "| cache | split | samples | images | features needed (GB) | reduce s | reduce peak RSS GB "
              "| read needed MB/s | read from disk MB/s | solve s | solve peak RSS GB | samples/s | NDCG@10 |",
@@ -249,12 +267,13 @@ def _report(args, argv, caches, disk, load_start, runs, *, final) -> None:
                      f"| {r['feature_bytes'] / 1e9:.2f} | {red['seconds']:.1f} | {red['peak_rss_gb']:.2f} "
                      f"| {red['needed_read_mb_per_s']:.0f} | {red['storage_read_mb_per_s']:.0f} | {sol['seconds']:.1f} "
                      f"| {sol['peak_rss_gb']:.2f} | {r['samples_per_s']:.0f} | {r['ndcg@10']:.4f} |")
-    slope = fit["s_per_sample"]
     lines += ["", f"Peak RSS over the runs: {min(rss):.2f} to {max(rss):.2f} GB "
-              f"(max / min {report['peak_rss_ratio']:.2f}).",
-              "Time = a + b * samples: " + (f"a = {fit['intercept_s']:.1f} s, b = {slope * 1e3:.2f} ms/sample, "
-                                            f"largest relative residual {fit['max_rel_residual']:.1%}."
-                                            if slope is not None else "one point only.")]
+              f"(max / min {report['peak_rss_ratio']:.2f})."]
+    for cache, fit in fits.items():
+        slope = fit["s_per_sample"]
+        if slope is not None:
+            lines.append(f"{cache}: time = a + b * samples with a = {fit['intercept_s']:.1f} s, "
+                         f"b = {slope * 1e3:.2f} ms/sample, largest relative residual {fit['max_rel_residual']:.1%}.")
     out_png = RESULTS / f"{args.name}.png"
     RESULTS.mkdir(exist_ok=True)
     plot(runs, out_png)
