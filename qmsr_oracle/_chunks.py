@@ -25,7 +25,7 @@ import sys
 __all__ = ["DEFAULT_CHUNK_SIZE", "BACKENDS", "plan_chunks", "map_chunks", "run_pinned", "settings", "current"]
 
 #: ``--chunk-size`` when none is given: images per chunk for ``reduce``, samples per chunk for the solvers.
-DEFAULT_CHUNK_SIZE = 512
+DEFAULT_CHUNK_SIZE = 256
 
 BACKENDS = ("loky", "dask")
 

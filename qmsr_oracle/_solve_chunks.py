@@ -41,20 +41,25 @@ _SAMPLE = ("bound", "margin", "degenerate", "certified")
 # workers
 
 
-def _read_source(source, rows):
-    """``(G [pairs, K+1, K+1], a, iou, offsets)`` of the samples ``rows`` of ``source``."""
+def _read_source(source, rows, timings):
+    """``(G [pairs, K+1, K+1], a, iou, offsets)`` of the samples ``rows`` of ``source`` (seconds into ``timings``)."""
     kind, what = source
     if kind == "arrays":
         return what["G"], what["a"], what["iou"], what["offsets"]
     from qmsr_oracle import _stats
 
+    t0 = time.perf_counter()
     if kind == "stats":
-        return _stats.read_rows(what, rows)
+        out = _stats.read_rows(what, rows)
+        timings["read"] = time.perf_counter() - t0
+        return out
     from qmsr_oracle.cache import open_cache
 
     with open_cache(what) as cache:
         sub = _stats._subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, rows)
-        gram, a, _ = _stats._reduce_part(cache, sub.images, rows)
+        gram, a, t_read = _stats._reduce_part(cache, sub.images, rows)
+        timings["read"] = t_read
+        timings["reduce"] = time.perf_counter() - t0 - t_read
         pair_rows = sub.pair_rows
         offsets = sub.iou_offsets
         counts = np.diff(offsets)
@@ -67,8 +72,8 @@ def solve_task(task: dict) -> dict:
     from qmsr_oracle.oracle import solve_arrays
 
     t0 = time.perf_counter()
-    G, a, iou, offsets = _read_source(task["source"], task["rows"])
-    timings = {"read": time.perf_counter() - t0}
+    timings: dict = {}
+    G, a, iou, offsets = _read_source(task["source"], task["rows"], timings)
     space, solver = task["space"], task["solver"]
     if solver == "surrogate" and space.kind != "fixed":
         from qmsr_oracle._surrogate_run import _finish, run_surrogate_groups
