@@ -247,12 +247,13 @@ def add_chunk_options(q, *, resume: bool = True) -> None:
     q.add_argument("--jobs", type=_JOBS, default=1,
                    help="worker processes over the chunks (results do not depend on it, bit for bit)")
     q.add_argument("--chunk-size", type=_CHUNK, default=DEFAULT_CHUNK_SIZE, metavar="N",
-                   help="images (reduce) or samples (solvers) per chunk: the unit of work, of memory and of the "
-                   "journal; chunk boundaries depend on it alone, and the numbers on neither it nor --jobs")
+                   help="images (reduce) or samples (solvers; the surrogate rounds it to whole groups of 512 "
+                   "samples) per chunk: the unit of work, of memory and of the journal; chunk boundaries depend on "
+                   "it alone, and the numbers on neither it nor --jobs")
     if resume:
         q.add_argument("--resume", action="store_true",
-                       help="continue a killed run from the journal beside --out (OUT.journal/); without it, "
-                       "a run refuses to start over an existing journal")
+                       help="continue a killed run from its journal beside the output (OUT.journal/; analyze: "
+                       "DIR/ANALYSIS.journal/); without it, a run refuses to start over an existing journal")
 
 
 def cmd_synth(args) -> int:
