@@ -57,9 +57,9 @@ def _read_source(source, rows, timings):
 
     with open_cache(what) as cache:
         sub = _stats._subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, rows)
-        gram, a, t_read = _stats._reduce_part(cache, sub.images, rows)
+        gram, a, t_read, t_reduce = _stats._reduce_part(cache, sub.images, rows)
         timings["read"] = t_read
-        timings["reduce"] = time.perf_counter() - t0 - t_read
+        timings["reduce"] = t_reduce
         pair_rows = sub.pair_rows
         offsets = sub.iou_offsets
         counts = np.diff(offsets)
