@@ -68,25 +68,39 @@ def _read_source(source, rows, timings):
 
 
 def solve_task(task: dict) -> dict:
-    """Solve one chunk: read its samples from ``task["source"]`` and run its solver on them."""
+    """Solve one chunk: read its samples from ``task["source"]`` once and run the solver for each space.
+
+    Returns one flat dict (arrays and numbers: what a journal stores):
+    ``"{j}:{key}"`` for space j's per-pair (``weights``, ``scores``) and
+    per-sample (``bound``, ``margin``, ``degenerate``, ``certified``)
+    results and its counts and ``timings``, and the chunk's ``read``
+    timings.
+    """
     from qmsr_oracle.oracle import solve_arrays
 
     t0 = time.perf_counter()
     timings: dict = {}
     G, a, iou, offsets = _read_source(task["source"], task["rows"], timings)
-    space, solver = task["space"], task["solver"]
-    if solver == "surrogate" and space.kind != "fixed":
-        from qmsr_oracle._surrogate_run import _finish, run_surrogate_groups
+    out = {"timings": timings, "n_spaces": len(task["spaces"])}
+    checked, plain = False, G.dtype == np.float64 and a.dtype == np.float64
+    for j, space in enumerate(task["spaces"]):
+        t_space: dict = {}
+        solver = "fixed" if space.kind == "fixed" else task["solver"]
+        if solver == "surrogate":
+            from qmsr_oracle._surrogate_run import _finish, run_surrogate_groups
 
-        t1 = time.perf_counter()
-        weights = run_surrogate_groups(space, G, a, iou, offsets, task["groups"], task["rng"], **task["options"])
-        out = _finish(G, a, weights, offsets.size - 1)
-        timings["search"] = time.perf_counter() - t1
-    else:
-        out = solve_arrays(space, solver, G, a, iou, offsets, timings=timings, k=task["k"], rng=task["rng"],
-                           **task["options"])
-    out = {key: out.get(key) for key in (*_PAIR, *_SAMPLE, "n_tight", "n_uncertified")}
-    out["timings"] = timings
+            t1 = time.perf_counter()
+            weights = run_surrogate_groups(space, G, a, iou, offsets, task["groups"], task["rng"], **task["options"])
+            res = _finish(G, a, weights, offsets.size - 1)
+            t_space["search"] = time.perf_counter() - t1
+        else:
+            extra = {"checked": True} if checked and solver == "exact" else {}
+            res = solve_arrays(space, solver, G, a, iou, offsets, timings=t_space, k=task["k"], rng=task["rng"],
+                               **task["options"], **extra)
+            checked |= solver == "exact" and plain
+        for key in (*_PAIR, *_SAMPLE, "n_tight", "n_uncertified"):
+            out[f"{j}:{key}"] = res.get(key)
+        out[f"{j}:timings"] = t_space
     out["seconds"] = time.perf_counter() - t0
     return out
 
@@ -95,12 +109,12 @@ def solve_task(task: dict) -> dict:
 # the parent
 
 
-def _plan(space, solver, counts, chunk_size):
+def _plan(spaces, solver, counts, chunk_size):
     """``[(positions of the chunk's samples, groups or None)]``: the chunk plan over the run's samples."""
     from qmsr_oracle._chunks import plan_chunks
 
     n = counts.size
-    if solver == "surrogate" and space.kind != "fixed":
+    if solver == "surrogate" and any(space.kind != "fixed" for space in spaces):
         from qmsr_oracle._surrogate_run import GROUP, surrogate_groups
 
         groups = surrogate_groups(counts)
@@ -113,14 +127,14 @@ def _plan(space, solver, counts, chunk_size):
     return [(np.arange(s, e, dtype=np.int64), None) for s, e in plan_chunks(n, chunk_size)]
 
 
-def _assemble(plan, results, rows, pair_offsets, n_pairs, K):
-    """The per-pair and per-sample arrays of the whole run from its chunks' results."""
+def _assemble(plan, results, j, rows, pair_offsets, n_pairs, K):
+    """Space j's per-pair and per-sample arrays over the whole run, from the chunks' results."""
     n = rows.size
     out = {"weights": np.zeros((n_pairs, K)), "scores": np.zeros(n_pairs)}
     first = results[0] if results else {}
     for key in _SAMPLE:
-        if first.get(key) is not None:
-            out[key] = np.empty(n, dtype=np.asarray(first[key]).dtype)
+        if first.get(f"{j}:{key}") is not None:
+            out[key] = np.empty(n, dtype=np.asarray(first[f"{j}:{key}"]).dtype)
         else:
             out[key] = np.zeros(n, dtype=bool) if key == "degenerate" else None
     out["n_tight"] = 0
@@ -128,24 +142,25 @@ def _assemble(plan, results, rows, pair_offsets, n_pairs, K):
     for (pos, _), res in zip(plan, results):
         dest = ragged_rows(pair_offsets, pos)[0]
         for key in _PAIR:
-            out[key][dest] = res[key]
+            out[key][dest] = res[f"{j}:{key}"]
         for key in _SAMPLE:
-            if res.get(key) is not None and out[key] is not None:
-                out[key][pos] = res[key]
-        out["n_tight"] += int(res["n_tight"] or 0)
-        out["n_uncertified"] += int(res["n_uncertified"] or 0)
+            if res.get(f"{j}:{key}") is not None and out[key] is not None:
+                out[key][pos] = res[f"{j}:{key}"]
+        out["n_tight"] += int(res[f"{j}:n_tight"] or 0)
+        out["n_uncertified"] += int(res[f"{j}:n_uncertified"] or 0)
     return out
 
 
-def solve_chunked(source, rows, space, *, solver, split, iou, iou_offsets, cache_rows, k=10, rng=None,
+def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cache_rows, k=10, rng=None,
                   chunk_size=None, jobs=None, backend=None, scheduler=None, journal=None, manifest=None,
                   progress=False, task_arrays=None, **options):
-    """Solve ``space`` on the samples ``rows`` of ``source`` in chunks; an :class:`~qmsr_oracle.oracle.OracleRun`.
+    """Solve each of ``spaces`` on the samples ``rows`` of ``source`` in chunks: one :class:`~qmsr_oracle.oracle.OracleRun` per space.
 
-    ``iou`` and ``iou_offsets`` are the source's index (all its pairs);
-    ``cache_rows`` the cache's rows of ``rows``. ``journal`` is opened with
-    ``manifest`` plus the chunk plan. The result equals
-    :func:`qmsr_oracle.oracle.solve_space` on the same samples, bit for bit.
+    Each chunk's samples are read once for all the spaces. ``iou`` and
+    ``iou_offsets`` are the source's index (all its pairs); ``cache_rows``
+    the cache's rows of ``rows``. ``journal`` is opened with ``manifest``
+    plus the chunk plan. The results equal
+    :func:`qmsr_oracle.oracle.solve_spaces` on the same samples, bit for bit.
     """
     from qmsr_oracle._chunks import current, map_chunks
     from qmsr_oracle.oracle import finish_run
@@ -154,33 +169,45 @@ def solve_chunked(source, rows, space, *, solver, split, iou, iou_offsets, cache
     rows = np.asarray(rows, dtype=np.int64)
     pair_rows, offsets = ragged_rows(iou_offsets, rows)
     run_iou = np.asarray(iou)[pair_rows]
-    plan = _plan(space, solver, np.diff(offsets), chunk_size)
+    spaces = list(spaces)
+    plan = _plan(spaces, solver, np.diff(offsets), chunk_size)
     if journal is not None:
-        journal.open(dict(manifest or {}, solver=solver, space=space.label, k=int(k), rng=rng,
+        journal.open(dict(manifest or {}, solver=solver, spaces=[sp.label for sp in spaces], k=int(k), rng=rng,
                           chunk_size=chunk_size, n_tasks=len(plan),
                           plan=[[int(p[0]), int(p[-1]), int(p.size)] if p.size else [] for p, _ in plan]))
     tasks = []
     for pos, groups in plan:
-        task = {"rows": rows[pos], "space": space, "solver": solver, "k": int(k), "rng": rng,
+        task = {"rows": rows[pos], "spaces": spaces, "solver": solver, "k": int(k), "rng": rng,
                 "groups": groups, "options": dict(options)}
         task["source"] = source if task_arrays is None else task_arrays(pos)
         tasks.append(task)
     t0 = time.perf_counter()
     results = map_chunks(solve_task, tasks, jobs=jobs, backend=backend, scheduler=scheduler, journal=journal,
-                         progress=progress, label=f"{solver} {space.name}")
-    out = _assemble(plan, results, rows, offsets, int(offsets[-1]), len(space.experts))
-    timings: dict = {}
+                         progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}")
+    wall = time.perf_counter() - t0
+    shared: dict = {}
     for res in results:
         for key, value in res["timings"].items():
-            timings[key] = timings.get(key, 0.0) + value
-    timings["chunks_wall"] = time.perf_counter() - t0
-    return finish_run(out, space=space, solver=solver, split=split, rows=rows, iou=run_iou, offsets=offsets,
-                      timings=timings, options=options, k=k, cache_rows=cache_rows)
+            shared[key] = shared.get(key, 0.0) + value
+    runs = []
+    for j, space in enumerate(spaces):
+        out = _assemble(plan, results, j, rows, offsets, int(offsets[-1]), len(space.experts))
+        # the chunks' read (and reduce) seconds are counted in the first space's timings
+        timings: dict = dict(shared) if j == 0 else {}
+        for res in results:
+            for key, value in res[f"{j}:timings"].items():
+                timings[key] = timings.get(key, 0.0) + value
+        if j == 0:
+            timings["chunks_wall"] = wall
+        runs.append(finish_run(out, space=space, solver="fixed" if space.kind == "fixed" else solver, split=split,
+                               rows=rows, iou=run_iou, offsets=offsets, timings=timings, options=options, k=k,
+                               cache_rows=cache_rows))
+    return runs
 
 
-def solve_in_memory(stats, rows, space, *, solver, split, k=10, jobs=None, progress=False, rng=None,
+def solve_in_memory(stats, rows, spaces, *, solver, split, k=10, jobs=None, progress=False, rng=None,
                     chunk_size=None, **options):
-    """:func:`solve_chunked` over statistics in memory (``solve_space(..., n_jobs > 1)``, or a journalled command).
+    """:func:`solve_chunked` over statistics in memory (``solve_spaces(..., n_jobs > 1)``, or a journalled command).
 
     When the command keeps a journal (:func:`qmsr_oracle._chunks.settings`),
     this solve is its next step (:meth:`qmsr_oracle._journal.Journal.next_part`).
@@ -198,7 +225,7 @@ def solve_in_memory(stats, rows, space, *, solver, split, k=10, jobs=None, progr
         return ("arrays", {"G": stats.gram[stats.pair_candidate[pr]], "a": stats.a[pr], "iou": stats.iou[pr],
                            "offsets": sub})
 
-    return solve_chunked(None, rows, space, solver=solver, split=split, iou=stats.iou, iou_offsets=stats.iou_offsets,
+    return solve_chunked(None, rows, spaces, solver=solver, split=split, iou=stats.iou, iou_offsets=stats.iou_offsets,
                          cache_rows=stats.cache_samples(rows), k=k, rng=rng, chunk_size=chunk_size, jobs=jobs,
                          progress=progress, task_arrays=task_arrays, journal=part,
                          manifest={"samples": [int(rows.size), int(rows.sum()) if rows.size else 0]}, **options)

@@ -54,10 +54,12 @@ from qmsr_oracle._ragged import ragged_rows
 from qmsr_oracle.degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.spaces import Space
 from solvers.topk import separation_targets, solve_top_k_batch
-from solvers.intervals import STATUS_OPTIMAL, hull_intervals, score_of, segment_intervals
-from solvers.realise import hit_scores
+from solvers.topk.separation_batch import separation_batch
+from solvers.intervals import STATUS_OPTIMAL, _score, hull_intervals, score_of, segment_intervals
+from solvers.realise import hit_points
 
-__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_arrays", "finish_run", "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
+__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "solve_arrays", "finish_run", "SEPARATION_TOL",
+           "DEGENERATE_TOL", "CERTIFY_TOL"]
 
 #: Separations below this may not survive re-scoring in floating point.
 SEPARATION_TOL = 1e-9
@@ -257,12 +259,12 @@ def _spread_equal_gains(listed, gain, lo, hi):
     return out
 
 
-def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, **_):
+def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, checked=False, **_):
     t0 = time.perf_counter()
     n = offsets.size - 1
     mask = space.vertex_mask
     intervals = segment_intervals if space.kind == "single" else hull_intervals
-    iv = intervals(G, a, allowed=mask, tol=DEGENERATE_TOL)
+    iv = intervals(G, a, allowed=mask, tol=DEGENERATE_TOL, _checked=checked)
     sample_of = np.repeat(np.arange(n), np.diff(offsets))
     gain = _normalised_gains(iou, offsets)
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
@@ -315,9 +317,13 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     with np.errstate(invalid="ignore", divide="ignore"):
         bound = np.where(scored, upper / np.where(scored, idcg, 1.0), np.nan)
     t0 = _tick(timings, "search", t0)
-    targets = raw.copy()
     margin = np.full(n, np.nan)
-    for s in np.flatnonzero(scored & ~left_out):
+    todo = np.flatnonzero(scored & ~left_out)
+    # every list without a tight pair at once (`separation_batch`: the same
+    # numbers as `separation_targets`); the others one by one below
+    done, targets, margin_done = separation_batch(lo, hi, raw, offsets, order, top.order_offsets, todo, k=k)
+    margin[todo[done]] = margin_done[done]
+    for s in todo[~done]:
         r0, r1 = offsets[s], offsets[s + 1]
         listed = order[top.order_offsets[s]:top.order_offsets[s + 1]]
         sep = separation_targets(lo[r0:r1], hi[r0:r1], listed, preferred=raw[r0:r1], k=k)
@@ -352,10 +358,9 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     lam[at] = 0.0
     lam[at, vertex[at]] = 1.0
     moved = (targets != raw) & (vertex == 0)
-    if np.any(moved):
-        hit = hit_scores(G[moved], a[moved], lam[moved], lam_to[moved], targets[moved])
-        lam[moved] = hit.solution
-    scores = score_of(G, a, lam)
+    if np.any(moved):  # G and a were validated by the intervals' call
+        lam[moved] = hit_points(G[moved], a[moved], lam[moved], lam_to[moved], targets[moved])
+    scores = _score(G, a, lam)
     weights = lam[:, 1:].copy()
     weights[weights < 0] = 0.0
     # certified: the bound is proven optimal AND the realised weights, re-scored, reach it
@@ -396,14 +401,28 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
         Explicit sample rows of ``stats`` (overrides ``split``; for statistics
         of every sample, the cache's rows).
     """
+    return solve_spaces(stats, [space], solver=solver, split=split, k=k, n_jobs=n_jobs, progress=progress,
+                        rng=rng, samples=samples, **options)[0]
+
+
+def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k: int = 10,
+                 n_jobs: int = 1, progress: bool = False, rng=None, samples=None, **options) -> list[OracleRun]:
+    """:func:`solve_space` for several spaces over the same samples (``solve --space A,B``).
+
+    The samples' statistics are gathered once and every space is solved on
+    them in turn; each run is the one :func:`solve_space` returns for that
+    space alone, bit for bit (the same arrays enter the same code). The
+    gather's time is counted in the first run's ``timings["gather"]``.
+    """
+    spaces = list(spaces)
     if solver not in SOLVERS:
         raise ValueError(f"`--solver`: unknown solver `{solver}`; choose one of {', '.join(sorted(SOLVERS))}")
     if split not in ("test", "train", "val", "all"):
         raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
-    if tuple(space.experts) != tuple(stats.experts):
-        raise ValueError("`space` was parsed against other experts than the statistics'")
+    for space in spaces:
+        if tuple(space.experts) != tuple(stats.experts):
+            raise ValueError("`space` was parsed against other experts than the statistics'")
     rows = stats.select(split) if samples is None else np.asarray(samples, dtype=np.int64)
-    used = "fixed" if space.kind == "fixed" else solver
     split_name = split if samples is None else "custom"
     from qmsr_oracle._chunks import current
 
@@ -412,15 +431,34 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
         # command keeps a journal (the same numbers as below)
         from qmsr_oracle._solve_chunks import solve_in_memory
 
-        return solve_in_memory(stats, rows, space, solver=used, split=split_name, k=k, jobs=int(n_jobs),
+        return solve_in_memory(stats, rows, spaces, solver=solver, split=split_name, k=k, jobs=int(n_jobs),
                                progress=progress, rng=rng, **options)
-    timings: dict = {}
     t0 = time.perf_counter()
     G, a, iou, offsets, cache_rows = _gather(stats, rows)
-    _tick(timings, "gather", t0)
-    out = solve_arrays(space, used, G, a, iou, offsets, timings=timings, k=k, progress=progress, rng=rng, **options)
-    return finish_run(out, space=space, solver=used, split=split_name, rows=rows, iou=iou, offsets=offsets,
-                      timings=timings, options=options, k=k, cache_rows=cache_rows)
+    t_gather = time.perf_counter() - t0
+    return solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, solver=solver, split=split_name, k=k,
+                          n_jobs=n_jobs, progress=progress, rng=rng, t_gather=t_gather, **options)
+
+
+def solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, *, solver, split, k=10, n_jobs=1, progress=False,
+                   rng=None, t_gather=0.0, **options) -> list[OracleRun]:
+    """Every space's run on the same gathered arrays (the body of :func:`solve_spaces`; a chunk's in a worker)."""
+    runs = []
+    # G and a are validated once, by the first exact space's intervals, for all
+    # (float64 arrays only: the validation is also their conversion)
+    checked = False
+    plain = G.dtype == np.float64 and a.dtype == np.float64
+    for i, space in enumerate(spaces):
+        timings: dict = {"gather": t_gather if i == 0 else 0.0}
+        used = "fixed" if space.kind == "fixed" else solver
+        exact = used == "exact"
+        extra = {"checked": True} if checked and exact else {}
+        out = solve_arrays(space, used, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs, progress=progress,
+                           rng=rng, **options, **extra)
+        runs.append(finish_run(out, space=space, solver=used, split=split, rows=rows, iou=iou, offsets=offsets,
+                               timings=timings, options=options, k=k, cache_rows=cache_rows))
+        checked |= exact and plain
+    return runs
 
 
 def solve_arrays(space: Space, solver: str, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False,

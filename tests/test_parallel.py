@@ -189,3 +189,16 @@ def test_bad_chunk_size_is_one_line(cache, tmp_path, capsys):
     err = capsys.readouterr().err
     assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and "chunk size" in err
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_several_spaces_chunked_equal_each_alone(cache, tmp_path, capsys):
+    """``--space single,unrestricted --jobs 2``: each chunk read once for both spaces, each file bitwise a lone run's."""
+    both = tmp_path / "both"
+    both.mkdir()
+    code, _, err = run(capsys, "solve", "--cache", cache, "--space", "single,unrestricted", "--out", both,
+                       "--jobs", "2", "--chunk-size", "3", "--quiet")
+    assert code == 0, err
+    for space in ("single", "unrestricted"):
+        alone = tmp_path / f"{space}.h5"
+        assert run(capsys, "solve", "--cache", cache, "--space", space, "--out", alone, "--quiet")[0] == 0
+        assert_same_h5(alone, both / f"targets-{space}.h5")
