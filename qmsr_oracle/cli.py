@@ -342,7 +342,8 @@ def add_chunk_options(q, *, resume: bool = True) -> None:
                    "for the command and closed after it, or the cluster of --scheduler); the same numbers, bit for bit")
     q.add_argument("--scheduler", metavar="ADDRESS",
                    help="with --backend dask: an existing Dask scheduler (e.g. tcp://host:8786, from `dask scheduler`); "
-                   "its workers need qmsr-oracle installed and read access to the cache path")
+                   "its workers need qmsr-oracle installed and read access to the cache path (default: none; with "
+                   "--backend dask, a LocalCluster started for the command)")
     if resume:
         q.add_argument("--resume", action="store_true",
                        help="continue a killed run from its journal beside the output (OUT.journal/; analyze: "
