@@ -141,12 +141,14 @@ def plot(runs, out_png) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
-    for cache in sorted({r["cache_name"] for r in runs}):
+    for c, cache in enumerate(sorted({r["cache_name"] for r in runs}, reverse=True)):
         rs = sorted((r for r in runs if r["cache_name"] == cache), key=lambda r: r["samples"])
         n = [r["samples"] for r in rs]
-        ax1.plot(n, [r["reduce"]["peak_rss_gb"] for r in rs], "o-", label=f"{cache}: reduce")
-        ax1.plot(n, [r["solve"]["peak_rss_gb"] for r in rs], "s--", label=f"{cache}: solve (single)")
-        ax2.plot(n, [r["reduce"]["seconds"] + r["solve"]["seconds"] for r in rs], "o-", label=f"{cache}: reduce + solve")
+        color = f"C{c}"
+        ax1.plot(n, [r["reduce"]["peak_rss_gb"] for r in rs], "o-", color=color, label=f"{cache}: reduce")
+        ax1.plot(n, [r["solve"]["peak_rss_gb"] for r in rs], "s--", color=color, label=f"{cache}: solve (single)")
+        ax2.plot(n, [r["reduce"]["seconds"] + r["solve"]["seconds"] for r in rs], "o-", color=color,
+                 label=f"{cache}: reduce + solve")
         for r in rs:
             ax1.annotate(r["split"], (r["samples"], r["reduce"]["peak_rss_gb"]), fontsize=7,
                          textcoords="offset points", xytext=(3, 3))
