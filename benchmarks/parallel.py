@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import resource
 import shlex
 import subprocess
 import sys
@@ -40,16 +41,21 @@ from benchmarks._common import load_average, machine, write_results
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
-def _cli(*argv) -> float:
-    """Seconds of one ``qmsr-oracle`` process (fails loudly on a non-zero exit)."""
+def _cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _cli(*argv) -> tuple[float, float]:
+    """Wall seconds and CPU seconds (user + system, its workers included) of one ``qmsr-oracle`` process."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    t0 = time.perf_counter()
+    c0, t0 = _cpu(), time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "qmsr_oracle.cli", *map(str, argv), "--quiet"], env=env,
                           capture_output=True, text=True)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, _cpu() - c0
     if proc.returncode != 0:
         raise SystemExit(f"benchmark command failed ({proc.returncode}): {' '.join(map(str, argv))}\n{proc.stderr}")
-    return seconds
+    return seconds, cpu
 
 
 def _same_h5(a, b) -> bool:
@@ -78,6 +84,7 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--chunk-size", type=int, default=None)
     p.add_argument("--surrogate", action="store_true", help="also time the surrogate (long)")
+    p.add_argument("--spaces", default="single,unrestricted", help="exact spaces to time (comma-separated)")
     p.add_argument("--tmp", default=None, help="folder for the outputs (default: a temporary folder)")
     args = p.parse_args(argv)
     chunk = [] if args.chunk_size is None else ["--chunk-size", args.chunk_size]
@@ -88,7 +95,7 @@ def main(argv=None) -> int:
         steps = [("reduce --split test", lambda j: ["reduce", "--cache", args.cache, "--split", "test",
                                                    "--out", tmp / f"s{j}.stats.h5", "--jobs", j, *chunk],
                   lambda j: tmp / f"s{j}.stats.h5")]
-        spaces = [("exact", "single"), ("exact", "unrestricted")] + ([("surrogate", "unrestricted")] if args.surrogate else [])
+        spaces = [("exact", sp) for sp in args.spaces.split(",") if sp] + ([("surrogate", "unrestricted")] if args.surrogate else [])
         for solver, space in spaces:
             steps.append((f"solve {solver} {space}",
                           (lambda solver, space: lambda j: ["solve", "--cache", tmp / "s1.stats.h5", "--space", space,
@@ -97,16 +104,19 @@ def main(argv=None) -> int:
                           (lambda solver, space: lambda j: tmp / f"t-{solver}-{space}-{j}.h5")(solver, space)))
         rows, loads = [], []
         for name, cmd, out in steps:
-            times = {1: [], 2: []}
+            times, cpus = {1: [], 2: []}, {1: [], 2: []}
             for r in range(args.repeats):
                 for j in ((1, 2) if r % 2 == 0 else (2, 1)):
-                    times[j].append(_cli(*cmd(j)))
+                    wall, cpu = _cli(*cmd(j))
+                    times[j].append(wall)
+                    cpus[j].append(cpu)
                     loads.append(load_average()[0])
             same = _same_h5(out(1), out(2))
             if not same:
                 raise SystemExit(f"{name}: --jobs 2 gave other numbers than --jobs 1")
             rows.append({"step": name, "jobs1_s": min(times[1]), "jobs2_s": min(times[2]),
                          "speedup": min(times[1]) / min(times[2]), "all_jobs1_s": times[1], "all_jobs2_s": times[2],
+                         "jobs1_cpu_s": min(cpus[1]), "jobs2_cpu_s": min(cpus[2]),
                          "identical": same, "command": "qmsr-oracle " + " ".join(shlex.quote(str(a)) for a in cmd(2))})
     tot1, tot2 = sum(r["jobs1_s"] for r in rows), sum(r["jobs2_s"] for r in rows)
     report = {"machine": machine(), "cache": args.cache, "repeats": args.repeats,
@@ -118,11 +128,14 @@ def main(argv=None) -> int:
              f"{machine()}; cache `{args.cache}`; best of {args.repeats} whole-process runs each, alternating; "
              f"load average (1 min) {min(loads):.1f}-{max(loads):.1f} during the run (before: {load_before[0]:.1f}; "
              "2 cores shared with other jobs).", "",
-             "| step | --jobs 1 (s) | --jobs 2 (s) | speed-up | same bits |", "|---|---|---|---|---|"]
+             "| step | --jobs 1 (s) | --jobs 2 (s) | speed-up | CPU s, --jobs 1 | CPU s, --jobs 2 | same bits |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['step']} | {r['jobs1_s']:.1f} | {r['jobs2_s']:.1f} | {r['speedup']:.2f}x | "
-                     f"{'yes' if r['identical'] else 'NO'} |")
-    lines += [f"| **total** | {tot1:.1f} | {tot2:.1f} | {tot1 / tot2:.2f}x | |", "",
+                     f"{r['jobs1_cpu_s']:.1f} | {r['jobs2_cpu_s']:.1f} | {'yes' if r['identical'] else 'NO'} |")
+    lines += [f"| **total** | {tot1:.1f} | {tot2:.1f} | {tot1 / tot2:.2f}x | | | |", "",
+              "CPU s: user + system seconds of the command's process tree (its workers included), the work done "
+              "whatever the load; wall seconds are what the shared cores allowed.", "",
               "Answer checked: the statistics and targets files of the two job counts are equal dataset by dataset, "
               "bit for bit.", "", f"Command: `{report['command']}`"]
     write_results("parallel", report, lines)
