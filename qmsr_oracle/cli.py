@@ -368,6 +368,10 @@ def cmd_report(args) -> int:
     kw = dict(n_jobs=args.jobs, progress=_progress(args), split=args.split)
     router_only = [f"--{n}" for n in ("router", "shared", "analysis", "bootstrap", "seed")
                    if getattr(args, n) is not None]
+    if args.which != "all" and any(getattr(args, k) is not None for k in
+                                   ("shapley_budget", "shapley_permutations", "removal", "coverage")):
+        raise UserError("`--shapley-budget`, `--shapley-permutations`, `--removal` and `--coverage` apply to "
+                        "`report all` only")
     if args.which == "router":
         return _cmd_report_router(args, out_dir)
     if router_only:
@@ -582,6 +586,18 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--bootstrap", type=_int_at_least(1, "the number of bootstrap replicates"),
                    help="router only: Table 3's image-grouped bootstrap replicates (default: 1000)")
     q.add_argument("--seed", type=_SEED, help="router only: seed of Table 3's bootstrap (default: 0)")
+    q.add_argument("--shapley-budget", type=float, metavar="SECONDS",
+                   help="all only: seconds for the Shapley values (auto: exact if predicted to fit, else "
+                   "sampled orders; default 900)")
+    q.add_argument("--shapley-permutations", type=int, metavar="N",
+                   help="all only: sample exactly N orders for the Shapley values (reproducible; overrides the budget; "
+                   "default: none, the budget decides)")
+    q.add_argument("--removal", metavar="FILE",
+                   help="all only: removal.json of an earlier `analyze removal --out` on this cache and split "
+                   "(checked), instead of solving the curves again (default: solve them)")
+    q.add_argument("--coverage", metavar="FILE",
+                   help="all only: coverage.json of an earlier `report coverage --solvers exact,surrogate --out` "
+                   "on this cache and split (checked; coverage.png beside it) (default: solve it)")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_report)
 

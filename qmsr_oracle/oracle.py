@@ -58,8 +58,8 @@ from solvers.topk.separation_batch import separation_batch
 from solvers.intervals import STATUS_OPTIMAL, _score, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_points
 
-__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "solve_arrays", "finish_run", "SEPARATION_TOL",
-           "DEGENERATE_TOL", "CERTIFY_TOL"]
+__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "space_intervals", "solve_arrays", "finish_run",
+           "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
 
 #: Separations below this may not survive re-scoring in floating point.
 SEPARATION_TOL = 1e-9
@@ -259,12 +259,26 @@ def _spread_equal_gains(listed, gain, lo, hi):
     return out
 
 
-def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, checked=False, **_):
+def space_intervals(space, G, a, *, checked=False):
+    """The per-candidate score intervals the exact solver searches over (``space``'s allowed vertices).
+
+    ``segment_intervals`` for ``single``, ``hull_intervals`` otherwise, with
+    ``tol=DEGENERATE_TOL``: the one call behind :func:`solve_space`, so a
+    caller computing intervals itself (``solve_space(..., intervals=...)``)
+    gets the same arrays bit for bit. ``checked``: G and a already validated.
+    """
+    intervals = segment_intervals if space.kind == "single" else hull_intervals
+    return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL, _checked=checked)
+
+
+def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, checked=False,
+                 intervals=None, **_):
     t0 = time.perf_counter()
     n = offsets.size - 1
     mask = space.vertex_mask
-    intervals = segment_intervals if space.kind == "single" else hull_intervals
-    iv = intervals(G, a, allowed=mask, tol=DEGENERATE_TOL, _checked=checked)
+    iv = space_intervals(space, G, a, checked=checked) if intervals is None else intervals
+    if iv.lo.shape != (G.shape[0],):
+        raise ValueError(f"`intervals` must hold one row per candidate pair ({G.shape[0]}); found {iv.lo.shape}")
     sample_of = np.repeat(np.arange(n), np.diff(offsets))
     gain = _normalised_gains(iou, offsets)
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
@@ -385,7 +399,8 @@ SOLVERS = {"exact": _solve_exact, "surrogate": _solve_surrogate}
 
 
 def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "test", k: int = 10,
-                n_jobs: int = 1, progress: bool = False, rng=None, samples=None, **options) -> OracleRun:
+                n_jobs: int = 1, progress: bool = False, rng=None, samples=None, intervals=None,
+                **options) -> OracleRun:
     """Solve the oracle of ``space`` on the samples of ``split``.
 
     Parameters
@@ -400,21 +415,32 @@ def solve_space(stats, space: Space, *, solver: str = "exact", split: str = "tes
     samples : array of int, optional
         Explicit sample rows of ``stats`` (overrides ``split``; for statistics
         of every sample, the cache's rows).
+    intervals : IntervalResult, optional
+        Exact solver only: the intervals of the run's candidate pairs (in
+        pair order), equal to what :func:`space_intervals` returns for them;
+        they are trusted, not recomputed (the analyses' reuse across expert
+        subsets, ``qmsr_oracle.analyses._game``).
     """
+    if intervals is not None and (solver != "exact" or space.kind == "fixed"):
+        raise ValueError("`intervals` applies to the exact solver of a searched space only")
     return solve_spaces(stats, [space], solver=solver, split=split, k=k, n_jobs=n_jobs, progress=progress,
-                        rng=rng, samples=samples, **options)[0]
+                        rng=rng, samples=samples, intervals=intervals, **options)[0]
 
 
 def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k: int = 10,
-                 n_jobs: int = 1, progress: bool = False, rng=None, samples=None, **options) -> list[OracleRun]:
+                 n_jobs: int = 1, progress: bool = False, rng=None, samples=None, intervals=None,
+                 **options) -> list[OracleRun]:
     """:func:`solve_space` for several spaces over the same samples (``solve --space A,B``).
 
     The samples' statistics are gathered once and every space is solved on
     them in turn; each run is the one :func:`solve_space` returns for that
     space alone, bit for bit (the same arrays enter the same code). The
     gather's time is counted in the first run's ``timings["gather"]``.
+    ``intervals``: as in :func:`solve_space`, for one space only.
     """
     spaces = list(spaces)
+    if intervals is not None and len(spaces) != 1:
+        raise ValueError("`intervals` applies to one space at a time")
     if solver not in SOLVERS:
         raise ValueError(f"`--solver`: unknown solver `{solver}`; choose one of {', '.join(sorted(SOLVERS))}")
     if split not in ("test", "train", "val", "all"):
@@ -428,7 +454,8 @@ def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k
 
     if int(n_jobs) > 1 or current()["journal"] is not None or current()["backend"] == "dask":
         # fixed chunks of samples, solved by n_jobs worker processes (or Dask's), journalled when the
-        # command keeps a journal (the same numbers as below)
+        # command keeps a journal (the same numbers as below; given `intervals` equal what the workers
+        # compute, so they are not shipped)
         from qmsr_oracle._solve_chunks import solve_in_memory
 
         return solve_in_memory(stats, rows, spaces, solver=solver, split=split_name, k=k, jobs=int(n_jobs),
@@ -437,11 +464,12 @@ def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k
     G, a, iou, offsets, cache_rows = _gather(stats, rows)
     t_gather = time.perf_counter() - t0
     return solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, solver=solver, split=split_name, k=k,
-                          n_jobs=n_jobs, progress=progress, rng=rng, t_gather=t_gather, **options)
+                          n_jobs=n_jobs, progress=progress, rng=rng, t_gather=t_gather, intervals=intervals,
+                          **options)
 
 
 def solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, *, solver, split, k=10, n_jobs=1, progress=False,
-                   rng=None, t_gather=0.0, **options) -> list[OracleRun]:
+                   rng=None, t_gather=0.0, intervals=None, **options) -> list[OracleRun]:
     """Every space's run on the same gathered arrays (the body of :func:`solve_spaces`; a chunk's in a worker)."""
     runs = []
     # G and a are validated once, by the first exact space's intervals, for all
@@ -453,6 +481,8 @@ def solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, *, solver, spli
         used = "fixed" if space.kind == "fixed" else solver
         exact = used == "exact"
         extra = {"checked": True} if checked and exact else {}
+        if intervals is not None and exact:
+            extra["intervals"] = intervals
         out = solve_arrays(space, used, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs, progress=progress,
                            rng=rng, **options, **extra)
         runs.append(finish_run(out, space=space, solver=used, split=split, rows=rows, iou=iou, offsets=offsets,
