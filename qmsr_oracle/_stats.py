@@ -19,8 +19,10 @@ t> / (|v_i| |t|)``, every dot product with the bits of the fixed-order sum
 (:mod:`solvers.exact_dots`, ``docs/exact-dots.md``).
 
 The kernel per slab of images is :func:`reduce_images` (``cache``, sorted
-image rows, sample rows of those images): what :func:`reduce_cache` runs per
-chunk, reading the next chunk in a thread while it reduces the current one.
+image rows, sample rows of those images). :func:`reduce_cache` cuts the
+images into fixed chunks (``--chunk-size``) run by worker processes
+(:mod:`qmsr_oracle._chunks`); each chunk is reduced slab by slab, the next
+slab read in a thread while the current one is reduced (:func:`_reduce_part`).
 
 Statistics of a split (``reduce_cache(path, split="test")``, ``reduce
 --split test``) hold only that split's samples and the images they use,
@@ -58,7 +60,6 @@ import os
 import pathlib
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import h5py
@@ -67,7 +68,6 @@ from threadpoolctl import threadpool_limits
 
 from qmsr_oracle._ragged import ragged_rows
 from qmsr_oracle.cache import CacheError, open_cache
-from qmsr_oracle._progress import progress_bar
 from solvers.exact_dots import certify_vectors, dtype_granule, exact_dots, exact_gram
 from solvers.rowsum import row_dots
 
@@ -496,9 +496,67 @@ def reduce_images(cache, images, samples) -> tuple[np.ndarray, np.ndarray]:
     return reduce_slab(cache, read_slab(cache, images, samples))
 
 
-def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int = 1,
+def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates: int = 4096):
+    """The statistics of one chunk: :func:`reduce_images` slab by slab, the next slab read in a thread.
+
+    ``images`` are sorted cache rows, ``samples`` cache sample rows whose
+    images are among them (any order). Returns ``(gram, a, read_seconds,
+    reduce_seconds)`` as :func:`reduce_images`. Slabs of at most
+    ``max_candidates`` candidates (the memory bound; an image larger is
+    alone) are read by one reader thread, one slab ahead of the reduction,
+    which runs with one BLAS thread: the same threads whatever ``--jobs``,
+    and the same numbers whatever the slabs (every value depends on its own
+    candidate and text only).
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    images = np.asarray(images, dtype=np.int64)
+    samples = np.asarray(samples, dtype=np.int64)
+    K1 = cache.K + 1
+    _, cand_off = ragged_rows(cache.candidate_offsets, images)
+    pair_count = cache.iou_offsets[samples + 1] - cache.iou_offsets[samples]
+    pair_off = np.zeros(samples.size + 1, dtype=np.int64)
+    np.cumsum(pair_count, out=pair_off[1:])
+    gram = np.empty((int(cand_off[-1]), K1, K1), dtype=np.float64)
+    a = np.empty((int(pair_off[-1]), K1), dtype=np.float64)
+    local = np.searchsorted(images, cache.sample_image[samples]).astype(np.int64)
+    by_image = np.argsort(local, kind="stable")
+    local_sorted = local[by_image]
+    slabs = list(_image_chunks(cand_off, max_candidates))
+
+    def read(bounds):
+        j0, j1 = bounds
+        t0 = time.perf_counter()
+        lo, hi = np.searchsorted(local_sorted, [j0, j1])
+        pos = by_image[lo:hi]  # positions in `samples` of this slab's samples, sorted by image
+        return bounds, pos, read_slab(cache, images[j0:j1], samples[pos]), time.perf_counter() - t0
+
+    t_read = t_reduce = 0.0
+    with ThreadPoolExecutor(max_workers=1) as reader, threadpool_limits(limits=1, user_api="blas"):
+        ahead = reader.submit(read, slabs[0]) if slabs else None
+        for i in range(len(slabs)):
+            (j0, j1), pos, slab, t = ahead.result()
+            t_read += t
+            ahead = reader.submit(read, slabs[i + 1]) if i + 1 < len(slabs) else None
+            t0 = time.perf_counter()
+            gram[int(cand_off[j0]):int(cand_off[j1])], a_rows = reduce_slab(cache, slab)
+            a[ragged_rows(pair_off, pos)[0]] = a_rows
+            del slab
+            t_reduce += time.perf_counter() - t0
+    return gram, a, t_read, t_reduce
+
+
+def _reduce_task(task: dict) -> dict:
+    """One chunk of :func:`reduce_cache` in a worker: reads its own images from the cache file."""
+    with open_cache(task["path"]) as cache:  # opened per task: no file is held open between tasks
+        gram, a, t_read, t_reduce = _reduce_part(cache, task["images"], task["samples"], task["max_candidates"])
+    return {"gram": gram, "a": a, "read": t_read, "reduce": t_reduce}
+
+
+def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int | None = None,
+                 chunk_size: int | None = None, backend: str | None = None, scheduler=None, journal=None,
                  progress: bool = False) -> Stats:
-    """Reduce a v1 cache to its sufficient statistics, streaming over images.
+    """Reduce a v1 cache to its sufficient statistics, chunk by chunk of images.
 
     Parameters
     ----------
@@ -511,20 +569,30 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         that subset (``Stats.scope``), with the same numbers, bit for bit,
         as the full reduction's rows of it.
     max_candidates : int
-        Memory bound: feature rows reduced at a time (a slab).
-    n_jobs : int
-        Threads reducing slabs in parallel; each slab fills its own rows,
-        so the result does not depend on it.
+        Memory bound: feature rows reduced at a time in a worker (a slab).
+    n_jobs, chunk_size, backend, scheduler, journal
+        The chunks (:func:`qmsr_oracle._chunks.plan_chunks`: ``chunk_size``
+        images each, default ``DEFAULT_CHUNK_SIZE``) and how they run
+        (:func:`qmsr_oracle._chunks.map_chunks`: ``n_jobs`` loky workers or
+        Dask; each worker reads its images from the file itself); None:
+        the command's settings (:func:`qmsr_oracle._chunks.settings`). The
+        numbers depend on none of them. ``journal``: a
+        :class:`qmsr_oracle._journal.Journal`, opened here with the run's
+        manifest (cache identity, split, chunk plan).
 
-    Reads are serialised in one thread that reads the next slab while the
-    current ones are reduced (:func:`read_slab`, :func:`reduce_slab`). An
+    In each chunk, one thread reads the next slab while the current one is
+    reduced (:func:`_reduce_part`: :func:`read_slab`, :func:`reduce_slab`). An
     image shared by several queries is reduced once (its Gram), and its
     dot products with all its queries' texts come from one product. Every
     value depends only on its own candidate's (and text's) features
     (:func:`candidate_gram`, :func:`image_dots`), so a subset's numbers
     equal the full reduction's.
     """
+    from qmsr_oracle._chunks import current, map_chunks, plan_chunks
+
     split = _split_iv(split)
+    chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
+    path = pathlib.Path(path)
     with open_cache(path) as cache:
         identity = cache_identity(path)
         K = cache.K
@@ -537,52 +605,30 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
             if samples.size == 0:
                 raise ValueError(f"`--split`: split '{split}' has no samples in {path}")
             sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples)
-        gram = np.empty((sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
-        a = np.empty((sub.pair_rows.shape[0], K + 1), dtype=np.float64)
+        plan = plan_chunks(sub.images.size, chunk_size)
+        if journal is not None:
+            journal.open({"command": "reduce", "cache": str(path.resolve()), "cache_identity": identity,
+                          "split": split, "chunk_size": chunk_size, "max_candidates": int(max_candidates),
+                          "n_tasks": len(plan), "plan": plan})
         by_image = np.argsort(sub.sample_image, kind="stable")
         image_sorted = sub.sample_image[by_image]
-        chunks = list(_image_chunks(sub.cand_offsets, max_candidates))
-        bar = progress_bar(total=int(sub.cand_offsets[-1]), desc="reduce", unit="cand", enable=progress)
-        t_start = time.perf_counter()
-
-        def read(bounds):
-            j0, j1 = bounds
-            t0 = time.perf_counter()
+        tasks, chunk_rows = [], []
+        for j0, j1 in plan:
             lo, hi = np.searchsorted(image_sorted, [j0, j1])
-            rows = by_image[lo:hi]  # this chunk's samples (rows of the subset), sorted by image
-            slab = read_slab(cache, sub.images[j0:j1], sub.samples[rows])
-            return bounds, rows, slab, time.perf_counter() - t0
-
-        def reduce(item):
-            (j0, j1), rows, slab, _ = item
-            t0 = time.perf_counter()
-            c0, c1 = int(sub.cand_offsets[j0]), int(sub.cand_offsets[j1])
-            gram[c0:c1], a_rows = reduce_slab(cache, slab)
-            a[ragged_rows(sub.iou_offsets, rows)[0]] = a_rows
-            return c1 - c0, time.perf_counter() - t0
-
-        t_read = t_reduce = 0.0
-        n_jobs = max(1, int(n_jobs))
-        # one reader thread, ahead of the reducers by at most n_jobs + 1 slabs (bounded memory), and
-        # one BLAS thread per reducer (the reader takes a core; oversubscribed BLAS threads spin);
-        # each slab fills its own rows: the numbers do not depend on n_jobs or on the timing
-        with ThreadPoolExecutor(max_workers=1) as reader, ThreadPoolExecutor(max_workers=n_jobs) as pool, \
-                threadpool_limits(limits=1, user_api="blas"):
-            reads = [reader.submit(read, c) for c in chunks[:n_jobs + 1]]
-            reducing = []
-            for i in range(len(chunks)):
-                item = reads[i].result()
-                t_read += item[3]
-                reads[i] = None
-                if i + n_jobs + 1 < len(chunks):
-                    reads.append(reader.submit(read, chunks[i + n_jobs + 1]))
-                reducing.append(pool.submit(reduce, item))
-                del item
-                while len(reducing) > n_jobs or (reducing and i == len(chunks) - 1):
-                    n_done, t = reducing.pop(0).result()
-                    t_reduce += t
-                    bar.update(n_done)
-        bar.close()
+            rows = by_image[lo:hi]  # the chunk's samples (rows of the subset), sorted by image
+            chunk_rows.append(rows)
+            tasks.append({"path": str(path.resolve()), "images": sub.images[j0:j1], "samples": sub.samples[rows],
+                          "max_candidates": int(max_candidates)})
+        t_start = time.perf_counter()
+        results = map_chunks(_reduce_task, tasks, jobs=n_jobs, backend=backend, scheduler=scheduler,
+                             journal=journal, progress=progress, label="reduce")
+        gram = np.empty((sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
+        a = np.empty((sub.pair_rows.shape[0], K + 1), dtype=np.float64)
+        for (j0, j1), rows, res in zip(plan, chunk_rows, results):
+            gram[int(sub.cand_offsets[j0]):int(sub.cand_offsets[j1])] = res["gram"]
+            a[ragged_rows(sub.iou_offsets, rows)[0]] = res["a"]
+        t_read = float(sum(r["read"] for r in results))
+        t_reduce = float(sum(r["reduce"] for r in results))
         if split == "all":
             # every text row must be valid, also those no sample uses (the format's rule)
             unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
@@ -595,7 +641,7 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         else:
             index = _subset_index(sub, split, cache.sample_query, cache.iou, cache.split, cache.source,
                                   cache.query_labels, sub.samples, sub.images, sub.cand_rows)
-        return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=pathlib.Path(path).resolve(),
+        return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=path.resolve(),
                      timings={"read": t_read, "reduce": t_reduce, "reduce_wall": time.perf_counter() - t_start},
                      cache_identity=identity, **index)
 
@@ -753,6 +799,38 @@ def _take_rows(ds, rows: np.ndarray, *, slab: int = 1 << 16) -> np.ndarray:
         out[i:j] = ds[lo:hi][rows[i:j] - lo]
         i = j
     return out
+
+
+def read_rows(path, rows, *, index_only: bool = False):
+    """The pairs of the sample rows ``rows`` of a statistics file: ``(G [pairs, K+1, K+1], a, iou, offsets)``.
+
+    Reads only the Gram and dot rows of those samples (a chunk's worker,
+    :mod:`qmsr_oracle._solve_chunks`); the values are those of
+    :func:`read_stats`, bit for bit. ``index_only``: a dict of the file's
+    ``experts``, ``split``, ``iou``, ``iou_offsets`` and ``sample_index``
+    (None when the file holds every sample in the cache's order).
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != STATS_FORMAT:
+                raise CacheError("not a qmsr-stats file", path=path, dataset="format")
+            iou_offsets, iou = f["samples/iou_offsets"][()], f["samples/iou"][()]
+            if index_only:
+                split = np.array([s.decode() if isinstance(s, bytes) else str(s) for s in f["samples/split"][()]],
+                                 dtype=object)
+                return {"experts": tuple(str(e) for e in f.attrs["experts"]), "split": split, "iou": iou,
+                        "iou_offsets": iou_offsets,
+                        "sample_index": f["samples/cache_index"][()] if "samples/cache_index" in f else None}
+            rows = np.asarray(rows, dtype=np.int64)
+            sub = _subset(f["images/candidate_offsets"][()], f["samples/image"][()], iou_offsets, rows)
+            gram, a = _take_rows(f["stats/gram"], sub.cand_rows), _take_rows(f["stats/a"], sub.pair_rows)
+    except CacheError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise CacheError(f"unreadable statistics file ({type(exc).__name__}: {exc})".replace("\n", " "), path=path) from None
+    counts = np.diff(sub.iou_offsets)
+    cand = np.repeat(sub.cand_offsets[sub.sample_image] - sub.iou_offsets[:-1], counts) + np.arange(sub.iou_offsets[-1])
+    return gram[cand], a, iou[sub.pair_rows], sub.iou_offsets
 
 
 def read_stats(path, *, split: str | None = None) -> Stats:

@@ -203,8 +203,8 @@ def _solve_outs(out, names, *inputs) -> list:
 
 
 def cmd_solve(args) -> int:
-    from qmsr_oracle._stats import load_stats
-    from qmsr_oracle.oracle import SEPARATION_TOL, solve_spaces
+    from qmsr_oracle._solve_chunks import resolve_source, solve_chunked
+    from qmsr_oracle.oracle import SEPARATION_TOL
     from qmsr_oracle.spaces import parse_space
     from qmsr_oracle.targets import targets_of_run, write_targets
 
@@ -216,26 +216,38 @@ def cmd_solve(args) -> int:
     _solve_outs(args.out, names, args.cache)
     src = _resolve_input(args)
     outs = _solve_outs(args.out, names, src)
+    journal = _journal(args, outs[0])  # beside the (first) targets file
     t0 = time.perf_counter()
-    stats = load_stats(src, split=args.split, progress=_progress(args))  # only the split's rows
+    source = resolve_source(src, args.split, progress=_progress(args))  # the split's rows and index only
     t_read = time.perf_counter() - t0
-    _check_split(stats, args.split, src)
-    spaces = [parse_space(name, stats.experts, experts=args.experts) for name in names]
+    if source.rows.size == 0:
+        raise UserError(f"`--split`: split '{args.split}' has no samples in {src}")
+    spaces = [parse_space(name, source.experts, experts=args.experts) for name in names]
     options = {}
     if args.solver == "surrogate":
         options.update(device=args.device)
-    runs = solve_spaces(stats, spaces, solver=args.solver, split=args.split, n_jobs=args.jobs,
-                        progress=_progress(args), rng=args.seed, **options)
-    shared = dict(stats.timings, load=t_read)
+    manifest = dict(source.manifest(), command="solve", split=args.split, experts=args.experts, options=options,
+                    outputs=[str(o) for o in outs])
+    runs = solve_chunked(source.task_source, source.rows, spaces, solver=args.solver, split=args.split,
+                         iou=source.iou, iou_offsets=source.iou_offsets, cache_rows=source.cache_rows, rng=args.seed,
+                         journal=journal, manifest=manifest, progress=_progress(args), **options)
+    # the chunks' shared stages (each chunk read and reduced once for every space): in the first run's
+    # timings, moved to the shared ones
+    shared = {"load": t_read}
+    for key in ("read", "reduce", "chunks_wall"):
+        if key in runs[0].timings:
+            shared[key] = runs[0].timings.pop(key)
     seconds = []
     for run, out in zip(runs, outs):
         if len(runs) == 1:
             run.timings.update(shared)
         if out is not None:
             t0 = time.perf_counter()
-            write_targets(targets_of_run(run, cache_path=stats.cache_path), out)
+            write_targets(targets_of_run(run, cache_path=source.cache_path), out)
             run.timings["write"] = time.perf_counter() - t0
         seconds.append(sum(run.timings.values()))
+    if journal is not None:
+        journal.remove()
     total = time.perf_counter() - t_start
     if args.json:
         if len(runs) == 1:
@@ -272,13 +284,70 @@ def cmd_reduce(args) -> int:
     from qmsr_oracle._stats import reduce_cache, write_stats
 
     out = _check_out(args.out, args.cache)
+    journal = _journal(args, out)
     t0 = time.perf_counter()
-    stats = reduce_cache(args.cache, split=args.split, progress=_progress(args))
+    stats = reduce_cache(args.cache, split=args.split, progress=_progress(args), journal=journal)
     write_stats(stats, out)
+    journal.remove()
     what = "" if args.split == "all" else f" (split '{args.split}' only)"
     print(f"statistics of {stats.n_samples} samples{what} written to {out} ({time.perf_counter() - t0:.2f} s)",
           file=sys.stderr)
     return 0
+
+
+def _journal(args, out):
+    """The journal of this run beside ``out`` (``--resume``; None without an output), checked before any work."""
+    from qmsr_oracle._journal import Journal
+
+    resume = getattr(args, "resume", False)
+    if out is None:
+        if resume:
+            raise UserError("`--resume` needs `--out`: the journal of a run is kept beside its output")
+        return None
+    return Journal(out, resume=resume, command="qmsr-oracle")
+
+
+def _chunk_settings(args) -> dict:
+    """The chunk options of a command (``qmsr_oracle._chunks.settings``); absent options keep the defaults."""
+    if getattr(args, "scheduler", None) is not None and getattr(args, "backend", None) != "dask":
+        raise UserError(f"`--scheduler` {args.scheduler} needs `--backend dask`")
+    return {"jobs": getattr(args, "jobs", None), "chunk_size": getattr(args, "chunk_size", None),
+            "backend": getattr(args, "backend", None), "scheduler": getattr(args, "scheduler", None)}
+
+
+def _dask_cluster(args):
+    """With ``--backend dask`` and no ``--scheduler``: one LocalCluster for the whole command (started on first use)."""
+    import contextlib
+
+    if getattr(args, "backend", None) != "dask" or getattr(args, "scheduler", None) is not None:
+        return contextlib.nullcontext()
+    from qmsr_oracle._dask_backend import keep_cluster
+
+    return keep_cluster(n_workers=getattr(args, "jobs", None))
+
+
+def add_chunk_options(q, *, resume: bool = True) -> None:
+    """``--jobs``, ``--chunk-size`` and (``resume``) ``--resume`` of a command that runs over chunks."""
+    from qmsr_oracle._chunks import BACKENDS, DEFAULT_CHUNK_SIZE
+
+    q.add_argument("--jobs", type=_JOBS, default=1,
+                   help="worker processes over the chunks (results do not depend on it, bit for bit)")
+    q.add_argument("--chunk-size", type=_CHUNK, default=DEFAULT_CHUNK_SIZE, metavar="N",
+                   help="images (reduce) or samples (solvers; the surrogate rounds it to whole groups of 512 "
+                   "samples) per chunk: the unit of work, of memory and of the journal; chunk boundaries depend on "
+                   "it alone, and the numbers on neither it nor --jobs")
+    q.add_argument("--backend", choices=BACKENDS, default="loky",
+                   help="how chunks run: `loky` (joblib worker processes on this machine, with --jobs > 1) or "
+                   "`dask` (tasks on a Dask distributed cluster: a LocalCluster of --jobs worker processes started "
+                   "for the command and closed after it, or the cluster of --scheduler); the same numbers, bit for bit")
+    q.add_argument("--scheduler", metavar="ADDRESS",
+                   help="with --backend dask: an existing Dask scheduler (e.g. tcp://host:8786, from `dask scheduler`); "
+                   "its workers need qmsr-oracle installed and read access to the cache path (default: none; with "
+                   "--backend dask, a LocalCluster started for the command)")
+    if resume:
+        q.add_argument("--resume", action="store_true",
+                       help="continue a killed run from its journal beside the output (OUT.journal/; analyze: "
+                       "DIR/ANALYSIS.journal/); without it, a run refuses to start over an existing journal")
 
 
 def cmd_synth(args) -> int:
@@ -433,6 +502,7 @@ def _tolerance(text: str) -> float:
 
 
 _JOBS = _int_at_least(1, "the number of workers")
+_CHUNK = _int_at_least(1, "the chunk size")
 _SEED = _int_at_least(0, "the seed")  # one rule for `solve` and `synth` (numpy seeds are >= 0)
 
 
@@ -467,7 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "{space} (replaced by the space, fixed:NAME as fixed-NAME)")
     q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table "
                    "(several spaces: {\"runs\": [one object per space], \"seconds\", \"timings\", \"cache\"})")
-    q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
+    add_chunk_options(q)
     q.add_argument("--seed", type=_SEED, default=0, help="seed (integer >= 0) of the surrogate's restarts")
     q.add_argument("--device", default="cpu", help="torch device of the surrogate (cpu, cuda, cuda:1)")
     q.add_argument("--quiet", action="store_true", help=quiet_help)
@@ -481,6 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--split", default="all", choices=SPLITS,
                    help="samples to reduce: one split (only its images are read; the file then answers that "
                    "split only) or all")
+    add_chunk_options(q)
     q.add_argument("--quiet", action="store_true", help=quiet_help)
     q.set_defaults(func=cmd_reduce)
 
@@ -504,7 +575,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--cache", help=cache_help)
     q.add_argument("--out", help="output folder, created when the report is written (default: reports/)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to report on")
-    q.add_argument("--jobs", type=_JOBS, default=1, help="parallel workers (results do not depend on it)")
+    add_chunk_options(q, resume=False)
     q.add_argument("--solvers", help="coverage only: comma-separated solvers, from "
                    + ", ".join(sorted(SOLVERS)) + " (default: exact)")
     q.add_argument("--router", help="router only: the router folder of Table 1 (required by `report router`; default: none)")
@@ -576,8 +647,11 @@ def main(argv=None) -> int:
         raise
     from qmsr_oracle.cache import CacheError  # h5py: not needed for `--help` or an argument error
 
+    from qmsr_oracle._chunks import settings
+
     try:
-        code = args.func(args)
+        with settings(**_chunk_settings(args)), _dask_cluster(args):
+            code = args.func(args)
         sys.stdout.flush()
         return code
     except BrokenPipeError:

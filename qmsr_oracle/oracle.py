@@ -58,8 +58,8 @@ from solvers.topk.separation_batch import separation_batch
 from solvers.intervals import STATUS_OPTIMAL, _score, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_points
 
-__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "space_intervals", "SEPARATION_TOL", "DEGENERATE_TOL",
-           "CERTIFY_TOL"]
+__all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "space_intervals", "solve_arrays", "finish_run",
+           "SEPARATION_TOL", "DEGENERATE_TOL", "CERTIFY_TOL"]
 
 #: Separations below this may not survive re-scoring in floating point.
 SEPARATION_TOL = 1e-9
@@ -449,9 +449,28 @@ def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k
         if tuple(space.experts) != tuple(stats.experts):
             raise ValueError("`space` was parsed against other experts than the statistics'")
     rows = stats.select(split) if samples is None else np.asarray(samples, dtype=np.int64)
+    split_name = split if samples is None else "custom"
+    from qmsr_oracle._chunks import current
+
+    if int(n_jobs) > 1 or current()["journal"] is not None or current()["backend"] == "dask":
+        # fixed chunks of samples, solved by n_jobs worker processes (or Dask's), journalled when the
+        # command keeps a journal (the same numbers as below; given `intervals` equal what the workers
+        # compute, so they are not shipped)
+        from qmsr_oracle._solve_chunks import solve_in_memory
+
+        return solve_in_memory(stats, rows, spaces, solver=solver, split=split_name, k=k, jobs=int(n_jobs),
+                               progress=progress, rng=rng, **options)
     t0 = time.perf_counter()
     G, a, iou, offsets, cache_rows = _gather(stats, rows)
     t_gather = time.perf_counter() - t0
+    return solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, solver=solver, split=split_name, k=k,
+                          n_jobs=n_jobs, progress=progress, rng=rng, t_gather=t_gather, intervals=intervals,
+                          **options)
+
+
+def solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, *, solver, split, k=10, n_jobs=1, progress=False,
+                   rng=None, t_gather=0.0, intervals=None, **options) -> list[OracleRun]:
+    """Every space's run on the same gathered arrays (the body of :func:`solve_spaces`; a chunk's in a worker)."""
     runs = []
     # G and a are validated once, by the first exact space's intervals, for all
     # (float64 arrays only: the validation is also their conversion)
@@ -459,28 +478,30 @@ def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k
     plain = G.dtype == np.float64 and a.dtype == np.float64
     for i, space in enumerate(spaces):
         timings: dict = {"gather": t_gather if i == 0 else 0.0}
-        exact = space.kind != "fixed" and solver == "exact"
-        runs.append(_run_space(space, G, a, iou, offsets, rows, cache_rows, timings, solver=solver,
-                               split=split if samples is None else "custom", k=k, n_jobs=n_jobs,
-                               progress=progress, rng=rng, checked=checked and exact, intervals=intervals,
-                               **options))
+        used = "fixed" if space.kind == "fixed" else solver
+        exact = used == "exact"
+        extra = {"checked": True} if checked and exact else {}
+        if intervals is not None and exact:
+            extra["intervals"] = intervals
+        out = solve_arrays(space, used, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs, progress=progress,
+                           rng=rng, **options, **extra)
+        runs.append(finish_run(out, space=space, solver=used, split=split, rows=rows, iou=iou, offsets=offsets,
+                               timings=timings, options=options, k=k, cache_rows=cache_rows))
         checked |= exact and plain
     return runs
 
 
-def _run_space(space, G, a, iou, offsets, rows, cache_rows, timings, *, solver, split, k, n_jobs, progress, rng,
-               checked=False, intervals=None, **options) -> OracleRun:
-    """One space's run on gathered arrays (the body of :func:`solve_space`); ``checked``: G and a already validated."""
+def solve_arrays(space: Space, solver: str, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False,
+                 rng=None, **options) -> dict:
+    """The solver's per-pair and per-sample results for the gathered pairs of some samples (no summary)."""
     if space.kind == "fixed":
-        used = "fixed"
-        out = _solve_fixed(space, G, a, iou, offsets, timings=timings)
-    else:
-        used = solver
-        extra = {"checked": True} if checked else {}
-        if intervals is not None:
-            extra["intervals"] = intervals
-        out = SOLVERS[solver](space, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs,
-                              progress=progress, rng=rng, **options, **extra)
+        return _solve_fixed(space, G, a, iou, offsets, timings=timings)
+    return SOLVERS[solver](space, G, a, iou, offsets, timings=timings, k=k, n_jobs=n_jobs,
+                           progress=progress, rng=rng, **options)
+
+
+def finish_run(out: dict, *, space, solver, split, rows, iou, offsets, timings, options, k, cache_rows) -> OracleRun:
+    """The :class:`OracleRun` of a solver's results ``out`` over the samples ``rows`` (metrics, status)."""
     t0 = time.perf_counter()
     ndcg = metrics.ndcg_at_k(out["scores"], iou, offsets, k=k)
     summary = metrics.evaluate(out["scores"], iou, offsets)
@@ -489,11 +510,11 @@ def _run_space(space, G, a, iou, offsets, rows, cache_rows, timings, *, solver, 
     n_unc = int(out.get("n_uncertified", 0))
     certified = out.get("certified")
     n_bounded = int(np.sum(np.isfinite(ndcg) & ~certified)) if certified is not None else 0
-    if used != "exact":
+    if solver != "exact":
         status = "solved"
     else:
         status = "degenerate" if n_deg else "uncertified" if n_unc else "bounded" if n_bounded else "optimal"
-    return OracleRun(status=status, space=space, solver=used, split=split,
+    return OracleRun(status=status, space=space, solver=solver, split=split,
                      samples=rows, pair_offsets=offsets, weights=out["weights"], scores=out["scores"], iou=iou,
                      ndcg=ndcg, bound=out["bound"], margin=out["margin"], summary=summary,
                      n_tight=out["n_tight"], n_degenerate=n_deg, timings=timings, options=dict(options, k=k),

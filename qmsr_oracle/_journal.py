@@ -1,0 +1,248 @@
+"""The journal of a long run: finished chunks kept beside the output, so that ``--resume`` continues it (issue 12 §5).
+
+A run writing ``OUT`` (a file or a report folder) keeps ``OUT.journal/``
+while it runs:
+
+* ``manifest.json``: what the run is (command, the input's path and
+  identity, :func:`qmsr_oracle._stats.cache_identity`, the options that
+  change its numbers, and the chunk plan);
+* ``chunk-NNNNNN.npz``: the result of task N (its arrays, and its other
+  values as JSON; no pickle: ``np.load(allow_pickle=False)`` reads it back),
+  written to a temporary name, flushed to disk and renamed (``os.replace``)
+  once complete, so a chunk file is whole or absent, whatever killed the
+  run (SIGKILL, power loss).
+
+The final output is written atomically (:mod:`qmsr_oracle._atomic`) once
+every chunk is done, and the journal is removed after it. Without
+``--resume`` an existing journal is reported and the run refuses to start
+(one line); with ``--resume`` the journal must record the same manifest,
+else the run is refused (one line naming what differs); ``--resume`` with
+no journal starts afresh (a notice on stderr). A write error while
+journalling fails the run with one line and leaves the chunks already
+written usable by ``--resume``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import pathlib
+import shutil
+import sys
+
+import numpy as np
+
+from qmsr_oracle._atomic import OutputError, _reason
+
+__all__ = ["Journal", "JournalError", "journal_path", "encode_result", "decode_result"]
+
+JOURNAL_VERSION = 1
+
+
+class JournalError(ValueError):
+    """A journal that does not belong to this run, or one found without ``--resume`` (one line, exit 2)."""
+
+
+def journal_path(out) -> pathlib.Path:
+    """``OUT.journal`` beside ``OUT``."""
+    out = pathlib.Path(out)
+    return out.with_name(out.name + ".journal")
+
+
+def _canonical(obj):
+    """``obj`` as JSON would give it back (tuples as lists, numpy scalars as numbers)."""
+    return json.loads(json.dumps(obj, sort_keys=True, default=_default))
+
+
+def _default(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, pathlib.Path):
+        return str(x)
+    raise TypeError(f"not JSON: {type(x).__name__}")
+
+
+def encode_result(result: dict) -> bytes:
+    """A task's result (a dict of arrays and JSON values) as ``.npz`` bytes, without pickle."""
+    arrays, other = {}, {}
+    for key, value in result.items():
+        if isinstance(value, np.ndarray):
+            if value.dtype.hasobject:
+                raise TypeError(f"journal: result `{key}` is an object array")
+            arrays["a_" + key] = value
+        else:
+            other[key] = value
+    buf = io.BytesIO()
+    np.savez(buf, __json__=np.array(json.dumps(other, default=_default)), **arrays)
+    return buf.getvalue()
+
+
+def decode_result(data) -> dict:
+    """The dict :func:`encode_result` wrote (arrays bit for bit; ``allow_pickle=False``)."""
+    with np.load(data, allow_pickle=False) as z:
+        out = json.loads(str(z["__json__"]))
+        out.update({name[2:]: z[name] for name in z.files if name.startswith("a_")})
+    return out
+
+
+class Journal:
+    """The journal of the run writing ``out``; ``get``/``put`` per task index (the hook of ``map_chunks``).
+
+    ``Journal(out, resume=...)`` checks at once, before any work, that a
+    journal found beside ``out`` may be used (``resume``); :meth:`open`
+    then records or compares the manifest.
+    """
+
+    def __init__(self, out, *, resume: bool, command: str = "qmsr-oracle"):
+        self.out = pathlib.Path(out)
+        self.path = journal_path(self.out)
+        self.resume = bool(resume)
+        self.command = command
+        self.manifest = None
+        self._done: set[str] = set()
+        self._parts = 0
+        if self.path.exists() and not self.resume:
+            raise JournalError(f"{self.path} holds the journal of an unfinished run writing {self.out}: pass "
+                               f"--resume to continue it, or remove {self.path} to start over")
+
+    # -- set-up
+
+    def open(self, manifest: dict) -> "Journal":
+        """Start the journal with ``manifest``, or check that the existing one records the same (``--resume``)."""
+        manifest = _canonical(dict(manifest, journal_version=JOURNAL_VERSION))
+        self.manifest = manifest
+        mfile = self.path / "manifest.json"
+        if self.path.exists():
+            try:
+                recorded = json.loads(mfile.read_text())
+            except (OSError, ValueError):
+                recorded = None
+            if recorded is None:
+                raise JournalError(f"`--resume`: {self.path} has no readable manifest.json; remove {self.path} "
+                                   "to start over")
+            if recorded != manifest:
+                keys = sorted(k for k in set(recorded) | set(manifest) if recorded.get(k) != manifest.get(k))
+                raise JournalError(f"`--resume`: the journal {self.path} belongs to another run (it differs in "
+                                   f"{', '.join(keys)}); rerun with the same inputs and options, or remove "
+                                   f"{self.path} to start over")
+            self._done = {p.name for p in self.path.iterdir() if p.name.endswith((".npz", ".json")) and not p.name.startswith(".")}
+            total = manifest.get("n_tasks")
+            n_chunks = sum(name.startswith("chunk-") for name in self._done)
+            print(f"{self.command}: resuming from {self.path} ({n_chunks}"
+                  + (f" of {total}" if total is not None else "") + " chunks done)", file=sys.stderr)
+            return self
+        if self.resume:
+            print(f"{self.command}: no journal at {self.path}; starting afresh", file=sys.stderr)
+        try:
+            self.path.mkdir()
+            self._write_atomic(mfile, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+        except OSError as exc:
+            raise OutputError(f"journal {self.path}: cannot create it ({_reason(exc)})") from None
+        return self
+
+    # -- the map_chunks hook
+
+    prefix = "chunk"
+
+    def _name(self, i: int) -> str:
+        return f"{self.prefix}-{int(i):06d}.npz"
+
+    def get(self, i: int):
+        """The journalled result of task ``i``, or None (not done, or unreadable: it is run again)."""
+        return self._get(self._name(i))
+
+    def put(self, i: int, result) -> None:
+        """Record the result of task ``i`` (whole or not at all)."""
+        self._put(self._name(i), result, f"chunk {i}")
+
+    def _get(self, name: str):
+        if name not in self._done:
+            return None
+        try:
+            with open(self.path / name, "rb") as fh:
+                return decode_result(fh)
+        except (OSError, EOFError, ValueError, KeyError):
+            return None
+
+    def _put(self, name: str, result, what: str) -> None:
+        try:
+            self._write_atomic(self.path / name, encode_result(result))
+        except OSError as exc:
+            raise OutputError(f"journal {self.path}: cannot write {what} ({_reason(exc)}); the chunks written "
+                              "so far are kept: rerun the same command with --resume") from None
+        self._done.add(name)
+
+    def next_part(self) -> "JournalPart":
+        """The journal of the next chunked step of a run made of many (an analysis: one per solve, in order)."""
+        self._parts += 1
+        return JournalPart(self, self._parts - 1)
+
+    @property
+    def n_done(self) -> int:
+        return len(self._done)
+
+    def remove(self) -> None:
+        """Delete the journal (after the output is complete)."""
+        shutil.rmtree(self.path, ignore_errors=True)
+
+    @staticmethod
+    def _write_atomic(path: pathlib.Path, data: bytes) -> None:
+        tmp = path.with_name(f".{path.name}.tmp")
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            raise
+
+
+class JournalPart:
+    """Step ``n`` of a journalled run made of many chunked steps (the ``map_chunks`` hook for that step).
+
+    An analysis solves many subsets one after the other, always in the same
+    order for the same inputs; step ``n`` keeps its chunks as
+    ``chunk-NNNN-IIIIII.npz`` and its own manifest (``part-NNNN.json``), which
+    ``--resume`` checks like the run's.
+    """
+
+    def __init__(self, journal: Journal, n: int):
+        self.journal, self.n = journal, int(n)
+
+    def _name(self, i: int) -> str:
+        return f"chunk-{self.n:04d}-{int(i):06d}.npz"
+
+    def open(self, manifest: dict) -> "JournalPart":
+        j = self.journal
+        manifest = _canonical(manifest)
+        name = f"part-{self.n:04d}.json"
+        if name in j._done:
+            try:
+                recorded = json.loads((j.path / name).read_text())
+            except (OSError, ValueError):
+                recorded = None
+            if recorded != manifest:
+                raise JournalError(f"`--resume`: step {self.n} of the journal {j.path} belongs to another run; "
+                                   f"remove {j.path} to start over")
+            return self
+        try:
+            j._write_atomic(j.path / name, json.dumps(manifest, sort_keys=True).encode())
+        except OSError as exc:
+            raise OutputError(f"journal {j.path}: cannot write {name} ({_reason(exc)}); the chunks written "
+                              "so far are kept: rerun the same command with --resume") from None
+        j._done.add(name)
+        return self
+
+    def get(self, i: int):
+        return self.journal._get(self._name(i))
+
+    def put(self, i: int, result) -> None:
+        self.journal._put(self._name(i), result, f"chunk {i} of step {self.n}")
