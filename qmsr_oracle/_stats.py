@@ -77,6 +77,11 @@ __all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", 
 
 STATS_FORMAT = "qmsr-stats"
 STATS_VERSION = 1
+#: How the statistics were computed. A sibling statistics file made by another reduction is rebuilt
+#: (one-line notice): the exact-dot reduction (``docs/exact-dots.md``) computes the text cosines as
+#: ``dot(v, t) / (|v| |t|)`` from the stored vectors, which differs in the last bit from the earlier
+#: fixed-order sum over unit vectors, so an old file would not give a fresh reduction's bits.
+REDUCTION = "exact-dots-1"
 
 #: The ``split`` arguments: one split, or ``"all"`` (every sample).
 SPLITS = ("test", "train", "val", "all")
@@ -721,7 +726,8 @@ def _header(path) -> dict:
 
 
 def _header_of(f) -> dict:
-    attrs = {k: f.attrs[k] for k in ("format", "split", "cache", *_IDENTITY_ATTRS.values()) if k in f.attrs}
+    attrs = {k: f.attrs[k] for k in ("format", "split", "cache", "reduction", *_IDENTITY_ATTRS.values())
+             if k in f.attrs}
     out = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in attrs.items()}
     out["split"] = str(out.get("split", "all"))
     out["cache"] = str(out.get("cache", ""))
@@ -741,6 +747,9 @@ def stale_reason(stats_path, cache) -> str | None:
         return "it is not a readable statistics file"
     if head.get("format") != STATS_FORMAT:
         return "it is not a statistics file"
+    if head.get("reduction") != REDUCTION:
+        return (f"it was made by an earlier reduction ({head.get('reduction') or 'fixed-order text cosines'}; "
+                f"now {REDUCTION})")
     return _identity_diff(head["identity"], cache)
 
 
@@ -767,6 +776,7 @@ def write_stats(stats: Stats, out) -> pathlib.Path:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = STATS_FORMAT
             f.attrs["version"] = STATS_VERSION
+            f.attrs["reduction"] = REDUCTION
             f.attrs["experts"] = np.array(stats.experts, dtype=h5py.string_dtype())
             f.attrs["cache"] = str(stats.cache_path) if stats.cache_path else ""
             f.attrs["split"] = stats.scope

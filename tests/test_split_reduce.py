@@ -416,3 +416,25 @@ def test_empty_split_is_refused_in_one_line(tmp_path, capsys):
     code, _, err = _run(capsys, "reduce", "--cache", path, "--split", "val", "--out", tmp_path / "v.h5", "--quiet")
     assert (code, err) == (2, f"qmsr-oracle: error: `--split`: split 'val' has no samples in {path}\n")
     assert not (tmp_path / "v.h5").exists()
+
+
+def test_sibling_from_an_earlier_reduction_is_rebuilt_to_fresh_bits(cache, capsys):
+    """A sibling written before the exact-dot reduction (no `reduction` attribute, or another one) is
+    rebuilt once, and the rebuilt file holds a fresh reduction's bits; given explicitly it is read."""
+    path, _ = cache
+    sib = sibling_stats(path)
+    fresh = reduce_cache(path)
+    write_stats(fresh, sib)
+    assert stale_reason(sib, path) is None
+    with h5py.File(sib, "a") as f:  # as an earlier version wrote it, with its last-bit different cosines
+        del f.attrs["reduction"]
+        f["stats/a"][0, 0] = np.nextafter(f["stats/a"][0, 0], 2.0)
+    reason = stale_reason(sib, path)
+    assert reason is not None and "earlier reduction" in reason and stats_mod.REDUCTION in reason
+    code, _, err = _run(capsys, "solve", "--cache", sib, "--space", "raw", "--quiet")
+    assert code == 0 and err == ""  # a statistics file named by the user is its input as it is
+    code, _, err = _run(capsys, "solve", "--cache", path, "--space", "raw", "--quiet")
+    assert code == 0 and err.count("\n") == 1 and "is stale: it was made by an earlier reduction" in err
+    assert stale_reason(sib, path) is None
+    again = read_stats(sib)
+    assert np.array_equal(again.a, fresh.a) and np.array_equal(again.gram, fresh.gram)
