@@ -289,5 +289,10 @@ def resolve_source(src, split: str, *, progress=False) -> Source:
                       _stats.cache_identity(path))
     with open_cache(src) as cache:
         rows = (np.arange(cache.n_samples) if split == "all" else np.flatnonzero(cache.split == split)).astype(np.int64)
+        if split == "all":
+            # every text row must be valid, also those no sample uses (the format's rule, as `reduce_cache`)
+            unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
+            for r in range(0, unused.size, 4096):
+                cache.read_text(unused[r:r + 4096])
         return Source("cache", src.resolve(), rows, cache.experts, cache.iou.copy(), cache.iou_offsets.copy(),
                       rows.copy(), src.resolve(), _stats.cache_identity(src))
