@@ -452,10 +452,10 @@ def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k
     split_name = split if samples is None else "custom"
     from qmsr_oracle._chunks import current
 
-    if int(n_jobs) > 1 or current()["journal"] is not None or current()["backend"] == "dask":
+    chunked = int(n_jobs) > 1 or current()["journal"] is not None or current()["backend"] == "dask"
+    if chunked and intervals is None:  # (intervals given by the caller are for these samples as a whole)
         # fixed chunks of samples, solved by n_jobs worker processes (or Dask's), journalled when the
-        # command keeps a journal (the same numbers as below; given `intervals` equal what the workers
-        # compute, so they are not shipped)
+        # command keeps a journal (the same numbers as below)
         from qmsr_oracle._solve_chunks import solve_in_memory
 
         return solve_in_memory(stats, rows, spaces, solver=solver, split=split_name, k=k, jobs=int(n_jobs),
