@@ -34,6 +34,7 @@ that dies on a chunk (killed, out of memory) names the chunk too.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 
@@ -238,9 +239,12 @@ def dask_map(fn, tasks, *, scheduler=None, n_workers=None, on_result=None, conne
         try:
             for fut in done:
                 i, _ = pending.pop(fut.key)
-                if fut.status != "finished":
+                if fut.status in ("error", "cancelled"):
                     _raise_failed(fut, describe(i, n, tasks[i]))
-                results[i] = fut.result()
+                try:  # a future seen mid-transition (e.g. lost with a dead worker, being rescheduled) is waited for
+                    results[i] = fut.result()
+                except (Exception, asyncio.CancelledError):
+                    _raise_failed(fut, describe(i, n, tasks[i]))
                 del fut
                 if on_result is not None:
                     on_result(i, results[i])
