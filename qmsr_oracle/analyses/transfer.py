@@ -461,10 +461,7 @@ def transfer_of_router(cache, router, *, split="test", n_boot=1000, seed=0, cach
     continuous parameters it transfers). Only ``variant == "analysis"``
     routers are accepted (``ValueError`` otherwise).
     """
-    import pathlib
-
-    from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format, load_stats
-    from qmsr_oracle.router.data import load_split
+    from qmsr_oracle.router.evaluate import router_split
     from qmsr_oracle.router.io import load_router
     from qmsr_oracle.router.train import route_pairs
 
@@ -479,20 +476,6 @@ def transfer_of_router(cache, router, *, split="test", n_boot=1000, seed=0, cach
         raise ValueError(f"`--router` is a `{variant}` router; the transfer study needs the unrestricted analysis "
                          "router (soft q and rho per candidate): `qmsr-oracle train --variant analysis`")
     # every row (as `evaluate`): the router's data loader indexes the cache's own rows
-    stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
-    if cache_path is None and not isinstance(cache, Stats) and file_format(cache) != STATS_FORMAT:
-        cache_path = pathlib.Path(cache)
-    experts = tuple(router.meta["experts"])
-    missing = [e for e in experts if e not in stats.experts]
-    if missing:
-        raise ValueError(f"`--router` routes experts the cache lacks: {', '.join(missing)} "
-                         f"(cache experts: {', '.join(stats.experts)})")
-    samples = stats.select(split)
-    if samples.size == 0:
-        raise ValueError(f"`--split` {split}: the cache has no `{split}` samples")
-    cols = np.array([0] + [stats.experts.index(e) + 1 for e in experts], dtype=np.int64)
-    data = load_split(stats, samples, cols=cols, cache_path=cache_path)
-    if data.raw.shape[1] != router.config.dim:
-        raise ValueError(f"`--router` expects D = {router.config.dim} features; the cache has D = {data.raw.shape[1]}")
+    stats, samples, cols, data = router_split(router, cache, split, cache_path=cache_path, progress=progress)
     q, rho = route_pairs(router, data, tau_rho=0.0)     # raw strengths: no Raw fall-back in the analysis
     return routing_transfer(stats, samples, q, rho, cols=cols, n_boot=n_boot, seed=seed)

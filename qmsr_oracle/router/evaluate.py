@@ -168,33 +168,17 @@ def _by_category(stats, router, samples, split, per_sample_rows):
     return out
 
 
-def evaluate_router(cache, router, *, split="test", progress=False, cache_path=None,
-                    by_category=False) -> RouterEvaluation:
-    """Score ``router`` on ``split`` of ``cache`` against the fixed baselines and the oracle.
 
-    Parameters
-    ----------
-    cache : path or Stats
-        Any cache with the router's experts (or its statistics file).
-    router : Router or path
-        A loaded router (with ``meta``) or a router folder.
-    split : {"test", "val", "train", "all"}
-    by_category : bool
-        Also report seen-test and unseen-test (Table 2; ``split`` must be
-        ``test`` and the cache category-disjoint, else ``ValueError``).
+def router_split(router, cache, split, *, cache_path=None, progress=False):
+    """The statistics, ``split``'s sample rows, the router's expert columns and its loaded data.
+
+    ``cache`` is a feature cache, a statistics file or a :class:`Stats`; the Raw and text features
+    are read from the feature cache (``cache_path``, or ``cache`` itself when it is one). Refuses,
+    in one line, a cache lacking the router's experts, an empty split, or another D.
     """
-    from qmsr_oracle import load_stats, metrics
-    from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format
-    from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format, load_stats
     from qmsr_oracle.router.data import load_split
-    from qmsr_oracle.router.io import load_router
-    from qmsr_oracle.router.train import routed_scores
-    from qmsr_oracle.spaces import parse_space
 
-    if split not in ("test", "val", "train", "all"):
-        raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
-    if not hasattr(router, "meta"):
-        router = load_router(router)
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
     if cache_path is None and not isinstance(cache, Stats) and file_format(cache) != STATS_FORMAT:
         cache_path = pathlib.Path(cache)
@@ -210,6 +194,35 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     data = load_split(stats, samples, cols=cols, cache_path=cache_path)
     if data.raw.shape[1] != router.config.dim:
         raise ValueError(f"`--router` expects D = {router.config.dim} features; the cache has D = {data.raw.shape[1]}")
+    return stats, samples, cols, data
+
+def evaluate_router(cache, router, *, split="test", progress=False, cache_path=None,
+                    by_category=False) -> RouterEvaluation:
+    """Score ``router`` on ``split`` of ``cache`` against the fixed baselines and the oracle.
+
+    Parameters
+    ----------
+    cache : path or Stats
+        Any cache with the router's experts (or its statistics file).
+    router : Router or path
+        A loaded router (with ``meta``) or a router folder.
+    split : {"test", "val", "train", "all"}
+    by_category : bool
+        Also report seen-test and unseen-test (Table 2; ``split`` must be
+        ``test`` and the cache category-disjoint, else ``ValueError``).
+    """
+    from qmsr_oracle import metrics
+    from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle.router.io import load_router
+    from qmsr_oracle.router.train import routed_scores
+    from qmsr_oracle.spaces import parse_space
+
+    if split not in ("test", "val", "train", "all"):
+        raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
+    if not hasattr(router, "meta"):
+        router = load_router(router)
+    stats, samples, cols, data = router_split(router, cache, split, cache_path=cache_path, progress=progress)
+    experts = tuple(router.meta["experts"])
     if by_category:
         _category_parts(stats, router, samples, split)          # refuse early, before any solve
     tau = float(router.meta["tau_rho"])
