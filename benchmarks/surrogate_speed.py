@@ -11,7 +11,14 @@ the same process on a few of those samples. Seeded, with a warm-up.
     python -m benchmarks.surrogate_speed --cache /work/data/paper-test.h5 [--samples 512] [--baseline-samples 8]
         [--stress-cache stress.stats.h5 --stress-samples 150]
 
-``--samples 0`` runs the whole split. Other work may share the machine: the
+``--samples 0`` runs the whole split. ``--against REV`` (a git revision, e.g.
+``main`` before a change) also runs REV's surrogate and this tree's on the
+same samples, each space in fresh processes (``benchmarks/_surrogate_dump.py``
+with that tree first on ``PYTHONPATH``; REV checked out by ``git archive``
+into a temporary folder), alternating old and new, and compares their
+weights, scores and NDCG@10 bit for bit: the run fails, naming the space,
+the array and the first sample that differs, unless every byte is equal
+(``--against-only`` skips the rest of the benchmark). Other work may share the machine: the
 report records ``os.getloadavg()`` before and after, and times taken under a
 load above the core count are slower than on an idle machine.
 Writes ``benchmarks/results/surrogate_speed.md`` and ``.json``.
@@ -20,9 +27,14 @@ Writes ``benchmarks/results/surrogate_speed.md`` and ``.json``.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import pathlib
+import subprocess
+import sys
+import tarfile
+import tempfile
 import time
 
 import numpy as np
@@ -35,6 +47,7 @@ from qmsr_oracle.spaces import parse_space
 from solvers.surrogate import SurrogateOptions
 
 RESULTS = pathlib.Path(__file__).parent / "results"
+ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 #: Slack of the "never above the exact bound" check: NDCG values lie in [0, 1]
 #: and two evaluations of one ranking agree to ~1e-15.
@@ -53,7 +66,13 @@ def main(argv=None):
                    help="statistics of a `synth --preset stress` cache: default against vertex starts")
     p.add_argument("--stress-samples", type=int, default=150, help="seeded subsample of the stress test split")
     p.add_argument("--out", default=str(RESULTS / "surrogate_speed"), help="path stem of the .md/.json results")
+    p.add_argument("--against", default=None, metavar="REV",
+                   help="git revision whose surrogate must give the same bits (timed in the same run)")
+    p.add_argument("--against-only", action="store_true", help="with --against: only the before/after comparison")
+    p.add_argument("--spaces", default="single,unrestricted", help="comma-separated spaces")
     args = p.parse_args(argv)
+    if args.against_only and not args.against:
+        p.error("--against-only needs --against REV")
     rng = np.random.default_rng(args.seed)
     load_before = os.getloadavg()
     stats = load_stats(args.cache)
@@ -62,11 +81,25 @@ def main(argv=None):
     if args.samples and args.samples < rows.size:
         rows = np.sort(rng.choice(rows, size=args.samples, replace=False))
     opts = SurrogateOptions()
-    for sp in ("single", "unrestricted"):  # warm-up: imports, allocator, first calls
+    names = [sp for sp in args.spaces.split(",") if sp]
+    against = None
+    if args.against:
+        against = {"rev": args.against, "commit": _commit(args.against), "runs": []}
+        against["runs"] += _against(against["commit"], args.cache, rows, names, args.seed, "benchmark samples")
+        if args.stress_cache:
+            srows = _stress_rows(args, np.random.default_rng(args.seed))
+            against["runs"] += _against(against["commit"], args.stress_cache, srows, names, args.seed, "stress samples")
+        if args.against_only:
+            _write(args, {"machine": machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
+                          "cache": str(args.cache), "split": args.split, "n_samples": int(rows.size),
+                          "seed": args.seed, "against": against},
+                   _against_lines(against, load_before))
+            return
+    for sp in names:  # warm-up: imports, allocator, first calls
         solve_space(stats, parse_space(sp, stats.experts), solver="surrogate", samples=rows[:32], max_iter=5)
 
     spaces = {}
-    for sp in ("single", "unrestricted"):
+    for sp in names:
         space = parse_space(sp, stats.experts)
         ex = solve_space(stats, space, samples=rows)
         t0 = time.perf_counter()
@@ -104,7 +137,7 @@ def main(argv=None):
     report = {"machine": machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
               "cache": str(args.cache), "split": args.split, "n_samples": int(rows.size), "seed": args.seed,
               "max_iter": opts.max_iter, "spaces": spaces, "baseline": baseline, "stress": stress,
-              "peak_rss_gb": peak_rss_gb()}
+              "against": against, "peak_rss_gb": peak_rss_gb()}
     lines = [f"# Surrogate speed ({report['machine']})", "",
              f"cache `{args.cache}`, split `{args.split}`, {rows.size} seeded samples (seed {args.seed}); "
              f"load average before {load_before[0]:.1f} / after {report['loadavg_after'][0]:.1f} "
@@ -129,6 +162,12 @@ def main(argv=None):
             lines.append(f"| {r['space']} | {r['setting']} | {r['ndcg@10']:.4f} | {r['exact_ndcg@10']:.4f} | "
                          f"{r['ratio_to_exact'] * 100:.1f}% | {r['seconds']:.1f} |")
         lines.append("")
+    if against:
+        lines += _against_lines(against, None)[2:]
+    _write(args, report, lines)
+
+
+def _write(args, report, lines):
     text = "\n".join(lines)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -137,17 +176,109 @@ def main(argv=None):
     print(text)
 
 
+def _commit(rev: str) -> str:
+    proc = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--verify", f"{rev}^{{commit}}"],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"--against: `{rev}` is not a git revision of {ROOT}")
+    return proc.stdout.strip()
+
+
+def _dump(tree, stats_path, rows_file, space, seed, out) -> float:
+    """Seconds of one surrogate run of ``space`` by the code in ``tree`` (a fresh process), written to ``out``."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "_surrogate_dump.py"),
+                           "--stats", str(pathlib.Path(stats_path).resolve()),
+                           "--rows", str(rows_file), "--space", space, "--seed", str(seed), "--out", str(out)],
+                          env=env, capture_output=True, text=True, cwd=str(tree))
+    if proc.returncode != 0:
+        raise SystemExit(f"surrogate run of `{space}` in {tree} failed ({proc.returncode}):\n{proc.stderr}")
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    for pkg in ("solvers", "qmsr_oracle"):
+        if not pathlib.Path(info[pkg]).resolve().is_relative_to(pathlib.Path(tree).resolve()):
+            raise SystemExit(f"the run meant for {tree} imported `{pkg}` from {info[pkg]}")
+    return float(info["seconds"])
+
+
+def _first_difference(old, new):
+    """``None`` if every array is equal byte for byte, else ``(array, first sample)``."""
+    off = old["pair_offsets"]
+    for name in ("weights", "scores", "ndcg"):
+        a, b = old[name], new[name]
+        if a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes():
+            continue
+        if a.shape != b.shape or a.dtype != b.dtype:
+            return name, 0
+        diff = (a.view(np.uint8).reshape(a.shape[0], -1) != b.view(np.uint8).reshape(b.shape[0], -1)).any(axis=1)
+        first = int(np.flatnonzero(diff)[0])
+        return name, first if name == "ndcg" else int(np.searchsorted(off, first, side="right") - 1)
+    return None
+
+
+def _against(commit, stats_path, rows, names, seed, label):
+    """Old (``commit``) against new (this tree) on ``rows`` of ``stats_path``: seconds and bitwise equality."""
+    out = []
+    with tempfile.TemporaryDirectory(prefix="surrogate-against-") as tmp:
+        tmp = pathlib.Path(tmp)
+        old_tree = tmp / "old"
+        old_tree.mkdir()
+        tar = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", commit], capture_output=True,
+                             check=True).stdout
+        with tarfile.open(fileobj=io.BytesIO(tar)) as tf:
+            tf.extractall(old_tree, filter="data")
+        rows_file = tmp / "rows.npy"
+        np.save(rows_file, np.asarray(rows, dtype=np.int64))
+        for sp in names:
+            t_old = _dump(old_tree, stats_path, rows_file, sp, seed, tmp / "old.npz")
+            t_new = _dump(ROOT, stats_path, rows_file, sp, seed, tmp / "new.npz")
+            with np.load(tmp / "old.npz") as o, np.load(tmp / "new.npz") as n:
+                diff = _first_difference(dict(o), dict(n))
+            if diff is not None:
+                raise SystemExit(f"`{sp}` on the {label} ({stats_path}): `{diff[0]}` differs from {commit[:10]}'s "
+                                 f"bits, first at sample {diff[1]} of the {len(rows)}")
+            out.append({"samples": label, "stats": str(stats_path), "n_samples": int(len(rows)), "space": sp,
+                        "seconds_before": t_old, "seconds_after": t_new, "speedup": t_old / t_new,
+                        "same_bits": True, "loadavg_after": os.getloadavg()[0]})
+    return out
+
+
+def _against_lines(against, load_before):
+    lines = []
+    if load_before is not None:
+        lines += [f"# Surrogate before/after ({machine()})", "",
+                  f"load average before {load_before[0]:.1f} / after {os.getloadavg()[0]:.1f} on {os.cpu_count()} "
+                  "cores (other work shares this machine)", ""]
+    else:
+        lines += ["", ""]
+    lines += [f"before: `{against['rev']}` ({against['commit'][:10]}), after: this tree; each a fresh process "
+              "(one torch thread, a warm-up first), same samples and seed; weights, scores and NDCG@10 compared "
+              "byte for byte", "",
+              "| samples | space | n | before s | after s | speed-up | same bits | load after |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in against["runs"]:
+        lines.append(f"| {r['samples']} | {r['space']} | {r['n_samples']} | {r['seconds_before']:.1f} | "
+                     f"{r['seconds_after']:.1f} | {r['speedup']:.2f}x | {'yes' if r['same_bits'] else 'no'} | "
+                     f"{r['loadavg_after']:.1f} |")
+    lines.append("")
+    return lines
+
+
 #: Surrogate settings compared on the stress world (keyword options of ``solve_space``).
 STRESS_SETTINGS = (("default (from Raw)", {}),
                    ("anneal gamma 50 -> 2000", {"gamma": 50.0, "gamma_final": 2000.0}),
                    ("vertex starts", {"vertex_starts": True}))
 
 
-def _stress(args, rng):
-    stats = load_stats(args.stress_cache)
-    rows = stats.select("test")
+def _stress_rows(args, rng):
+    rows = load_stats(args.stress_cache).select("test")
     if args.stress_samples and args.stress_samples < rows.size:
         rows = np.sort(rng.choice(rows, size=args.stress_samples, replace=False))
+    return rows
+
+
+def _stress(args, rng):
+    stats = load_stats(args.stress_cache)
+    rows = _stress_rows(args, rng)
     raw = solve_space(stats, parse_space("raw", stats.experts), samples=rows)
     out = []
     for sp in ("single", "unrestricted"):

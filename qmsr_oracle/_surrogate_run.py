@@ -69,8 +69,9 @@ def solve_group(space, G, a, iou, offsets, idx, seed_seq, *, device="cpu", **opt
         r0, r1 = offsets[s], offsets[s + 1]
         m = r1 - r0
         Gp[j, :m], ap[j, :m], yp[j, :m], mask[j, :m] = G[r0:r1], a[r0:r1], iou[r0:r1], True
-    res = solve_surrogate(Gp, ap, yp, mask, space=space.kind,
-                          allowed=space.vertex_mask, rng=np.random.default_rng(seed_seq), device=device, **options)
+    # the history's loss is not used here: not computing it saves a softplus per pair and step
+    res = solve_surrogate(Gp, ap, yp, mask, space=space.kind, allowed=space.vertex_mask,
+                          rng=np.random.default_rng(seed_seq), device=device, **{"track_loss": False, **options})
     return np.concatenate([res.solution[j, :counts[s]] for j, s in enumerate(idx)], axis=0)
 
 

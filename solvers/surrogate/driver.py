@@ -48,7 +48,8 @@ class SurrogateResult:
     history : dict
         ``"loss"`` and ``"ndcg"``: float64 [n_runs, n_iter + 1] (runs: Raw,
         then the vertex starts, then the restarts), the mean
-        over scored samples of the loss (at that step's gamma) and of the true
+        over scored samples of the loss (at that step's gamma; NaN with
+        ``track_loss=False``) and of the true
         NDCG@10 of each iterate (a batch that stopped early keeps its last
         values); ``"gamma"``: [n_iter + 1] the schedule.
     """
@@ -150,7 +151,7 @@ def _take_init(init, rows, col):
 
 def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamma=500.0, gamma_final=None,
                     max_iter=150, lr=0.2, restarts=0, tol=1e-9, rng=None, device="cpu", k=10, truncate=True,
-                    batch_size=256, switch_every=5, max_rounds=3, vertex_starts=False):
+                    batch_size=256, switch_every=5, max_rounds=3, vertex_starts=False, track_loss=True):
     """Surrogate oracle: minimise LambdaNDCG@10 over the routing weights (paper Eq. 9-11, 15).
 
     For every sample, independently,
@@ -233,6 +234,10 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
         ``single``), one run per expert, after the run from Raw and before
         the random restarts; the best iterate over all runs is kept. No exact
         information is used. About K + 1 times the time of the default.
+    track_loss : bool
+        Record the loss of every iterate in ``history["loss"]`` (NaN
+        without); the iterates and the result do not depend on it, and
+        not computing it saves a softplus per pair and step.
 
     Returns
     -------
@@ -276,7 +281,7 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
         G, a, iou, mask, space, allowed, rng, device,
         dict(gamma=gamma, gamma_final=gamma_final, max_iter=max_iter, lr=lr, restarts=restarts, tol=tol, k=k,
              truncate=truncate, batch_size=batch_size, switch_every=switch_every, max_rounds=max_rounds,
-             vertex_starts=vertex_starts))
+             vertex_starts=vertex_starts, track_loss=track_loss))
     G, a, iou, mask, allowed, device = (problem.G, problem.a, problem.iou, problem.mask, problem.allowed,
                                         problem.device)
     b, c, k1 = a.shape

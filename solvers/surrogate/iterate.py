@@ -13,6 +13,7 @@ import math
 
 import torch
 
+from solvers.dcg import discount_torch
 from solvers.surrogate.loss import _pair_loss_grad, _pair_weights, _ranks_order, _true_ndcg
 
 __all__ = []
@@ -68,9 +69,9 @@ class _Adam:
         self.m.mul_(_BETA1).add_(grad, alpha=1 - _BETA1)
         sq = (grad * grad).mean(dim=-1, keepdim=True) if self.block else grad * grad
         self.v.mul_(_BETA2_BOUNDED_STEP).add_(sq, alpha=1 - _BETA2_BOUNDED_STEP)
-        mhat = self.m / (1 - _BETA1 ** self.t)
-        vhat = self.v / (1 - _BETA2_BOUNDED_STEP ** self.t)
-        return lr * mhat / (torch.sqrt(vhat) + _ADAM_EPS)
+        # lr * mhat / (sqrt(vhat) + eps), the same operations in place on two temporaries
+        den = (self.v / (1 - _BETA2_BOUNDED_STEP ** self.t)).sqrt_().add_(_ADAM_EPS)
+        return (self.m / (1 - _BETA1 ** self.t)).mul_(lr).div_(den)
 
 
 class _Tracker:
@@ -82,22 +83,35 @@ class _Tracker:
         self.S = torch.zeros(b, c, dtype=torch.float64, device=device)
 
     def update(self, ndcg, W, S):
+        """Keep the iterate ``(W, S)`` of the samples whose ``ndcg`` beats their best so far.
+
+        ``W`` is the weights ``[B, C, K]`` or a function of sample indices
+        returning those samples' weights (only the improved samples' are
+        built); the improved rows are copied in place.
+        """
         better = ndcg > self.value   # False for NaN (unscored)
         if bool(better.any()):
             self.value = torch.where(better, ndcg, self.value)
-            self.W = torch.where(better[:, None, None], W, self.W)
-            self.S = torch.where(better[:, None], S, self.S)
+            idx = torch.nonzero(better, as_tuple=True)[0]
+            self.W[idx] = W(idx) if callable(W) else W[idx]
+            self.S[idx] = S[idx]
 
 
-def _evaluate(S, pairs, tracker, W, gamma, hist, opts):
-    """Ranking, true NDCG (tracked), fixed weights, loss and dL/dS at the step's ``gamma``."""
+def _evaluate(S, pairs, tracker, W, gamma, hist, opts, need_loss=False):
+    """Ranking, true NDCG (tracked), fixed weights, loss and dL/dS at the step's ``gamma``.
+
+    The loss (its softplus per pair) is computed when the history records
+    it (``opts.track_loss``) or the caller needs it (``need_loss``); else it
+    is None and the history's loss NaN. The gradient does not depend on it.
+    """
     ranks, order = _ranks_order(S, pairs.mask)
-    ndcg = _true_ndcg(ranks, pairs.gains, pairs.mask, pairs.idcg, opts.k)
+    d = discount_torch(ranks)   # once for both (the same numbers as computing it in each)
+    ndcg = _true_ndcg(ranks, pairs.gains, pairs.mask, pairs.idcg, opts.k, d=d)
     tracker.update(ndcg, W, S)
-    weights = _pair_weights(pairs, ranks, opts.k, opts.truncate)
-    loss, gS = _pair_loss_grad(S, weights, pairs, gamma)
+    weights = _pair_weights(pairs, ranks, opts.k, opts.truncate, d=d)
+    loss, gS = _pair_loss_grad(S, weights, pairs, gamma, with_loss=opts.track_loss or need_loss)
     scored = pairs.idcg > 0
-    hist[0].append(_masked_sum(loss, scored))
+    hist[0].append(_masked_sum(loss, scored) if opts.track_loss else math.nan)
     hist[1].append(_masked_sum(ndcg, scored))
     return ranks, order, weights, loss, gS
 

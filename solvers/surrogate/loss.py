@@ -41,6 +41,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from solvers._validate import check_int, check_iou_torch, check_real
@@ -69,10 +70,10 @@ def _idcg(gains, mask, k):
     return (top * disc).sum(dim=1)
 
 
-def _true_ndcg(ranks, gains, mask, idcg, k):
-    """NDCG@k of the ranking ``ranks`` (NaN where IDCG = 0), [B]."""
+def _true_ndcg(ranks, gains, mask, idcg, k, d=None):
+    """NDCG@k of the ranking ``ranks`` (NaN where IDCG = 0), [B]; ``d``: ``discount_torch(ranks)`` if known."""
     g = torch.where(mask, gains, torch.zeros_like(gains))
-    dcg = (g * discount_torch(ranks) * (ranks < k)).sum(dim=1)
+    dcg = (g * (discount_torch(ranks) if d is None else d) * (ranks < k)).sum(dim=1)
     return torch.where(idcg > 0, dcg / torch.where(idcg > 0, idcg, torch.ones_like(idcg)),
                        torch.full_like(idcg, math.nan))
 
@@ -97,6 +98,16 @@ class _Pairs:
     idcg: torch.Tensor
     gains: torch.Tensor
     mask: torch.Tensor
+    #: The same pairs laid out by winner (for :func:`_pair_weights`' truncated path): winner
+    #: ``w`` is candidate ``win_i[w]`` of sample ``win_b[w]``; ``win_ok[w, j]`` marks its pairs
+    #: (row-major order over ``[n_winners, C]`` is the flat list's order), ``win_base[w, j]``
+    #: is ``Y_i - Y_j`` (the flat ``base`` where ``win_ok``) and ``win_idcg[w]`` the IDCG@k
+    #: of its sample (1 where 0, as the weights divide by it).
+    win_b: torch.Tensor | None = None
+    win_i: torch.Tensor | None = None
+    win_ok: torch.Tensor | None = None
+    win_base: torch.Tensor | None = None
+    win_idcg: torch.Tensor | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,13 +139,23 @@ def _pairs(gains, mask, k):
     hi = row * c + iw[p]
     lo = row * c + j
     base = gw[p] - g[row, j]
-    return _Pairs(row, hi, lo, base, _idcg(g, mask, k), g, mask)
+    idcg = _idcg(g, mask, k)
+    return _Pairs(row, hi, lo, base, idcg, g, mask, win_b=bw, win_i=iw, win_ok=ok,
+                  win_base=gw[:, None] - g[bw], win_idcg=torch.where(idcg > 0, idcg, torch.ones_like(idcg))[bw])
 
 
-def _pair_weights(pairs, ranks, k, truncate):
-    """The pairs with a non-zero |dNDCG_ij| of the ranking ``ranks`` and those weights (constants)."""
+def _pair_weights(pairs, ranks, k, truncate, d=None):
+    """The pairs with a non-zero |dNDCG_ij| of the ranking ``ranks`` and those weights (constants).
+
+    ``d``: ``discount_torch(ranks)`` when the caller has it already (the same
+    numbers). With truncation the weights are computed on the winner layout
+    (:func:`_pair_weights_top`), giving the numbers and order of the flat
+    computation below bit for bit.
+    """
     r = ranks.reshape(-1)
-    d = discount_torch(r)
+    d = discount_torch(r) if d is None else d.reshape(-1)
+    if truncate and pairs.win_ok is not None:
+        return _pair_weights_top(pairs, r, d, k)
     w = pairs.base * torch.abs(d[pairs.hi] - d[pairs.lo])
     if truncate:
         w = w * ((r[pairs.hi] < k) | (r[pairs.lo] < k))
@@ -144,19 +165,54 @@ def _pair_weights(pairs, ranks, k, truncate):
     return _Weights(pairs.row[keep], pairs.hi[keep], pairs.lo[keep], w[keep])
 
 
+def _pair_weights_top(pairs, r, d, k):
+    """:func:`_pair_weights` with truncation, on the dense ``[n_winners, C]`` layout of the pairs.
+
+    Winner ``w``'s pairs are a row of the layout, so the discounts of the
+    pairs' lower members are a gather of whole rows and every pair's weight
+    ``(Y_i - Y_j) |D(r_i) - D(r_j)| / IDCG`` is the same product and quotient
+    of the same doubles as in the flat list; a truncated pair (weight 0 in
+    the flat list) and a pair whose weight underflows to 0 are dropped alike,
+    and ``nonzero`` of the row-major layout keeps the flat list's order.
+    """
+    b, c = pairs.mask.shape
+    bw, iw = pairs.win_b, pairs.win_i
+    dd = d.reshape(b, c)
+    top = (r < k).reshape(b, c)
+    wi = iw[:, None]
+    d_rows, top_rows = dd.index_select(0, bw), top.index_select(0, bw)   # [n_winners, C]: each winner's sample
+    w = pairs.win_base * torch.abs(torch.gather(d_rows, 1, wi) - d_rows) / pairs.win_idcg[:, None]
+    keep = pairs.win_ok & (top_rows | torch.gather(top_rows, 1, wi)) & (w > 0)
+    flat = _flatnonzero(keep)                           # row-major: the flat list's order
+    p = torch.div(flat, max(c, 1), rounding_mode="floor")
+    row = bw.index_select(0, p)
+    return _Weights(row, row * c + iw.index_select(0, p), row * c + (flat - p * c),
+                    w.reshape(-1).index_select(0, flat))
+
+
+def _flatnonzero(mask):
+    """Flat indices of the True entries of ``mask`` in row-major order, int64 (numpy's on the CPU: faster)."""
+    if mask.device.type == "cpu":
+        return torch.from_numpy(np.flatnonzero(mask.numpy()).astype(np.int64, copy=False))
+    return torch.nonzero(mask.reshape(-1), as_tuple=True)[0]
+
+
 def _pair_loss(scores, weights, pairs, gamma):
     """sum_ij w_ij softplus(-gamma (S_i - S_j)) per sample (autograd-able)."""
     s = torch.where(pairs.mask, scores, torch.zeros_like(scores)).reshape(-1)
-    x = -gamma * (s[weights.hi] - s[weights.lo])
+    x = -gamma * (s.index_select(0, weights.hi) - s.index_select(0, weights.lo))
     terms = weights.w * torch.nn.functional.softplus(x)
     return scores.new_zeros(scores.shape[0]).index_add(0, weights.row, terms)
 
 
-def _pair_loss_grad(scores, weights, pairs, gamma):
-    """Loss per sample and its gradient w.r.t. the scores (analytic)."""
+def _pair_loss_grad(scores, weights, pairs, gamma, *, with_loss=True):
+    """Loss per sample and its gradient w.r.t. the scores (analytic); the loss is None unless ``with_loss``."""
     s = torch.where(pairs.mask, scores, torch.zeros_like(scores)).reshape(-1)
-    x = -gamma * (s[weights.hi] - s[weights.lo])
-    loss = scores.new_zeros(scores.shape[0]).index_add_(0, weights.row, weights.w * torch.nn.functional.softplus(x))
+    x = -gamma * (s.index_select(0, weights.hi) - s.index_select(0, weights.lo))
+    loss = None
+    if with_loss:
+        loss = scores.new_zeros(scores.shape[0]).index_add_(0, weights.row,
+                                                            weights.w * torch.nn.functional.softplus(x))
     lam = gamma * weights.w * torch.sigmoid(x)   # d loss / d S_j of pair (i, j); minus that for S_i
     grad = torch.zeros_like(s).index_add_(0, weights.lo, lam).index_add_(0, weights.hi, -lam)
     return loss, grad.reshape(scores.shape)

@@ -52,6 +52,10 @@ class SurrogateOptions:
     vertex_starts : bool
         Also run from every allowed expert vertex (all candidates on that
         expert), after the run from Raw and before the random restarts.
+    track_loss : bool
+        Record the loss of every iterate in the history (a softplus per
+        pair and step; without it ``history["loss"]`` is NaN). The
+        iterates do not depend on it.
     """
 
     gamma: float = 500.0
@@ -66,6 +70,7 @@ class SurrogateOptions:
     switch_every: int = 5
     max_rounds: int = 3
     vertex_starts: bool = False
+    track_loss: bool = True
 
     def __post_init__(self):
         put = object.__setattr__
@@ -80,6 +85,7 @@ class SurrogateOptions:
         put(self, "k", check_int(self.k, "k", low=1))
         put(self, "truncate", bool(self.truncate))
         put(self, "vertex_starts", bool(self.vertex_starts))
+        put(self, "track_loss", bool(self.track_loss))
 
     @property
     def can_stop(self) -> bool:

@@ -70,18 +70,34 @@ class _AltPairs:
     def __init__(self, ranks, order, pairs, k, truncate, gamma, weights=None):
         self.w = _pair_weights(pairs, ranks, k, truncate) if weights is None else weights
         self.gamma = gamma
+        self._flat = {}
+
+    def _flat_index(self, kk):
+        """Flat indices ``m * K + e`` of the ``[P, K]`` terms into ``[B C K]`` (winners', losers')."""
+        if kk not in self._flat:
+            e = torch.arange(kk, device=self.w.hi.device)
+            self._flat[kk] = ((self.w.hi[:, None] * kk + e).reshape(-1), (self.w.lo[:, None] * kk + e).reshape(-1))
+        return self._flat[kk]
 
     def losses(self, s_alt, scores):
-        """``[B, C, K]``: the terms of c's pairs if its score were ``s_alt[b, c, e]``, others fixed."""
+        """``[B, C, K]``: the terms of c's pairs if its score were ``s_alt[b, c, e]``, others fixed.
+
+        The sums run over the flattened ``[B C K]`` output with flat indices:
+        each entry receives its winners' terms, then its losers', in pair
+        order, as a row-wise ``index_add_`` of ``[P, K]`` rows adds them (the
+        same additions, without one kernel call per pair).
+        """
         sp = torch.nn.functional.softplus
         b, c, kk = s_alt.shape
         w, g = self.w, self.gamma
         s = scores.reshape(-1)
         sa = s_alt.reshape(b * c, kk)
         ww = w.w[:, None]
-        t_hi = sp(-g * (sa[w.hi] - s[w.lo][:, None])) * ww     # [P, K]: the winner moves
-        t_lo = sp(-g * (s[w.hi][:, None] - sa[w.lo])) * ww     # [P, K]: the loser moves
-        out = s_alt.new_zeros(b * c, kk).index_add_(0, w.hi, t_hi).index_add_(0, w.lo, t_lo)
+        s_hi, s_lo = s.index_select(0, w.hi), s.index_select(0, w.lo)
+        t_hi = sp(-g * (sa.index_select(0, w.hi) - s_lo[:, None])) * ww     # [P, K]: the winner moves
+        t_lo = sp(-g * (s_hi[:, None] - sa.index_select(0, w.lo))) * ww     # [P, K]: the loser moves
+        f_hi, f_lo = self._flat_index(kk)
+        out = s_alt.new_zeros(b * c * kk).index_add_(0, f_hi, t_hi.reshape(-1)).index_add_(0, f_lo, t_lo.reshape(-1))
         return out.reshape(b, c, kk)
 
 
@@ -102,17 +118,18 @@ def _run_single(G, a, pairs, init, tracker, allowed, gammas, opts):
         gamma = float(gammas[t])
         s_alt, ds = _single_scores(parts, rho, jac=True)
         S = torch.gather(s_alt, 2, choice[..., None])[..., 0]
-        W = torch.zeros_like(rho).scatter_(2, choice[..., None], torch.gather(rho, 2, choice[..., None]))
-        ranks, order, weights, loss, gS = _evaluate(S, pairs, tracker, W, gamma, hist, opts)
+        block = t % opts.switch_every == 0   # a block update (if the loop goes on) needs the loss
+        ranks, order, weights, loss, gS = _evaluate(S, pairs, tracker, _weights_of(rho, choice), gamma, hist, opts,
+                                                    need_loss=block)
         if t == opts.max_iter or converged:
             break
         changed = False
-        if t % opts.switch_every == 0:
+        if block:
             alt = _AltPairs(ranks, order, pairs, opts.k, opts.truncate, gamma, weights=weights)
             choice, S, changed = _block_update(alt, s_alt, choice, S, loss, weights, pairs, gamma, banned,
                                                opts.max_rounds)
             if changed:
-                loss, gS = _pair_loss_grad(S, weights, pairs, gamma)
+                _, gS = _pair_loss_grad(S, weights, pairs, gamma, with_loss=False)
         # every strength moves by the loss's derivative at the candidate's current score
         # (exact for the chosen expert; the first-order estimate for the alternatives)
         step = adam.step(gS[..., None] * ds * free, opts.lr)
@@ -120,6 +137,14 @@ def _run_single(G, a, pairs, init, tracker, allowed, gammas, opts):
         converged = opts.can_stop and not changed and _max_abs(rho_new - rho) <= opts.tol
         rho = rho_new
     return t, converged, hist
+
+
+def _weights_of(rho, choice):
+    """The weights W of strengths ``rho`` and choices ``choice``, built for the samples the tracker asks for."""
+    def rows(idx):
+        ch, r = choice[idx][..., None], rho[idx]
+        return torch.zeros_like(r).scatter_(2, ch, torch.gather(r, 2, ch))
+    return rows
 
 
 def _block_update(alt, s_alt, choice, S, loss, weights, pairs, gamma, banned, max_rounds):

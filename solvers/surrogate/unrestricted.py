@@ -13,14 +13,14 @@ and its analytic Jacobian in :math:`W_c` come from the candidate's Gram
 :math:`G_c` and text dots :math:`a_c`. Each step is an Adam step with one
 second moment per candidate (mass moves between experts along the gradient)
 followed by the exact Euclidean projection onto the capped simplex
-(:func:`solvers.projections.project_capped_simplex_torch`).
+(:func:`solvers.projections.project_capped_simplex_torch`; :func:`_project`
+gives its numbers, sorting only the rows over the cap).
 """
 
 from __future__ import annotations
 
 import torch
 
-from solvers.projections import project_capped_simplex_torch
 from solvers.surrogate.iterate import _Adam, _evaluate, _max_abs
 
 __all__ = []
@@ -49,6 +49,34 @@ def _scores(G, a, W):
     return num / torch.sqrt(torch.clamp(den2, min=1e-300))
 
 
+def _project(x):
+    """:func:`solvers.projections.project_capped_simplex_torch` of ``x`` [..., K], sorting only the rows over the cap.
+
+    A row whose clipped weights sum to at most 1 is its clipping; only the
+    others need the sort-and-threshold rule, and that rule acts on each row
+    alone (a sort and a cumulative sum along the row, then element-wise
+    steps), so running it on those rows gives the full computation's numbers
+    bit for bit (``tests/test_surrogate_speed.py``). No autograd.
+    """
+    k = x.shape[-1]
+    clipped = torch.clamp(x, min=0.0)
+    if k == 0:
+        return clipped
+    over = torch.nonzero((clipped.sum(dim=-1, keepdim=True) > 1.0).reshape(-1), as_tuple=True)[0]
+    if over.numel() == 0:
+        return clipped
+    rows = x.reshape(-1, k).index_select(0, over)
+    u, _ = torch.sort(rows, dim=-1, descending=True)
+    css = torch.cumsum(u, dim=-1) - 1.0
+    j = torch.arange(1, k + 1, dtype=x.dtype, device=x.device)
+    cond = (u - css / j) > 0
+    r = k - 1 - torch.argmax(cond.flip(-1).to(torch.int8), dim=-1, keepdim=True)
+    theta = torch.gather(css, -1, r) / (r + 1).to(x.dtype)
+    out = clipped.reshape(-1, k)
+    out.index_copy_(0, over, torch.clamp(rows - theta, min=0.0))
+    return out.reshape(x.shape)
+
+
 def _run_unrestricted(G, a, pairs, W0, tracker, allowed, gammas, opts):
     """Projected Adam on W in the capped simplex; returns (n_steps, converged, history)."""
     allowed_e = allowed[1:]
@@ -64,7 +92,7 @@ def _run_unrestricted(G, a, pairs, W0, tracker, allowed, gammas, opts):
         if t == opts.max_iter or converged:
             break
         step = adam.step(gS[..., None] * jac * free, opts.lr)
-        W_new = project_capped_simplex_torch(W - step) * free
+        W_new = _project(W - step) * free
         converged = opts.can_stop and _max_abs(W_new - W) <= opts.tol
         W = W_new
     return t, converged, hist
