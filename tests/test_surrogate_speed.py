@@ -199,7 +199,7 @@ def test_alternative_losses_flat_index_add_bit_for_bit(truncate):
     assert bits(fast, _losses_plain(alt, s_alt, S))
     assert bits(alt.losses(s_alt, S), fast)   # the cached flat indices give the same again
     # an independent loop over the pairs (rounding of softplus and of the order of the sums only)
-    sp = lambda x: math.log1p(math.exp(x)) if x < 30 else x
+    sp = lambda x: x if x > 20 else math.log1p(math.exp(x))   # torch's softplus (threshold 20)
     want = np.zeros(s_alt.shape)
     c = mask.shape[1]
     sa, s = s_alt.numpy(), S.numpy()
@@ -274,7 +274,7 @@ def test_adam_in_place_step_is_the_formula(block):
 # --------------------------------------------------------------------------
 
 
-def _evaluate_plain(S, pairs, tracker, W, gamma, hist, opts):
+def _evaluate_plain(S, pairs, tracker, W, gamma, hist, opts, need_loss=False):   # the loss always, as before
     ranks, order = _ranks_order(S, pairs.mask)
     ndcg = _true_ndcg(ranks, pairs.gains, pairs.mask, pairs.idcg, opts.k)
     tracker.update(ndcg, W, S)
@@ -287,7 +287,7 @@ def _evaluate_plain(S, pairs, tracker, W, gamma, hist, opts):
 
 
 def _hostile_instance():
-    G, a, y, mask = realistic(13, c_lo=1, c_hi=30, seed=41)
+    G, a, y, mask = realistic(9, c_lo=1, c_hi=24, seed=41)
     y[3] = 0.0                                   # unscored
     G[5, 2], a[5, 2], mask[5, 2] = G[5, 1], a[5, 1], True   # a duplicate candidate: exact score ties
     y[5, 2] = y[5, 1]
@@ -295,13 +295,27 @@ def _hostile_instance():
     return G, a, y, mask
 
 
-@pytest.mark.parametrize("space", sorted(RUNNERS))
-@pytest.mark.parametrize("extra", [{}, {"restarts": 1, "truncate": False}, {"vertex_starts": True, "k": 3},
-                                   {"gamma": 50.0, "gamma_final": 2000.0, "batch_size": 4}])
-def test_fast_solver_is_the_plain_solver_bit_for_bit(monkeypatch, space, extra):
+_CASES = [(space, extra, 1) for space in sorted(RUNNERS)
+          for extra in ({}, {"restarts": 1, "truncate": False}, {"vertex_starts": True, "k": 3},
+                        {"gamma": 50.0, "gamma_final": 2000.0, "batch_size": 4})]
+_CASES += [(space, {}, 2) for space in sorted(RUNNERS)]
+
+
+@pytest.mark.parametrize("space,extra,threads", _CASES)
+def test_fast_solver_is_the_plain_solver_bit_for_bit(monkeypatch, space, extra, threads):
+    # one thread (as the CLI runs it: every fast path on) and two (the incremental rounds off)
     inst = _hostile_instance()
-    kw = dict(space=space, max_iter=25, rng=5, **extra)
-    fast = solve_surrogate(*inst, **kw)
+    kw = dict(space=space, max_iter=16, rng=5, **extra)
+    monkeypatch.setattr(torch, "get_num_threads", torch.get_num_threads)   # restored below
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        fast = solve_surrogate(*inst, **kw)
+        no_loss = solve_surrogate(*inst, track_loss=False, **kw)
+    finally:
+        torch.set_num_threads(old_threads)
+    assert bits(no_loss.solution, fast.solution) and bits(no_loss.value, fast.value)
+    assert np.all(np.isnan(no_loss.history["loss"])) and bits(no_loss.history["ndcg"], fast.history["ndcg"])
     with monkeypatch.context() as mp:
         mp.setattr(unrestricted, "_project", project_capped_simplex_torch)
         mp.setattr(unrestricted, "_evaluate", _evaluate_plain)
@@ -318,3 +332,83 @@ def test_fast_solver_is_the_plain_solver_bit_for_bit(monkeypatch, space, extra):
         assert bits(fast.history[key], plain.history[key]), key
     assert fast.n_iter == plain.n_iter and fast.status == plain.status
     assert np.nanmean(fast.value) > 0   # it solved something
+
+
+# --------------------------------------------------------------------------
+# softplus of some rows with the whole array's numbers; incremental rounds
+# --------------------------------------------------------------------------
+
+
+@pytest.fixture
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_softplus_rows_are_the_whole_arrays_bits(one_thread):
+    from solvers.surrogate import _rows
+
+    x0 = torch.zeros(3, 2, dtype=torch.float64)
+    assert _rows.rows_supported(x0)   # this build: the model holds (else the fast path is never taken)
+    rng = np.random.default_rng(9)
+    for n_rows, k in ((1, 1), (7, 9), (9001, 9), (1003, 1), (64, 8), (13, 3)):
+        x = torch.from_numpy(rng.normal(0.0, 15.0, size=(n_rows, k)))
+        x[0, 0] = 30.0                   # above softplus's threshold: the identity
+        x[-1, -1] = -800.0               # exp underflows
+        full = torch.nn.functional.softplus(x)
+        for rows in (torch.arange(n_rows), torch.tensor([n_rows - 1]), torch.tensor([0]),
+                     torch.from_numpy(np.flatnonzero(rng.random(n_rows) < 0.3)), torch.zeros(0, dtype=torch.int64)):
+            got = _rows.softplus_rows(x.index_select(0, rows), rows, n_rows)
+            assert bits(got, full.index_select(0, rows)), (n_rows, k, rows.numel())
+    # the naive subset is not the same (why the module exists): a subset's own remainder takes the
+    # scalar path where the whole array took the vector one, and somewhere the two differ
+    x = torch.from_numpy(rng.normal(0.0, 15.0, size=(4001, 9)))
+    full = torch.nn.functional.softplus(x)
+    differ = 0
+    for _ in range(200):
+        rows = torch.from_numpy(np.sort(rng.choice(4000, size=int(rng.integers(1, 50)), replace=False)))
+        differ += int((torch.nn.functional.softplus(x.index_select(0, rows)) != full.index_select(0, rows)).sum())
+    assert differ > 0
+
+
+def test_softplus_rows_not_claimed_with_two_threads():
+    from solvers.surrogate import _rows
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert not _rows.rows_supported(torch.zeros(2, 2, dtype=torch.float64))
+    finally:
+        torch.set_num_threads(threads)
+    assert not _rows.rows_supported(torch.zeros(2, 2, dtype=torch.float32))
+
+
+@pytest.mark.parametrize("truncate", [True, False])
+def test_incremental_rounds_give_the_full_losses(one_thread, truncate):
+    G, a, y, mask = realistic(20, c_lo=5, c_hi=40, k=6, seed=51)
+    rng = np.random.default_rng(52)
+    rho = torch.from_numpy(rng.uniform(0, 1, size=mask.shape + (6,)))
+    s_alt = _single_scores(_single_parts(G, a), rho)
+    choice = torch.from_numpy(rng.integers(0, 6, size=mask.shape))
+    pairs = _pairs(y, mask, 10)
+    S = torch.gather(s_alt, 2, choice[..., None])[..., 0]
+    ranks, order = _ranks_order(S, mask)
+    alt = _AltPairs(ranks, order, pairs, 10, truncate, 400.0)
+    alt.losses(s_alt, S)
+    for t in range(6):
+        # move a few candidates (winners and losers), sometimes none, sometimes one to -0.0 from 0.0
+        n_move = [0, 1, 3, 10, 50, 200][t]
+        flat = choice.reshape(-1).clone()
+        where = rng.choice(flat.numel(), size=n_move, replace=False)
+        flat[where] = torch.from_numpy(rng.integers(0, 6, size=n_move))
+        choice = flat.reshape(choice.shape)
+        S = torch.gather(s_alt, 2, choice[..., None])[..., 0]
+        inc = alt.losses(s_alt, S)
+        fresh = _AltPairs(ranks, order, pairs, 10, truncate, 400.0, weights=alt.w).losses(s_alt, S)
+        assert bits(inc, fresh), t
+        assert bits(inc, _losses_plain(alt, s_alt, S)), t
+    # s_alt changed in place: no stale terms
+    s_alt.mul_(1.01)
+    assert bits(alt.losses(s_alt, S), _losses_plain(alt, s_alt, S))

@@ -18,6 +18,7 @@ import math
 import numpy as np
 import torch
 
+from solvers.surrogate import _rows
 from solvers.surrogate.iterate import _Adam, _evaluate, _max_abs
 from solvers.surrogate.loss import _pair_loss, _pair_loss_grad, _pair_weights
 
@@ -71,6 +72,7 @@ class _AltPairs:
         self.w = _pair_weights(pairs, ranks, k, truncate) if weights is None else weights
         self.gamma = gamma
         self._flat = {}
+        self._prev = None   # (s_alt, its version, scores, winners' terms, losers' terms) of the last call
 
     def _flat_index(self, kk):
         """Flat indices ``m * K + e`` of the ``[P, K]`` terms into ``[B C K]`` (winners', losers')."""
@@ -86,16 +88,37 @@ class _AltPairs:
         each entry receives its winners' terms, then its losers', in pair
         order, as a row-wise ``index_add_`` of ``[P, K]`` rows adds them (the
         same additions, without one kernel call per pair).
+
+        Called again with the same ``s_alt`` (the next round of a block
+        update), only the terms of pairs whose other member's score moved
+        are recomputed (:func:`solvers.surrogate._rows.softplus_rows` gives
+        them the numbers of the whole array's softplus); the sums are redone
+        in full, so the result is the full computation's, bit for bit.
         """
-        sp = torch.nn.functional.softplus
         b, c, kk = s_alt.shape
         w, g = self.w, self.gamma
         s = scores.reshape(-1)
         sa = s_alt.reshape(b * c, kk)
         ww = w.w[:, None]
-        s_hi, s_lo = s.index_select(0, w.hi), s.index_select(0, w.lo)
-        t_hi = sp(-g * (sa.index_select(0, w.hi) - s_lo[:, None])) * ww     # [P, K]: the winner moves
-        t_lo = sp(-g * (s_hi[:, None] - sa.index_select(0, w.lo))) * ww     # [P, K]: the loser moves
+        prev = self._prev
+        if prev is not None and prev[0] is s_alt and prev[1] == s_alt._version and _rows.rows_supported(sa):
+            _, _, s_old, t_hi, t_lo = prev
+            moved = s.view(torch.int64) != s_old.view(torch.int64)   # any bit of the score
+            n = w.hi.numel()
+            r = torch.nonzero(moved.index_select(0, w.lo), as_tuple=True)[0]   # the winner's terms change
+            if r.numel():
+                x = -g * (sa.index_select(0, w.hi.index_select(0, r)) - s.index_select(0, w.lo.index_select(0, r))[:, None])
+                t_hi = t_hi.index_copy(0, r, _rows.softplus_rows(x, r, n) * ww.index_select(0, r))
+            r = torch.nonzero(moved.index_select(0, w.hi), as_tuple=True)[0]   # the loser's terms change
+            if r.numel():
+                x = -g * (s.index_select(0, w.hi.index_select(0, r))[:, None] - sa.index_select(0, w.lo.index_select(0, r)))
+                t_lo = t_lo.index_copy(0, r, _rows.softplus_rows(x, r, n) * ww.index_select(0, r))
+        else:
+            sp = torch.nn.functional.softplus
+            s_hi, s_lo = s.index_select(0, w.hi), s.index_select(0, w.lo)
+            t_hi = sp(-g * (sa.index_select(0, w.hi) - s_lo[:, None])) * ww     # [P, K]: the winner moves
+            t_lo = sp(-g * (s_hi[:, None] - sa.index_select(0, w.lo))) * ww     # [P, K]: the loser moves
+        self._prev = (s_alt, s_alt._version, s.clone(), t_hi, t_lo)
         f_hi, f_lo = self._flat_index(kk)
         out = s_alt.new_zeros(b * c * kk).index_add_(0, f_hi, t_hi.reshape(-1)).index_add_(0, f_lo, t_lo.reshape(-1))
         return out.reshape(b, c, kk)
