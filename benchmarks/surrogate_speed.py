@@ -18,7 +18,11 @@ with that tree first on ``PYTHONPATH``; REV checked out by ``git archive``
 into a temporary folder), alternating old and new, and compares their
 weights, scores and NDCG@10 bit for bit: the run fails, naming the space,
 the array and the first sample that differs, unless every byte is equal
-(``--against-only`` skips the rest of the benchmark). Other work may share the machine: the
+(``--against-only`` skips the rest of the benchmark). ``--cli-jobs 1,2`` also
+times ``qmsr-oracle solve --solver surrogate --split SPLIT --jobs N`` of each
+space as whole processes (as a user runs it; wall and CPU seconds of the
+process tree) and checks that the job counts' targets files are equal
+dataset by dataset (``benchmarks.parallel``'s check). Other work may share the machine: the
 report records ``os.getloadavg()`` before and after, and times taken under a
 load above the core count are slower than on an idle machine.
 Writes ``benchmarks/results/surrogate_speed.md`` and ``.json``.
@@ -31,6 +35,7 @@ import io
 import json
 import os
 import pathlib
+import shlex
 import subprocess
 import sys
 import tarfile
@@ -70,9 +75,15 @@ def main(argv=None):
                    help="git revision whose surrogate must give the same bits (timed in the same run)")
     p.add_argument("--against-only", action="store_true", help="with --against: only the before/after comparison")
     p.add_argument("--spaces", default="single,unrestricted", help="comma-separated spaces")
+    p.add_argument("--cli-jobs", default=None, help="comma-separated --jobs values: time whole CLI solves of the split")
+    p.add_argument("--cli-only", action="store_true", help="with --cli-jobs: only the CLI timings")
     args = p.parse_args(argv)
+    args.command = "python -m benchmarks.surrogate_speed " + " ".join(
+        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
     if args.against_only and not args.against:
         p.error("--against-only needs --against REV")
+    if args.cli_only and not args.cli_jobs:
+        p.error("--cli-only needs --cli-jobs")
     rng = np.random.default_rng(args.seed)
     load_before = os.getloadavg()
     stats = load_stats(args.cache)
@@ -89,12 +100,14 @@ def main(argv=None):
         if args.stress_cache:
             srows = _stress_rows(args, np.random.default_rng(args.seed))
             against["runs"] += _against(against["commit"], args.stress_cache, srows, names, args.seed, "stress samples")
-        if args.against_only:
-            _write(args, {"machine": machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
-                          "cache": str(args.cache), "split": args.split, "n_samples": int(rows.size),
-                          "seed": args.seed, "against": against},
-                   _against_lines(against, load_before))
-            return
+    cli = _cli_runs(args, names) if args.cli_jobs else None
+    if args.cli_only or args.against_only:
+        _write(args, {"machine": machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
+                      "cache": str(args.cache), "split": args.split, "n_samples": int(rows.size), "seed": args.seed,
+                      "against": against, "cli": cli},
+               (_against_lines(against, load_before) if against else _header_lines(load_before))
+               + (_cli_lines(cli) if cli else []))
+        return
     for sp in names:  # warm-up: imports, allocator, first calls
         solve_space(stats, parse_space(sp, stats.experts), solver="surrogate", samples=rows[:32], max_iter=5)
 
@@ -137,7 +150,7 @@ def main(argv=None):
     report = {"machine": machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
               "cache": str(args.cache), "split": args.split, "n_samples": int(rows.size), "seed": args.seed,
               "max_iter": opts.max_iter, "spaces": spaces, "baseline": baseline, "stress": stress,
-              "against": against, "peak_rss_gb": peak_rss_gb()}
+              "against": against, "cli": cli, "peak_rss_gb": peak_rss_gb()}
     lines = [f"# Surrogate speed ({report['machine']})", "",
              f"cache `{args.cache}`, split `{args.split}`, {rows.size} seeded samples (seed {args.seed}); "
              f"load average before {load_before[0]:.1f} / after {report['loadavg_after'][0]:.1f} "
@@ -164,11 +177,58 @@ def main(argv=None):
         lines.append("")
     if against:
         lines += _against_lines(against, None)[2:]
+    if cli:
+        lines += _cli_lines(cli)
     _write(args, report, lines)
 
 
+def _header_lines(load_before):
+    return [f"# Surrogate speed, whole processes ({machine()})", "",
+            f"load average before {load_before[0]:.1f} / after {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+            "(other work shares this machine)", ""]
+
+
+def _cli_runs(args, names):
+    """Whole-process surrogate solves of the split per space and ``--jobs`` value; job counts checked equal."""
+    from benchmarks.parallel import _cli, _same_h5
+
+    jobs = [int(j) for j in args.cli_jobs.split(",") if j]
+    out = []
+    with tempfile.TemporaryDirectory(prefix="surrogate-cli-") as tmp:
+        tmp = pathlib.Path(tmp)
+        for sp in names:
+            files = {}
+            for j in jobs:
+                files[j] = tmp / f"{sp}-{j}.h5"
+                cmd = ["solve", "--cache", args.cache, "--space", sp, "--solver", "surrogate", "--split", args.split,
+                       "--seed", str(args.seed), "--out", files[j], "--jobs", j]
+                wall, cpu = _cli(*cmd)
+                out.append({"space": sp, "jobs": j, "seconds": wall, "cpu_seconds": cpu,
+                            "loadavg_after": os.getloadavg()[0],
+                            "command": "qmsr-oracle " + " ".join(str(c) for c in cmd[:-3]) + f" --out OUT --jobs {j}"})
+            for j in jobs[1:]:
+                if not _same_h5(files[jobs[0]], files[j]):
+                    raise SystemExit(f"surrogate `{sp}`: --jobs {j} gave other numbers than --jobs {jobs[0]}")
+            for r in out:
+                if r["space"] == sp:
+                    r["same_as_first_jobs"] = True
+    return out
+
+
+def _cli_lines(cli):
+    lines = ["whole-process `qmsr-oracle solve --solver surrogate` of the split (wall and CPU seconds of the process "
+             "tree, workers included); the targets files of the job counts are equal dataset by dataset", "",
+             "| space | --jobs | wall s | CPU s | load after | same numbers |", "|---|---|---|---|---|---|"]
+    for r in cli:
+        lines.append(f"| {r['space']} | {r['jobs']} | {r['seconds']:.1f} | {r['cpu_seconds']:.1f} | "
+                     f"{r['loadavg_after']:.1f} | {'yes' if r.get('same_as_first_jobs') else 'no'} |")
+    lines += ["", f"command: `{cli[0]['command']}` (per space and job count)", ""]
+    return lines
+
+
 def _write(args, report, lines):
-    text = "\n".join(lines)
+    report["command"] = args.command
+    text = "\n".join(lines + [f"Command: `{args.command}`", ""])
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
@@ -184,8 +244,8 @@ def _commit(rev: str) -> str:
     return proc.stdout.strip()
 
 
-def _dump(tree, stats_path, rows_file, space, seed, out) -> float:
-    """Seconds of one surrogate run of ``space`` by the code in ``tree`` (a fresh process), written to ``out``."""
+def _dump(tree, stats_path, rows_file, space, seed, out) -> tuple[float, float]:
+    """Wall and CPU seconds of one surrogate run of ``space`` by the code in ``tree`` (a fresh process), written to ``out``."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "_surrogate_dump.py"),
                            "--stats", str(pathlib.Path(stats_path).resolve()),
@@ -197,7 +257,7 @@ def _dump(tree, stats_path, rows_file, space, seed, out) -> float:
     for pkg in ("solvers", "qmsr_oracle"):
         if not pathlib.Path(info[pkg]).resolve().is_relative_to(pathlib.Path(tree).resolve()):
             raise SystemExit(f"the run meant for {tree} imported `{pkg}` from {info[pkg]}")
-    return float(info["seconds"])
+    return float(info["seconds"]), float(info["cpu_seconds"])
 
 
 def _first_difference(old, new):
@@ -229,8 +289,8 @@ def _against(commit, stats_path, rows, names, seed, label):
         rows_file = tmp / "rows.npy"
         np.save(rows_file, np.asarray(rows, dtype=np.int64))
         for sp in names:
-            t_old = _dump(old_tree, stats_path, rows_file, sp, seed, tmp / "old.npz")
-            t_new = _dump(ROOT, stats_path, rows_file, sp, seed, tmp / "new.npz")
+            t_old, c_old = _dump(old_tree, stats_path, rows_file, sp, seed, tmp / "old.npz")
+            t_new, c_new = _dump(ROOT, stats_path, rows_file, sp, seed, tmp / "new.npz")
             with np.load(tmp / "old.npz") as o, np.load(tmp / "new.npz") as n:
                 diff = _first_difference(dict(o), dict(n))
             if diff is not None:
@@ -238,6 +298,7 @@ def _against(commit, stats_path, rows, names, seed, label):
                                  f"bits, first at sample {diff[1]} of the {len(rows)}")
             out.append({"samples": label, "stats": str(stats_path), "n_samples": int(len(rows)), "space": sp,
                         "seconds_before": t_old, "seconds_after": t_new, "speedup": t_old / t_new,
+                        "cpu_seconds_before": c_old, "cpu_seconds_after": c_new, "cpu_speedup": c_old / c_new,
                         "same_bits": True, "loadavg_after": os.getloadavg()[0]})
     return out
 
@@ -253,11 +314,13 @@ def _against_lines(against, load_before):
     lines += [f"before: `{against['rev']}` ({against['commit'][:10]}), after: this tree; each a fresh process "
               "(one torch thread, a warm-up first), same samples and seed; weights, scores and NDCG@10 compared "
               "byte for byte", "",
-              "| samples | space | n | before s | after s | speed-up | same bits | load after |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| samples | space | n | before s | after s | speed-up | before CPU s | after CPU s | CPU speed-up "
+              "| same bits | load after |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in against["runs"]:
         lines.append(f"| {r['samples']} | {r['space']} | {r['n_samples']} | {r['seconds_before']:.1f} | "
-                     f"{r['seconds_after']:.1f} | {r['speedup']:.2f}x | {'yes' if r['same_bits'] else 'no'} | "
+                     f"{r['seconds_after']:.1f} | {r['speedup']:.2f}x | {r['cpu_seconds_before']:.1f} | "
+                     f"{r['cpu_seconds_after']:.1f} | {r['cpu_speedup']:.2f}x | {'yes' if r['same_bits'] else 'no'} | "
                      f"{r['loadavg_after']:.1f} |")
     lines.append("")
     return lines

@@ -412,3 +412,44 @@ def test_incremental_rounds_give_the_full_losses(one_thread, truncate):
     # s_alt changed in place: no stale terms
     s_alt.mul_(1.01)
     assert bits(alt.losses(s_alt, S), _losses_plain(alt, s_alt, S))
+
+
+# --------------------------------------------------------------------------
+# the benchmark's before/after check
+# --------------------------------------------------------------------------
+
+
+def test_benchmark_bitwise_check_finds_one_bit_and_names_the_sample():
+    from benchmarks.surrogate_speed import _first_difference
+
+    rng = np.random.default_rng(11)
+    off = np.array([0, 3, 3, 7, 12])
+    base = {"weights": rng.random((12, 4)), "scores": rng.random(12), "ndcg": rng.random(4), "pair_offsets": off}
+    base["ndcg"][1] = np.nan
+    same = {k: v.copy() for k, v in base.items()}
+    assert _first_difference(base, same) is None
+    w = base["weights"].copy()
+    w.view(np.uint64)[8, 2] ^= np.uint64(1)          # the last bit of a weight of sample 3 (rows 7-11)
+    assert _first_difference(base, dict(same, weights=w)) == ("weights", 3)
+    # the sign of a zero, in row 3: the first row of sample 2 (sample 1 has no rows)
+    z = dict(base, scores=np.where(np.arange(12) == 3, 0.0, base["scores"]))
+    assert _first_difference(z, dict(z, scores=np.where(np.arange(12) == 3, -0.0, z["scores"]))) == ("scores", 2)
+    n = base["ndcg"].copy()
+    n.view(np.uint64)[1] ^= np.uint64(1)             # another NaN payload
+    assert np.isnan(n[1]) and _first_difference(base, dict(same, ndcg=n)) == ("ndcg", 1)
+
+
+def test_benchmark_against_a_revision_runs_both_trees(tmp_path):
+    import subprocess
+
+    from benchmarks.surrogate_speed import ROOT, _against, _commit
+    from tests.cachegen import build_arrays, write_h5_cache
+
+    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout")
+    arrays = build_arrays(np.random.default_rng(3), n_images=3, counts=[5, 9, 14], K=3, dim=16, split=False)
+    path = write_h5_cache(tmp_path / "cache.h5", arrays)
+    runs = _against(_commit("HEAD"), path, np.arange(3), ["single"], 0, "tiny")
+    assert len(runs) == 1 and runs[0]["same_bits"] and runs[0]["seconds_before"] > 0
+    with pytest.raises(SystemExit, match="not a git revision"):
+        _commit("no-such-revision-xyz")

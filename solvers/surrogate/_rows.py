@@ -79,11 +79,15 @@ def _softplus_rows(x_rows, rows, n_rows, block):
     flat = x_rows.reshape(-1)
     n = n_rows * k
     start = n - n % block                                  # the whole array's scalar remainder
-    pos = (rows[:, None] * k + torch.arange(k)).reshape(-1)
     padded = flat.new_zeros(-(-flat.numel() // block) * block)
     padded[: flat.numel()] = flat
     out = _sp(padded)[: flat.numel()]                     # every entry through the vector body
-    tail = torch.nonzero(pos >= start, as_tuple=True)[0]
-    if tail.numel():                                       # fewer than `block`: the scalar path
-        out.index_copy_(0, tail, _sp(flat.index_select(0, tail).clone()))
+    if k == 0 or start == n:
+        return out.reshape(m, k)
+    late = torch.nonzero(rows >= start // k, as_tuple=True)[0]   # the rows that can reach the remainder
+    if late.numel():
+        pos = (rows.index_select(0, late)[:, None] * k + torch.arange(k)).reshape(-1)
+        idx = (late[:, None] * k + torch.arange(k)).reshape(-1)[pos >= start]
+        if idx.numel():                                    # fewer than `block`: the scalar path
+            out.index_copy_(0, idx, _sp(flat.index_select(0, idx)))
     return out.reshape(m, k)

@@ -108,11 +108,11 @@ class _AltPairs:
             r = torch.nonzero(moved.index_select(0, w.lo), as_tuple=True)[0]   # the winner's terms change
             if r.numel():
                 x = -g * (sa.index_select(0, w.hi.index_select(0, r)) - s.index_select(0, w.lo.index_select(0, r))[:, None])
-                t_hi = t_hi.index_copy(0, r, _rows.softplus_rows(x, r, n) * ww.index_select(0, r))
+                t_hi.index_copy_(0, r, _rows.softplus_rows(x, r, n) * ww.index_select(0, r))
             r = torch.nonzero(moved.index_select(0, w.hi), as_tuple=True)[0]   # the loser's terms change
             if r.numel():
                 x = -g * (s.index_select(0, w.hi.index_select(0, r))[:, None] - sa.index_select(0, w.lo.index_select(0, r)))
-                t_lo = t_lo.index_copy(0, r, _rows.softplus_rows(x, r, n) * ww.index_select(0, r))
+                t_lo.index_copy_(0, r, _rows.softplus_rows(x, r, n) * ww.index_select(0, r))
         else:
             sp = torch.nn.functional.softplus
             s_hi, s_lo = s.index_select(0, w.hi), s.index_select(0, w.lo)
