@@ -19,6 +19,7 @@ gives its numbers, sorting only the rows over the cap).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from solvers.surrogate.iterate import _Adam, _evaluate, _max_abs
@@ -56,7 +57,10 @@ def _project(x):
     others need the sort-and-threshold rule, and that rule acts on each row
     alone (a sort and a cumulative sum along the row, then element-wise
     steps), so running it on those rows gives the full computation's numbers
-    bit for bit (``tests/test_surrogate_speed.py``). No autograd.
+    bit for bit (``tests/test_surrogate_speed.py``). On the CPU the rows are
+    sorted by numpy: the same values (equal values are indistinguishable, and
+    the order of zeros of either sign cannot change a threshold or a
+    comparison with 0). No autograd.
     """
     k = x.shape[-1]
     clipped = torch.clamp(x, min=0.0)
@@ -66,7 +70,10 @@ def _project(x):
     if over.numel() == 0:
         return clipped
     rows = x.reshape(-1, k).index_select(0, over)
-    u, _ = torch.sort(rows, dim=-1, descending=True)
+    if rows.device.type == "cpu":   # numpy's sort of short rows is faster; the same values
+        u = torch.from_numpy(-np.sort(-rows.numpy(), axis=-1))
+    else:
+        u, _ = torch.sort(rows, dim=-1, descending=True)
     css = torch.cumsum(u, dim=-1) - 1.0
     j = torch.arange(1, k + 1, dtype=x.dtype, device=x.device)
     cond = (u - css / j) > 0
