@@ -137,6 +137,47 @@ def test_analyze_removal_killed_then_resumed(cache, tmp_path, capsys):
     assert not (out / "removal.journal").exists()
 
 
+ANALYSES = {
+    # name: (argv without --out, the JSON it writes); shapley journals only when its work is fixed (orders or exact)
+    "shapley": (["analyze", "shapley", "--split", "all", "--permutations", "3", "--seed", "1", "--chunk-size", "8"],
+                "shapley.json"),
+    "complementarity": (["analyze", "complementarity", "--split", "all", "--solver", "exact", "--chunk-size", "4"],
+                        "complementarity.json"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ANALYSES))
+def test_shapley_and_complementarity_killed_then_resumed(cache, tmp_path, capsys, name, monkeypatch):
+    """SIGKILL after the first journalled chunk, then --resume: the same JSON as an uninterrupted run, less one task."""
+    argv, out_json = ANALYSES[name]
+    argv = [*argv, "--cache", cache]
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    ran_all = []
+    from qmsr_oracle import _chunks
+
+    real = _chunks.run_pinned
+    monkeypatch.setattr(_chunks, "run_pinned", lambda fn, task: ran_all.append(task) or real(fn, task))
+    code, _, err = run(capsys, *argv, "--out", ref, "--quiet")
+    assert code == 0, err
+    assert len(ran_all) >= 2  # more than one chunk, or a kill after the first would prove nothing
+    proc = killed_run(*argv, "--out", out, "--quiet")
+    assert proc.returncode == -9, proc.stderr
+    jdir = out / f"{name}.journal"
+    assert len(chunk_files(jdir)) == 1
+    assert not (out / out_json).exists()  # nothing that looks complete
+    ran = []
+    monkeypatch.setattr(_chunks, "run_pinned", lambda fn, task: ran.append(task) or real(fn, task))
+    code, _, err = run(capsys, *argv, "--out", out, "--quiet", "--resume")
+    assert code == 0, err
+    assert "resuming from" in err
+    a, b = (json.loads((d / out_json).read_text()) for d in (ref, out))
+    assert _untimed(a) == _untimed(b)
+    if name == "shapley":  # --permutations fixes the method: no timed pilot may pick another one
+        assert a["method"] == "permutation" and a["n_permutations"] == 3, (a["method"], a.get("choice"))
+    assert len(ran) == len(ran_all) - 1
+    assert not jdir.exists()
+
+
 def test_existing_journal_refused_without_resume(cache, tmp_path, capsys):
     out = tmp_path / "s.h5"
     assert killed_run(*COMMANDS["reduce"](cache, out), "--quiet").returncode == -9

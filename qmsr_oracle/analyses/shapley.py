@@ -243,6 +243,9 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
         before = game.counts()
     K = game.K
     choice = "requested"
+    if method == "auto" and n_permutations is not None:
+        # a fixed number of orders is a reproducible run: never let a timed pilot turn it into another method
+        method, choice = "permutation", "auto: --permutations given"
     if method == "auto":
         gen = np.random.default_rng(seed)
         t1 = time.perf_counter()
