@@ -24,12 +24,14 @@ in the parent, over the assembled arrays (the same sums as ``--jobs 1``).
 
 from __future__ import annotations
 
+import os
 import pathlib
 import time
 
 import numpy as np
 
 from qmsr_oracle._ragged import ragged_rows
+from qmsr_oracle.cache import CacheError
 
 __all__ = ["solve_task", "solve_chunked", "solve_in_memory", "resolve_source", "Source"]
 
@@ -49,6 +51,19 @@ def _read_source(source, rows, timings):
     from qmsr_oracle import _stats
 
     t0 = time.perf_counter()
+    if kind == "stats-file":  # statistics the parent read from this file: the chunk's rows of it, if unchanged
+        st = os.stat(what["path"])
+        if (st.st_size, st.st_mtime_ns) != (what["size"], what["mtime_ns"]):
+            raise CacheError("changed since this run read it (size or modification time); rerun the command",
+                             path=what["path"])
+        # read_rows takes sorted distinct rows: read those, then give the chunk's order (repeats included)
+        rows, back = np.unique(np.asarray(what["rows"], dtype=np.int64), return_inverse=True)
+        G, a, iou, offsets = _stats.read_rows(what["path"], rows)
+        if rows.size != back.size or np.any(back[1:] < back[:-1]):
+            pairs, offsets = ragged_rows(offsets, back.ravel())
+            G, a, iou = G[pairs], a[pairs], iou[pairs]
+        timings["read"] = time.perf_counter() - t0
+        return G, a, iou, offsets
     if kind == "stats":
         out = _stats.read_rows(what, rows)
         timings["read"] = time.perf_counter() - t0
@@ -205,6 +220,21 @@ def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cach
     return runs
 
 
+def _file_rows(stats, rows):
+    """Rows of ``stats.backing``'s file holding the samples ``rows`` of ``stats`` (None: no file, or not all held)."""
+    b = stats.backing
+    if b is None:
+        return None
+    cache_rows = stats.cache_samples(rows)
+    index = b["sample_index"]
+    if index is None:
+        return cache_rows
+    pos = np.searchsorted(index, cache_rows)  # a file's sample_index is sorted
+    if pos.size and (pos.max() >= index.size or not np.array_equal(index[pos], cache_rows)):
+        return None
+    return pos.astype(np.int64)
+
+
 def solve_in_memory(stats, rows, spaces, *, solver, split, k=10, jobs=None, progress=False, rng=None,
                     chunk_size=None, **options):
     """:func:`solve_chunked` over statistics in memory (``solve_spaces(..., n_jobs > 1)``, or a journalled command).
@@ -219,7 +249,15 @@ def solve_in_memory(stats, rows, spaces, *, solver, split, k=10, jobs=None, prog
     rows = np.asarray(rows, dtype=np.int64)
     pair_rows, offsets = ragged_rows(stats.iou_offsets, rows)
 
+    cur = current()
+    workers = int(cur["jobs"] if jobs is None else jobs) > 1 or cur["backend"] == "dask"
+    file_rows = _file_rows(stats, rows) if workers else None
+
     def task_arrays(pos):
+        if file_rows is not None:  # the worker reads its rows of the statistics file itself (issue 12 §3)
+            b = stats.backing
+            return ("stats-file", {"path": b["path"], "size": b["size"], "mtime_ns": b["mtime_ns"],
+                                   "rows": file_rows[pos]})
         r, sub = ragged_rows(offsets, pos)
         pr = pair_rows[r]
         return ("arrays", {"G": stats.gram[stats.pair_candidate[pr]], "a": stats.a[pr], "iou": stats.iou[pr],

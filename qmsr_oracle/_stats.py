@@ -153,6 +153,13 @@ class Stats:
     cache_identity : dict or None
         The cache's ``size``, ``mtime_ns`` and ``fingerprint`` at reduction
         (:func:`cache_identity`; None in files written before it).
+    backing : dict or None
+        The statistics file these were read from (:func:`read_stats`):
+        its absolute ``path``, ``size`` and ``mtime_ns`` when read, and its
+        ``sample_index`` (the cache's row of each of its samples; None: all,
+        in order). Chunked solves of these statistics then let each worker
+        read its own rows from that file (:func:`read_rows`) instead of
+        receiving them from the parent. None: computed in memory.
     """
 
     experts: tuple[str, ...]
@@ -174,6 +181,7 @@ class Stats:
     image_index: np.ndarray | None = None
     candidate_index: np.ndarray | None = None
     cache_identity: dict | None = None
+    backing: dict | None = field(default=None, repr=False)
 
     @property
     def K(self) -> int:
@@ -242,6 +250,7 @@ class Stats:
         sub = _subset(self.candidate_offsets, self.sample_image, self.iou_offsets, self.select(split))
         return Stats(experts=self.experts, gram=self.gram[sub.cand_rows], a=self.a[sub.pair_rows],
                      cache_path=self.cache_path, timings=dict(self.timings), cache_identity=self.cache_identity,
+                     backing=self.backing,
                      **_subset_index(sub, split, self.sample_query, self.iou, self.split, self.source,
                                      self.query_labels, _compose(self.sample_index, sub.samples),
                                      _compose(self.image_index, sub.images),
@@ -853,6 +862,7 @@ def read_stats(path, *, split: str | None = None) -> Stats:
     path = pathlib.Path(path)
     split = _split_iv(split, allow_none=True)
     try:
+        st = os.stat(path)
         with h5py.File(path, "r") as f:
             if f.attrs.get("format") != STATS_FORMAT:
                 raise CacheError("not a qmsr-stats file", path=path, dataset="format")
@@ -870,6 +880,8 @@ def read_stats(path, *, split: str | None = None) -> Stats:
                 kw[attr] = np.array([s.decode() if isinstance(s, bytes) else str(s) for s in f[name][()]], dtype=object)
             for name, attr in _CACHE_INDEX.items():
                 kw[attr] = f[name][()] if name in f else None
+            backing = {"path": str(path.resolve()), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns),
+                       "sample_index": kw["sample_index"]}
             expected = (kw["candidate_offsets"][-1], len(experts) + 1, len(experts) + 1)
             if f["stats/gram"].shape != expected:
                 raise CacheError(f"shape {f['stats/gram'].shape} does not match the index datasets {expected}",
@@ -893,7 +905,7 @@ def read_stats(path, *, split: str | None = None) -> Stats:
         raise CacheError(f"unreadable statistics file ({type(exc).__name__}: {exc})".replace("\n", " "), path=path) from None
     cache = head["cache"]
     return Stats(experts=experts, gram=gram, a=a, cache_path=pathlib.Path(cache) if cache else None,
-                 cache_identity=head["identity"], **kw)
+                 cache_identity=head["identity"], backing=backing, **kw)
 
 
 def file_format(path) -> str:
