@@ -131,8 +131,8 @@ def main(argv=None):
 
     scored = [s for s in rows if stats.iou[stats.iou_offsets[s]:stats.iou_offsets[s + 1]].max() > 0]
     bsub = np.sort(rng.choice(scored, size=min(args.baseline_samples, len(scored)), replace=False))
-    _baseline(features, bsub[:2], steps=5, rng=rng)  # warm-up
-    b_nd, b_s = _baseline(features, bsub, steps=args.baseline_steps, rng=rng)
+    _baseline(features, bsub[:2], steps=5)  # warm-up
+    b_nd, b_s = _baseline(features, bsub, steps=args.baseline_steps)
     ex_b = solve_space(stats, parse_space("unrestricted", stats.experts), samples=bsub)
     excess_b = float(np.max(b_nd - ex_b.bound, initial=0.0))
     if excess_b > BOUND_SLACK:
@@ -205,7 +205,7 @@ def _cli_runs(args, names):
                 wall, cpu = _cli(*cmd)
                 out.append({"space": sp, "jobs": j, "seconds": wall, "cpu_seconds": cpu,
                             "loadavg_after": os.getloadavg()[0],
-                            "command": "qmsr-oracle " + " ".join(str(c) for c in cmd[:-3]) + f" --out OUT --jobs {j}"})
+                            "command": "qmsr-oracle " + " ".join(str(c) for c in cmd[:-4]) + f" --out OUT --jobs {j}"})
             for j in jobs[1:]:
                 if not _same_h5(files[jobs[0]], files[j]):
                     raise SystemExit(f"surrogate `{sp}`: --jobs {j} gave other numbers than --jobs {jobs[0]}")
