@@ -350,8 +350,9 @@ def one_thread():
 def test_softplus_rows_are_the_whole_arrays_bits(one_thread):
     from solvers.surrogate import _rows
 
-    x0 = torch.zeros(3, 2, dtype=torch.float64)
-    assert _rows.rows_supported(x0)   # this build: the model holds (else the fast path is never taken)
+    if not _rows.rows_supported(torch.zeros(3, 2, dtype=torch.float64)):
+        pytest.skip("this torch build's softplus does not follow the model: the incremental rounds are off "
+                    "(the numbers come from the full computation)")
     rng = np.random.default_rng(9)
     for n_rows, k in ((1, 1), (7, 9), (9001, 9), (1003, 1), (64, 8), (13, 3)):
         x = torch.from_numpy(rng.normal(0.0, 15.0, size=(n_rows, k)))

@@ -52,7 +52,9 @@ Modules: ``loss`` (:func:`lambda_ndcg_loss`, Eq. 15: the kernel a
 student router trained on the same objective reuses), ``options``
 (:class:`SurrogateOptions`), ``unrestricted`` and ``single`` (the two
 action spaces' scores and runners), ``iterate`` (Adam with its bounded
-step, the best-iterate tracker) and ``driver`` (:func:`solve_surrogate`).
+step, the best-iterate tracker), ``driver`` (:func:`solve_surrogate`)
+and ``_rows`` (softplus of some rows of an array with the whole array's
+bits: the incremental rounds of ``single``'s block updates).
 
 References
 ----------

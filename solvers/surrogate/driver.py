@@ -260,12 +260,16 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     then re-chooses experts with their current strengths, exactly evaluated.
 
     Speed (CPU, one torch thread, ~84 candidates, K = 9, defaults; all
-    6,377 ``paper-test`` samples, ``benchmarks/surrogate_speed.py``, with a
-    load average of about 10 on 2 cores): about 25 ms (``unrestricted``)
-    and 46 ms (``single``) per sample. The
-    work is many small element-wise kernels: on cores shared with other
-    processes, ``torch.set_num_threads(1)`` was several times faster than
-    two threads.
+    6,377 ``paper-test`` samples, ``benchmarks/surrogate_speed.py --against``,
+    a load average of 3.5-5.3 on 2 cores): 55.5 CPU s (``unrestricted``)
+    and 94.7 CPU s (``single``), about 9 and 15 ms per sample, with the
+    numbers of the code before the issue-12 speed-up bit for bit (104.6 and
+    170.8 CPU s). The work is many small element-wise kernels, bound by
+    memory traffic: on cores shared with other processes,
+    ``torch.set_num_threads(1)`` was several times faster than two threads.
+    With one thread the later rounds of ``single``'s block updates
+    recompute only what moved (:mod:`solvers.surrogate._rows`); with more,
+    the same numbers come from the full computation.
 
     Examples
     --------
