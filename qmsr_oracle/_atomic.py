@@ -144,8 +144,15 @@ def commit(tmp: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
 
 
 @contextlib.contextmanager
-def atomic_output(out):
+def atomic_output(out, *, tmp=None):
     """Yield a temporary path beside ``out``; rename it to ``out`` on success.
+
+    ``tmp``: the temporary path to use instead of a fresh random one (on the
+    same file system as ``out``; a file left there by a killed run is
+    replaced). A streamed output keeps it in the run's journal folder
+    (:mod:`qmsr_oracle._journal`), so that a killed run leaves no stray
+    temporary file beside ``out`` and its partial output goes with the
+    journal.
 
     The body writes the temporary path (``h5py.File(tmp, "w")``,
     ``tmp.write_text(...)``, ``savefig(tmp)``). The file gets the user's
@@ -162,8 +169,11 @@ def atomic_output(out):
     ('new', ['a.txt'])
     """
     out = pathlib.Path(out)
-    tmp = temp_name(out)
+    given = tmp is not None
+    tmp = pathlib.Path(tmp) if given else temp_name(out)
     try:
+        if given:
+            tmp.unlink(missing_ok=True)
         # created as open() creates files: 0o666 & ~umask
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         os.close(fd)

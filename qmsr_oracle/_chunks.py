@@ -14,6 +14,14 @@ bit, for ``--jobs 1``, ``--jobs N`` and ``--backend dask``.
 ``get(i)`` and ``put(i, result)``) lets a killed run resume: finished tasks
 are taken from it and not run again, and each new result is handed to it in
 the parent as soon as its task finishes (in any order).
+
+``sink`` (a callable ``sink(i, result)``) streams the results instead of
+returning them: each result, new or taken from the journal, is handed to it
+once (after the journal's ``put``) and not kept, so the command's process
+holds one chunk's result at a time, whatever the number of chunks (issue 12
+§4: ``reduce --out`` and ``solve`` write each chunk's rows into their output
+as it arrives). Results arrive in completion order with ``jobs > 1``; a sink
+writes each chunk's own rows, so the order changes nothing.
 """
 
 from __future__ import annotations
@@ -96,8 +104,8 @@ def _indexed(fn, i, task):
 
 
 def map_chunks(fn, tasks, *, jobs: int | None = None, backend: str | None = None, scheduler=None, journal=None,
-               progress: bool = False, label: str = "") -> list:
-    """``[fn(t) for t in tasks]``, in task order, run by ``jobs`` workers of ``backend``.
+               progress: bool = False, label: str = "", sink=None) -> list | None:
+    """``[fn(t) for t in tasks]``, in task order, run by ``jobs`` workers of ``backend`` (or streamed to ``sink``).
 
     Parameters
     ----------
@@ -118,6 +126,16 @@ def map_chunks(fn, tasks, *, jobs: int | None = None, backend: str | None = None
         this process as its task finishes.
     progress : bool
         A bar (tasks, with rate and ETA) on stderr.
+    sink : callable or None
+        ``sink(i, result)`` for every task, in this process, once each: the
+        journalled results first (in task order, read one at a time), then
+        each new result as its task finishes, after the journal's ``put``.
+        Nothing is kept: the call returns None.
+
+    Returns
+    -------
+    list or None
+        The results in task order; None with a ``sink``.
     """
     tasks = list(tasks)
     jobs = _SETTINGS["jobs"] if jobs is None else jobs
@@ -128,26 +146,34 @@ def map_chunks(fn, tasks, *, jobs: int | None = None, backend: str | None = None
     if scheduler is not None and backend != "dask":
         raise ValueError("`--scheduler` needs `--backend dask`")
     jobs = max(1, int(jobs))
-    results: list = [None] * len(tasks)
-    todo = []
-    for i in range(len(tasks)):
-        got = journal.get(i) if journal is not None else None
-        if got is None:
-            todo.append(i)
+    results: list | None = [None] * len(tasks) if sink is None else None
+
+    def keep(i, result):
+        if sink is None:
+            results[i] = result
         else:
-            results[i] = got
+            sink(i, result)
+
     from qmsr_oracle._progress import progress_bar
 
     bar = progress_bar(total=len(tasks), desc=label or "chunks", unit="chunk", enable=progress)
-    bar.update(len(tasks) - len(todo))
 
     def finished(i, result):
         if journal is not None:
             journal.put(i, result)
-        results[i] = result
+        keep(i, result)
         bar.update(1)
 
     try:
+        todo = []
+        for i in range(len(tasks)):  # one journalled result at a time: a sink drops each before the next is read
+            got = journal.get(i) if journal is not None else None
+            if got is None:
+                todo.append(i)
+            else:
+                keep(i, got)
+                bar.update(1)
+            del got
         if not todo:
             pass
         elif backend == "dask":
@@ -156,7 +182,7 @@ def map_chunks(fn, tasks, *, jobs: int | None = None, backend: str | None = None
             pinned = functools.partial(run_pinned, fn)
             dask_map(pinned, [tasks[i] for i in todo], scheduler=scheduler,
                      n_workers=jobs if scheduler is None else None,
-                     on_result=lambda j, r: finished(todo[j], r))
+                     on_result=lambda j, r: finished(todo[j], r), keep=sink is None)
         elif jobs == 1 or len(todo) == 1:
             for i in todo:
                 finished(i, run_pinned(fn, tasks[i]))
@@ -166,6 +192,7 @@ def map_chunks(fn, tasks, *, jobs: int | None = None, backend: str | None = None
             par = Parallel(n_jobs=min(jobs, len(todo)), backend="loky", return_as="generator_unordered")
             for i, result in par(delayed(_indexed)(fn, i, tasks[i]) for i in todo):
                 finished(i, result)
+                del result
     finally:
         bar.close()
     return results

@@ -194,7 +194,7 @@ def _hint(exc) -> str:
 
 
 def dask_map(fn, tasks, *, scheduler=None, n_workers=None, on_result=None, connect_timeout=CONNECT_TIMEOUT,
-             describe=None) -> list:
+             describe=None, keep: bool = True) -> list:
     """``[fn(t) for t in tasks]`` as tasks of a Dask distributed cluster; results in task order.
 
     Parameters
@@ -215,6 +215,9 @@ def dask_map(fn, tasks, *, scheduler=None, n_workers=None, on_result=None, conne
     describe : callable or None
         ``describe(i, n, task) -> str`` naming a chunk in errors (default
         :func:`describe_task`).
+    keep : bool
+        False: each result is handed to ``on_result`` and dropped (the list
+        returned holds None): the parent holds one result at a time.
 
     Raises
     ------
@@ -242,12 +245,15 @@ def dask_map(fn, tasks, *, scheduler=None, n_workers=None, on_result=None, conne
                 if fut.status in ("error", "cancelled"):
                     _raise_failed(fut, describe(i, n, tasks[i]))
                 try:  # a future seen mid-transition (e.g. lost with a dead worker, being rescheduled) is waited for
-                    results[i] = fut.result()
+                    result = fut.result()
                 except (Exception, asyncio.CancelledError):
                     _raise_failed(fut, describe(i, n, tasks[i]))
                 del fut
+                if keep:
+                    results[i] = result
                 if on_result is not None:
-                    on_result(i, results[i])
+                    on_result(i, result)
+                del result
         finally:
             # on success nothing is left; on error or Ctrl-C the rest is cancelled before the client closes
             if pending:

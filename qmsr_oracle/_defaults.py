@@ -59,7 +59,7 @@ def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.
         synth.generate(DEFAULT_PRESET, seed=DEFAULT_SEED, out=path, progress=progress)
     if not statistics:
         return path
-    from qmsr_oracle._stats import reduce_cache, stale_reason, write_stats
+    from qmsr_oracle._stats import reduce_to_file, stale_reason
 
     # statistics made from another version of the cache (or recording none) are rebuilt
     reason = stale_reason(stats_path, path) if stats_path.exists() else None
@@ -67,5 +67,5 @@ def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.
         _check_home(home, stats_path)
         if reason is not None:
             print(f"qmsr-oracle: {stats_path} is stale: {reason}; rebuilding it", file=sys.stderr)
-        write_stats(reduce_cache(path, progress=progress), stats_path)
+        reduce_to_file(path, stats_path, progress=progress)  # streamed: the same file as write_stats(reduce_cache())
     return stats_path

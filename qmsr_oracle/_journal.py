@@ -12,6 +12,12 @@ while it runs:
   once complete, so a chunk file is whole or absent, whatever killed the
   run (SIGKILL, power loss).
 
+* ``.partial-N.h5``: the N-th output of a run that streams its output
+  (``reduce --out``, ``solve --out``: each chunk's rows are written into it
+  as the chunk arrives, :meth:`Journal.partial`), renamed to its path once
+  complete. A killed run leaves it here, never beside the output; a resumed
+  run writes it again from the start (the chunks come from the journal).
+
 The final output is written atomically (:mod:`qmsr_oracle._atomic`) once
 every chunk is done, and the journal is removed after it. Without
 ``--resume`` an existing journal is reported and the run refuses to start
@@ -35,7 +41,7 @@ import numpy as np
 
 from qmsr_oracle._atomic import OutputError, _reason
 
-__all__ = ["Journal", "JournalError", "journal_path", "encode_result", "decode_result"]
+__all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result"]
 
 JOURNAL_VERSION = 1
 
@@ -48,6 +54,16 @@ def journal_path(out) -> pathlib.Path:
     """``OUT.journal`` beside ``OUT``."""
     out = pathlib.Path(out)
     return out.with_name(out.name + ".journal")
+
+
+def partial_path(journal, out, n: int = 0):
+    """Where a streamed output ``out`` is written until complete: :meth:`Journal.partial` when the journal lies
+    beside ``out`` (None otherwise: a fresh temporary name beside ``out``; a rename never crosses file systems)."""
+    if journal is None or not hasattr(journal, "partial"):
+        return None
+    if pathlib.Path(out).resolve().parent != journal.path.resolve().parent:
+        return None
+    return journal.partial(n)
 
 
 def _canonical(obj):
@@ -179,6 +195,10 @@ class Journal:
         """The journal of the next chunked step of a run made of many (an analysis: one per solve, in order)."""
         self._parts += 1
         return JournalPart(self, self._parts - 1)
+
+    def partial(self, n: int = 0) -> pathlib.Path:
+        """Where the run's ``n``-th streamed output is written until it is complete (inside the journal)."""
+        return self.path / f".partial-{int(n)}.h5"
 
     @property
     def n_done(self) -> int:

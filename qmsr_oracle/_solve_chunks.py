@@ -18,8 +18,14 @@ chunking gives the same numbers); the surrogate takes whole groups of its
 run (:func:`qmsr_oracle._surrogate_run.surrogate_groups`, sorted by
 candidate count, seeded by group index), ``max(1, chunk_size // GROUP)``
 groups per chunk, so its numbers are those of the unchunked run whatever
-``--jobs`` and ``--chunk-size``. Metrics and summaries are computed once,
-in the parent, over the assembled arrays (the same sums as ``--jobs 1``).
+``--jobs`` and ``--chunk-size``. :func:`solve_chunked` (the library's
+chunked path) assembles the whole per-pair arrays in the parent and
+computes metrics and summaries once over them; :func:`solve_streamed`
+(``solve`` on the command line) writes each chunk's per-pair results into
+the targets files as the chunk arrives and keeps only per-sample arrays,
+the metrics computed chunk by chunk and the means over the joined
+per-sample values: the same bits, in memory bounded by the chunk (issue
+12 §4).
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import numpy as np
 
 from qmsr_oracle._ragged import ragged_rows
 
-__all__ = ["solve_task", "solve_chunked", "solve_in_memory", "resolve_source", "Source"]
+__all__ = ["solve_task", "solve_chunked", "solve_streamed", "solve_in_memory", "resolve_source", "Source"]
 
 _PAIR = ("weights", "scores")
 _SAMPLE = ("bound", "margin", "degenerate", "certified")
@@ -151,24 +157,16 @@ def _assemble(plan, results, j, rows, pair_offsets, n_pairs, K):
     return out
 
 
-def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cache_rows, k=10, rng=None,
-                  chunk_size=None, jobs=None, backend=None, scheduler=None, journal=None, manifest=None,
-                  progress=False, task_arrays=None, **options):
-    """Solve each of ``spaces`` on the samples ``rows`` of ``source`` in chunks: one :class:`~qmsr_oracle.oracle.OracleRun` per space.
-
-    Each chunk's samples are read once for all the spaces. ``iou`` and
-    ``iou_offsets`` are the source's index (all its pairs); ``cache_rows``
-    the cache's rows of ``rows``. ``journal`` is opened with ``manifest``
-    plus the chunk plan. The results equal
-    :func:`qmsr_oracle.oracle.solve_spaces` on the same samples, bit for bit.
-    """
-    from qmsr_oracle._chunks import current, map_chunks
-    from qmsr_oracle.oracle import finish_run
+def _prepare(source, rows, spaces, *, solver, iou, iou_offsets, k, rng, chunk_size, journal, manifest, task_arrays,
+             options):
+    """The run's samples, spaces, pairs' IoU and offsets, chunk plan and tasks; ``journal`` opened with the manifest."""
+    from qmsr_oracle._chunks import current
 
     chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
     rows = np.asarray(rows, dtype=np.int64)
     pair_rows, offsets = ragged_rows(iou_offsets, rows)
     run_iou = np.asarray(iou)[pair_rows]
+    del pair_rows
     spaces = list(spaces)
     plan = _plan(spaces, solver, np.diff(offsets), chunk_size)
     if journal is not None:
@@ -181,14 +179,38 @@ def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cach
                 "groups": groups, "options": dict(options)}
         task["source"] = source if task_arrays is None else task_arrays(pos)
         tasks.append(task)
+    return rows, spaces, run_iou, offsets, plan, tasks
+
+
+def _shared_timings(timings: dict, res: dict) -> None:
+    for key, value in res["timings"].items():
+        timings[key] = timings.get(key, 0.0) + value
+
+
+def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cache_rows, k=10, rng=None,
+                  chunk_size=None, jobs=None, backend=None, scheduler=None, journal=None, manifest=None,
+                  progress=False, task_arrays=None, **options):
+    """Solve each of ``spaces`` on the samples ``rows`` of ``source`` in chunks: one :class:`~qmsr_oracle.oracle.OracleRun` per space.
+
+    Each chunk's samples are read once for all the spaces. ``iou`` and
+    ``iou_offsets`` are the source's index (all its pairs); ``cache_rows``
+    the cache's rows of ``rows``. ``journal`` is opened with ``manifest``
+    plus the chunk plan. The results equal
+    :func:`qmsr_oracle.oracle.solve_spaces` on the same samples, bit for bit.
+    """
+    from qmsr_oracle._chunks import map_chunks
+    from qmsr_oracle.oracle import finish_run
+
+    rows, spaces, run_iou, offsets, plan, tasks = _prepare(
+        source, rows, spaces, solver=solver, iou=iou, iou_offsets=iou_offsets, k=k, rng=rng, chunk_size=chunk_size,
+        journal=journal, manifest=manifest, task_arrays=task_arrays, options=options)
     t0 = time.perf_counter()
     results = map_chunks(solve_task, tasks, jobs=jobs, backend=backend, scheduler=scheduler, journal=journal,
                          progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}")
     wall = time.perf_counter() - t0
     shared: dict = {}
     for res in results:
-        for key, value in res["timings"].items():
-            shared[key] = shared.get(key, 0.0) + value
+        _shared_timings(shared, res)
     runs = []
     for j, space in enumerate(spaces):
         out = _assemble(plan, results, j, rows, offsets, int(offsets[-1]), len(space.experts))
@@ -202,6 +224,166 @@ def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cach
         runs.append(finish_run(out, space=space, solver="fixed" if space.kind == "fixed" else solver, split=split,
                                rows=rows, iou=run_iou, offsets=offsets, timings=timings, options=options, k=k,
                                cache_rows=cache_rows))
+    return runs
+
+
+class _SpaceStream:
+    """One space's results of a streamed solve, gathered chunk by chunk: per-sample arrays only.
+
+    The per-pair weights and scores of a chunk go to the targets file (if
+    any, :class:`qmsr_oracle.targets.TargetsStream`) and are dropped; the
+    chunk's per-sample results and metrics (each depends on the sample's
+    own pairs only) are kept, at the samples' positions.
+    """
+
+    def __init__(self, j, n, k, writer):
+        self.j, self.n, self.k, self.writer = j, int(n), int(k), writer
+        self.samples: dict = {}  # _SAMPLE key -> array [n], allocated when a chunk first brings it
+        self.none: set = set()
+        self.ndcg = np.full(self.n, np.nan)
+        self.per_sample: dict | None = None
+        self.scored = np.zeros(self.n, dtype=bool)
+        self.n_tight = 0
+        self.n_uncertified = 0
+        self.timings: dict = {}
+
+    def add(self, res, pos, pairs, runs, iou, offsets) -> None:
+        from qmsr_oracle import metrics
+
+        j = self.j
+        scores = np.ascontiguousarray(res[f"{j}:scores"], dtype=np.float64)
+        t0 = time.perf_counter()
+        if self.writer is not None:
+            self.writer.put(pairs, res[f"{j}:weights"], scores, runs)
+            t1 = time.perf_counter()
+            self.timings["write"] = self.timings.get("write", 0.0) + (t1 - t0)
+            t0 = t1
+        for key in _SAMPLE:
+            value = res.get(f"{j}:{key}")
+            if value is None:
+                self.none.add(key)
+                continue
+            value = np.asarray(value)
+            if key not in self.samples:
+                self.samples[key] = np.empty(self.n, dtype=value.dtype)
+            self.samples[key][pos] = value
+        self.n_tight += int(res[f"{j}:n_tight"] or 0)
+        self.n_uncertified += int(res[f"{j}:n_uncertified"] or 0)
+        self.ndcg[pos] = metrics.ndcg_at_k(scores, iou, offsets, k=self.k)
+        per_sample, scored = metrics.evaluate_samples(scores, iou, offsets)
+        if self.per_sample is None:
+            self.per_sample = {key: np.full(self.n, np.nan) for key in per_sample}
+        for key, values in per_sample.items():
+            self.per_sample[key][pos] = values
+        self.scored[pos] = scored
+        self.timings["evaluate"] = self.timings.get("evaluate", 0.0) + (time.perf_counter() - t0)
+
+    def out(self) -> dict:
+        """The per-sample part of :func:`_assemble`'s dict (no per-pair arrays)."""
+        out = {"weights": None, "scores": None, "n_tight": self.n_tight, "n_uncertified": self.n_uncertified}
+        for key in _SAMPLE:
+            if key in self.samples and key not in self.none:
+                out[key] = self.samples[key]
+            else:
+                out[key] = np.zeros(self.n, dtype=bool) if key == "degenerate" else None
+        return out
+
+    def evaluated(self):
+        from qmsr_oracle import metrics
+
+        per_sample = self.per_sample
+        if per_sample is None:  # no samples
+            per_sample = metrics.evaluate_samples(np.zeros(0), np.zeros(0), np.zeros(1, dtype=np.int64))[0]
+        return self.ndcg, metrics.summarise(per_sample, self.scored)
+
+
+def solve_streamed(source, rows, spaces, *, solver, split, iou, iou_offsets, cache_rows, outs=None, cache_path=None,
+                   k=10, rng=None, chunk_size=None, jobs=None, backend=None, scheduler=None, journal=None,
+                   manifest=None, progress=False, **options):
+    """:func:`solve_chunked` for the command line: each chunk's results written to the targets files as it arrives.
+
+    ``outs``: a targets file per space (None: none for it). Each file is
+    created at the start (inside ``journal``'s folder until complete,
+    :meth:`~qmsr_oracle._journal.Journal.partial`) with its per-pair
+    datasets at their final size; every chunk's weights, ``rho``, ``q`` and
+    scores are written at its pairs' rows as it finishes, in any order
+    (:class:`qmsr_oracle.targets.TargetsStream`), and the chunk's metrics
+    computed from its own pairs (each sample's depend on its pairs only),
+    and the chunk dropped: the command's process holds one chunk's results
+    and per-sample arrays, whatever the number of samples (issue 12 §4).
+    The attributes and per-sample datasets are written at the end, and each
+    file renamed to its path. Every dataset and attribute equals, bit for
+    bit, ``write_targets(targets_of_run(run))`` of :func:`solve_chunked`'s
+    run (the same chunk results, the same per-row arithmetic; the summary's
+    means are taken over the joined per-sample values, as
+    :func:`qmsr_oracle.metrics.evaluate` takes them).
+
+    Returns one :class:`~qmsr_oracle.oracle.OracleRun` per space, with its
+    per-sample results, summary and counts; its per-pair ``weights``,
+    ``scores`` and ``iou`` are None (they are in the targets file).
+    """
+    import contextlib
+
+    import h5py
+
+    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._chunks import map_chunks
+    from qmsr_oracle._h5rows import row_runs
+    from qmsr_oracle._journal import partial_path
+    from qmsr_oracle.oracle import finish_run
+    from qmsr_oracle.targets import TargetsStream
+
+    rows, spaces, run_iou, offsets, plan, tasks = _prepare(
+        source, rows, spaces, solver=solver, iou=iou, iou_offsets=iou_offsets, k=k, rng=rng, chunk_size=chunk_size,
+        journal=journal, manifest=manifest, task_arrays=None, options=options)
+    outs = [None] * len(spaces) if outs is None else list(outs)
+    if len(outs) != len(spaces):
+        raise ValueError(f"{len(spaces)} spaces but {len(outs)} outputs")
+    n_pairs = int(offsets[-1])
+    with contextlib.ExitStack() as stack:
+        streams = []
+        for j, (space, out) in enumerate(zip(spaces, outs)):
+            writer = None
+            if out is not None:
+                tmp = stack.enter_context(atomic_output(out, tmp=partial_path(journal, out, j)))
+                f = stack.enter_context(h5py.File(tmp, "w"))  # closed before its rename (the stack unwinds in reverse)
+                writer = TargetsStream(f, n_pairs, len(space.experts))
+            streams.append(_SpaceStream(j, rows.size, k, writer))
+        shared: dict = {}
+        spaces_timings = [dict() for _ in spaces]
+
+        def sink(i, res):
+            pos = plan[i][0]
+            pairs, sub = ragged_rows(offsets, pos)
+            runs = row_runs(pairs)
+            chunk_iou = run_iou[pairs]
+            _shared_timings(shared, res)
+            for j, stream in enumerate(streams):
+                for key, value in res[f"{j}:timings"].items():
+                    spaces_timings[j][key] = spaces_timings[j].get(key, 0.0) + value
+                stream.add(res, pos, pairs, runs, chunk_iou, sub)
+
+        t0 = time.perf_counter()
+        map_chunks(solve_task, tasks, jobs=jobs, backend=backend, scheduler=scheduler, journal=journal,
+                   progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}", sink=sink)
+        wall = time.perf_counter() - t0
+        runs = []
+        for j, (space, stream) in enumerate(zip(spaces, streams)):
+            # the chunks' read (and reduce) seconds are counted in the first space's timings
+            timings: dict = dict(shared) if j == 0 else {}
+            for key, value in spaces_timings[j].items():
+                timings[key] = timings.get(key, 0.0) + value
+            if j == 0:
+                timings["chunks_wall"] = wall
+            timings["evaluate"] = stream.timings.get("evaluate", 0.0)
+            run = finish_run(stream.out(), space=space, solver="fixed" if space.kind == "fixed" else solver,
+                             split=split, rows=rows, iou=None, offsets=offsets, timings=timings, options=options, k=k,
+                             cache_rows=cache_rows, evaluated=stream.evaluated())
+            if stream.writer is not None:
+                t1 = time.perf_counter()
+                stream.writer.finish(run, cache_path=cache_path)
+                timings["write"] = stream.timings.get("write", 0.0) + (time.perf_counter() - t1)
+            runs.append(run)
     return runs
 
 

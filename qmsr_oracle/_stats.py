@@ -73,7 +73,7 @@ from solvers.rowsum import row_dots
 
 __all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats",
            "candidate_gram", "image_dots", "text_rows", "CandidateRows", "TextRows", "read_slab", "reduce_slab",
-           "reduce_images", "cache_identity", "sibling_stats", "stale_reason", "SPLITS"]
+           "reduce_images", "reduce_to_file", "cache_identity", "sibling_stats", "stale_reason", "SPLITS"]
 
 STATS_FORMAT = "qmsr-stats"
 STATS_VERSION = 1
@@ -558,6 +558,93 @@ def _reduce_task(task: dict) -> dict:
     return {"gram": gram, "a": a, "read": t_read, "reduce": t_reduce}
 
 
+@dataclass(frozen=True, eq=False)
+class _ReducePlan:
+    """What a reduction runs: its subset, chunk plan and tasks (the same for :func:`reduce_cache` and :func:`reduce_to_file`)."""
+
+    split: str
+    identity: dict
+    sub: _Subset
+    plan: list
+    chunk_rows: list
+    tasks: list
+
+
+def _plan_reduction(cache, path: pathlib.Path, split: str, chunk_size: int, max_candidates: int, journal) -> _ReducePlan:
+    """The chunks of a reduction of ``cache`` for ``split``; ``journal`` (if any) is opened with its manifest."""
+    from qmsr_oracle._chunks import plan_chunks
+
+    identity = cache_identity(path)
+    if split == "all":
+        samples = np.arange(cache.n_samples, dtype=np.int64)
+        sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples,
+                      np.arange(cache.n_images, dtype=np.int64))
+    else:
+        samples = np.flatnonzero(cache.split == split).astype(np.int64)
+        if samples.size == 0:
+            raise ValueError(f"`--split`: split '{split}' has no samples in {path}")
+        sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples)
+    plan = plan_chunks(sub.images.size, chunk_size)
+    if journal is not None:
+        journal.open({"command": "reduce", "cache": str(path.resolve()), "cache_identity": identity,
+                      "split": split, "chunk_size": chunk_size, "max_candidates": int(max_candidates),
+                      "n_tasks": len(plan), "plan": plan})
+    by_image = np.argsort(sub.sample_image, kind="stable")
+    image_sorted = sub.sample_image[by_image]
+    tasks, chunk_rows = [], []
+    for j0, j1 in plan:
+        lo, hi = np.searchsorted(image_sorted, [j0, j1])
+        rows = by_image[lo:hi]  # the chunk's samples (rows of the subset), sorted by image
+        chunk_rows.append(rows)
+        tasks.append({"path": str(path.resolve()), "images": sub.images[j0:j1], "samples": sub.samples[rows],
+                      "max_candidates": int(max_candidates)})
+    return _ReducePlan(split, identity, sub, plan, chunk_rows, tasks)
+
+
+def _run_reduction(rp: _ReducePlan, put_gram, put_a, *, n_jobs, backend, scheduler, journal, progress) -> dict:
+    """Run the chunks of ``rp``, handing each chunk's rows to ``put_gram(c0, c1, gram)`` and ``put_a(pair_rows, a)``.
+
+    Each result is dropped once handed over (:func:`qmsr_oracle._chunks.map_chunks`'s
+    ``sink``): the caller's process holds one chunk's statistics at a time.
+    Returns the summed ``read`` and ``reduce`` seconds of the chunks and the wall time.
+    """
+    from qmsr_oracle._chunks import map_chunks
+
+    seconds = {"read": 0.0, "reduce": 0.0}
+    sub = rp.sub
+
+    def sink(i, res):
+        j0, j1 = rp.plan[i]
+        put_gram(int(sub.cand_offsets[j0]), int(sub.cand_offsets[j1]), res["gram"])
+        put_a(ragged_rows(sub.iou_offsets, rp.chunk_rows[i])[0], res["a"])
+        seconds["read"] += float(res["read"])
+        seconds["reduce"] += float(res["reduce"])
+
+    t_start = time.perf_counter()
+    map_chunks(_reduce_task, rp.tasks, jobs=n_jobs, backend=backend, scheduler=scheduler, journal=journal,
+               progress=progress, label="reduce", sink=sink)
+    return {"read": seconds["read"], "reduce": seconds["reduce"], "reduce_wall": time.perf_counter() - t_start}
+
+
+def _index_of(cache, rp: _ReducePlan, *, copy: bool = True) -> dict:
+    """The index fields of :class:`Stats` of the reduction ``rp`` (``copy``: not views of the open cache's arrays).
+
+    For ``"all"``, every text row is read first: each must be valid, also
+    those no sample uses (the format's rule).
+    """
+    if rp.split == "all":
+        unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
+        for r in range(0, unused.size, 4096):
+            cache.read_text(unused[r:r + 4096])
+        take = (lambda x: x.copy()) if copy else (lambda x: x)
+        return dict(candidate_offsets=take(cache.candidate_offsets), sample_image=take(cache.sample_image),
+                    sample_query=take(cache.sample_query), iou_offsets=take(cache.iou_offsets), iou=take(cache.iou),
+                    split=take(cache.split), source=take(cache.source), query_labels=take(cache.query_labels))
+    sub = rp.sub
+    return _subset_index(sub, rp.split, cache.sample_query, cache.iou, cache.split, cache.source,
+                         cache.query_labels, sub.samples, sub.images, sub.cand_rows)
+
+
 def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int | None = None,
                  chunk_size: int | None = None, backend: str | None = None, scheduler=None, journal=None,
                  progress: bool = False) -> Stats:
@@ -591,64 +678,86 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
     dot products with all its queries' texts come from one product. Every
     value depends only on its own candidate's (and text's) features
     (:func:`candidate_gram`, :func:`image_dots`), so a subset's numbers
-    equal the full reduction's.
+    equal the full reduction's. Each chunk's rows are copied into the
+    statistics as the chunk finishes, and the chunk's result dropped: the
+    whole statistics are held once, not twice. :func:`reduce_to_file` writes
+    them to a file without holding them at all (``reduce --out``).
     """
-    from qmsr_oracle._chunks import current, map_chunks, plan_chunks
-
     split = _split_iv(split)
+    from qmsr_oracle._chunks import current
+
     chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
     path = pathlib.Path(path)
     with open_cache(path) as cache:
-        identity = cache_identity(path)
         K = cache.K
-        if split == "all":
-            samples = np.arange(cache.n_samples, dtype=np.int64)
-            sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples,
-                          np.arange(cache.n_images, dtype=np.int64))
-        else:
-            samples = np.flatnonzero(cache.split == split).astype(np.int64)
-            if samples.size == 0:
-                raise ValueError(f"`--split`: split '{split}' has no samples in {path}")
-            sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples)
-        plan = plan_chunks(sub.images.size, chunk_size)
-        if journal is not None:
-            journal.open({"command": "reduce", "cache": str(path.resolve()), "cache_identity": identity,
-                          "split": split, "chunk_size": chunk_size, "max_candidates": int(max_candidates),
-                          "n_tasks": len(plan), "plan": plan})
-        by_image = np.argsort(sub.sample_image, kind="stable")
-        image_sorted = sub.sample_image[by_image]
-        tasks, chunk_rows = [], []
-        for j0, j1 in plan:
-            lo, hi = np.searchsorted(image_sorted, [j0, j1])
-            rows = by_image[lo:hi]  # the chunk's samples (rows of the subset), sorted by image
-            chunk_rows.append(rows)
-            tasks.append({"path": str(path.resolve()), "images": sub.images[j0:j1], "samples": sub.samples[rows],
-                          "max_candidates": int(max_candidates)})
-        t_start = time.perf_counter()
-        results = map_chunks(_reduce_task, tasks, jobs=n_jobs, backend=backend, scheduler=scheduler,
-                             journal=journal, progress=progress, label="reduce")
-        gram = np.empty((sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
-        a = np.empty((sub.pair_rows.shape[0], K + 1), dtype=np.float64)
-        for (j0, j1), rows, res in zip(plan, chunk_rows, results):
-            gram[int(sub.cand_offsets[j0]):int(sub.cand_offsets[j1])] = res["gram"]
-            a[ragged_rows(sub.iou_offsets, rows)[0]] = res["a"]
-        t_read = float(sum(r["read"] for r in results))
-        t_reduce = float(sum(r["reduce"] for r in results))
-        if split == "all":
-            # every text row must be valid, also those no sample uses (the format's rule)
-            unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
-            for r in range(0, unused.size, 4096):
-                cache.read_text(unused[r:r + 4096])
-            index = dict(candidate_offsets=cache.candidate_offsets.copy(), sample_image=cache.sample_image.copy(),
-                         sample_query=cache.sample_query.copy(), iou_offsets=cache.iou_offsets.copy(),
-                         iou=cache.iou.copy(), split=cache.split.copy(), source=cache.source.copy(),
-                         query_labels=cache.query_labels.copy())
-        else:
-            index = _subset_index(sub, split, cache.sample_query, cache.iou, cache.split, cache.source,
-                                  cache.query_labels, sub.samples, sub.images, sub.cand_rows)
-        return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=path.resolve(),
-                     timings={"read": t_read, "reduce": t_reduce, "reduce_wall": time.perf_counter() - t_start},
-                     cache_identity=identity, **index)
+        rp = _plan_reduction(cache, path, split, chunk_size, max_candidates, journal)
+        gram = np.empty((rp.sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
+        a = np.empty((rp.sub.pair_rows.shape[0], K + 1), dtype=np.float64)
+
+        def put_gram(c0, c1, values):
+            gram[c0:c1] = values
+
+        def put_a(rows, values):
+            a[rows] = values
+
+        timings = _run_reduction(rp, put_gram, put_a, n_jobs=n_jobs, backend=backend, scheduler=scheduler,
+                                 journal=journal, progress=progress)
+        index = _index_of(cache, rp)
+        return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=path.resolve(), timings=timings,
+                     cache_identity=rp.identity, **index)
+
+
+def reduce_to_file(path, out, *, split: str = "all", max_candidates: int = 4096, n_jobs: int | None = None,
+                   chunk_size: int | None = None, backend: str | None = None, scheduler=None, journal=None,
+                   progress: bool = False) -> dict:
+    """``write_stats(reduce_cache(path, ...), out)``, streamed: the statistics are never held in memory (issue 12 §4).
+
+    The temporary output (:func:`qmsr_oracle._atomic.atomic_output`; inside
+    ``journal``'s folder when there is one, :meth:`~qmsr_oracle._journal.Journal.partial`)
+    gets the attributes, the index datasets, and ``stats/gram`` and
+    ``stats/a`` created at their final shapes; each chunk's Gram rows (a
+    contiguous block: a chunk is a range of images) and dot rows (its
+    samples' pairs, wherever they lie: :func:`qmsr_oracle._h5rows.write_rows`)
+    are written as the chunk arrives, in any order, and the result dropped.
+    The file is renamed to ``out`` once every chunk is written. Every
+    dataset and attribute equals, bit for bit, what
+    ``write_stats(reduce_cache(path, ...), out)`` writes (the same chunk
+    results, the same rows). The peak memory is that of one chunk (and the
+    cache's index), whatever the number of samples.
+
+    Returns ``{"n_samples", "timings"}``.
+    """
+    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._chunks import current
+    from qmsr_oracle._h5rows import write_rows
+    from qmsr_oracle._journal import partial_path
+
+    split = _split_iv(split)
+    chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
+    path, out = pathlib.Path(path), pathlib.Path(out)
+    with open_cache(path) as cache:
+        K1 = cache.K + 1
+        rp = _plan_reduction(cache, path, split, chunk_size, max_candidates, journal)
+        index = _index_of(cache, rp, copy=False)
+        head = Stats(experts=tuple(cache.experts), gram=None, a=None, cache_path=path.resolve(),
+                     cache_identity=rp.identity, **index)
+        with atomic_output(out, tmp=partial_path(journal, out)) as tmp_path:
+            with h5py.File(tmp_path, "w") as f:
+                _write_stats_attrs(f, head)
+                ds_gram = f.create_dataset("stats/gram", shape=(rp.sub.cand_rows.shape[0], K1, K1), dtype=np.float64)
+                ds_a = f.create_dataset("stats/a", shape=(rp.sub.pair_rows.shape[0], K1), dtype=np.float64)
+                _write_stats_index(f, head)
+
+                def put_gram(c0, c1, values):
+                    if c1 > c0:
+                        ds_gram[c0:c1] = values
+
+                def put_a(rows, values):
+                    write_rows(ds_a, rows, values)
+
+                timings = _run_reduction(rp, put_gram, put_a, n_jobs=n_jobs, backend=backend, scheduler=scheduler,
+                                         journal=journal, progress=progress)
+        return {"n_samples": head.n_samples, "timings": timings}
 
 
 # -- the cache's identity
@@ -774,28 +883,38 @@ def write_stats(stats: Stats, out) -> pathlib.Path:
     out = pathlib.Path(out)
     with atomic_output(out) as tmp:
         with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = STATS_FORMAT
-            f.attrs["version"] = STATS_VERSION
-            f.attrs["reduction"] = REDUCTION
-            f.attrs["experts"] = np.array(stats.experts, dtype=h5py.string_dtype())
-            f.attrs["cache"] = str(stats.cache_path) if stats.cache_path else ""
-            f.attrs["split"] = stats.scope
-            if stats.cache_identity is not None:
-                for key, attr in _IDENTITY_ATTRS.items():
-                    f.attrs[attr] = stats.cache_identity[key]
+            _write_stats_attrs(f, stats)
             # uncompressed: float64 statistics gzip to only ~84 % of their size, and on paper-test's
             # (183 MB, load average 15) gzip level 1 took 20.6 s against 0.22 s to write, 4.7 s against
             # 0.16 s to read back (every `solve --cache X.stats.h5` reads them); readers see no difference
             f.create_dataset("stats/gram", data=stats.gram)
             f.create_dataset("stats/a", data=stats.a)
-            for name, attr in _INDEX.items():
-                f.create_dataset(name, data=getattr(stats, attr))
-            for name, attr in _STRINGS.items():
-                f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=object), dtype=h5py.string_dtype())
-            for name, attr in _CACHE_INDEX.items():
-                if getattr(stats, attr) is not None:
-                    f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=np.int64))
+            _write_stats_index(f, stats)
     return out
+
+
+def _write_stats_attrs(f, stats: Stats) -> None:
+    """The root attributes of a statistics file (:func:`write_stats`, :func:`reduce_to_file`)."""
+    f.attrs["format"] = STATS_FORMAT
+    f.attrs["version"] = STATS_VERSION
+    f.attrs["reduction"] = REDUCTION
+    f.attrs["experts"] = np.array(stats.experts, dtype=h5py.string_dtype())
+    f.attrs["cache"] = str(stats.cache_path) if stats.cache_path else ""
+    f.attrs["split"] = stats.scope
+    if stats.cache_identity is not None:
+        for key, attr in _IDENTITY_ATTRS.items():
+            f.attrs[attr] = stats.cache_identity[key]
+
+
+def _write_stats_index(f, stats: Stats) -> None:
+    """The index datasets of a statistics file (everything but ``stats/gram`` and ``stats/a``)."""
+    for name, attr in _INDEX.items():
+        f.create_dataset(name, data=getattr(stats, attr))
+    for name, attr in _STRINGS.items():
+        f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=object), dtype=h5py.string_dtype())
+    for name, attr in _CACHE_INDEX.items():
+        if getattr(stats, attr) is not None:
+            f.create_dataset(name, data=np.asarray(getattr(stats, attr), dtype=np.int64))
 
 
 def _take_rows(ds, rows: np.ndarray, *, slab: int = 1 << 16) -> np.ndarray:

@@ -203,10 +203,9 @@ def _solve_outs(out, names, *inputs) -> list:
 
 
 def cmd_solve(args) -> int:
-    from qmsr_oracle._solve_chunks import resolve_source, solve_chunked
+    from qmsr_oracle._solve_chunks import resolve_source, solve_streamed
     from qmsr_oracle.oracle import SEPARATION_TOL
     from qmsr_oracle.spaces import parse_space
-    from qmsr_oracle.targets import targets_of_run, write_targets
 
     t_start = time.perf_counter()
     names = _solve_spaces_arg(args.space)
@@ -228,9 +227,11 @@ def cmd_solve(args) -> int:
         options.update(device=args.device)
     manifest = dict(source.manifest(), command="solve", split=args.split, experts=args.experts, options=options,
                     outputs=[str(o) for o in outs])
-    runs = solve_chunked(source.task_source, source.rows, spaces, solver=args.solver, split=args.split,
-                         iou=source.iou, iou_offsets=source.iou_offsets, cache_rows=source.cache_rows, rng=args.seed,
-                         journal=journal, manifest=manifest, progress=_progress(args), **options)
+    # streamed: each chunk's pairs go into the targets files as the chunk finishes (peak memory: one chunk)
+    runs = solve_streamed(source.task_source, source.rows, spaces, solver=args.solver, split=args.split,
+                          iou=source.iou, iou_offsets=source.iou_offsets, cache_rows=source.cache_rows, outs=outs,
+                          cache_path=source.cache_path, rng=args.seed, journal=journal, manifest=manifest,
+                          progress=_progress(args), **options)
     # the chunks' shared stages (each chunk read and reduced once for every space): in the first run's
     # timings, moved to the shared ones
     shared = {"load": t_read}
@@ -238,13 +239,9 @@ def cmd_solve(args) -> int:
         if key in runs[0].timings:
             shared[key] = runs[0].timings.pop(key)
     seconds = []
-    for run, out in zip(runs, outs):
+    for run in runs:
         if len(runs) == 1:
             run.timings.update(shared)
-        if out is not None:
-            t0 = time.perf_counter()
-            write_targets(targets_of_run(run, cache_path=source.cache_path), out)
-            run.timings["write"] = time.perf_counter() - t0
         seconds.append(sum(run.timings.values()))
     if journal is not None:
         journal.remove()
@@ -281,16 +278,16 @@ def cmd_solve(args) -> int:
 
 
 def cmd_reduce(args) -> int:
-    from qmsr_oracle._stats import reduce_cache, write_stats
+    from qmsr_oracle._stats import reduce_to_file
 
     out = _check_out(args.out, args.cache)
     journal = _journal(args, out)
     t0 = time.perf_counter()
-    stats = reduce_cache(args.cache, split=args.split, progress=_progress(args), journal=journal)
-    write_stats(stats, out)
+    # streamed: each chunk's rows go into the output as the chunk finishes (peak memory: one chunk)
+    done = reduce_to_file(args.cache, out, split=args.split, progress=_progress(args), journal=journal)
     journal.remove()
     what = "" if args.split == "all" else f" (split '{args.split}' only)"
-    print(f"statistics of {stats.n_samples} samples{what} written to {out} ({time.perf_counter() - t0:.2f} s)",
+    print(f"statistics of {done['n_samples']} samples{what} written to {out} ({time.perf_counter() - t0:.2f} s)",
           file=sys.stderr)
     return 0
 

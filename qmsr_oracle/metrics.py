@@ -62,10 +62,12 @@ __all__ = [
     "dcg_at_k",
     "discounts",
     "evaluate",
+    "evaluate_samples",
     "idcg_at_k",
     "ndcg_at_k",
     "ranking",
     "recall_at_k",
+    "summarise",
     "top1_iou",
 ]
 
@@ -433,6 +435,17 @@ def evaluate(scores, iou, offsets, *, ties="stable") -> MetricSummary:
     MetricSummary
         Counts, means over scored samples and per-sample values.
     """
+    return summarise(*evaluate_samples(scores, iou, offsets, ties=ties))
+
+
+def evaluate_samples(scores, iou, offsets, *, ties="stable") -> tuple[dict, np.ndarray]:
+    """The per-sample values of :func:`evaluate` and the scored mask: ``(per_sample, scored)``.
+
+    Each sample's values depend on its own pairs only, so the samples may be
+    evaluated in any chunks and the values joined (a streamed solve,
+    :mod:`qmsr_oracle._solve_chunks`): :func:`summarise` of the joined
+    arrays is :func:`evaluate` of the whole, bit for bit.
+    """
     scores, iou, offsets, ties = _evaluate_iv(scores, iou, offsets, ties)
     rk = _rank(scores, offsets, ties)
     per_sample = {
@@ -442,14 +455,19 @@ def evaluate(scores, iou, offsets, *, ties="stable") -> MetricSummary:
         "recall@1": _recall(rk, iou, 1, 0.5),
         "recall@3": _recall(rk, iou, 3, 0.5),
     }
-    scored = _scored(iou, offsets)
+    return per_sample, _scored(iou, offsets)
+
+
+def summarise(per_sample: dict, scored: np.ndarray) -> MetricSummary:
+    """The :class:`MetricSummary` of per-sample values (:func:`evaluate_samples`): means over ``scored``."""
+    scored = np.asarray(scored, dtype=bool)
     n_scored = int(scored.sum())
     metrics = {}
     for key in METRIC_KEYS:
         values = per_sample[key]
         values.flags.writeable = False
         metrics[key] = float(values[scored].mean()) if n_scored else float("nan")
-    return MetricSummary(int(offsets.size - 1), n_scored, metrics, per_sample)
+    return MetricSummary(int(scored.shape[0]), n_scored, metrics, per_sample)
 
 
 # ----------------------------------------------------------------------------

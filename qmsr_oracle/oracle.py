@@ -500,12 +500,22 @@ def solve_arrays(space: Space, solver: str, G, a, iou, offsets, *, timings, k=10
                            progress=progress, rng=rng, **options)
 
 
-def finish_run(out: dict, *, space, solver, split, rows, iou, offsets, timings, options, k, cache_rows) -> OracleRun:
-    """The :class:`OracleRun` of a solver's results ``out`` over the samples ``rows`` (metrics, status)."""
-    t0 = time.perf_counter()
-    ndcg = metrics.ndcg_at_k(out["scores"], iou, offsets, k=k)
-    summary = metrics.evaluate(out["scores"], iou, offsets)
-    _tick(timings, "evaluate", t0)
+def finish_run(out: dict, *, space, solver, split, rows, iou, offsets, timings, options, k, cache_rows,
+               evaluated=None) -> OracleRun:
+    """The :class:`OracleRun` of a solver's results ``out`` over the samples ``rows`` (metrics, status).
+
+    ``evaluated``: ``(ndcg, summary)`` computed already (a streamed solve
+    evaluates chunk by chunk, :mod:`qmsr_oracle._solve_chunks`; its run's
+    ``weights``, ``scores`` and ``iou`` are then None: they went to the
+    targets file).
+    """
+    if evaluated is None:
+        t0 = time.perf_counter()
+        ndcg = metrics.ndcg_at_k(out["scores"], iou, offsets, k=k)
+        summary = metrics.evaluate(out["scores"], iou, offsets)
+        _tick(timings, "evaluate", t0)
+    else:
+        ndcg, summary = evaluated
     n_deg = int(out["degenerate"].sum())
     n_unc = int(out.get("n_uncertified", 0))
     certified = out.get("certified")

@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
-__all__ = ["Targets", "targets_of_run", "write_targets", "read_targets", "distillation_targets", "TARGETS_FORMAT"]
+__all__ = ["Targets", "targets_of_run", "targets_attrs", "write_targets", "TargetsStream", "read_targets",
+           "distillation_targets", "TARGETS_FORMAT"]
 
 TARGETS_FORMAT = "qmsr-targets"
 
@@ -72,20 +73,46 @@ def _cache_rows(run) -> np.ndarray:
     return run.samples if index is None else index
 
 
-def targets_of_run(run, *, cache_path=None) -> Targets:
-    """Targets of an :class:`~qmsr_oracle.oracle.OracleRun`."""
+def targets_attrs(run, *, cache_path=None) -> dict:
+    """The optional root attributes of the targets file of ``run`` (split, counts, tolerances, cache, k)."""
     from qmsr_oracle.oracle import CERTIFY_TOL, SEPARATION_TOL
 
-    rho = run.weights.sum(axis=1)
     attrs = {"split": run.split, "separation_tol": SEPARATION_TOL, "n_tight": run.n_tight,
              "n_degenerate": run.n_degenerate, "n_uncertified": getattr(run, "n_uncertified", 0),
              "cache": str(cache_path or ""), "k": int(run.options.get("k", 10))}
     if run.certified is not None:
         attrs.update(certify_tol=CERTIFY_TOL, n_certified=run.n_certified, n_bounded=run.n_bounded)
+    return attrs
+
+
+def targets_of_run(run, *, cache_path=None) -> Targets:
+    """Targets of an :class:`~qmsr_oracle.oracle.OracleRun`."""
+    rho = run.weights.sum(axis=1)
     return Targets(space=run.space.label, solver=run.solver, experts=tuple(run.space.experts),
                    allowed=tuple(run.space.allowed), index=_cache_rows(run), ndcg=run.ndcg,
                    bound=run.bound, offsets=run.pair_offsets, weights=run.weights, rho=rho,
-                   q=_q_of(run.weights, rho), score=run.scores, attrs=attrs, certified=run.certified)
+                   q=_q_of(run.weights, rho), score=run.scores, attrs=targets_attrs(run, cache_path=cache_path),
+                   certified=run.certified)
+
+
+def _write_head(f, targets: Targets) -> None:
+    """Root attributes and per-sample datasets (everything but the per-pair arrays, ``pairs/offsets`` included)."""
+    s = h5py.string_dtype()
+    f.attrs["format"] = TARGETS_FORMAT
+    f.attrs["version"] = 1
+    f.attrs["space"] = targets.space
+    f.attrs["solver"] = targets.solver
+    f.attrs["experts"] = np.array(targets.experts, dtype=s)
+    f.attrs["allowed"] = np.array(targets.allowed, dtype=s)
+    for key, value in targets.attrs.items():
+        f.attrs[key] = value
+    f["samples/index"] = np.asarray(targets.index, dtype=np.int64)
+    f["samples/ndcg@10"] = np.asarray(targets.ndcg, dtype=np.float64)
+    if targets.bound is not None:
+        f["samples/bound@10"] = np.asarray(targets.bound, dtype=np.float64)
+    if targets.certified is not None:
+        f["samples/certified"] = np.asarray(targets.certified, dtype=bool)
+    f["pairs/offsets"] = np.asarray(targets.offsets, dtype=np.int64)
 
 
 def write_targets(targets: Targets, out) -> pathlib.Path:
@@ -93,29 +120,56 @@ def write_targets(targets: Targets, out) -> pathlib.Path:
     from qmsr_oracle._atomic import atomic_output
 
     out = pathlib.Path(out)
-    s = h5py.string_dtype()
     with atomic_output(out) as tmp:
         with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = TARGETS_FORMAT
-            f.attrs["version"] = 1
-            f.attrs["space"] = targets.space
-            f.attrs["solver"] = targets.solver
-            f.attrs["experts"] = np.array(targets.experts, dtype=s)
-            f.attrs["allowed"] = np.array(targets.allowed, dtype=s)
-            for key, value in targets.attrs.items():
-                f.attrs[key] = value
-            f["samples/index"] = np.asarray(targets.index, dtype=np.int64)
-            f["samples/ndcg@10"] = np.asarray(targets.ndcg, dtype=np.float64)
-            if targets.bound is not None:
-                f["samples/bound@10"] = np.asarray(targets.bound, dtype=np.float64)
-            if targets.certified is not None:
-                f["samples/certified"] = np.asarray(targets.certified, dtype=bool)
-            f["pairs/offsets"] = np.asarray(targets.offsets, dtype=np.int64)
+            _write_head(f, targets)
             f["pairs/weights"] = np.asarray(targets.weights, dtype=np.float64)
             f["pairs/rho"] = np.asarray(targets.rho, dtype=np.float64)
             f["pairs/q"] = np.asarray(targets.q, dtype=np.float32)
             f["pairs/score"] = np.asarray(targets.score, dtype=np.float64)
     return out
+
+
+class TargetsStream:
+    """A targets file written chunk by chunk (``solve --out``, issue 12 §4): the file of :func:`write_targets`, bit for bit.
+
+    ``TargetsStream(f, n_pairs, K)`` creates the per-pair datasets of the
+    open HDF5 file ``f`` at their final size; :meth:`put` writes a chunk's
+    pairs (any rows, any order) with their ``rho`` and ``q`` computed from
+    that chunk's weights (row by row: the same values as from the whole
+    array); :meth:`finish` writes the attributes and the per-sample datasets
+    of the finished run. The caller opens and renames the file
+    (:func:`qmsr_oracle._atomic.atomic_output`).
+    """
+
+    def __init__(self, f, n_pairs: int, K: int):
+        n_pairs, K = int(n_pairs), int(K)
+        self.f = f
+        self.weights = f.create_dataset("pairs/weights", shape=(n_pairs, K), dtype=np.float64)
+        self.rho = f.create_dataset("pairs/rho", shape=(n_pairs,), dtype=np.float64)
+        self.q = f.create_dataset("pairs/q", shape=(n_pairs, K), dtype=np.float32)
+        self.score = f.create_dataset("pairs/score", shape=(n_pairs,), dtype=np.float64)
+
+    def put(self, rows, weights, scores, runs=None) -> None:
+        """Pairs ``rows`` of the run get ``weights`` [len(rows), K] and ``scores`` (``runs``: :func:`~qmsr_oracle._h5rows.row_runs` of ``rows``)."""
+        from qmsr_oracle._h5rows import row_runs, write_rows
+
+        weights = np.ascontiguousarray(weights, dtype=np.float64)
+        scores = np.ascontiguousarray(scores, dtype=np.float64)
+        runs = row_runs(rows) if runs is None else runs
+        rho = weights.sum(axis=1)
+        write_rows(self.weights, rows, weights, runs)
+        write_rows(self.rho, rows, rho, runs)
+        write_rows(self.q, rows, _q_of(weights, rho), runs)
+        write_rows(self.score, rows, scores, runs)
+
+    def finish(self, run, *, cache_path=None) -> None:
+        """The attributes and per-sample datasets of ``run`` (an :class:`~qmsr_oracle.oracle.OracleRun`; its per-pair arrays are not used)."""
+        _write_head(self.f, Targets(space=run.space.label, solver=run.solver, experts=tuple(run.space.experts),
+                                    allowed=tuple(run.space.allowed), index=_cache_rows(run), ndcg=run.ndcg,
+                                    bound=run.bound, offsets=run.pair_offsets, weights=None, rho=None, q=None,
+                                    score=None, attrs=targets_attrs(run, cache_path=cache_path),
+                                    certified=run.certified))
 
 
 def _strings(values) -> tuple[str, ...]:

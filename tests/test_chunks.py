@@ -64,3 +64,32 @@ def test_bad_backend_and_scheduler_without_dask():
         map_chunks(fail_on, [0], backend="spark")
     with pytest.raises(ValueError, match="--scheduler"):
         map_chunks(fail_on, [0], scheduler="tcp://127.0.0.1:1")
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_sink_gets_every_result_once_after_its_put_and_nothing_is_returned(jobs):
+    """``sink=``: journalled and new results all reach the sink, once each, a new one only after the journal's put."""
+    j = DictJournal({1: ("from journal", 0), 4: ("also", 0)})
+    got = {}
+
+    def sink(i, r):
+        assert i not in got  # once each
+        if i not in (1, 4):
+            assert i in j.put_order  # journalled before it is handed on
+        got[i] = r
+
+    out = map_chunks(square_with_pid, [(i, 0.05 if i == 0 else 0) for i in range(6)], jobs=jobs, journal=j, sink=sink)
+    assert out is None
+    assert sorted(got) == list(range(6))
+    assert got[1] == ("from journal", 0) and got[4] == ("also", 0)
+    assert [got[i][0] for i in (0, 2, 3, 5)] == [0, 4, 9, 25]
+    assert sorted(j.put_order) == [0, 2, 3, 5]
+
+
+def test_sink_error_stops_the_run():
+    def sink(i, r):
+        if i == 2:
+            raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        map_chunks(square_with_pid, [(i, 0) for i in range(5)], jobs=1, sink=sink)

@@ -133,6 +133,11 @@ def test_existing_scheduler_is_used_and_left_running():
         assert [r for r, _ in out] == [0, 1, 4, 9, 16]
         assert {pid for _, pid in out} <= set(_worker_processes())  # the cluster's own worker processes
         assert sorted(calls) == list(range(5))
+        # keep=False (map_chunks' sink): every result reaches on_result, none is kept in the returned list
+        streamed = {}
+        kept = dask_map(_dask_tasks.square_late, [{"x": i, "delay": 0.0} for i in range(5)], scheduler=address,
+                        on_result=lambda i, r: streamed.__setitem__(i, r[0]), keep=False)
+        assert kept == [None] * 5 and streamed == {i: i * i for i in range(5)}
         # the cluster is still there: a second run on it works, with the same workers
         assert [r for r, _ in dask_map(_dask_tasks.square_late, [{"x": 7, "delay": 0.0}], scheduler=address)] == [49]
         assert set(cluster.scheduler_info["workers"]) == workers_before
