@@ -273,14 +273,20 @@ def test_solve_killed_then_resumed_is_bitwise(cache, tmp_path, capsys):
 
 
 def test_streamed_solve_peak_memory_is_far_below_its_pairs(big_cache, tmp_path):
-    """A fixed space (no search: fast) over 3,000 samples, 48,000 pairs: the per-pair output is 124 bytes a pair."""
+    """A fixed space (no search: fast) over 3,000 samples, 48,000 pairs: the per-pair output is 124 bytes a pair.
+
+    Two worker processes (tracemalloc sees this process only: the command's
+    own, which receives every chunk's results). In-process, the worker's
+    transient reading of the cache's index (some 35 bytes a pair here) would
+    blur the comparison; the reduction above measures the worker too.
+    """
     source = resolve_source(big_cache, "all")
     n_pairs = int(source.iou.shape[0])
     K = 9
     out_bytes = n_pairs * (K * 8 + 8 + K * 4 + 8)  # weights, rho, q, score
     space = [parse_space("uniform", source.experts)]
     kw = dict(solver="exact", split="all", iou=source.iou, iou_offsets=source.iou_offsets,
-              cache_rows=source.cache_rows, chunk_size=16)
+              cache_rows=source.cache_rows, chunk_size=16, jobs=2)
 
     def assembled():
         (r,) = solve_chunked(source.task_source, source.rows, space, **kw)
@@ -290,7 +296,7 @@ def test_streamed_solve_peak_memory_is_far_below_its_pairs(big_cache, tmp_path):
     peak_streamed = _peak(lambda: solve_streamed(source.task_source, source.rows, space, outs=[tmp_path / "s.h5"],
                                                  cache_path=source.cache_path, **kw))
     assert peak_assembled >= out_bytes
-    assert peak_streamed < 0.4 * out_bytes, (peak_streamed, out_bytes)
+    assert peak_streamed < 0.3 * out_bytes, (peak_streamed, out_bytes)
     assert_same_h5(tmp_path / "a.h5", tmp_path / "s.h5")
 
 
