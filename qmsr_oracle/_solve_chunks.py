@@ -165,7 +165,11 @@ def _prepare(source, rows, spaces, *, solver, iou, iou_offsets, k, rng, chunk_si
     chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
     rows = np.asarray(rows, dtype=np.int64)
     pair_rows, offsets = ragged_rows(iou_offsets, rows)
-    run_iou = np.asarray(iou)[pair_rows]
+    iou = np.asarray(iou)
+    if pair_rows.size == iou.shape[0] and (rows.size < 2 or np.all(rows[1:] > rows[:-1])):
+        run_iou = iou  # increasing samples holding every pair (--split all): the pairs in their order, no copy
+    else:
+        run_iou = iou[pair_rows]
     del pair_rows
     spaces = list(spaces)
     plan = _plan(spaces, solver, np.diff(offsets), chunk_size)

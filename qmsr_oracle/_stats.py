@@ -576,9 +576,10 @@ def _plan_reduction(cache, path: pathlib.Path, split: str, chunk_size: int, max_
 
     identity = cache_identity(path)
     if split == "all":
-        samples = np.arange(cache.n_samples, dtype=np.int64)
-        sub = _subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, samples,
-                      np.arange(cache.n_images, dtype=np.int64))
+        # every row, in the cache's order: the subset's index is the cache's own (no row maps are built:
+        # they would be as long as the candidates and the pairs, and the file records none for "all")
+        sub = _Subset(np.arange(cache.n_samples, dtype=np.int64), np.arange(cache.n_images, dtype=np.int64), None,
+                      cache.candidate_offsets, None, cache.iou_offsets, cache.sample_image)
     else:
         samples = np.flatnonzero(cache.split == split).astype(np.int64)
         if samples.size == 0:
@@ -691,8 +692,8 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
     with open_cache(path) as cache:
         K = cache.K
         rp = _plan_reduction(cache, path, split, chunk_size, max_candidates, journal)
-        gram = np.empty((rp.sub.cand_rows.shape[0], K + 1, K + 1), dtype=np.float64)
-        a = np.empty((rp.sub.pair_rows.shape[0], K + 1), dtype=np.float64)
+        gram = np.empty((int(rp.sub.cand_offsets[-1]), K + 1, K + 1), dtype=np.float64)
+        a = np.empty((int(rp.sub.iou_offsets[-1]), K + 1), dtype=np.float64)
 
         def put_gram(c0, c1, values):
             gram[c0:c1] = values
@@ -744,8 +745,8 @@ def reduce_to_file(path, out, *, split: str = "all", max_candidates: int = 4096,
         with atomic_output(out, tmp=partial_path(journal, out)) as tmp_path:
             with h5py.File(tmp_path, "w") as f:
                 _write_stats_attrs(f, head)
-                ds_gram = f.create_dataset("stats/gram", shape=(rp.sub.cand_rows.shape[0], K1, K1), dtype=np.float64)
-                ds_a = f.create_dataset("stats/a", shape=(rp.sub.pair_rows.shape[0], K1), dtype=np.float64)
+                ds_gram = f.create_dataset("stats/gram", shape=(int(rp.sub.cand_offsets[-1]), K1, K1), dtype=np.float64)
+                ds_a = f.create_dataset("stats/a", shape=(int(rp.sub.iou_offsets[-1]), K1), dtype=np.float64)
                 _write_stats_index(f, head)
 
                 def put_gram(c0, c1, values):
@@ -943,8 +944,9 @@ def read_rows(path, rows, *, index_only: bool = False):
         with h5py.File(path, "r") as f:
             if f.attrs.get("format") != STATS_FORMAT:
                 raise CacheError("not a qmsr-stats file", path=path, dataset="format")
-            iou_offsets, iou = f["samples/iou_offsets"][()], f["samples/iou"][()]
+            iou_offsets = f["samples/iou_offsets"][()]
             if index_only:
+                iou = f["samples/iou"][()]
                 split = np.array([s.decode() if isinstance(s, bytes) else str(s) for s in f["samples/split"][()]],
                                  dtype=object)
                 return {"experts": tuple(str(e) for e in f.attrs["experts"]), "split": split, "iou": iou,
@@ -953,13 +955,14 @@ def read_rows(path, rows, *, index_only: bool = False):
             rows = np.asarray(rows, dtype=np.int64)
             sub = _subset(f["images/candidate_offsets"][()], f["samples/image"][()], iou_offsets, rows)
             gram, a = _take_rows(f["stats/gram"], sub.cand_rows), _take_rows(f["stats/a"], sub.pair_rows)
+            iou = _take_rows(f["samples/iou"], sub.pair_rows)  # the chunk's rows only (not the whole run's)
     except CacheError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as exc:
         raise CacheError(f"unreadable statistics file ({type(exc).__name__}: {exc})".replace("\n", " "), path=path) from None
     counts = np.diff(sub.iou_offsets)
     cand = np.repeat(sub.cand_offsets[sub.sample_image] - sub.iou_offsets[:-1], counts) + np.arange(sub.iou_offsets[-1])
-    return gram[cand], a, iou[sub.pair_rows], sub.iou_offsets
+    return gram[cand], a, iou, sub.iou_offsets
 
 
 def read_stats(path, *, split: str | None = None) -> Stats:
