@@ -157,20 +157,21 @@ def _assemble(plan, results, j, rows, pair_offsets, n_pairs, K):
     return out
 
 
-def _prepare(source, rows, spaces, *, solver, iou, iou_offsets, k, rng, chunk_size, journal, manifest, task_arrays,
+def _prepare(source, rows, spaces, *, solver, iou_offsets, k, rng, chunk_size, journal, manifest, task_arrays,
              options):
-    """The run's samples, spaces, pairs' IoU and offsets, chunk plan and tasks; ``journal`` opened with the manifest."""
+    """The run's samples, spaces, pair offsets, chunk plan and tasks; ``journal`` opened with the manifest.
+
+    The offsets come from the samples' pair counts: no map of the run's
+    pairs is built here (three int64 arrays as long as the pairs, the
+    largest allocation of a streamed solve before).
+    """
     from qmsr_oracle._chunks import current
 
     chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
     rows = np.asarray(rows, dtype=np.int64)
-    pair_rows, offsets = ragged_rows(iou_offsets, rows)
-    iou = np.asarray(iou)
-    if pair_rows.size == iou.shape[0] and (rows.size < 2 or np.all(rows[1:] > rows[:-1])):
-        run_iou = iou  # increasing samples holding every pair (--split all): the pairs in their order, no copy
-    else:
-        run_iou = iou[pair_rows]
-    del pair_rows
+    iou_offsets = np.asarray(iou_offsets, dtype=np.int64)
+    offsets = np.zeros(rows.size + 1, dtype=np.int64)
+    np.cumsum(iou_offsets[rows + 1] - iou_offsets[rows], out=offsets[1:])
     spaces = list(spaces)
     plan = _plan(spaces, solver, np.diff(offsets), chunk_size)
     if journal is not None:
@@ -183,7 +184,7 @@ def _prepare(source, rows, spaces, *, solver, iou, iou_offsets, k, rng, chunk_si
                 "groups": groups, "options": dict(options)}
         task["source"] = source if task_arrays is None else task_arrays(pos)
         tasks.append(task)
-    return rows, spaces, run_iou, offsets, plan, tasks
+    return rows, spaces, offsets, plan, tasks
 
 
 def _shared_timings(timings: dict, res: dict) -> None:
@@ -205,9 +206,10 @@ def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cach
     from qmsr_oracle._chunks import map_chunks
     from qmsr_oracle.oracle import finish_run
 
-    rows, spaces, run_iou, offsets, plan, tasks = _prepare(
-        source, rows, spaces, solver=solver, iou=iou, iou_offsets=iou_offsets, k=k, rng=rng, chunk_size=chunk_size,
+    rows, spaces, offsets, plan, tasks = _prepare(
+        source, rows, spaces, k=k, rng=rng, chunk_size=chunk_size, solver=solver, iou_offsets=iou_offsets,
         journal=journal, manifest=manifest, task_arrays=task_arrays, options=options)
+    run_iou = np.asarray(iou)[ragged_rows(iou_offsets, rows)[0]]
     t0 = time.perf_counter()
     results = map_chunks(solve_task, tasks, jobs=jobs, backend=backend, scheduler=scheduler, journal=journal,
                          progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}")
@@ -337,9 +339,10 @@ def solve_streamed(source, rows, spaces, *, solver, split, iou, iou_offsets, cac
     from qmsr_oracle.oracle import finish_run
     from qmsr_oracle.targets import TargetsStream
 
-    rows, spaces, run_iou, offsets, plan, tasks = _prepare(
-        source, rows, spaces, solver=solver, iou=iou, iou_offsets=iou_offsets, k=k, rng=rng, chunk_size=chunk_size,
+    rows, spaces, offsets, plan, tasks = _prepare(
+        source, rows, spaces, k=k, rng=rng, chunk_size=chunk_size, solver=solver, iou_offsets=iou_offsets,
         journal=journal, manifest=manifest, task_arrays=None, options=options)
+    iou = np.asarray(iou)
     outs = [None] * len(spaces) if outs is None else list(outs)
     if len(outs) != len(spaces):
         raise ValueError(f"{len(spaces)} spaces but {len(outs)} outputs")
@@ -360,7 +363,7 @@ def solve_streamed(source, rows, spaces, *, solver, split, iou, iou_offsets, cac
             pos = plan[i][0]
             pairs, sub = ragged_rows(offsets, pos)
             runs = row_runs(pairs)
-            chunk_iou = run_iou[pairs]
+            chunk_iou = iou[ragged_rows(iou_offsets, rows[pos])[0]]  # the chunk's pairs of the source's IoU
             _shared_timings(shared, res)
             for j, stream in enumerate(streams):
                 for key, value in res[f"{j}:timings"].items():
