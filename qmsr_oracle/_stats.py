@@ -780,6 +780,21 @@ def _canonical(value) -> bytes:
     return f"{arr.dtype.str}{arr.shape}:".encode() + arr.tobytes()
 
 
+def _hash_data(h, ds, *, slab: int = 1 << 20) -> None:
+    """``h.update(_canonical(ds[()]))`` reading numeric datasets slab by slab (the same bytes, so the same digest).
+
+    A whole read and its ``tobytes`` copies held three copies of an index as
+    long as the pairs (``samples/iou``) at once: memory that grew with the
+    file hashed (a statistics file's samples, issue 12 §4).
+    """
+    if ds.ndim == 0 or ds.dtype.kind in "OSU" or h5py.check_string_dtype(ds.dtype) is not None:
+        h.update(_canonical(ds[()]))
+        return
+    h.update(f"{ds.dtype.str}{ds.shape}:".encode())
+    for start in range(0, ds.shape[0], slab):
+        h.update(np.ascontiguousarray(ds[start:start + slab]).data)
+
+
 def cache_identity(path) -> dict:
     """``{"size", "mtime_ns", "fingerprint"}`` of the file ``path``, to tell whether statistics were made from it.
 
@@ -803,7 +818,8 @@ def cache_identity(path) -> dict:
                     continue
                 h.update(f"{name}: {obj.shape} {obj.dtype.str}\n".encode())
                 if name in _FINGERPRINT_DATA:
-                    h.update(_canonical(obj[()]) + b"\n")
+                    _hash_data(h, obj)
+                    h.update(b"\n")
         fingerprint = h.hexdigest()
     except (OSError, KeyError, ValueError, TypeError, RuntimeError):
         fingerprint = ""

@@ -314,3 +314,31 @@ def test_atomic_output_with_given_temporary_replaces_a_leftover(tmp_path):
             t.write_text("half")
             raise RuntimeError("boom")
     assert out.read_text() == "new" and not tmp.exists()
+
+
+def test_cache_identity_hashed_by_slabs_keeps_the_digest(cache, monkeypatch):
+    """The fingerprint read slab by slab is the one recorded in existing statistics files (the whole-array bytes)."""
+    import functools
+    import hashlib
+
+    from qmsr_oracle import _stats
+
+    def whole(path):  # the digest as computed before: whole datasets, their bytes concatenated
+        h = hashlib.sha256()
+        with h5py.File(path, "r") as f:
+            for name in sorted(f.attrs):
+                h.update(name.encode() + b"=" + _stats._canonical(f.attrs[name]) + b"\n")
+            for name in _stats._FINGERPRINT_DATA + _stats._FINGERPRINT_SHAPE:
+                obj = f.get(name)
+                if not isinstance(obj, h5py.Dataset):
+                    h.update(f"{name}: none\n".encode())
+                    continue
+                h.update(f"{name}: {obj.shape} {obj.dtype.str}\n".encode())
+                if name in _stats._FINGERPRINT_DATA:
+                    h.update(_stats._canonical(obj[()]) + b"\n")
+        return h.hexdigest()
+
+    want = whole(cache)
+    assert _stats.cache_identity(cache)["fingerprint"] == want
+    monkeypatch.setattr(_stats, "_hash_data", functools.partial(_stats._hash_data, slab=7))
+    assert _stats.cache_identity(cache)["fingerprint"] == want  # many slabs, ragged last one
