@@ -132,7 +132,10 @@ def test_full_report_numbers(disjoint, tmp_path, capsys):
             if cells[1] == "oracle gain share":
                 _close(cells[2], p["oracle_gain_share"], 4)
                 continue
-            key = labels[cells[1]] if cells[1] in labels else "best_fixed"
+            # the best fixed row names the expert chosen on the seen val split (not Table 1's best on test)
+            part_labels = {lab: k for lab, k in labels.items() if k != "best_fixed"}
+            part_labels[f"{p['best_fixed']['name']} (best fixed)"] = "best_fixed"
+            key = part_labels[cells[1]]
             for cell, k in zip(cells[2:], METRICS):
                 _close(cell, p[key][k], 4)
             n2 += 1

@@ -198,6 +198,8 @@ def router_markdown(data: dict, *, command: str | None = None) -> str:
         for part in ("seen", "unseen"):
             p = t2[part]
             for key, label in labels:
+                if key == "best_fixed":  # Table 2's best fixed is chosen on the seen val split, not Table 1's
+                    label = f"{p['best_fixed']['name']} (best fixed)"
                 if key in p and key != "shared":
                     lines.append(f"| {part} ({p['n_scored']}) " + _metric_row(label, p[key]))
             lines.append(f"| {part} ({p['n_scored']}) | oracle gain share | {_f(p['oracle_gain_share'])} |"

@@ -14,7 +14,7 @@ nr = metrics.evaluate(s, iou, off).per_sample["ndcg@10"]
 nw = metrics.evaluate(st.a[rows, 0], iou, off).per_sample["ndcg@10"]
 un = held_out_samples(st, test)
 out = {}
-for name, m in (("seen", ~un), ("unseen", un)):
+for name, m in (("seen", ~un), ("unseen", un), ("all", np.ones_like(un))):
     dlt = (nr - nw)[m]
     out[name] = {"router-raw": float(dlt.mean()), "paired_se": float(dlt.std(ddof=1) / np.sqrt(dlt.size)), "n": int(dlt.size)}
 print(json.dumps(out))
