@@ -33,13 +33,20 @@ def _out_dir(args) -> pathlib.Path | None:
     return None if args.out is None else check_out_dir(args.out)
 
 
-def _load(args, split=None):
-    """The input and its statistics for ``split`` (default ``--split``: only its rows are read)."""
+def _load(args, split=None, *, journal=None, name=None, **options):
+    """The input and its statistics for ``split`` (default ``--split``: only its rows are read).
+
+    With a ``journal`` (``analyze NAME --out DIR``), it is opened first (``options``: what the
+    analysis records in it), and a cache that has to be reduced (no valid statistics file
+    beside it) is reduced as the journal's first step, so ``--resume`` does not reduce again.
+    """
     from qmsr_oracle._stats import load_stats
     from qmsr_oracle.cli import _progress, _resolve_input
 
     src = _resolve_input(args)
-    return src, load_stats(src, split=split or args.split, progress=_progress(args))
+    _open_journal(journal, args, name, src, **options)
+    with _journalled(journal):
+        return src, load_stats(src, split=split or args.split, progress=_progress(args))
 
 
 def _bars(args) -> bool:
@@ -132,8 +139,8 @@ def cmd_removal(args) -> int:
     from qmsr_oracle.analyses.removal import expert_removal
 
     journal = _journal(args, "removal")
-    src, stats = _load(args)
-    _open_journal(journal, args, "removal", src, solver=args.solver, experts=args.experts, reuse=not args.no_reuse)
+    src, stats = _load(args, journal=journal, name="removal", solver=args.solver, experts=args.experts,
+                       reuse=not args.no_reuse)
     t0 = time.perf_counter()
     with _journalled(journal):
         curves = expert_removal(stats, solver=args.solver, split=args.split, experts=args.experts,
@@ -175,9 +182,9 @@ def cmd_shapley(args) -> int:
         raise UserError("`--resume`: a Shapley run bounded by --budget is not reproducible (how far it gets depends "
                         "on time); give --permutations N or --method exact to journal it")
     journal = _journal(args, "shapley") if (args.method == "exact" or args.permutations is not None) else None
-    src, stats = _load(args)
-    _open_journal(journal, args, "shapley", src, solver=args.solver, experts=args.experts, space=args.space,
-                  method=args.method, permutations=args.permutations, reuse=not args.no_reuse)
+    src, stats = _load(args, journal=journal, name="shapley", solver=args.solver, experts=args.experts,
+                       space=args.space, method=args.method, permutations=args.permutations,
+                       reuse=not args.no_reuse)
     with _journalled(journal):
         res = expert_shapley(stats, space=args.space, solver=args.solver, split=args.split, experts=args.experts,
                              method=args.method, budget=args.budget, n_permutations=args.permutations, seed=args.seed,
@@ -219,12 +226,12 @@ def cmd_complementarity(args) -> int:
     targets = None if args.targets is None else read_targets(args.targets)
     # a targets file's samples are those of its split (every sample where it names none of them)
     split = args.split if targets is None else targets.attrs.get("split")
-    src, stats = _load(args, split=split if split in ("test", "train", "val") else "all")
+    src, stats = _load(args, split=split if split in ("test", "train", "val") else "all", journal=journal,
+                       name="complementarity", solver=args.solver)
     if targets is None:
         from qmsr_oracle.oracle import solve_space
         from qmsr_oracle.spaces import parse_space
 
-        _open_journal(journal, args, "complementarity", src, solver=args.solver)
         with _journalled(journal):
             run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=args.solver,
                               split=args.split, n_jobs=args.jobs, rng=args.seed, progress=_bars(args))

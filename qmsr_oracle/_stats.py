@@ -966,7 +966,12 @@ def load_stats(path, *, split: str | None = None, progress: bool = False) -> Sta
             return _with_cache(st, path)
         if reason is not None and covers:
             return _rebuild(sib, path, scope, reason, split=split, progress=progress)
-    return reduce_cache(path, split=want, progress=progress)
+    # reduced for this run alone: a journalled analysis (``analyze --out``) keeps it as its first step
+    from qmsr_oracle._chunks import current
+
+    journal = current()["journal"]
+    return reduce_cache(path, split=want, progress=progress,
+                        journal=journal.next_part() if journal is not None else None)
 
 
 def _scope_of(stats_path) -> str | None:

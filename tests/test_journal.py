@@ -119,16 +119,33 @@ def test_sigkill_then_resume_equals_uninterrupted(cache, tmp_path, capsys, what,
     assert len(ran) == len(ran_all) - 1
 
 
-def test_analyze_removal_killed_then_resumed(cache, tmp_path, capsys):
+def _reduce_tasks(monkeypatch):
+    """The reduce chunks this process runs from now on (the cache has no statistics file beside it)."""
+    from qmsr_oracle import _chunks, _stats
+
+    ran = []
+    real = _chunks.run_pinned
+    monkeypatch.setattr(_chunks, "run_pinned",
+                        lambda fn, task: (ran.append(task) if fn is _stats._reduce_task else None) or real(fn, task))
+    return ran
+
+
+def test_analyze_removal_killed_then_resumed(cache, tmp_path, capsys, monkeypatch):
     ref, out = tmp_path / "ref", tmp_path / "out"
     argv = ["analyze", "removal", "--cache", cache, "--split", "all", "--chunk-size", "4"]
+    assert not pathlib.Path(cache).with_suffix(".stats.h5").exists()  # the analysis reduces the cache itself
+    reduced_all = _reduce_tasks(monkeypatch)
     assert run(capsys, *argv, "--out", ref, "--quiet")[0] == 0
+    n_all = len(reduced_all)
+    assert n_all >= 2  # 16 images in chunks of 4
     proc = killed_run(*argv, "--out", out, "--quiet")
     assert proc.returncode == -9, proc.stderr
-    assert len(chunk_files(out / "removal.journal")) == 1
+    assert len(chunk_files(out / "removal.journal")) == 1  # the reduction's first chunk: its first step
     assert not (out / "removal.json").exists()
+    reduced = _reduce_tasks(monkeypatch)
     code, _, err = run(capsys, *argv, "--out", out, "--quiet", "--resume")
     assert code == 0, err
+    assert len(reduced) == n_all - 1  # the resumed run does not reduce what the journal holds
     a, b = (json.loads((d / "removal.json").read_text()) for d in (ref, out))
     assert _untimed(a) == _untimed(b)
     untimed_md = [[ln for ln in (d / "removal.md").read_text().splitlines()[3:] if not ln.endswith(" s")]
