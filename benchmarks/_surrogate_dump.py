@@ -47,7 +47,8 @@ def main(argv=None):
     run = solve_space(stats, space, solver="surrogate", samples=rows, rng=args.seed, **options)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     np.savez(args.out, weights=run.weights, scores=run.scores, ndcg=run.ndcg, pair_offsets=run.pair_offsets)
-    print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "solvers": str(solvers.__file__), "qmsr_oracle": str(qmsr_oracle.__file__)}))
+    print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "solvers": str(solvers.__file__),
+                      "qmsr_oracle": str(qmsr_oracle.__file__)}))
 
 
 if __name__ == "__main__":

@@ -245,7 +245,7 @@ def _commit(rev: str) -> str:
 
 
 def _dump(tree, stats_path, rows_file, space, seed, out) -> tuple[float, float]:
-    """Wall and CPU seconds of one surrogate run of ``space`` by the code in ``tree`` (a fresh process), written to ``out``."""
+    """Wall and CPU seconds of a surrogate run of ``space`` by the code in ``tree`` (a fresh process) into ``out``."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "_surrogate_dump.py"),
                            "--stats", str(pathlib.Path(stats_path).resolve()),

@@ -107,11 +107,13 @@ class _AltPairs:
             n = w.hi.numel()
             r = torch.nonzero(moved.index_select(0, w.lo), as_tuple=True)[0]   # the winner's terms change
             if r.numel():
-                x = -g * (sa.index_select(0, w.hi.index_select(0, r)) - s.index_select(0, w.lo.index_select(0, r))[:, None])
+                hi, lo = w.hi.index_select(0, r), w.lo.index_select(0, r)
+                x = -g * (sa.index_select(0, hi) - s.index_select(0, lo)[:, None])
                 t_hi.index_copy_(0, r, _rows.softplus_rows(x, r, n) * ww.index_select(0, r))
             r = torch.nonzero(moved.index_select(0, w.hi), as_tuple=True)[0]   # the loser's terms change
             if r.numel():
-                x = -g * (s.index_select(0, w.hi.index_select(0, r))[:, None] - sa.index_select(0, w.lo.index_select(0, r)))
+                hi, lo = w.hi.index_select(0, r), w.lo.index_select(0, r)
+                x = -g * (s.index_select(0, hi)[:, None] - sa.index_select(0, lo))
                 t_lo.index_copy_(0, r, _rows.softplus_rows(x, r, n) * ww.index_select(0, r))
         else:
             sp = torch.nn.functional.softplus
