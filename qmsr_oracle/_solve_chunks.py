@@ -65,7 +65,7 @@ def _read_source(source, rows, timings):
         # read_rows takes sorted distinct rows: read those, then give the chunk's order (repeats included)
         rows, back = np.unique(np.asarray(what["rows"], dtype=np.int64), return_inverse=True)
         G, a, iou, offsets = _stats.read_rows(what["path"], rows)
-        if rows.size != back.size or np.any(back[1:] < back[:-1]):
+        if not np.array_equal(back.ravel(), np.arange(rows.size)):  # out of order, or repeated
             pairs, offsets = ragged_rows(offsets, back.ravel())
             G, a, iou = G[pairs], a[pairs], iou[pairs]
         timings["read"] = time.perf_counter() - t0
@@ -414,14 +414,10 @@ def _file_rows(stats, rows):
     b = stats.backing
     if b is None:
         return None
-    cache_rows = stats.cache_samples(rows)
-    index = b["sample_index"]
-    if index is None:
-        return cache_rows
-    pos = np.searchsorted(index, cache_rows)  # a file's sample_index is sorted
-    if pos.size and (pos.max() >= index.size or not np.array_equal(index[pos], cache_rows)):
-        return None
-    return pos.astype(np.int64)
+    from qmsr_oracle._stats import held_rows
+
+    file_rows = held_rows(b["sample_index"], b["n_samples"], stats.cache_samples(rows))
+    return None if np.any(file_rows < 0) else file_rows
 
 
 def solve_in_memory(stats, rows, spaces, *, solver, split, k=10, jobs=None, progress=False, rng=None,

@@ -95,6 +95,21 @@ def _split_iv(split, *, allow_none=False):
     return split
 
 
+def held_rows(sample_index, n_samples: int, cache_samples) -> np.ndarray:
+    """Rows holding the cache's samples ``cache_samples`` in statistics of ``sample_index`` (-1 where not held).
+
+    ``sample_index``: the sorted cache row of each of the statistics' ``n_samples``
+    samples, or None when they are every cache sample in order.
+    """
+    cache_samples = np.asarray(cache_samples, dtype=np.int64)
+    if sample_index is None:
+        return np.where((cache_samples >= 0) & (cache_samples < n_samples), cache_samples, -1)
+    pos = np.searchsorted(sample_index, cache_samples)
+    held = pos < sample_index.shape[0]
+    held[held] = sample_index[pos[held]] == cache_samples[held]
+    return np.where(held, pos, -1).astype(np.int64)
+
+
 @dataclass(frozen=True)
 class _Subset:
     """Rows of a set of samples and of the images they use, and their renumbered index.
@@ -155,9 +170,9 @@ class Stats:
         (:func:`cache_identity`; None in files written before it).
     backing : dict or None
         The statistics file these were read from (:func:`read_stats`):
-        its absolute ``path``, ``size`` and ``mtime_ns`` when read, and its
-        ``sample_index`` (the cache's row of each of its samples; None: all,
-        in order). Chunked solves of these statistics then let each worker
+        its absolute ``path``, ``size`` and ``mtime_ns`` when read, its
+        ``n_samples`` and ``sample_index`` (the cache's row of each of its
+        samples; None: all, in order). Chunked solves of these statistics then let each worker
         read its own rows from that file (:func:`read_rows`) instead of
         receiving them from the parent. None: computed in memory.
     """
@@ -232,13 +247,7 @@ class Stats:
         The inverse of :meth:`cache_samples` (a targets file records the
         cache's rows; statistics of one split hold them renumbered).
         """
-        cache_samples = np.asarray(cache_samples, dtype=np.int64)
-        if self.sample_index is None:
-            return np.where((cache_samples >= 0) & (cache_samples < self.n_samples), cache_samples, -1)
-        pos = np.searchsorted(self.sample_index, cache_samples)  # sample_index is sorted
-        held = pos < self.sample_index.shape[0]
-        held[held] = self.sample_index[pos[held]] == cache_samples[held]
-        return np.where(held, pos, -1).astype(np.int64)
+        return held_rows(self.sample_index, self.n_samples, cache_samples)
 
     def restrict(self, split: str) -> "Stats":
         """These statistics restricted to ``split``: the same numbers, bit for bit, for fewer rows."""
@@ -1019,7 +1028,7 @@ def read_stats(path, *, split: str | None = None) -> Stats:
             for name, attr in _CACHE_INDEX.items():
                 kw[attr] = f[name][()] if name in f else None
             backing = {"path": str(path.resolve()), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns),
-                       "sample_index": kw["sample_index"]}
+                       "sample_index": kw["sample_index"], "n_samples": int(kw["sample_image"].shape[0])}
             expected = (kw["candidate_offsets"][-1], len(experts) + 1, len(experts) + 1)
             if f["stats/gram"].shape != expected:
                 raise CacheError(f"shape {f['stats/gram'].shape} does not match the index datasets {expected}",

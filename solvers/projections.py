@@ -31,6 +31,7 @@ import numpy as np
 __all__ = [
     "project_capped_simplex",
     "project_capped_simplex_torch",
+    "simplex_threshold_torch",
     "project_unit_interval",
     "project_unit_interval_torch",
 ]
@@ -99,13 +100,25 @@ def project_capped_simplex_torch(x):
     clipped = torch.clamp(x, min=0.0)
     over = clipped.sum(dim=-1, keepdim=True) > 1.0
     u, _ = torch.sort(x, dim=-1, descending=True)
+    on_simplex = torch.clamp(x - simplex_threshold_torch(u), min=0.0)
+    return torch.where(over, on_simplex, clipped)
+
+
+def simplex_threshold_torch(u):
+    """Threshold theta [..., 1] of the projection onto the probability simplex, from rows ``u`` sorted descending.
+
+    The projection of a row x is ``max(x - theta, 0)`` (Duchi et al. 2008):
+    theta = (sum of the r+1 largest - 1) / (r+1) for the last r with
+    ``u_r - (sum_{i<=r} u_i - 1) / (r+1) > 0``.
+    """
+    import torch
+
+    k = u.shape[-1]
     css = torch.cumsum(u, dim=-1) - 1.0
-    j = torch.arange(1, k + 1, dtype=x.dtype, device=x.device)
+    j = torch.arange(1, k + 1, dtype=u.dtype, device=u.device)
     cond = (u - css / j) > 0
     r = k - 1 - torch.argmax(cond.flip(-1).to(torch.int8), dim=-1, keepdim=True)
-    theta = torch.gather(css, -1, r) / (r + 1).to(x.dtype)
-    on_simplex = torch.clamp(x - theta, min=0.0)
-    return torch.where(over, on_simplex, clipped)
+    return torch.gather(css, -1, r) / (r + 1).to(u.dtype)
 
 
 def project_unit_interval_torch(x):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from solvers.projections import simplex_threshold_torch
 from solvers.surrogate.iterate import _Adam, _evaluate, _max_abs
 
 __all__ = []
@@ -74,13 +75,8 @@ def _project(x):
         u = torch.from_numpy(-np.sort(-rows.numpy(), axis=-1))
     else:
         u, _ = torch.sort(rows, dim=-1, descending=True)
-    css = torch.cumsum(u, dim=-1) - 1.0
-    j = torch.arange(1, k + 1, dtype=x.dtype, device=x.device)
-    cond = (u - css / j) > 0
-    r = k - 1 - torch.argmax(cond.flip(-1).to(torch.int8), dim=-1, keepdim=True)
-    theta = torch.gather(css, -1, r) / (r + 1).to(x.dtype)
     out = clipped.reshape(-1, k)
-    out.index_copy_(0, over, torch.clamp(rows - theta, min=0.0))
+    out.index_copy_(0, over, torch.clamp(rows - simplex_threshold_torch(u), min=0.0))
     return out.reshape(x.shape)
 
 
