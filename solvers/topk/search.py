@@ -14,6 +14,15 @@ canonical-order rules); when interval ends tie it hands over to
 :mod:`solvers.topk.ties`. :func:`solve_top_k_batch` runs it over a ragged
 batch, in parallel with joblib, with the same numbers whatever ``n_jobs``.
 Each rule and why the rules compose: ``docs/exact-oracle.md`` ("Search").
+
+:class:`_Search` is the reference implementation; the searches run its
+numba-compiled twin, :mod:`solvers.topk._compiled` (the same lists, node
+counts, statuses and value bits; issue 12 §2), imported when a search first
+runs. For a batch the compiled code also does the preparation of each
+sample without a tie of interval ends; a sample with one goes through
+:func:`_solve_one` (compiled pairwise search, Python tie search). The
+private keyword ``_compiled=False`` runs the Python code throughout (the
+tests and ``benchmarks/search_speed.py`` compare the two).
 """
 
 from __future__ import annotations
@@ -49,6 +58,18 @@ def _discount_list(m: int) -> list[float]:
     return list(out)
 
 
+_DISCOUNT_ARRAYS: dict[int, np.ndarray] = {}
+
+
+def _discount_array(m: int) -> np.ndarray:
+    """``discounts(m)`` (the doubles of :func:`_discount_list`), computed once per ``m``; read-only."""
+    out = _DISCOUNT_ARRAYS.get(m)
+    if out is None:
+        out = _DISCOUNT_ARRAYS[m] = discounts(m)
+        out.flags.writeable = False
+    return out
+
+
 def _masks_from_bool(rows: np.ndarray) -> list[int]:
     """Bitmask (Python int, bit j = column j) of each row of a 2-D bool array."""
     if rows.shape[1] == 0:
@@ -64,8 +85,13 @@ def _masks_from_bool(rows: np.ndarray) -> list[int]:
 # --------------------------------------------------------------------------
 
 
-def _solve_one(lo: np.ndarray, hi: np.ndarray, gain: np.ndarray, k: int, max_nodes: int, *, shrink=True):
-    """(status, order, n_nodes) for validated float64 inputs."""
+def _solve_one(lo: np.ndarray, hi: np.ndarray, gain: np.ndarray, k: int, max_nodes: int, *, shrink=True,
+               compiled=True):
+    """(status, order, n_nodes) for validated float64 inputs.
+
+    ``compiled``: the pairwise search runs :func:`solvers.topk._compiled.search`
+    (else :class:`_Search`, the reference; the same results bit for bit).
+    """
     n = lo.size
     m = min(k, n)
     if m == 0:
@@ -85,16 +111,30 @@ def _solve_one(lo: np.ndarray, hi: np.ndarray, gain: np.ndarray, k: int, max_nod
     cand = cand[rank]
     sel = keep[rank]
     dc = dom[sel[:, None], sel[None, :]]  # the kept rows and columns, in rank order
-    pred = _masks_from_bool(np.ascontiguousarray(dc.T))  # pred[x]: dominators of x
-    gains = gain[cand].tolist()
-    disc = _discount_list(m)
-    fill = np.lexsort((cand, -lo[cand])).tolist()  # local indices by (-lo, index)
+    fill = np.lexsort((cand, -lo[cand]))  # local indices by (-lo, index)
     # a tie: some candidate's upper end equals another item's lower end
     n_equal = right[cand] - np.searchsorted(lo_sorted, hi[cand], side="left")
-    succ = _masks_from_bool(dc)  # succ[y]: items y dominates
-    local, nodes, stopped = _Search(gains, pred, succ, fill, m, disc, max_nodes).run()
+    if compiled:
+        from solvers.topk import _compiled
+
+        dct = np.ascontiguousarray(dc.T)
+        local, n_local, nodes, stopped = _compiled.search(
+            gain[cand], _compiled.words_from_bool(dct), _compiled.words_from_bool(dc), fill.astype(np.int64),
+            m, _discount_array(m), max_nodes, _STRICT, _SAME)
+        local = local[:n_local]
+        pred = gains = None  # the tie search's Python forms, made when it needs them
+    else:
+        pred = _masks_from_bool(np.ascontiguousarray(dc.T))  # pred[x]: dominators of x
+        gains = gain[cand].tolist()
+        succ = _masks_from_bool(dc)  # succ[y]: items y dominates
+        local, nodes, stopped = _Search(gains, pred, succ, fill.tolist(), m, _discount_list(m), max_nodes).run()
     order = cand[np.asarray(local, dtype=np.int64)].astype(np.int64)
     if np.any(n_equal - (lo[cand] == hi[cand]) > 0) and _chain(lo, hi, order)[-1] is not None:
+        if pred is None:
+            pred = _masks_from_bool(np.ascontiguousarray(dc.T))
+            gains = gain[cand].tolist()
+        fill = fill.tolist()
+        disc = _discount_list(m)
         # ties: the pairwise search solved a relaxation (its value bounds the
         # optimum) and its list breaks a tight pair
         ub = math.inf if stopped else dcg(gain, order)
@@ -102,7 +142,8 @@ def _solve_one(lo: np.ndarray, hi: np.ndarray, gain: np.ndarray, k: int, max_nod
         if shrink:
             # a restriction: intervals shrunk by less than any gap forbid
             # every tight pair; its lists are reachable here
-            _, lower, more = _solve_one(*_shrink(lo, hi), gain, k, max(max_nodes - nodes, 1), shrink=False)
+            _, lower, more = _solve_one(*_shrink(lo, hi), gain, k, max(max_nodes - nodes, 1), shrink=False,
+                                        compiled=compiled)
             nodes += more
             if dcg(gain, lower) >= ub - _SAME:  # ub is finite: the relaxation was certified
                 return "optimal", lower, nodes
@@ -341,14 +382,50 @@ def solve_top_k(lo, hi, gain, *, k: int = 10, max_nodes: int = 10_000_000) -> To
 # --------------------------------------------------------------------------
 
 
-def _solve_chunk(lo, hi, gain, offsets, k, max_nodes):
-    out = []
-    for s in range(offsets.size - 1):
+def _solve_chunk(lo, hi, gain, offsets, k, max_nodes, compiled=True):
+    """One chunk's samples: (status codes, values, nodes, list lengths, concatenated lists).
+
+    Status codes are :mod:`solvers.topk._compiled`'s (0 optimal, 1 node
+    limit). ``compiled``: :func:`solvers.topk._compiled.solve_chunk`, with
+    the samples it hands back (ties of interval ends) through
+    :func:`_solve_one`; else :func:`_solve_one` with the Python search for
+    every sample (the reference).
+    """
+    lo, hi, gain = (np.ascontiguousarray(x, dtype=np.float64) for x in (lo, hi, gain))
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    n_samples = offsets.size - 1
+    room = np.minimum(np.diff(offsets), k)
+    order_at = np.zeros(n_samples + 1, dtype=np.int64)
+    np.cumsum(room, out=order_at[1:])
+    if compiled:
+        from solvers.topk import _compiled
+
+        ms = np.unique(room[room > 0])
+        disc_at = np.zeros(int(ms[-1]) + 1 if ms.size else 1, dtype=np.int64)
+        disc_at[ms] = np.concatenate([[0], np.cumsum(ms)[:-1]]).astype(np.int64)
+        disc_flat = np.concatenate([_discount_array(int(m)) for m in ms]) if ms.size else np.zeros(0)
+        status, value, nodes, length, order = _compiled.solve_chunk(
+            lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_at, _STRICT, _SAME)
+        todo = np.flatnonzero(status == _compiled.NEEDS_PYTHON)
+    else:
+        status = np.zeros(n_samples, dtype=np.int8)
+        value = np.zeros(n_samples, dtype=np.float64)
+        nodes = np.zeros(n_samples, dtype=np.int64)
+        length = np.zeros(n_samples, dtype=np.int64)
+        order = np.zeros(order_at[-1], dtype=np.int64)
+        todo = range(n_samples)
+    for s in todo:
         r0, r1 = offsets[s], offsets[s + 1]
         g = gain[r0:r1]
-        status, order, nodes = _solve_one(lo[r0:r1], hi[r0:r1], g, k, max_nodes)
-        out.append((status, dcg(g, order), order, nodes))
-    return out
+        st, o, nodes[s] = _solve_one(lo[r0:r1], hi[r0:r1], g, k, max_nodes, compiled=compiled)
+        status[s] = 1 if st == "node_limit" else 0
+        value[s] = dcg(g, o)
+        length[s] = o.size
+        order[order_at[s]:order_at[s] + o.size] = o
+    if np.any(length != room):  # lists shorter than min(k, n): close the gaps
+        order = np.concatenate([order[order_at[s]:order_at[s] + length[s]] for s in range(n_samples)] or
+                               [np.zeros(0, dtype=np.int64)])
+    return status, value, nodes, length, order
 
 
 def _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes):
@@ -373,7 +450,7 @@ def _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes):
 
 
 def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, progress: bool = False,
-                      max_nodes: int = 10_000_000) -> TopKBatchResult:
+                      max_nodes: int = 10_000_000, _compiled: bool = True) -> TopKBatchResult:
     """:func:`solve_top_k` on every sample of a ragged batch.
 
     Parameters
@@ -391,6 +468,9 @@ def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, pr
         A tqdm bar on stderr (per chunk).
     max_nodes : int, default 10_000_000
         Per-sample node limit.
+    _compiled : bool, default True
+        Private: False runs the Python reference search (the same results
+        bit for bit, some 20 times slower; for tests and benchmarks).
 
     Returns
     -------
@@ -417,25 +497,25 @@ def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, pr
     results = []
     if n_jobs == 1:
         for c in chunks:
-            results.append(_solve_chunk(*c, k, max_nodes))
+            results.append(_solve_chunk(*c, k, max_nodes, _compiled))
             bar.update(1)
     else:
         from joblib import Parallel, delayed
 
         par = Parallel(n_jobs=n_jobs, return_as="generator")
-        for res in par(delayed(_solve_chunk)(*c, k, max_nodes) for c in chunks):
+        for res in par(delayed(_solve_chunk)(*c, k, max_nodes, _compiled) for c in chunks):
             results.append(res)
             bar.update(1)
     bar.close()
-    flat = [r for chunk in results for r in chunk]
-    lengths = np.array([r[2].size for r in flat], dtype=np.int64)
+    if not results:
+        results = [_solve_chunk(lo[:0], hi[:0], gain[:0], off[:1], k, max_nodes, False)]
+    status, value, nodes, lengths, order = (np.concatenate([r[i] for r in results]) for i in range(5))
     order_offsets = np.zeros(n_samples + 1, dtype=np.int64)
     np.cumsum(lengths, out=order_offsets[1:])
-    order = np.concatenate([r[2] for r in flat]).astype(np.int64) if flat else np.zeros(0, dtype=np.int64)
     return TopKBatchResult(
-        status=np.array([r[0] for r in flat], dtype="<U10"),
-        value=np.array([r[1] for r in flat], dtype=np.float64),
+        status=np.where(status == 1, "node_limit", "optimal").astype("<U10"),
+        value=value.astype(np.float64, copy=False),
         order_offsets=order_offsets,
-        order=order,
-        n_nodes=np.array([r[3] for r in flat], dtype=np.int64),
+        order=order.astype(np.int64, copy=False),
+        n_nodes=nodes.astype(np.int64, copy=False),
     )
