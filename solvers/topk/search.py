@@ -15,19 +15,21 @@ canonical-order rules); when interval ends tie it hands over to
 batch, in parallel with joblib, with the same numbers whatever ``n_jobs``.
 Each rule and why the rules compose: ``docs/exact-oracle.md`` ("Search").
 
-:class:`_Search` is the reference implementation; the searches run its
-numba-compiled twin, :mod:`solvers.topk._compiled` (the same lists, node
-counts, statuses and value bits; issue 12 §2), imported when a search first
-runs. For a batch the compiled code also does the preparation of each
-sample without a tie of interval ends; a sample with one goes through
-:func:`_solve_one` (compiled pairwise search, Python tie search). The
-private keyword ``_compiled=False`` runs the Python code throughout (the
-tests and ``benchmarks/search_speed.py`` compare the two).
+:class:`_Search` is the reference implementation; batches of
+``_COMPILED_MIN_SAMPLES`` samples or more (and every search once it is
+loaded) run its numba-compiled twin, :mod:`solvers.topk._compiled` (the
+same lists, node counts, statuses and value bits; issue 12 §2), imported
+when such a search first runs. For a batch the compiled code also does the
+preparation of each sample without a tie of interval ends; a sample with
+one goes through :func:`_solve_one` (compiled pairwise search, Python tie
+search). The private keyword ``_compiled`` of :func:`solve_top_k_batch`
+forces either (the tests and ``benchmarks/search_speed.py`` compare them).
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from numbers import Integral
 
 import numpy as np
@@ -58,6 +60,23 @@ def _discount_list(m: int) -> list[float]:
     return list(out)
 
 
+#: A batch of at least this many samples (the default ``--chunk-size``) runs
+#: the compiled search even before numba is loaded in the process: its first
+#: use costs about 0.7 s (numba's import and set-up, the kernels loaded from
+#: numba's cache; ``benchmarks/search_speed.py``), the Python search about
+#: 0.5 ms per paper-test sample. Smaller batches in a process that has not
+#: loaded it (``--help``-sized runs, tiny caches, single searches) use the
+#: Python search; the results are the same bit for bit either way.
+_COMPILED_MIN_SAMPLES = 256
+
+
+def _use_compiled(n_samples: int, requested) -> bool:
+    """Whether a search of ``n_samples`` samples runs compiled (``requested``: True, False or None, automatic)."""
+    if requested is not None:
+        return bool(requested)
+    return n_samples >= _COMPILED_MIN_SAMPLES or "solvers.topk._compiled" in sys.modules
+
+
 _DISCOUNT_ARRAYS: dict[int, np.ndarray] = {}
 
 
@@ -86,7 +105,7 @@ def _masks_from_bool(rows: np.ndarray) -> list[int]:
 
 
 def _solve_one(lo: np.ndarray, hi: np.ndarray, gain: np.ndarray, k: int, max_nodes: int, *, shrink=True,
-               compiled=True):
+               compiled=False):
     """(status, order, n_nodes) for validated float64 inputs.
 
     ``compiled``: the pairwise search runs :func:`solvers.topk._compiled.search`
@@ -373,7 +392,7 @@ def solve_top_k(lo, hi, gain, *, k: int = 10, max_nodes: int = 10_000_000) -> To
     ([0, 1], 0.6309)
     """
     lo, hi, gain, k, max_nodes = _solve_top_k_iv(lo, hi, gain, k, max_nodes)
-    status, order, nodes = _solve_one(lo, hi, gain, k, max_nodes)
+    status, order, nodes = _solve_one(lo, hi, gain, k, max_nodes, compiled=_use_compiled(1, None))
     return TopKResult(status=status, value=dcg(gain, order), order=order, n_nodes=nodes)
 
 
@@ -382,7 +401,7 @@ def solve_top_k(lo, hi, gain, *, k: int = 10, max_nodes: int = 10_000_000) -> To
 # --------------------------------------------------------------------------
 
 
-def _solve_chunk(lo, hi, gain, offsets, k, max_nodes, compiled=True):
+def _solve_chunk(lo, hi, gain, offsets, k, max_nodes, compiled):
     """One chunk's samples: (status codes, values, nodes, list lengths, concatenated lists).
 
     Status codes are :mod:`solvers.topk._compiled`'s (0 optimal, 1 node
@@ -450,7 +469,7 @@ def _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes):
 
 
 def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, progress: bool = False,
-                      max_nodes: int = 10_000_000, _compiled: bool = True) -> TopKBatchResult:
+                      max_nodes: int = 10_000_000, _compiled: bool | None = None) -> TopKBatchResult:
     """:func:`solve_top_k` on every sample of a ragged batch.
 
     Parameters
@@ -468,9 +487,11 @@ def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, pr
         A tqdm bar on stderr (per chunk).
     max_nodes : int, default 10_000_000
         Per-sample node limit.
-    _compiled : bool, default True
-        Private: False runs the Python reference search (the same results
-        bit for bit, some 20 times slower; for tests and benchmarks).
+    _compiled : bool or None, default None
+        Private: True runs the compiled search, False the Python reference
+        (the same results bit for bit, some 10 times slower; for tests and
+        benchmarks); None, the compiled one for batches of
+        ``_COMPILED_MIN_SAMPLES`` samples or more, or once it is loaded.
 
     Returns
     -------
@@ -480,6 +501,7 @@ def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, pr
     """
     lo, hi, gain, off, k, n_jobs, max_nodes = _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes)
     n_samples = off.size - 1
+    _compiled = _use_compiled(n_samples, _compiled)
     from tqdm.auto import tqdm
 
     if n_jobs == 1:
