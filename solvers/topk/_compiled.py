@@ -560,8 +560,49 @@ def search(g, pred, succ, fill, m, disc, max_nodes, strict, same):
 
 @njit(cache=True)
 def _stable_argsort_desc(key):
-    """Indices sorting ``key`` by decreasing value, equal values in index order (a stable merge sort)."""
-    return np.argsort(-key, kind="mergesort")
+    """Indices sorting ``key`` by decreasing value, equal values in index order (stable).
+
+    Insertion sort for short arrays (the common case: tens of candidates),
+    numba's merge sort (stable) beyond; the same permutation either way.
+    """
+    n = key.size
+    if n > 64:
+        return np.argsort(-key, kind="mergesort")
+    idx = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        v = key[i]
+        t = i
+        while t > 0 and key[idx[t - 1]] < v:
+            idx[t] = idx[t - 1]
+            t -= 1
+        idx[t] = i
+    return idx
+
+
+@njit(cache=True, inline="always")
+def _count_at_most(sorted_a, v):
+    """Number of entries of the sorted ``sorted_a`` that are ``<= v`` (``searchsorted(side="right")``)."""
+    a, b = 0, sorted_a.size
+    while a < b:
+        c = (a + b) >> 1
+        if sorted_a[c] <= v:
+            a = c + 1
+        else:
+            b = c
+    return a
+
+
+@njit(cache=True, inline="always")
+def _count_below(sorted_a, v):
+    """Number of entries of the sorted ``sorted_a`` that are ``< v`` (``searchsorted(side="left")``)."""
+    a, b = 0, sorted_a.size
+    while a < b:
+        c = (a + b) >> 1
+        if sorted_a[c] < v:
+            a = c + 1
+        else:
+            b = c
+    return a
 
 
 @njit(cache=True)
@@ -588,7 +629,9 @@ def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_a
             continue
         lo_s, hi_s, gain_s = lo[r0:r1], hi[r0:r1], gain[r0:r1]
         lo_sorted = np.sort(lo_s)
-        right = np.searchsorted(lo_sorted, hi_s, side="right")
+        right = np.empty(n, dtype=np.int64)
+        for i in range(n):
+            right[i] = _count_at_most(lo_sorted, hi_s[i])
         # strict dominators (lo_y > hi_x) are at most the dominators: the items
         # with fewer than m of them hold every candidate and all of their dominators
         n_sup = 0
@@ -600,10 +643,13 @@ def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_a
         sup = sup[:n_sup]
         # dominators within sup of each item of sup; keep those with fewer than m
         n_dom = np.zeros(n_sup, dtype=np.int64)
+        hi_sup = np.empty(n_sup, dtype=np.float64)
+        for b in range(n_sup):
+            hi_sup[b] = hi_s[sup[b]]
         for a in range(n_sup):
             la = lo_s[sup[a]]
             for b in range(n_sup):
-                hb = hi_s[sup[b]]
+                hb = hi_sup[b]
                 if la > hb or (la == hb and a < b):
                     n_dom[b] += 1
         kept = np.zeros(n_sup, dtype=np.int64)  # positions in sup, increasing
@@ -617,7 +663,7 @@ def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_a
         tie = False
         for t in range(nc):
             i = sup[kept[t]]
-            n_equal = right[i] - np.searchsorted(lo_sorted, hi_s[i], side="left")
+            n_equal = right[i] - _count_below(lo_sorted, hi_s[i])
             if n_equal - (1 if lo_s[i] == hi_s[i] else 0) > 0:
                 tie = True
                 break
@@ -632,10 +678,15 @@ def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_a
         local_of = np.empty(nc, dtype=np.int64)
         cand = np.empty(nc, dtype=np.int64)
         g = np.empty(nc, dtype=np.float64)
+        lo_l = np.empty(nc, dtype=np.float64)
+        hi_l = np.empty(nc, dtype=np.float64)
         for t in range(nc):
             local_of[rank[t]] = t
-            cand[t] = sup[kept[rank[t]]]
+            c = sup[kept[rank[t]]]
+            cand[t] = c
             g[t] = g_kept[rank[t]]
+            lo_l[t] = lo_s[c]
+            hi_l[t] = hi_s[c]
         lo_kept = np.empty(nc, dtype=np.float64)
         for t in range(nc):
             lo_kept[t] = lo_s[sup[kept[t]]]
@@ -647,12 +698,10 @@ def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_a
         pred = np.zeros((nc, nw), dtype=np.int64)
         succ = np.zeros((nc, nw), dtype=np.int64)
         for y in range(nc):
-            a = kept[rank[y]]
-            ly = lo_s[sup[a]]
+            ly, cy = lo_l[y], cand[y]
             for x in range(nc):
-                b = kept[rank[x]]
-                hx = hi_s[sup[b]]
-                if ly > hx or (ly == hx and a < b):  # y dominates x
+                hx = hi_l[x]
+                if ly > hx or (ly == hx and cy < cand[x]):  # y dominates x
                     pred[x, y >> 6] |= np.int64(1) << (y & 63)
                     succ[y, x >> 6] |= np.int64(1) << (x & 63)
         d0 = disc_at[m]

@@ -505,7 +505,9 @@ def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, pr
     from tqdm.auto import tqdm
 
     if n_jobs == 1:
-        bounds = np.linspace(0, n_samples, min(n_samples, 100) + 1).round().astype(np.int64)
+        # (the compiled search: one chunk per 1,000 samples, its per-chunk set-up is in Python)
+        n_chunks = min(n_samples, -(-n_samples // 1000) if _compiled else 100)
+        bounds = np.linspace(0, n_samples, n_chunks + 1).round().astype(np.int64)
     else:
         from joblib import cpu_count
 
