@@ -1,7 +1,7 @@
 """Speed of the reduction with exact batched products against the element-wise fixed order it replaced.
 
-``reduce_cache`` computes every Gram entry and text dot with BLAS where that
-sum is provably exact, which gives the fixed order's bits
+``reduce_cache`` computes every Gram entry and text dot in a compiled,
+re-associated pass (``solvers.fused_gram``) where that sum is provably exact, which gives the fixed order's bits
 (``solvers.exact_dots``, ``docs/exact-dots.md``). The baseline, timed in the
 same run on the same cache through the same pipeline, is the former
 arithmetic: every Gram summed element-wise in the fixed order
@@ -67,12 +67,14 @@ def main(argv=None) -> int:
         while f.read(1 << 24):
             pass
     new_t, new = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
-    saved = stats_mod._gram_of, stats_mod.image_dots
+    saved = stats_mod._gram_of, stats_mod.image_dots, stats_mod.reduce_slab
+    # the former arithmetic runs through the batched path's structure (reduce_slab's compiled pass off)
     stats_mod._gram_of, stats_mod.image_dots = _former_gram_of, _former_image_dots
+    stats_mod.reduce_slab = lambda cache, slab, **kw: stats_mod._reduce_slab_blas(cache, slab)
     try:
         old_t, old = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
     finally:
-        stats_mod._gram_of, stats_mod.image_dots = saved
+        stats_mod._gram_of, stats_mod.image_dots, stats_mod.reduce_slab = saved
     if new.gram.tobytes() != old.gram.tobytes():
         raise SystemExit("reduce_speed: the Grams differ from the element-wise fixed order's bits")
     err_a = float(np.abs(new.a - old.a).max())
@@ -87,7 +89,7 @@ def main(argv=None) -> int:
            "command": "python -m benchmarks.reduce_speed" + (f" --cache {args.cache}" if args.cache else "")}
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "reduce_speed.json").write_text(json.dumps(out, indent=2) + "\n")
-    print(f"| reduction | seconds |\n|---|---|\n| exact batched products (BLAS where exact) | {new_t:.2f} |\n"
+    print(f"| reduction | seconds |\n|---|---|\n| exact products (compiled pass where exact) | {new_t:.2f} |\n"
           f"| element-wise fixed order (former) | {old_t:.2f} |\n\nspeed-up {old_t / new_t:.2f}x on {path.name} "
           f"({out['n_candidates']} candidates, {out['n_pairs']} pairs); Grams bitwise equal, "
           f"max |diff| dots {err_a:.1e}; load average {load_before} -> {out['load_average_after']}")

@@ -68,7 +68,7 @@ from threadpoolctl import threadpool_limits
 
 from qmsr_oracle._ragged import ragged_rows
 from qmsr_oracle.cache import CacheError, open_cache
-from solvers.exact_dots import certify_vectors, dtype_granule, exact_dots, exact_gram
+from solvers.exact_dots import _certify, certify_vectors, dtype_granule, exact_dots, exact_gram, upper_gram
 from solvers.rowsum import row_dots
 
 __all__ = ["ragged_rows", "Stats", "reduce_cache", "write_stats", "read_stats", "load_stats",
@@ -442,8 +442,91 @@ def read_slab(cache, images, samples) -> _Slab:
 _BLOCK = 128
 
 
-def reduce_slab(cache, slab: _Slab, *, block: int = _BLOCK) -> tuple[np.ndarray, np.ndarray]:
+def reduce_slab(cache, slab: _Slab, *, block: int = _BLOCK, compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The statistics of a slab read by :func:`read_slab` (pure arithmetic: no file access).
+
+    Returns ``(gram, a)``: ``gram`` [candidates of ``slab.images`` in the
+    cache's order, K+1, K+1] and ``a`` [pairs of ``slab.samples``
+    concatenated in the given sample order, K+1].
+
+    ``compiled`` (default): one compiled pass per candidate
+    (:func:`solvers.fused_gram.fused_gram_dots`: its K+1 rows converted to
+    float64 once, its Gram and its dots with the distinct queries of its
+    image's samples from that buffer), with the certificate of
+    :mod:`solvers.exact_dots` deciding entry by entry: every entry not
+    certified exact (an uncertified row, an exact zero) is recomputed in the
+    fixed order. Otherwise the batched-BLAS path (:func:`_reduce_slab_blas`,
+    ``block`` candidates at a time). Both give the same numbers, bit for bit
+    (``tests/test_fused_gram.py``); every value depends on its own candidate
+    and text only.
+    """
+    raw, experts = slab.raw, slab.experts
+    if not compiled or raw.dtype != experts.dtype or raw.dtype not in (np.float16, np.float32) or raw.shape[1] == 0:
+        return _reduce_slab_blas(cache, slab, block=block)
+    from solvers.fused_gram import fused_gram_dots, pair_rows
+
+    n, D = raw.shape
+    samples = slab.samples
+    offs = cache.candidate_offsets
+    image_start = np.concatenate([[0], np.cumsum(offs[slab.images + 1] - offs[slab.images])]).astype(np.int64)
+    pair_counts = cache.iou_offsets[samples + 1] - cache.iou_offsets[samples]
+    img = np.searchsorted(slab.images, cache.sample_image[samples])
+    if not np.array_equal(pair_counts, np.diff(image_start)[img]):
+        return _reduce_slab_blas(cache, slab, block=block)  # (the format forbids it; the reference path says why)
+    # the distinct (image, query) pairs, by image then query
+    n_q = max(int(slab.queries.size), 1)
+    key = img.astype(np.int64) * n_q + np.searchsorted(slab.queries, cache.sample_query[samples])
+    ukey, inv = np.unique(key, return_inverse=True)
+    pair_image, pair_query = ukey // n_q, ukey % n_q
+    text = text_rows(slab.text) if samples.size else TextRows(np.zeros((0, D)), np.zeros(0), np.zeros(0))
+    g, e = fused_gram_dots(raw, experts, image_start, pair_image, pair_query, text.t)
+    stacked = _LazyRows(raw, experts)
+    # the certificate: the same rule as exact_gram / exact_dots
+    gran = _certify(np.diagonal(g, axis1=1, axis2=2), stacked, _granule_hint(raw, experts))
+    bad = ~(gran > 0).all(axis=1) | (g == 0).any(axis=(1, 2)) | ~np.isfinite(g).all(axis=(1, 2))
+    if bad.any():
+        g[bad] = upper_gram(stacked.candidates(np.flatnonzero(bad)))
+    norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
+    g /= norm[:, :, None] * norm[:, None, :]
+    rows = pair_rows(image_start, pair_image)
+    cand, pair = ragged_rows(image_start, pair_image)[0], np.repeat(np.arange(pair_image.size), np.diff(rows))
+    q = pair_query[pair]
+    ok = (gran[cand] > 0) & (text.granule[q] > 0)[:, None] & (e != 0)
+    if not ok.all():
+        r, i = np.nonzero(~ok)
+        for b in range(0, r.size, 1 << 14):
+            sl = slice(b, b + (1 << 14))
+            e[r[sl], i[sl]] = row_dots(stacked.rows(cand[r[sl]], i[sl]), text.t[q[r[sl]]])
+    e /= norm[cand] * text.norm[q][:, None]
+    return g, e[ragged_rows(rows, inv)[0]]
+
+
+class _LazyRows:
+    """Stored feature rows of a slab as float64, converted only where asked (the fallbacks)."""
+
+    def __init__(self, raw, experts):
+        self.raw, self.experts = raw, experts
+
+    def rows(self, c, i) -> np.ndarray:
+        """Rows ``(c[r], i[r])`` (``i`` 0 = Raw, ``e`` = expert ``e``) as float64 [len(c), D]."""
+        out = np.empty((c.size, self.raw.shape[1]))
+        at_raw = i == 0
+        out[at_raw] = self.raw[c[at_raw]]
+        out[~at_raw] = self.experts[c[~at_raw], i[~at_raw] - 1]
+        return out
+
+    def candidates(self, c) -> np.ndarray:
+        """Candidates ``c``' K+1 rows as float64 [len(c), K+1, D]."""
+        return _stack_features(self.raw[c], self.experts[c])
+
+    def __getitem__(self, mask) -> np.ndarray:
+        """The rows of a bool mask [n, K+1] (what :func:`solvers.exact_dots._certify` asks for)."""
+        c, i = np.nonzero(mask)
+        return self.rows(c, i)
+
+
+def _reduce_slab_blas(cache, slab: _Slab, *, block: int = _BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reduce_slab` by batched BLAS products (the reference of the compiled pass; the same numbers).
 
     Returns ``(gram, a)``: ``gram`` [candidates of ``slab.images`` in the
     cache's order, K+1, K+1] and ``a`` [pairs of ``slab.samples``
@@ -519,7 +602,19 @@ def reduce_images(cache, images, samples) -> tuple[np.ndarray, np.ndarray]:
     return reduce_slab(cache, read_slab(cache, images, samples))
 
 
-def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates: int = 4096):
+#: Reductions of caches of at least this many candidates use the compiled pass (:func:`reduce_slab`); smaller ones
+#: the batched-BLAS path, whose start-up is free (importing numba and loading its cached machine code
+#: takes about 0.6 s, what the compiled pass saves on some 25,000 candidates). The same numbers either way.
+COMPILED_MIN_CANDIDATES = 32768
+
+
+def _compiled_for(cache) -> bool:
+    """Whether reductions of ``cache`` take the compiled pass (a speed choice: the same numbers)."""
+    return bool(cache.n_candidates >= COMPILED_MIN_CANDIDATES)
+
+
+def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates: int = 4096, *,
+                 compiled: bool | None = None):
     """The statistics of one chunk: :func:`reduce_images` slab by slab, the next slab read in a thread.
 
     ``images`` are sorted cache rows, ``samples`` cache sample rows whose
@@ -533,6 +628,8 @@ def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates:
     """
     from concurrent.futures import ThreadPoolExecutor
 
+    if compiled is None:
+        compiled = _compiled_for(cache)
     images = np.asarray(images, dtype=np.int64)
     samples = np.asarray(samples, dtype=np.int64)
     K1 = cache.K + 1
@@ -562,7 +659,7 @@ def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates:
             t_read += t
             ahead = reader.submit(read, slabs[i + 1]) if i + 1 < len(slabs) else None
             t0 = time.perf_counter()
-            gram[int(cand_off[j0]):int(cand_off[j1])], a_rows = reduce_slab(cache, slab)
+            gram[int(cand_off[j0]):int(cand_off[j1])], a_rows = reduce_slab(cache, slab, compiled=compiled)
             a[ragged_rows(pair_off, pos)[0]] = a_rows
             del slab
             t_reduce += time.perf_counter() - t0
@@ -572,7 +669,8 @@ def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates:
 def _reduce_task(task: dict) -> dict:
     """One chunk of :func:`reduce_cache` in a worker: reads its own images from the cache file."""
     with open_cache(task["path"]) as cache:  # opened per task: no file is held open between tasks
-        gram, a, t_read, t_reduce = _reduce_part(cache, task["images"], task["samples"], task["max_candidates"])
+        gram, a, t_read, t_reduce = _reduce_part(cache, task["images"], task["samples"], task["max_candidates"],
+                                                 compiled=task.get("compiled"))
     return {"gram": gram, "a": a, "read": t_read, "reduce": t_reduce}
 
 
@@ -610,13 +708,14 @@ def _plan_reduction(cache, path: pathlib.Path, split: str, chunk_size: int, max_
                       "n_tasks": len(plan), "plan": plan})
     by_image = np.argsort(sub.sample_image, kind="stable")
     image_sorted = sub.sample_image[by_image]
+    compiled = _compiled_for(cache)  # decided here: the workers get it with their task
     tasks, chunk_rows = [], []
     for j0, j1 in plan:
         lo, hi = np.searchsorted(image_sorted, [j0, j1])
         rows = by_image[lo:hi]  # the chunk's samples (rows of the subset), sorted by image
         chunk_rows.append(rows)
         tasks.append({"path": str(path.resolve()), "images": sub.images[j0:j1], "samples": sub.samples[rows],
-                      "max_candidates": int(max_candidates)})
+                      "max_candidates": int(max_candidates), "compiled": compiled})
     return _ReducePlan(split, identity, sub, plan, chunk_rows, tasks)
 
 

@@ -1,0 +1,81 @@
+"""The compiled one-pass reduction against the batched-BLAS one it replaced, on one cache, in one run.
+
+``reduce_slab`` now converts each candidate's K+1 stored rows to float64
+once and forms its Gram and text dots from that buffer in one compiled pass
+(``solvers.fused_gram``); the baseline is the batched-BLAS path
+(``qmsr_oracle._stats._reduce_slab_blas``: a float64 slab, numpy's stacked
+``matmul``, then one product per image with its texts). Both run the same
+pipeline (``reduce_cache``, one process, one job) after a warm-up read of
+the file and a warm-up reduction of its first images (numba's cached code
+loaded); the best of ``--repeats`` runs is kept. The answer is checked:
+the two statistics are bitwise equal.
+
+    python -m benchmarks.reduce_fused --cache /work/data/paper-test.h5
+
+Writes ``benchmarks/results/reduce_fused.json`` and ``.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import time
+
+import numpy as np
+
+import qmsr_oracle._stats as stats_mod
+from benchmarks._common import load_average, machine, write_results
+from qmsr_oracle._defaults import default_cache
+
+
+def _timed(path):
+    t0 = time.perf_counter()
+    s = stats_mod.reduce_cache(path, n_jobs=1)
+    return time.perf_counter() - t0, s
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cache", default=None, help="v1 cache (default: the built-in `small` data)")
+    p.add_argument("--repeats", type=int, default=1, help="timed runs of each (default 1; the best is kept)")
+    args = p.parse_args(argv)
+    path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)
+    load_before = load_average()
+    with open(path, "rb") as f:  # warm-up: the file in the page cache for both
+        while f.read(1 << 24):
+            pass
+    from qmsr_oracle.cache import open_cache
+
+    with open_cache(path) as c:  # warm-up of both paths (numba's cached machine code loaded)
+        first = np.arange(min(3, c.n_images))
+        slab = stats_mod.read_slab(c, first, np.flatnonzero(np.isin(c.sample_image, first)))
+        stats_mod.reduce_slab(c, slab)
+        stats_mod._reduce_slab_blas(c, slab)
+    new_t, new = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
+    saved = stats_mod.reduce_slab
+    stats_mod.reduce_slab = lambda cache, slab, **kw: stats_mod._reduce_slab_blas(cache, slab)
+    try:
+        old_t, old = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
+    finally:
+        stats_mod.reduce_slab = saved
+    if new.gram.tobytes() != old.gram.tobytes() or new.a.tobytes() != old.a.tobytes():
+        raise SystemExit("reduce_fused: the compiled statistics differ from the batched-BLAS ones")
+    report = {"cache": str(path), "n_candidates": int(new.gram.shape[0]), "n_pairs": int(new.a.shape[0]),
+              "compiled_s": new_t, "blas_s": old_t, "speedup": old_t / new_t, "bitwise_equal": True,
+              "machine": machine(), "load_average_before": load_before, "load_average_after": load_average(),
+              "command": "python -m benchmarks.reduce_fused" + (f" --cache {args.cache}" if args.cache else "")}
+    md = [f"# Compiled one-pass reduction vs batched BLAS on {path.name}", "",
+          f"`{report['command']}`", "", f"{machine()}; load average {load_before} before, "
+          f"{report['load_average_after']} after.", "",
+          "| reduction (`reduce_cache`, 1 job, in process) | seconds |", "|---|---:|",
+          f"| compiled pass per candidate (`solvers.fused_gram`) | {new_t:.2f} |",
+          f"| batched BLAS (`_reduce_slab_blas`, the former path) | {old_t:.2f} |", "",
+          f"**Speed-up {old_t / new_t:.2f}x** ({report['n_candidates']} candidates, {report['n_pairs']} pairs); "
+          "the statistics are bitwise equal."]
+    write_results("reduce_fused", report, md)
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
