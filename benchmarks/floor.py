@@ -11,9 +11,13 @@ Measured in one run, on one cache (``paper-test``):
 (c) what a user runs, each a whole process through the CLI (start-up
     included): ``qmsr-oracle reduce`` to a statistics file, then the exact
     ``solve --space single,unrestricted`` on it (one process, one load,
-    both targets files).
+    both targets files). The same work is also timed as the other flows a
+    user may run: with ``--jobs 2`` (the floor's ``bmm`` uses both cores
+    too), and as one command, ``solve --cache CACHE`` on a cache with no
+    statistics file beside it (the process reduces, then solves).
 
-Reported: every stage, and (c) / (b). The answer is checked: the
+Reported: every stage, and (c) / (b) for every flow (the targets files of
+all flows are checked bitwise equal). The answer is checked: the
 statistics ``reduce`` wrote equal, bit for bit, an independent fixed-order
 recomputation (``solvers.rowsum``, element-wise) on a seeded sample of
 images, and the floor's own Grams of the first slab; ``verify`` passes on
@@ -122,16 +126,9 @@ def _cli(args, env) -> tuple[float, subprocess.CompletedProcess]:
     return dt, proc
 
 
-def user_run(cache, out_dir, env) -> dict:
-    """(c): reduce, then the exact solve of both spaces in one process (one statistics load), each a CLI process."""
-    stats = out_dir / f"{cache.stem}.stats.h5"
-    out = {"commands": []}
-    args = ["reduce", "--cache", str(cache), "--out", str(stats), "--quiet"]
-    out["reduce_s"], _ = _cli(args, env)
-    out["commands"].append(shlex.join(["qmsr-oracle", *args]))
-    args = ["solve", "--cache", str(stats), "--space", "single,unrestricted", "--out", str(out_dir),
-            "--json", "--quiet"]
-    out["solve_s"], proc = _cli(args, env)
+def _solve_cli(args, env, out) -> float:
+    """Run one exact ``solve`` of both spaces; its timings and answers into ``out``; returns its seconds."""
+    dt, proc = _cli(args, env)
     res = json.loads(proc.stdout)
     out["solve_shared_timings"] = res.get("timings", {})
     for run in res["runs"]:
@@ -142,9 +139,67 @@ def user_run(cache, out_dir, env) -> dict:
         if run.get("status") != "optimal":
             raise AnswerMismatch(f"floor: the exact solve of {space} is {run.get('status')!r}, not optimal")
     out["commands"].append(shlex.join(["qmsr-oracle", *args]))
+    return dt
+
+
+def user_run(cache, out_dir, env, *, jobs: int = 1) -> dict:
+    """(c): reduce, then the exact solve of both spaces in one process (one statistics load), each a CLI process."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stats = out_dir / f"{cache.stem}.stats.h5"
+    out = {"commands": [], "jobs": jobs, "flow": "reduce, then solve"}
+    extra = ["--jobs", str(jobs)] if jobs > 1 else []
+    args = ["reduce", "--cache", str(cache), "--out", str(stats), "--quiet", *extra]
+    out["reduce_s"], _ = _cli(args, env)
+    out["commands"].append(shlex.join(["qmsr-oracle", *args]))
+    args = ["solve", "--cache", str(stats), "--space", "single,unrestricted", "--out", str(out_dir),
+            "--json", "--quiet", *extra]
+    out["solve_s"] = _solve_cli(args, env, out)
     out["seconds"] = out["reduce_s"] + out["solve_s"]
     out["stats"] = str(stats)
+    out["targets"] = str(out_dir)
     return out
+
+
+def one_command_run(cache, out_dir, env, *, jobs: int = 1) -> dict:
+    """(c'): the exact solve of both spaces straight from the cache: one process reduces and solves.
+
+    The cache is linked into ``out_dir`` so that no statistics file sits
+    beside it (one there would be read instead): the first run on a new
+    cache, as a user makes it.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    link = out_dir / cache.name
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    link.symlink_to(cache)
+    if (out_dir / f"{cache.stem}.stats.h5").exists():
+        (out_dir / f"{cache.stem}.stats.h5").unlink()
+    out = {"commands": [], "jobs": jobs, "flow": "solve from the cache"}
+    extra = ["--jobs", str(jobs)] if jobs > 1 else []
+    args = ["solve", "--cache", str(link), "--space", "single,unrestricted", "--out", str(out_dir),
+            "--json", "--quiet", *extra]
+    out["seconds"] = out["solve_s"] = _solve_cli(args, env, out)
+    out["targets"] = str(out_dir)
+    return out
+
+
+def same_targets(dirs) -> bool:
+    """Whether the targets files of both spaces hold the same datasets, bit for bit, in every folder."""
+    import h5py
+
+    def content(path):
+        items = {}
+        with h5py.File(path, "r") as f:
+            f.visititems(lambda name, obj: items.__setitem__(name, obj[()].tobytes())
+                         if isinstance(obj, h5py.Dataset) else None)
+        return items
+
+    for space in ("single", "unrestricted"):
+        first = content(pathlib.Path(dirs[0]) / f"targets-{space}.h5")
+        for d in dirs[1:]:
+            if content(pathlib.Path(d) / f"targets-{space}.h5") != first:
+                raise AnswerMismatch(f"floor: targets-{space}.h5 in {d} differs from the one in {dirs[0]}")
+    return True
 
 
 def check_statistics(cache, stats_path, *, n_images, seed, first_gram, reference=None) -> dict:
@@ -229,10 +284,16 @@ def main(argv=None) -> int:
         b = floor(cache, args.slab, backend="torch.bmm")
         b_np = floor(cache, args.slab, backend="numpy.matmul")
         c = user_run(cache, out_dir, env)
+        variants = {"two commands, 1 job": c,
+                    "two commands, --jobs 2": user_run(cache, out_dir / "jobs2", env, jobs=2),
+                    "one command, 1 job": one_command_run(cache, out_dir / "one", env),
+                    "one command, --jobs 2": one_command_run(cache, out_dir / "one-jobs2", env, jobs=2)}
+        checks_same = same_targets([v["targets"] for v in variants.values()])
         checks = check_statistics(cache, c["stats"], n_images=args.check_images, seed=args.seed,
                                   first_gram=b.pop("_first"), reference=args.reference)
         b_np.pop("_first")
         checks["verify"] = check_targets(cache, out_dir, env)
+        checks["targets_bitwise_equal_across_variants"] = checks_same
     except AnswerMismatch as exc:
         print(str(exc), file=sys.stderr)
         return 1
@@ -241,7 +302,9 @@ def main(argv=None) -> int:
     report = {"cache": str(cache), "command": command, "machine": machine(), "load_average_before": load_before,
               "load_average_after": load_after, "warm_read_s": warm_s, "slab": args.slab,
               "a_read": a, "b_floor": b, "b_floor_numpy": b_np, "c_user": c, "ratio_c_over_b": ratio,
-              "ratio_reduce_over_b": c["reduce_s"] / b["seconds"], "checks": checks}
+              "ratio_reduce_over_b": c["reduce_s"] / b["seconds"], "checks": checks,
+              "variants": {name: {**v, "ratio_over_b": v["seconds"] / b["seconds"]} for name, v in variants.items()}}
+    best = min(variants, key=lambda name: variants[name]["seconds"])
     lines = [f"# Floor of `reduce` + exact `solve` on {cache.name}", "",
              f"`{command}`", "", f"{machine()}; load average {load_before} before, {load_after} after.", "",
              "| stage | seconds | detail |", "|---|---:|---|",
@@ -258,10 +321,17 @@ def main(argv=None) -> int:
              f"| **(c) total** | **{c['seconds']:.2f}** | |", "",
              f"**(c) / (b) = {ratio:.2f}**; `reduce` alone / (b) = {c['reduce_s'] / b['seconds']:.2f}.", "",
              "Commands of (c):", "", *[f"    {cmd}" for cmd in c["commands"]], "",
+             "The same work as users run it, every flow a whole process per command (start-up included):", "",
+             "| flow | seconds | / (b) | detail |", "|---|---:|---:|---|",
+             *[f"| {name} | {v['seconds']:.2f} | {v['seconds'] / b['seconds']:.2f} | "
+               + (f"reduce {v['reduce_s']:.2f}, solve {v['solve_s']:.2f}; " if "reduce_s" in v else "")
+               + f"{_stages(v['solve_shared_timings'])} |" for name, v in variants.items()], "",
+             f"Best: {best}, **{variants[best]['seconds'] / b['seconds']:.2f}x the floor**. Its commands:", "",
+             *[f"    {cmd}" for cmd in variants[best]["commands"]], "",
              f"Checked: the statistics equal an element-wise fixed-order recomputation bit for bit on "
              f"{checks['images']} seeded images ({checks['candidates']} candidates, {checks['pairs']} pairs); "
              f"the floor's normalised Grams of the first slab equal the statistics' bits; `verify` passes on both "
-             f"targets files."]
+             f"targets files; the targets files of every flow are bitwise equal."]
     if "reference" in checks:
         lines += ["", f"Against {checks['reference']} (an earlier version's statistics): Grams bitwise equal; text "
                       f"dots changed by at most {checks['a_max_abs_diff_to_reference']:.1e} "
@@ -273,7 +343,8 @@ def main(argv=None) -> int:
 
 
 def _stages(timings: dict) -> str:
-    keys = [k for k in ("load", "gather", "intervals", "search", "realise", "evaluate", "write") if k in timings]
+    keys = [k for k in ("load", "read", "reduce", "gather", "intervals", "search", "realise", "evaluate", "write")
+            if k in timings]
     return ", ".join(f"{k} {timings[k]:.2f}" for k in keys)
 
 
