@@ -149,7 +149,7 @@ def _rank(scores: np.ndarray, offsets: np.ndarray, ties: str) -> _Ranked:
     n = scores.size
     seg = np.repeat(np.arange(n_samples), np.diff(offsets))
     index = np.arange(n)
-    order = np.lexsort((index, -scores, seg))
+    order = np.lexsort((-scores, seg))  # a stable sort: ties keep the index order
     pos = index - offsets[seg]
     start = TIES[ties](scores[order], seg)
     gid = np.cumsum(start) - 1
@@ -183,9 +183,13 @@ def _idcg(iou: np.ndarray, offsets: np.ndarray, k: int, gain: str) -> np.ndarray
     return _dcg(_rank(iou, offsets, "stable"), GAINS[gain](iou), k, "stable")
 
 
-def _ndcg(rk: _Ranked, iou: np.ndarray, k: int, gain: str, ties: str) -> np.ndarray:
+def _ndcg(rk: _Ranked, iou: np.ndarray, k: int, gain: str, ties: str, ideal: _Ranked | None = None) -> np.ndarray:
+    """NDCG@k of the ranking ``rk``; ``ideal``: ``_rank(iou, offsets, "stable")`` if already computed."""
     dcg = _dcg(rk, GAINS[gain](iou), k, ties)
-    idcg = _idcg(iou, rk.offsets, k, gain)
+    if ideal is None:
+        idcg = _idcg(iou, rk.offsets, k, gain)
+    else:
+        idcg = _dcg(ideal, GAINS[gain](iou), k, "stable")
     scored = idcg > 0
     out = np.full(rk.n_samples, np.nan)
     out[scored] = dcg[scored] / idcg[scored]
@@ -448,9 +452,10 @@ def evaluate_samples(scores, iou, offsets, *, ties="stable") -> tuple[dict, np.n
     """
     scores, iou, offsets, ties = _evaluate_iv(scores, iou, offsets, ties)
     rk = _rank(scores, offsets, ties)
+    ideal = _rank(iou, offsets, "stable")
     per_sample = {
-        "ndcg@5": _ndcg(rk, iou, 5, "linear", ties),
-        "ndcg@10": _ndcg(rk, iou, 10, "linear", ties),
+        "ndcg@5": _ndcg(rk, iou, 5, "linear", ties, ideal),
+        "ndcg@10": _ndcg(rk, iou, 10, "linear", ties, ideal),
         "top1_iou": _top1(rk, iou),
         "recall@1": _recall(rk, iou, 1, 0.5),
         "recall@3": _recall(rk, iou, 3, 0.5),

@@ -378,7 +378,8 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     weights = lam[:, 1:].copy()
     weights[weights < 0] = 0.0
     # certified: the bound is proven optimal AND the realised weights, re-scored, reach it
-    realised = metrics.ndcg_at_k(scores, gain, offsets, k=k)
+    realised = np.full(n, np.nan)  # NDCG@k of the realised scores (ndcg_at_k's numbers; its IDCG is idcg)
+    realised[scored] = metrics.dcg_at_k(scores, gain, offsets, k=k)[scored] / idcg[scored]
     certified = scored & solved & (realised >= bound - CERTIFY_TOL)
     n_tight = int(np.sum(margin[np.isfinite(margin)] < SEPARATION_TOL))
     _tick(timings, "realise", t0)

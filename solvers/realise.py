@@ -215,6 +215,11 @@ def hit_points(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> np
                      target, max_iter, tol)[1]
 
 
+#: Batches of at least this many bisected rows run the compiled loop (:mod:`solvers._realise_compiled`,
+#: the same bits); smaller ones the vectorised numpy loop (no numba start-up for small caches).
+COMPILED_MIN_ROWS = 4096
+
+
 def _hit_core(G, a, lam_from, lam_to, target, max_iter, tol):
     """Bisection of :func:`hit_scores` on checked arrays: ``(t, lam, status)``."""
     N = a.shape[0]
@@ -237,6 +242,13 @@ def _hit_core(G, a, lam_from, lam_to, target, max_iter, tol):
         t_hi = np.ones(rows.size)
         best_t = np.where(np.abs(s_from[rows] - tg) <= np.abs(s_to[rows] - tg), 0.0, 1.0)
         best_err = np.minimum(np.abs(s_from[rows] - tg), np.abs(s_to[rows] - tg))
+        if rows.size >= COMPILED_MIN_ROWS:  # the same operations row by row, compiled: the same bits
+            from solvers._realise_compiled import bisect_rows
+
+            bisect_rows(sign, tg, r0, r1, p00, p01, p11, best_t, best_err, int(max_iter), float(tol))
+            t[rows] = best_t
+            status[rows] = np.where(best_err <= tol, STATUS_HIT, STATUS_MAX_ITER)
+            return _hit_end(t, lam_from, lam_to, at_from, at_to, status)
         # bisection on the rows still live only (a finished row leaves the
         # arrays; every operation is element-wise, so the numbers are those
         # of the whole-batch loop)
@@ -271,7 +283,10 @@ def _hit_core(G, a, lam_from, lam_to, target, max_iter, tol):
         best_err[idx] = cur_err
         t[rows] = best_t
         status[rows] = np.where(best_err <= tol, STATUS_HIT, STATUS_MAX_ITER)
+    return _hit_end(t, lam_from, lam_to, at_from, at_to, status)
 
+
+def _hit_end(t, lam_from, lam_to, at_from, at_to, status):
     lam = (1.0 - t)[:, None] * lam_from + t[:, None] * lam_to
     lam[at_from] = lam_from[at_from]
     lam[at_to] = lam_to[at_to]
