@@ -602,6 +602,11 @@ def reduce_images(cache, images, samples) -> tuple[np.ndarray, np.ndarray]:
     return reduce_slab(cache, read_slab(cache, images, samples))
 
 
+#: Candidates per slab read ahead by :func:`_reduce_part`'s reader thread (the default of ``max_candidates``):
+#: small enough that the first slab of a chunk, read before any reduction can overlap it, is a small part
+#: of the chunk; the numbers do not depend on it.
+SLAB_CANDIDATES = 4096
+
 #: Reductions of caches of at least this many candidates use the compiled pass (:func:`reduce_slab`); smaller ones
 #: the batched-BLAS path, whose start-up is free (importing numba and loading its cached machine code
 #: takes about 0.6 s, what the compiled pass saves on some 25,000 candidates). The same numbers either way.
@@ -613,7 +618,7 @@ def _compiled_for(cache) -> bool:
     return bool(cache.n_candidates >= COMPILED_MIN_CANDIDATES)
 
 
-def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates: int = 4096, *,
+def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates: int | None = None, *,
                  compiled: bool | None = None):
     """The statistics of one chunk: :func:`reduce_images` slab by slab, the next slab read in a thread.
 
@@ -630,6 +635,8 @@ def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates:
 
     if compiled is None:
         compiled = _compiled_for(cache)
+    if max_candidates is None:
+        max_candidates = SLAB_CANDIDATES
     images = np.asarray(images, dtype=np.int64)
     samples = np.asarray(samples, dtype=np.int64)
     K1 = cache.K + 1
