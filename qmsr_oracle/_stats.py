@@ -389,6 +389,24 @@ def _image_chunks(offsets: np.ndarray, max_candidates: int):
         i = j
 
 
+def _ramped_chunks(offsets: np.ndarray, max_candidates: int, *, first: int = 256, growth: float = 1.25):
+    """:func:`_image_chunks` with slabs growing from ``first`` candidates by ``growth`` up to ``max_candidates``.
+
+    The reader thread reads slab i + 1 while slab i is reduced, but nothing
+    hides the first read of a chunk: a small first slab keeps that wait
+    short, and since a slab's reduction takes about as long as reading one
+    ``growth`` times larger, the reads stay ahead. (Slabs change no number.)
+    """
+    n = offsets.shape[0] - 1
+    i, size = 0, float(min(first, max_candidates))
+    while i < n:
+        j = int(np.searchsorted(offsets, offsets[i] + int(size), side="right")) - 1
+        j = max(j, i + 1)
+        yield i, j
+        i = j
+        size = min(size * growth, float(max_candidates))
+
+
 def _read_images(cache, images: np.ndarray):
     """Raw and expert features (as stored) of the candidates of ``images`` (sorted), one read per run of images."""
     offs = cache.candidate_offsets
@@ -649,7 +667,7 @@ def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates:
     local = np.searchsorted(images, cache.sample_image[samples]).astype(np.int64)
     by_image = np.argsort(local, kind="stable")
     local_sorted = local[by_image]
-    slabs = list(_image_chunks(cand_off, max_candidates))
+    slabs = list(_ramped_chunks(cand_off, max_candidates))
 
     def read(bounds):
         j0, j1 = bounds
