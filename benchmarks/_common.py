@@ -34,6 +34,17 @@ def machine() -> str:
 RESULTS = pathlib.Path(__file__).parent / "results"
 
 
+def warm_file(path) -> float:
+    """Read ``path`` once, so that the timed runs find it in the page cache; returns the seconds it took."""
+    import time
+
+    t0 = time.perf_counter()
+    with open(path, "rb") as f:
+        while f.read(1 << 24):
+            pass
+    return time.perf_counter() - t0
+
+
 def load_average() -> list[float]:
     """1, 5 and 15 minute load averages (``os.getloadavg``), rounded to 0.01."""
     return [round(x, 2) for x in os.getloadavg()]

@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from benchmarks._common import load_average, machine, write_results
+from benchmarks._common import load_average, machine, warm_file, write_results
 
 
 def _reduce(path, split, chunk_size, **kw):
@@ -83,9 +83,7 @@ def main(argv=None) -> int:
 
     path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)
     load_start = load_average()
-    with open(path, "rb") as f:  # warm-up: the file in the page cache for every backend
-        while f.read(1 << 24):
-            pass
+    warm_file(path)  # warm-up: the file in the page cache for every backend
     backends = {"in-process": dict(n_jobs=1), "loky": dict(n_jobs=args.jobs, backend="loky"),
                 "dask LocalCluster": dict(n_jobs=args.jobs, backend="dask")}
     rows = {}

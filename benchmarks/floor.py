@@ -45,20 +45,11 @@ import time
 
 import numpy as np
 
-from benchmarks._common import load_average, machine, write_results
+from benchmarks._common import load_average, machine, warm_file, write_results
 
 
 class AnswerMismatch(RuntimeError):
     """The benchmark's answer is wrong (one line)."""
-
-
-def _warm(path) -> float:
-    """Read the file once (page cache) and return the seconds it took."""
-    t0 = time.perf_counter()
-    with open(path, "rb") as f:
-        while f.read(1 << 24):
-            pass
-    return time.perf_counter() - t0
 
 
 def _slabs(n, slab):
@@ -278,7 +269,7 @@ def main(argv=None) -> int:
     env["PYTHONPATH"] = str(pathlib.Path(__file__).resolve().parents[1]) + os.pathsep + env.get("PYTHONPATH", "")
     command = shlex.join(["python", "-m", "benchmarks.floor", *(argv if argv is not None else sys.argv[1:])])
     load_before = load_average()
-    warm_s = _warm(cache)
+    warm_s = warm_file(cache)
     try:
         a = read_only(cache, args.slab)
         b = floor(cache, args.slab, backend="torch.bmm")

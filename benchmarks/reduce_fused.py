@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 import qmsr_oracle._stats as stats_mod
-from benchmarks._common import load_average, machine, write_results
+from benchmarks._common import load_average, machine, warm_file, write_results
 from qmsr_oracle._defaults import default_cache
 
 
@@ -41,9 +41,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)
     load_before = load_average()
-    with open(path, "rb") as f:  # warm-up: the file in the page cache for both
-        while f.read(1 << 24):
-            pass
+    warm_file(path)  # warm-up: the file in the page cache for both
     from qmsr_oracle.cache import open_cache
 
     with open_cache(path) as c:  # warm-up of both paths (numba's cached machine code loaded)

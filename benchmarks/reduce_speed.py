@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from benchmarks._common import load_average, machine
+from benchmarks._common import load_average, machine, warm_file
 import qmsr_oracle._stats as stats_mod
 from qmsr_oracle._defaults import default_cache
 from solvers.exact_dots import upper_gram
@@ -63,9 +63,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)
     load_before = load_average()
-    with open(path, "rb") as f:  # warm-up: the file in the page cache for both
-        while f.read(1 << 24):
-            pass
+    warm_file(path)  # warm-up: the file in the page cache for both
     new_t, new = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
     saved = stats_mod._gram_of, stats_mod.image_dots, stats_mod.reduce_slab
     # the former arithmetic runs through the batched path's structure (reduce_slab's compiled pass off)
