@@ -144,12 +144,29 @@ class _Ranked(NamedTuple):
     g_count: np.ndarray  # [G] rows in the group
 
 
+#: Rankings of at least this many rows sort sample by sample in compiled code
+#: (:mod:`solvers._rank_compiled`; the same order); smaller ones use ``np.lexsort``.
+COMPILED_MIN_ROWS = 65536
+
+
+def _descending_order(scores: np.ndarray, offsets: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Rows sorted by (sample, -score), ties in index order (``np.lexsort((-scores, seg))``; finite scores)."""
+    if scores.size < COMPILED_MIN_ROWS:
+        return np.lexsort((-scores, seg))  # a stable sort: ties keep the index order
+    from solvers._rank_compiled import segment_order
+
+    # -score as an int64 of the same order: -0.0 becomes +0.0 (equal scores tie), then the IEEE
+    # bit pattern with the magnitude bits of negatives flipped is monotone in the value
+    bits = (-scores + 0.0).view(np.int64)
+    return segment_order(bits ^ ((bits >> 63) & np.int64(0x7FFFFFFFFFFFFFFF)), offsets)
+
+
 def _rank(scores: np.ndarray, offsets: np.ndarray, ties: str) -> _Ranked:
     n_samples = offsets.size - 1
     n = scores.size
     seg = np.repeat(np.arange(n_samples), np.diff(offsets))
     index = np.arange(n)
-    order = np.lexsort((-scores, seg))  # a stable sort: ties keep the index order
+    order = _descending_order(scores, offsets, seg)
     pos = index - offsets[seg]
     start = TIES[ties](scores[order], seg)
     gid = np.cumsum(start) - 1

@@ -1,0 +1,25 @@
+"""Compiled per-sample ranking for :mod:`qmsr_oracle.metrics` (numba; imported only for large batches).
+
+``segment_order(key, offsets)`` is ``np.lexsort((key, seg))`` for rows
+grouped by sample (``seg`` non-decreasing): a stable sort of each sample's
+rows by ``key``, ties in index order. The caller passes integer keys whose
+order is the scores' (so no float comparison rule is involved).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def segment_order(key, offsets):
+    """Row indices sorted by (sample, key), stable: the order ``np.lexsort((key, seg))`` gives."""
+    out = np.empty(key.size, np.int64)
+    for s in range(offsets.size - 1):
+        a, b = offsets[s], offsets[s + 1]
+        if b > a:
+            o = np.argsort(key[a:b], kind="mergesort")
+            for i in range(b - a):
+                out[a + i] = a + o[i]
+    return out
