@@ -146,7 +146,7 @@ class _Ranked(NamedTuple):
 
 #: Rankings of at least this many rows sort sample by sample in compiled code
 #: (:mod:`solvers._rank_compiled`; the same order); smaller ones use ``np.lexsort``.
-COMPILED_MIN_ROWS = 65536
+COMPILED_MIN_ROWS = 16384
 
 
 def _descending_order(scores: np.ndarray, offsets: np.ndarray, seg: np.ndarray) -> np.ndarray:
