@@ -269,3 +269,21 @@ def test_automatic_choice():
     assert search._use_compiled(search._COMPILED_MIN_SAMPLES, None)
     assert search._use_compiled(1, True) and not search._use_compiled(10_000, False)
     assert search._use_compiled(1, None)  # this module imported _compiled: it is loaded
+
+
+def test_benchmark_answer_check_catches_one_changed_bit():
+    """``benchmarks/search_speed.py``'s check: equal results pass, one ulp or one swapped item fails."""
+    from dataclasses import replace
+
+    from benchmarks.search_speed import same
+
+    rng = np.random.default_rng(4)
+    res = solve_top_k_batch(*batch_of([realistic_instance(rng) for _ in range(5)]), _compiled=True)
+    assert same(res, replace(res))
+    value = res.value.copy()
+    value[2] = np.nextafter(value[2], np.inf)
+    assert not same(res, replace(res, value=value))
+    order = res.order.copy()
+    order[[0, 1]] = order[[1, 0]]
+    assert not same(res, replace(res, order=order))
+    assert not same(res, replace(res, n_nodes=res.n_nodes + (np.arange(5) == 3)))
