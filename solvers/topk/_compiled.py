@@ -15,9 +15,12 @@ and the values, summed in the same order, the same bits:
   first leaf, :func:`~solvers.topk.bounds._complete`).
 * :func:`solve_chunk` is :func:`solvers.topk.search._solve_one` followed by
   :func:`solvers.dcg.dcg` over the samples of a ragged chunk, for samples
-  without a tie of interval ends; a sample with one (``h_x = l_y`` for a
-  candidate ``x``, the case :mod:`solvers.topk.ties` handles) is returned
-  with status :data:`NEEDS_PYTHON` and solved by the caller in Python.
+  without a tie of interval ends; a sample with one (``h_x = l_y``, ``y !=
+  x``, for an item ``x`` with fewer than ``m`` strict dominators: the case
+  :mod:`solvers.topk.ties` handles, and a few more) is returned with status
+  :data:`NEEDS_PYTHON` and solved by the caller with ``_solve_one``.
+  Without ties the candidates are exactly the items with fewer than ``m``
+  strict dominators, so no pairwise dominance count is needed.
 
 The Python search keeps unbounded ``int`` bitmasks; here a set of local items
 is ``W = ceil(nc / 64)`` ``int64`` words (bit ``j % 64`` of word ``j // 64``),
@@ -612,8 +615,8 @@ def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_a
     Sample ``s`` owns rows ``offsets[s]:offsets[s + 1]``; ``disc_flat[disc_at[m]:][:m]``
     is ``discounts(m)``; its list goes to ``order[order_at[s]:]`` (room for
     ``min(k, n)`` items). Returns (status codes, values, nodes, list lengths,
-    order); a sample with a tie of interval ends gets :data:`NEEDS_PYTHON`
-    and nothing else.
+    order); a sample with a tie of interval ends among the items with fewer
+    than ``m`` strict dominators gets :data:`NEEDS_PYTHON` and nothing else.
     """
     n_samples = offsets.size - 1
     status = np.zeros(n_samples, dtype=np.int8)
@@ -641,28 +644,12 @@ def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_a
                 sup[n_sup] = i
                 n_sup += 1
         sup = sup[:n_sup]
-        # dominators within sup of each item of sup; keep those with fewer than m
-        n_dom = np.zeros(n_sup, dtype=np.int64)
-        hi_sup = np.empty(n_sup, dtype=np.float64)
-        for b in range(n_sup):
-            hi_sup[b] = hi_s[sup[b]]
-        for a in range(n_sup):
-            la = lo_s[sup[a]]
-            for b in range(n_sup):
-                hb = hi_sup[b]
-                if la > hb or (la == hb and a < b):
-                    n_dom[b] += 1
-        kept = np.zeros(n_sup, dtype=np.int64)  # positions in sup, increasing
-        nc = 0
-        for b in range(n_sup):
-            if n_dom[b] < m:
-                kept[nc] = b
-                nc += 1
-        kept = kept[:nc]
-        # a tie: some candidate's upper end equals another item's lower end
+        # a tie: an item of sup whose upper end equals another item's lower end
+        # (the Python search's test is on the candidates, a subset of sup: a
+        # sample flagged here and not there is solved in Python all the same)
         tie = False
-        for t in range(nc):
-            i = sup[kept[t]]
+        for t in range(n_sup):
+            i = sup[t]
             n_equal = right[i] - _count_below(lo_sorted, hi_s[i])
             if n_equal - (1 if lo_s[i] == hi_s[i] else 0) > 0:
                 tie = True
@@ -670,6 +657,12 @@ def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_a
         if tie:
             status[s] = NEEDS_PYTHON
             continue
+        # without ties every item of sup is a candidate: a strict dominator of
+        # an item of sup is in sup (its own strict dominators are strictly
+        # fewer), so its dominators within sup are all of its n - right < m
+        # strict dominators, and nothing ties with it
+        kept = np.arange(n_sup)
+        nc = n_sup
         # local index = rank by gain (descending, ties by index)
         g_kept = np.empty(nc, dtype=np.float64)
         for t in range(nc):
