@@ -152,11 +152,13 @@ class IntervalResult:
 # input validation
 
 
-def _validate_gram_batch(G, a, a_name: str, extra=()):
+def _validate_gram_batch(G, a, a_name: str, extra=(), compiled: bool = False):
     """Validate and broadcast ``G`` ([n, n] or [N, n, n]), ``a`` ([n] or [N, n]).
 
     ``extra`` holds more ``(array, name)`` pairs with shape [n] or [N, n];
-    all are broadcast to a common number of rows ``N``.
+    all are broadcast to a common number of rows ``N``. ``compiled``: check
+    ``G`` in one compiled pass (:func:`solvers._intervals_compiled.gram_checks`,
+    the same verdicts and messages as :func:`_gram_checks`).
     """
     G = np.asarray(G, dtype=np.float64)
     a = np.asarray(a, dtype=np.float64)
@@ -184,16 +186,14 @@ def _validate_gram_batch(G, a, a_name: str, extra=()):
         if bad.any():
             raise ValueError(f"`{name}` must be finite; row {int(np.argmax(bad))} is not")
         out.append(x)
-    finite, asym = _gram_row_checks(G)
+    finite, asym, diag_pos, scale = (_compiled().gram_checks_of if compiled else _gram_checks)(G)
     bad = ~finite
     if bad.any():
         raise ValueError(f"`G` must be finite; row {int(np.argmax(bad))} is not")
-    diag = np.diagonal(G, axis1=1, axis2=2)
-    bad = ~(diag > 0).all(axis=1)
+    bad = ~diag_pos
     if bad.any():
         r = int(np.argmax(bad))
-        raise ValueError(f"`G` must have a positive diagonal; row {r} has min {float(diag[r].min())!r}")
-    scale = np.abs(diag).max(axis=1)
+        raise ValueError(f"`G` must have a positive diagonal; row {r} has min {float(np.diagonal(G[r]).min())!r}")
     bad = asym > 1e-6 * scale  # catches transposed or wrong inputs, tolerates float32 rounding
     if bad.any():
         r = int(np.argmax(bad))
@@ -222,6 +222,26 @@ def _gram_row_checks(G: np.ndarray):
         finite[s:s + g.shape[0]] = np.isfinite(g).all(axis=(1, 2))
         asym[s:s + g.shape[0]] = np.abs(g - np.swapaxes(g, 1, 2)).max(axis=(1, 2))
     return finite, asym
+
+
+def _gram_checks(G: np.ndarray):
+    """Per row of ``G`` [N, n, n]: finite, ``max |G - G^T|``, diagonal > 0, ``max |diag|`` (numpy reference)."""
+    finite, asym = _gram_row_checks(G)
+    diag = np.diagonal(G, axis1=1, axis2=2)
+    return finite, asym, (diag > 0).all(axis=1), np.abs(diag).max(axis=1)
+
+
+def _compiled():
+    """:mod:`solvers._intervals_compiled`, imported on first use (numba is not imported before)."""
+    from solvers import _intervals_compiled
+
+    return _intervals_compiled
+
+
+def _check_impl(impl: str) -> str:
+    if impl not in ("compiled", "numpy"):
+        raise ValueError(f"`_impl` must be 'compiled' or 'numpy'; found {impl!r}")
+    return impl
 
 
 def _allowed_batch(allowed, N: int, n: int, *, raw_required: bool) -> np.ndarray:
@@ -260,15 +280,15 @@ def _check_max_iter(max_iter, n) -> int:
     return check_int(10 * n if max_iter is None else max_iter, "max_iter", low=1)
 
 
-def _hull_intervals_iv(G, a, allowed, tol, max_iter, checked=False):
-    G, a = (G, a) if checked else _validate_gram_batch(G, a, "a")
+def _hull_intervals_iv(G, a, allowed, tol, max_iter, checked=False, compiled=False):
+    G, a = (G, a) if checked else _validate_gram_batch(G, a, "a", compiled=compiled)
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol), _check_max_iter(max_iter, n)
 
 
-def _segment_intervals_iv(G, a, allowed, tol, checked=False):
-    G, a = (G, a) if checked else _validate_gram_batch(G, a, "a")
+def _segment_intervals_iv(G, a, allowed, tol, checked=False, compiled=False):
+    G, a = (G, a) if checked else _validate_gram_batch(G, a, "a", compiled=compiled)
     N, n = a.shape
     allowed = _allowed_batch(allowed, N, n, raw_required=True)
     return G, a, allowed, _check_tol(tol)
@@ -320,6 +340,27 @@ def _bilinear(G: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
             np.multiply(ys[i], inner, out=tmp)
             acc += tmp
         out[s:e] = acc
+    return out
+
+
+def _matvec(G: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Row-wise ``G @ x`` ([N, n, n] by [N, n]), each entry summed over ``j`` left to right.
+
+    ``out_i = G_i0 x_0 + G_i1 x_1 + ...`` as element-wise operations over
+    the rows, the order :mod:`solvers._intervals_compiled` repeats (numpy's
+    ``einsum`` sums in SIMD lanes whose order depends on the CPU).
+    """
+    out = G[:, :, 0] * x[:, 0, None]
+    for j in range(1, x.shape[-1]):
+        out = out + G[:, :, j] * x[:, j, None]
+    return out
+
+
+def _rowsum(x: np.ndarray) -> np.ndarray:
+    """Row-wise sum over the last axis, left to right (``x.sum(-1)`` sums pairwise)."""
+    out = x[..., 0].copy()
+    for i in range(1, x.shape[-1]):
+        out = out + x[..., i]
     return out
 
 
@@ -400,8 +441,10 @@ def _passive_solve(G: np.ndarray, idx: np.ndarray, b: np.ndarray, P: np.ndarray)
     z = r / d
     s = np.zeros((p, m))
     for k in range(p - 1, -1, -1):
-        acc = z[k] - np.einsum("jm,jm->m", A[k + 1 :, k], s[k + 1 :])
-        s[k] = np.where(dep[k], 0.0, acc)
+        acc = np.zeros(m)  # from +0, left to right: the padded slots add exact zeros
+        for j in range(k + 1, p):
+            acc = acc + A[j, k] * s[j]
+        s[k] = np.where(dep[k], 0.0, z[k] - acc)
     np.put_along_axis(s_full, order, np.where(Ps, s.T, 0.0), axis=1)
     np.put_along_axis(dep_full, order, Ps & dep.T, axis=1)
     return s_full, dep_full
@@ -423,8 +466,9 @@ def _nnls_core(G, b, allowed, max_iter: int, tol: float) -> NNLSResult:
     # G @ lam is computed on a working set W of rows (a superset of the
     # active ones, rows W of G held contiguously in Gw) and compacted only
     # when fewer than half of W are still active: no copy of the active rows
-    # of G in every iteration. einsum's rows are independent of the batch
-    # (tests/test_intervals.py checks it), so the numbers do not change.
+    # of G in every iteration. `_matvec` is row-wise, so the numbers do not
+    # change. (All sums here run in the fixed orders of `_matvec`, `_rowsum`
+    # and `_dot`, which `solvers._intervals_compiled` repeats bit for bit.)
     W, Gw = np.arange(N), G
     for it in range(max_iter + 1):  # the last pass only checks the KKT conditions
         idx = np.flatnonzero(active)
@@ -436,10 +480,10 @@ def _nnls_core(G, b, allowed, max_iter: int, tol: float) -> NNLSResult:
         bi, li, Pi = b[idx], lam[idx], P[idx]
         rows = np.arange(idx.size)
         if W.size == idx.size:
-            w = bi - np.einsum("nij,nj->ni", Gw, li)
+            w = bi - _matvec(Gw, li)
         else:
-            w = bi - np.einsum("nij,nj->ni", Gw, lam[W])[np.searchsorted(W, idx)]
-        thr = tol * (b_scale[idx] + g_scale[idx] * li.sum(axis=1))
+            w = bi - _matvec(Gw, lam[W])[np.searchsorted(W, idx)]
+        thr = tol * (b_scale[idx] + g_scale[idx] * _rowsum(li))
         cand = allowed[idx] & ~Pi & ~blocked[idx]
         wc = np.where(cand, w, -np.inf)
         j = np.argmax(wc, axis=1)
@@ -500,7 +544,7 @@ def _nnls_core(G, b, allowed, max_iter: int, tol: float) -> NNLSResult:
         lam[wi] = new_l
         P[wi] = new_P
         outer[wi] = new_outer
-    value = _quad(G, lam) - 2.0 * np.einsum("ni,ni->n", b, lam) + 1.0
+    value = _quad(G, lam) - 2.0 * _dot(b, lam) + 1.0
     return NNLSResult(status=status, value=value, solution=lam, n_iter=n_iter)
 
 
@@ -603,7 +647,7 @@ def _cone_extreme(G, a, allowed, vertex_best, vertex_lam, sign: float, max_iter:
         Gn = G if need.size == G.shape[0] else G[need]  # every row: no copy (the kernels are row-wise)
         res = _nnls_blocked(Gn, sign * a[need], allowed[need], max_iter, 1e-12)
         sol = res.solution
-        total = sol.sum(axis=1)
+        total = _rowsum(sol)
         ok = total > 0
         cand = np.where(ok[:, None], sol / np.where(ok, total, 1.0)[:, None], vertex_lam[need])
         better = sign * _score(Gn, a[need], cand) >= sign * vertex_best[need]
@@ -626,8 +670,8 @@ def _hull_certificate(G, allowed):
     row_min = np.where(allowed[:, None, :], G, np.inf).min(axis=2) / np.sqrt(diag)
     cert = np.where(allowed, row_min, -np.inf).max(axis=1)
     # certificate 2: direction u = sum of the allowed features
-    row_sum = np.where(both, G, 0.0).sum(axis=2)
-    total = np.where(allowed, row_sum, 0.0).sum(axis=1)
+    row_sum = _rowsum(np.where(both, G, 0.0))
+    total = _rowsum(np.where(allowed, row_sum, 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
         cert2 = np.where(allowed, row_sum, np.inf).min(axis=1) / np.sqrt(total)
     return np.fmax(cert, np.where(total > 0, cert2, -np.inf))
@@ -649,7 +693,7 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
         Gu = G[unsure] + 1.0
         res = _nnls_blocked(Gu, np.ones((unsure.size, n)), allowed[unsure], max_iter, 1e-12)
         lam = res.solution
-        s = lam.sum(axis=1)
+        s = _rowsum(lam)
         quad = _quad(G[unsure], lam)
         dist = np.sqrt(np.clip(quad, 0.0, None)) / s
         degenerate[unsure] = dist <= tol
@@ -657,7 +701,8 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
     return degenerate, status
 
 
-def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=False) -> IntervalResult:
+def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=False,
+                   _impl="compiled") -> IntervalResult:
     """Score interval over the unrestricted space or a subset of vertices.
 
     With the allowed vertices :math:`\\mathcal{A} \\ni 0` (Raw) and
@@ -701,6 +746,11 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=Fals
         Internal (the oracle's several spaces): ``G`` [N, n, n] and ``a``
         [N, n] are float64 arrays that already passed these checks, which
         are then skipped (the same numbers).
+    _impl : {"compiled", "numpy"}, default "compiled"
+        Internal: the per-row numba kernel
+        (:func:`solvers._intervals_compiled.hull_rows`) or the numpy
+        reference below; the same numbers bit for bit
+        (``tests/test_intervals_compiled.py``).
 
     Returns
     -------
@@ -728,7 +778,10 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=Fals
     >>> float(res.lo[0]), float(res.hi[0]), bool(res.degenerate[0])
     (-0.3, 0.3, True)
     """
-    G, a, allowed, tol, max_iter = _hull_intervals_iv(G, a, allowed, tol, max_iter, _checked)
+    compiled = _check_impl(_impl) == "compiled"
+    G, a, allowed, tol, max_iter = _hull_intervals_iv(G, a, allowed, tol, max_iter, _checked, compiled)
+    if compiled:
+        return _compiled().hull_intervals_of(G, a, allowed, tol, max_iter)
     N, n = a.shape
     vcos = a / np.sqrt(np.diagonal(G, axis1=1, axis2=2))
     i_hi = np.argmax(np.where(allowed, vcos, -np.inf), axis=1)
@@ -750,7 +803,7 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=Fals
     )
 
 
-def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False) -> IntervalResult:
+def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False, _impl="compiled") -> IntervalResult:
     """Score interval over the single-expert space (paper Eqs. 7-8).
 
     The action set is the union of the segments
@@ -787,8 +840,9 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False) -> Interv
         A row is ``degenerate`` when some allowed segment passes within
         ``tol`` of the origin (for unit features: :math:`G_{0k} \\le -1 +
         2\\,tol^2`, e.g. an expert equal to ``-Raw``).
-    _checked : bool, default False
-        Internal, as in :func:`hull_intervals`.
+    _checked, _impl
+        Internal, as in :func:`hull_intervals`
+        (:func:`solvers._intervals_compiled.segment_rows`).
 
     Returns
     -------
@@ -807,7 +861,8 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False) -> Interv
     >>> round(float(res.lo[0]), 12), int(res.expert_lo[0])
     (0.0, 2)
     """
-    G, a, allowed, tol = _segment_intervals_iv(G, a, allowed, tol, _checked)
+    compiled = _check_impl(_impl) == "compiled"
+    G, a, allowed, tol = _segment_intervals_iv(G, a, allowed, tol, _checked, compiled)
     N, n = a.shape
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])
     if n == 1:
@@ -815,6 +870,8 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False) -> Interv
         z = np.zeros(N, dtype=np.int64)
         return IntervalResult(np.full(N, STATUS_OPTIMAL, dtype=_STATUS_DTYPE), raw.copy(), raw.copy(), lam_raw, lam_raw.copy(),
                               np.zeros(N, bool), z, z.copy())
+    if compiled:
+        return _compiled().segment_intervals_of(G, a, allowed, tol)
     # block by block (the [rows, K, 3] temporaries stay in cache); every step is row-wise
     lam_lo, lam_hi = np.empty((N, n)), np.empty((N, n))
     expert_lo, expert_hi = np.empty(N, dtype=np.int64), np.empty(N, dtype=np.int64)
