@@ -479,12 +479,19 @@ def gram_checks_of(G):
     return finite, asym, diag_pos, scale
 
 
+def _rows(a, allowed):
+    """``a`` and ``allowed`` C-contiguous (a broadcast mask has stride 0): one compiled specialisation serves
+    every caller (``G`` is passed as it comes; a broadcast single Gram compiles a second one)."""
+    return np.ascontiguousarray(a), np.ascontiguousarray(allowed)
+
+
 def _status(codes):
     return np.where(codes == MAX_ITER, STATUS_MAX_ITER, STATUS_OPTIMAL).astype(_STATUS_DTYPE)
 
 
 def segment_intervals_of(G, a, allowed, tol: float) -> IntervalResult:
     """:func:`solvers.intervals.segment_intervals` (``n >= 2``) on checked arrays."""
+    a, allowed = _rows(a, allowed)
     N, n = a.shape
     lam_lo, lam_hi = np.empty((N, n)), np.empty((N, n))
     expert_lo, expert_hi = np.empty(N, dtype=np.int64), np.empty(N, dtype=np.int64)
@@ -497,6 +504,7 @@ def segment_intervals_of(G, a, allowed, tol: float) -> IntervalResult:
 
 def hull_intervals_of(G, a, allowed, tol: float, max_iter: int) -> IntervalResult:
     """:func:`solvers.intervals.hull_intervals` on checked arrays."""
+    a, allowed = _rows(a, allowed)
     N, n = a.shape
     lam_lo, lam_hi = np.empty((N, n)), np.empty((N, n))
     degenerate = np.empty(N, dtype=bool)
