@@ -238,10 +238,22 @@ def _compiled():
     return _intervals_compiled
 
 
-def _check_impl(impl: str) -> str:
+#: Rows from which ``_impl="auto"`` runs the compiled kernels: below, the numpy
+#: reference finishes both spaces in about the time a fresh process takes to
+#: import numba and load the cached kernels (~0.6 s, measured in
+#: ``benchmarks/intervals_speed.py``), and small commands stay free of numba.
+#: The two give the same bits, so the choice changes no number.
+COMPILED_MIN_ROWS = 1 << 17
+
+
+def _use_compiled(impl: str, G, a) -> bool:
+    """Whether ``_impl`` (``"auto"``, ``"compiled"`` or ``"numpy"``) runs the numba kernels for these rows."""
+    if impl == "auto":
+        rows = max(np.shape(G)[0] if np.ndim(G) == 3 else 1, np.shape(a)[0] if np.ndim(a) == 2 else 1)
+        return rows >= COMPILED_MIN_ROWS
     if impl not in ("compiled", "numpy"):
-        raise ValueError(f"`_impl` must be 'compiled' or 'numpy'; found {impl!r}")
-    return impl
+        raise ValueError(f"`_impl` must be 'auto', 'compiled' or 'numpy'; found {impl!r}")
+    return impl == "compiled"
 
 
 def _allowed_batch(allowed, N: int, n: int, *, raw_required: bool) -> np.ndarray:
@@ -702,7 +714,7 @@ def _hull_degenerate(G, allowed, tol: float, max_iter: int):
 
 
 def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=False,
-                   _impl="compiled") -> IntervalResult:
+                   _impl="auto") -> IntervalResult:
     """Score interval over the unrestricted space or a subset of vertices.
 
     With the allowed vertices :math:`\\mathcal{A} \\ni 0` (Raw) and
@@ -746,11 +758,12 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=Fals
         Internal (the oracle's several spaces): ``G`` [N, n, n] and ``a``
         [N, n] are float64 arrays that already passed these checks, which
         are then skipped (the same numbers).
-    _impl : {"compiled", "numpy"}, default "compiled"
+    _impl : {"auto", "compiled", "numpy"}, default "auto"
         Internal: the per-row numba kernel
         (:func:`solvers._intervals_compiled.hull_rows`) or the numpy
-        reference below; the same numbers bit for bit
-        (``tests/test_intervals_compiled.py``).
+        reference below, the same numbers bit for bit
+        (``tests/test_intervals_compiled.py``); ``"auto"``: compiled from
+        :data:`COMPILED_MIN_ROWS` rows.
 
     Returns
     -------
@@ -778,7 +791,7 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=Fals
     >>> float(res.lo[0]), float(res.hi[0]), bool(res.degenerate[0])
     (-0.3, 0.3, True)
     """
-    compiled = _check_impl(_impl) == "compiled"
+    compiled = _use_compiled(_impl, G, a)
     G, a, allowed, tol, max_iter = _hull_intervals_iv(G, a, allowed, tol, max_iter, _checked, compiled)
     if compiled:
         return _compiled().hull_intervals_of(G, a, allowed, tol, max_iter)
@@ -803,7 +816,7 @@ def hull_intervals(G, a, *, allowed=None, tol=1e-6, max_iter=None, _checked=Fals
     )
 
 
-def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False, _impl="compiled") -> IntervalResult:
+def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False, _impl="auto") -> IntervalResult:
     """Score interval over the single-expert space (paper Eqs. 7-8).
 
     The action set is the union of the segments
@@ -861,7 +874,7 @@ def segment_intervals(G, a, *, allowed=None, tol=1e-6, _checked=False, _impl="co
     >>> round(float(res.lo[0]), 12), int(res.expert_lo[0])
     (0.0, 2)
     """
-    compiled = _check_impl(_impl) == "compiled"
+    compiled = _use_compiled(_impl, G, a)
     G, a, allowed, tol = _segment_intervals_iv(G, a, allowed, tol, _checked, compiled)
     N, n = a.shape
     raw = a[:, 0] / np.sqrt(G[:, 0, 0])

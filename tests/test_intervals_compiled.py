@@ -1,7 +1,8 @@
 """The compiled interval kernels (``solvers._intervals_compiled``) against the numpy reference, bit for bit.
 
-``segment_intervals`` and ``hull_intervals`` run numba kernels by default
-(``_impl="compiled"``); ``_impl="numpy"`` is the readable reference in
+``segment_intervals`` and ``hull_intervals`` run numba kernels from
+``COMPILED_MIN_ROWS`` rows (``_impl="auto"``, or always with
+``_impl="compiled"``); ``_impl="numpy"`` is the readable reference in
 ``solvers.intervals``. Both must give the same bytes for every field on
 seeded batches with hostile rows: duplicate experts, an expert equal to
 ``-Raw`` (degenerate), ``D < K + 1`` (singular Gram), all-negative and
@@ -184,12 +185,27 @@ def test_compiled_rows_do_not_depend_on_the_batch():
     rng = np.random.default_rng(3)
     pick = rng.choice(len(a), 150)
     for fn in (segment_intervals, hull_intervals):
-        whole = fn(G, a)
-        part = fn(G[pick], a[pick])
+        whole = fn(G, a, _impl="compiled")
+        part = fn(G[pick], a[pick], _impl="compiled")
         for f in ("lo", "hi", "lam_lo", "lam_hi", "degenerate", "status"):
             assert _bits_equal(getattr(part, f), getattr(whole, f)[pick]), f
-        one = fn(G[pick[0]], a[pick[0]])
+        one = fn(G[pick[0]], a[pick[0]], _impl="compiled")
         assert _bits_equal(one.lam_hi[0], whole.lam_hi[pick[0]])
+
+
+def test_auto_switches_at_the_row_threshold(monkeypatch):
+    """``_impl="auto"``: numpy below ``COMPILED_MIN_ROWS`` rows (no numba import), compiled from there."""
+    calls = []
+    real = iv._compiled
+    monkeypatch.setattr(iv, "_compiled", lambda: calls.append(1) or real())
+    G, a = _batch(14, N=100)
+    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", len(a) + 1)
+    small = hull_intervals(G, a)
+    assert calls == []
+    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", len(a))
+    big = hull_intervals(G, a)
+    assert len(calls) == 2  # the validation and the kernel
+    assert_same(big, small)
 
 
 def test_gram_checks_compiled_equal_numpy():
@@ -222,7 +238,7 @@ def test_validation_messages_are_the_same_for_both(impl, G, a, msg):
     for fn in (segment_intervals, hull_intervals):
         with pytest.raises(ValueError, match=re.escape(msg)):
             fn(G, a, _impl=impl)
-    with pytest.raises(ValueError, match="`_impl` must be 'compiled' or 'numpy'"):
+    with pytest.raises(ValueError, match="`_impl` must be 'auto', 'compiled' or 'numpy'"):
         hull_intervals(np.eye(2), np.zeros(2), _impl="cuda")
 
 

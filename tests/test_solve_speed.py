@@ -59,15 +59,24 @@ def test_blocked_bilinear_is_the_plain_loop_bit_for_bit_across_block_edges():
     assert _bilinear(G[:0], x[:0], y[:0]).shape == (0,)
 
 
-def test_einsum_rows_do_not_depend_on_the_batch():
+def test_matvec_rows_do_not_depend_on_the_batch():
     # the NNLS's working set computes G @ lam on a superset of the active rows
+    from solvers.intervals import _matvec
+
     rng = np.random.default_rng(1)
     G = rng.standard_normal((5000, 10, 10))
     lam = rng.standard_normal((5000, 10)) * (rng.random((5000, 10)) < 0.5)
-    full = np.einsum("nij,nj->ni", G, lam)
+    full = _matvec(G, lam)
+    plain = np.zeros((5000, 10))  # left to right over j, as the compiled kernel sums
+    for i in range(10):
+        acc = G[:, i, 0] * lam[:, 0]
+        for j in range(1, 10):
+            acc = acc + G[:, i, j] * lam[:, j]
+        plain[:, i] = acc
+    assert bits(full, plain)
     for _ in range(5):
         idx = np.sort(rng.choice(5000, int(rng.integers(1, 5000)), replace=False))
-        assert bits(np.einsum("nij,nj->ni", G[idx], lam[idx]), full[idx])
+        assert bits(_matvec(G[idx], lam[idx]), full[idx])
 
 
 def _grams(rng, N, n, dup=True):

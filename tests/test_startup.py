@@ -16,7 +16,7 @@ import pytest
 
 from tests.cachegen import build_arrays, write_h5_cache
 
-HEAVY = ("torch", "scipy", "h5py", "matplotlib", "tqdm")
+HEAVY = ("torch", "scipy", "h5py", "matplotlib", "tqdm", "numba")
 
 
 def _loaded_after(code: str) -> list[str]:
