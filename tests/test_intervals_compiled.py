@@ -198,14 +198,47 @@ def test_auto_switches_at_the_row_threshold(monkeypatch):
     calls = []
     real = iv._compiled
     monkeypatch.setattr(iv, "_compiled", lambda: calls.append(1) or real())
+    import numba  # noqa: F401 - numba loaded: the lower threshold applies
+
     G, a = _batch(14, N=100)
-    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", len(a) + 1)
+    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", 1)
+    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS_LOADED", len(a) + 1)
     small = hull_intervals(G, a)
     assert calls == []
-    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", len(a))
+    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS_LOADED", len(a))
     big = hull_intervals(G, a)
     assert len(calls) == 2  # the validation and the kernel
     assert_same(big, small)
+    assert segment_intervals(G[:len(a) - 1], a[:len(a) - 1]) is not None and len(calls) == 2
+
+
+def test_auto_in_a_fresh_process_keeps_numba_out_below_the_threshold():
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np\n"
+            "import solvers.intervals as iv\n"
+            "G = np.stack([np.eye(3)] * 50); a = np.full((50, 3), 0.3)\n"
+            "iv.hull_intervals(G, a); iv.segment_intervals(G, a)\n"
+            "print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def _hull_in_worker(G, a):
+    return hull_intervals(G, a, _impl="compiled"), segment_intervals(G, a, _impl="compiled")
+
+
+def test_loky_workers_give_the_same_bits():
+    """Workers load the cached kernels and give the parent's bytes (``--jobs``)."""
+    from joblib import Parallel, delayed
+
+    G, a = _batch(15, N=200)
+    parts = [(0, 90), (90, 151), (151, len(a))]
+    got = Parallel(n_jobs=2, backend="loky")(delayed(_hull_in_worker)(G[s:e], a[s:e]) for s, e in parts)
+    for (s, e), (h, g) in zip(parts, got):
+        assert_same(h, hull_intervals(G[s:e], a[s:e], _impl="numpy"))
+        assert_same(g, segment_intervals(G[s:e], a[s:e], _impl="numpy"))
 
 
 def test_gram_checks_compiled_equal_numpy():
