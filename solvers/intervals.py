@@ -58,7 +58,6 @@ Examples
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -239,22 +238,20 @@ def _compiled():
     return _intervals_compiled
 
 
-#: Rows from which ``_impl="auto"`` runs the compiled kernels in a process that
-#: has not imported numba: below, the numpy reference finishes both spaces in
-#: about the time a fresh process takes to import numba and load the cached
-#: kernels (~0.8 s, ``benchmarks/intervals_speed.py``), and small commands stay
-#: free of numba. Once numba is imported (a worker's later chunks, the compiled
-#: top-k search) the threshold is :data:`COMPILED_MIN_ROWS_LOADED`. The two
-#: implementations give the same bits, so the choice changes no number.
-COMPILED_MIN_ROWS = 1 << 17
-COMPILED_MIN_ROWS_LOADED = 1 << 13
+#: Rows from which ``_impl="auto"`` runs the compiled kernels (numba imported and
+#: the cached machine code loaded on first use: ~0.8 s in a fresh process,
+#: ``benchmarks/intervals_speed.py``; a 256-sample chunk of ``paper-test`` has
+#: ~21,000 rows). Smaller batches (tests, tiny caches) keep the numpy
+#: reference and stay free of numba, as ``solvers.realise`` does. The two give
+#: the same bits, so the choice changes no number.
+COMPILED_MIN_ROWS = 1 << 14
 
 
 def _use_compiled(impl: str, G, a) -> bool:
     """Whether ``_impl`` (``"auto"``, ``"compiled"`` or ``"numpy"``) runs the numba kernels for these rows."""
     if impl == "auto":
         rows = max(np.shape(G)[0] if np.ndim(G) == 3 else 1, np.shape(a)[0] if np.ndim(a) == 2 else 1)
-        return rows >= (COMPILED_MIN_ROWS_LOADED if "numba" in sys.modules else COMPILED_MIN_ROWS)
+        return rows >= COMPILED_MIN_ROWS
     if impl not in ("compiled", "numpy"):
         raise ValueError(f"`_impl` must be 'auto', 'compiled' or 'numpy'; found {impl!r}")
     return impl == "compiled"

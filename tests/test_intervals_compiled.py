@@ -198,14 +198,11 @@ def test_auto_switches_at_the_row_threshold(monkeypatch):
     calls = []
     real = iv._compiled
     monkeypatch.setattr(iv, "_compiled", lambda: calls.append(1) or real())
-    import numba  # noqa: F401 - numba loaded: the lower threshold applies
-
     G, a = _batch(14, N=100)
-    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", 1)
-    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS_LOADED", len(a) + 1)
+    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", len(a) + 1)
     small = hull_intervals(G, a)
     assert calls == []
-    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS_LOADED", len(a))
+    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", len(a))
     big = hull_intervals(G, a)
     assert len(calls) == 2  # the validation and the kernel
     assert_same(big, small)
