@@ -57,11 +57,12 @@ rng = np.random.default_rng(0)
 X = rng.standard_normal((64, 12, 10)); X /= np.linalg.norm(X, axis=1, keepdims=True)
 G = np.einsum("ndi,ndj->nij", X, X); G = 0.5 * (G + G.transpose(0, 2, 1)); a = X[:, 0, :].copy()
 m = np.ones(10, bool)
-t3 = time.perf_counter(); iv.segment_intervals(G, a, allowed=m, _impl="compiled")
-t4 = time.perf_counter(); iv.hull_intervals(G, a, allowed=m, _impl="compiled")
-t5 = time.perf_counter()
-print(json.dumps({"import_numba_s": t2 - t1, "first_single_s": t4 - t3, "first_unrestricted_s": t5 - t4,
-                  "total_s": (t2 - t1) + (t5 - t3)}))
+t3 = time.perf_counter(); iv._validate_gram_batch(G, a, "a", compiled=True)
+t4 = time.perf_counter(); iv.segment_intervals(G, a, allowed=m, _checked=True, _impl="compiled")
+t5 = time.perf_counter(); iv.hull_intervals(G, a, allowed=m, _checked=True, _impl="compiled")
+t6 = time.perf_counter()
+print(json.dumps({"import_numba_s": t2 - t1, "first_validation_s": t4 - t3, "first_single_s": t5 - t4,
+                  "first_unrestricted_s": t6 - t5, "total_s": (t2 - t1) + (t6 - t3)}))
 """
 
 
@@ -185,11 +186,14 @@ def main(argv=None) -> int:
         md.append(f"- `{name}`: max |delta lo| {v['max_abs_delta_lo']:.3g}, max |delta hi| {v['max_abs_delta_hi']:.3g} "
                   f"({v['rows_lo_differ']} / {v['rows_hi_differ']} rows differ), status changed in "
                   f"{v['rows_status_changed']} rows, degenerate flag in {v['rows_degenerate_changed']}")
-    md += ["", f"Fresh process, kernels cached on disk: import numba {fc['import_numba_s']:.2f} s, first `single` call "
-           f"{fc['first_single_s']:.2f} s, first `unrestricted` call {fc['first_unrestricted_s']:.2f} s "
-           f"(total {fc['total_s']:.2f} s). Empty cache (compile): first `single` {fe['first_single_s']:.2f} s, "
-           f"first `unrestricted` {fe['first_unrestricted_s']:.2f} s (total {fe['total_s']:.2f} s). Below "
-           f"{iv.COMPILED_MIN_ROWS:,} rows `_impl=\"auto\"` keeps the numpy reference (same bits)."]
+    md += ["", f"Fresh process, kernels cached on disk: import numba {fc['import_numba_s']:.2f} s, first compiled call "
+           f"(the validation: numba's start-up, paid once per process by whichever numba kernel runs first, "
+           f"`reduce`'s and `realise`'s included) {fc['first_validation_s']:.2f} s, then loading the `single` kernel "
+           f"{fc['first_single_s']:.3f} s and the `unrestricted` one {fc['first_unrestricted_s']:.3f} s "
+           f"(total {fc['total_s']:.2f} s). Empty cache (compiling): validation {fe['first_validation_s']:.2f} s, "
+           f"`single` {fe['first_single_s']:.2f} s, `unrestricted` {fe['first_unrestricted_s']:.2f} s (total "
+           f"{fe['total_s']:.2f} s, once per installation: the machine code is cached beside the module). Below "
+           f"{iv.COMPILED_MIN_ROWS:,} rows `_impl=\"auto\"` keeps the numpy reference (the same bits)."]
     js, mdp = write_results(args.name, report, md)
     print("\n".join(md))
     print(f"\nwrote {js} and {mdp}", file=sys.stderr)
