@@ -93,6 +93,13 @@ def _same(x, y) -> bool:
     return x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
 
 
+def check_same(got, ref, name: str) -> None:
+    """Raise :class:`AnswerMismatch` unless every field of the two interval results has the same bytes."""
+    bad = [f for f in FIELDS if not _same(getattr(got, f), getattr(ref, f))]
+    if bad:
+        raise AnswerMismatch(f"{name}: compiled and numpy differ in {bad}")
+
+
 def _former_arithmetic(fn):
     """``fn()`` with the NNLS sums of the reference before this change (einsum, numpy's pairwise sums)."""
     import solvers.intervals as iv
@@ -153,9 +160,7 @@ def main(argv=None) -> int:
             return fn(G, a, allowed=mask, tol=DEGENERATE_TOL, _checked=True, _impl=impl)
         t_np, ref = _best(lambda: run("numpy"), args.repeats)
         t_c, got = _best(lambda: run("compiled"), args.repeats)
-        bad = [f for f in FIELDS if not _same(getattr(got, f), getattr(ref, f))]
-        if bad:
-            raise AnswerMismatch(f"{name}: compiled and numpy differ in {bad}")
+        check_same(got, ref, name)
         former = _former_arithmetic(lambda: run("numpy"))
         checks[name] = {"compiled_equals_numpy_bitwise": True, "vs_former_arithmetic": _delta(ref, former),
                         "n_max_iter": int((ref.status != iv.STATUS_OPTIMAL).sum()),

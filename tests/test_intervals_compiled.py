@@ -289,3 +289,20 @@ def test_fma_or_reordering_would_be_seen():
     assert (rev != quad).sum() > 10
     fused = np.einsum("ni,nij,nj->n", lam, G, lam)  # BLAS/SIMD order
     assert (fused != quad).sum() > 10
+
+
+def test_the_benchmark_check_fails_on_a_tampered_answer():
+    import dataclasses
+
+    from benchmarks.intervals_speed import AnswerMismatch, check_same
+
+    G, a = _batch(16, N=60)
+    ref = hull_intervals(G, a, _impl="numpy")
+    check_same(hull_intervals(G, a, _impl="compiled"), ref, "unrestricted")
+    hi = ref.hi.copy()
+    hi[7] = np.nextafter(hi[7], 2.0)  # one ulp in one row
+    with pytest.raises(AnswerMismatch, match="differ in \\['hi'\\]"):
+        check_same(dataclasses.replace(ref, hi=hi), ref, "unrestricted")
+    seg = segment_intervals(G, a, _impl="numpy")
+    with pytest.raises(AnswerMismatch, match="expert_hi"):
+        check_same(dataclasses.replace(seg, expert_hi=seg.expert_hi + 1), seg, "single")
