@@ -177,6 +177,32 @@ def _seg_extreme(sign, raw, c1, cs, rs, ins, allowed, n, lam):
 
 
 @njit(**_JIT)
+def _segment_score(g, a, lam, n, k):
+    """:func:`_score` of a segment point ``lam`` (zero except at 0 and ``k``), the inner sums over two columns.
+
+    ``_bilinear``'s inner sum ``g_i0 x_0 + g_i1 x_1 + ...`` adds terms ``g_ij * 0 = ±0`` (``g`` is finite),
+    and adding ``±0`` to a non-zero value (``inf`` and NaN included) returns it unchanged, so
+    ``g_i0 x_0 + g_ik x_k`` is the same value except perhaps for the sign of an exact zero; the outer sum
+    runs over every ``i`` as in ``_bilinear`` (so ``0 * inf`` is NaN there too). Hence ``quad`` is
+    ``_bilinear``'s bit for bit up to the sign of a zero, which ``quad > 0`` cannot see. The numerator is the
+    full :func:`_dot` (the sign of a zero numerator is the score's).
+    """
+    num = _dot(a, lam, n)
+    x0 = lam[0]
+    acc = 0.0
+    if k == 0:
+        for i in range(n):
+            acc = acc + lam[i] * (g[i, 0] * x0)
+    else:
+        xk = lam[k]
+        for i in range(n):
+            acc = acc + lam[i] * (g[i, 0] * x0 + g[i, k] * xk)
+    if acc > 0:
+        return num / np.sqrt(acc)
+    return np.nan
+
+
+@njit(**_JIT)
 def segment_rows(G, a, allowed, tol2, lam_lo, lam_hi, expert_lo, expert_hi, degenerate, lo, hi):
     """:func:`solvers.intervals.segment_intervals` on validated rows (``n >= 2``), into the outputs."""
     N, n = a.shape
@@ -209,11 +235,13 @@ def segment_rows(G, a, allowed, tol2, lam_lo, lam_hi, expert_lo, expert_hi, dege
             c1[k] = ak / np.sqrt(gkk)
             if al[k] and _origin_dist2(g00, g0k, gkk) <= tol2:
                 deg = True
-        expert_hi[r] = _seg_extreme(1.0, raw, c1, cs, rs, ins, al, n, lam_hi[r])
-        expert_lo[r] = _seg_extreme(-1.0, raw, c1, cs, rs, ins, al, n, lam_lo[r])
+        e_hi = _seg_extreme(1.0, raw, c1, cs, rs, ins, al, n, lam_hi[r])
+        e_lo = _seg_extreme(-1.0, raw, c1, cs, rs, ins, al, n, lam_lo[r])
+        expert_hi[r] = e_hi
+        expert_lo[r] = e_lo
         degenerate[r] = deg
-        lo[r] = _score(g, ar, lam_lo[r], n)
-        hi[r] = _score(g, ar, lam_hi[r], n)
+        lo[r] = _segment_score(g, ar, lam_lo[r], n, e_lo)
+        hi[r] = _segment_score(g, ar, lam_hi[r], n, e_hi)
 
 
 # ----------------------------------------------------------------------------

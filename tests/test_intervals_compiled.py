@@ -306,3 +306,18 @@ def test_the_benchmark_check_fails_on_a_tampered_answer():
     seg = segment_intervals(G, a, _impl="numpy")
     with pytest.raises(AnswerMismatch, match="expert_hi"):
         check_same(dataclasses.replace(seg, expert_hi=seg.expert_hi + 1), seg, "single")
+
+
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
+@pytest.mark.parametrize("big", [1e299, 2e300, 1e306, 1.5e308])
+@pytest.mark.parametrize("fn", [segment_intervals, hull_intervals], ids=["single", "unrestricted"])
+def test_compiled_equals_numpy_with_huge_gram_entries(fn, big):
+    """Symmetric, positive diagonal, entries near the overflow limit: overflows and NaNs come out alike."""
+    G, a = _batch(17, N=120, n=6)
+    G = G.copy()
+    G[::2, 0, 3] = G[::2, 3, 0] = big
+    G[1::3, 2, 4] = G[1::3, 4, 2] = -big
+    G[2::5, 0, 1] = G[2::5, 1, 0] = -big
+    with np.errstate(all="ignore"):
+        got, ref = _both(fn, G, a, tol=1e-6)
+    assert_same(got, ref)
