@@ -30,7 +30,8 @@ Eq.        what                                    function
 =========  ======================================  ====================================================
 
 Modules: ``projections`` (capped simplex, unit interval), ``intervals``
-(batched Gram-form NNLS and per-candidate score intervals), ``topk``
+(batched Gram-form NNLS and per-candidate score intervals; ``_intervals_compiled``:
+the same per row, compiled with numba, bit for bit), ``topk``
 (certified top-k search and target scores; ``topk.references``: MILP and
 brute-force references, for the tests), ``realise`` (weights hitting target
 scores), ``surrogate`` (LambdaNDCG@10, the paper's oracle), ``dcg`` (the
