@@ -538,5 +538,6 @@ def hull_intervals_of(G, a, allowed, tol: float, max_iter: int) -> IntervalResul
     degenerate = np.empty(N, dtype=bool)
     codes = np.empty(N, dtype=np.int8)
     lo, hi = np.empty(N), np.empty(N)
+    max_iter = min(int(max_iter), 1 << 62)  # an int64 loop bound; no row runs that long
     hull_rows(G, a, allowed, tol, max_iter, _DEP_TOL, lam_lo, lam_hi, degenerate, codes, lo, hi)
     return IntervalResult(status=_status(codes), lo=lo, hi=hi, lam_lo=lam_lo, lam_hi=lam_hi, degenerate=degenerate)

@@ -142,14 +142,14 @@ def test_compiled_equals_numpy_at_tiny_and_huge_scales(fn, scale_a, scale_g):
     assert np.isfinite(ref.hi).all()
 
 
-@pytest.mark.parametrize("max_iter", [1, 2, 3, 1000])
+@pytest.mark.parametrize("max_iter", [1, 2, 3, 1000, 10**30])
 def test_compiled_equals_numpy_when_the_nnls_stops(max_iter):
     G, a = _batch(8, N=300)
     got, ref = _both(hull_intervals, G, a, tol=1e-6, max_iter=max_iter)
     assert_same(got, ref)
     if max_iter == 1:  # the limit is reached in rows (the status comes from the kernel)
         assert (ref.status == STATUS_MAX_ITER).any()
-    if max_iter == 1000:
+    if max_iter >= 1000:
         assert not (ref.status == STATUS_MAX_ITER).any()
 
 
