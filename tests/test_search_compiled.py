@@ -287,3 +287,17 @@ def test_benchmark_answer_check_catches_one_changed_bit():
     order[[0, 1]] = order[[1, 0]]
     assert not same(res, replace(res, order=order))
     assert not same(res, replace(res, n_nodes=res.n_nodes + (np.arange(5) == 3)))
+
+
+@pytest.mark.parametrize("n_samples, loads_numba", [(10, False), (search._COMPILED_MIN_SAMPLES, True)])
+def test_small_batches_do_not_load_numba(n_samples, loads_numba):
+    """In a fresh process a batch below ``_COMPILED_MIN_SAMPLES`` runs the Python search (no numba import)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np\nfrom solvers.topk import solve_top_k_batch\n"
+            f"n = {n_samples}\nrng = np.random.default_rng(0)\nlo = rng.random(5 * n)\n"
+            "r = solve_top_k_batch(lo, lo + 0.1, rng.random(5 * n), np.arange(0, 5 * n + 1, 5), k=3)\n"
+            "assert r.order.size == 3 * n\nprint('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == str(loads_numba)
