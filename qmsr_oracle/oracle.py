@@ -55,7 +55,7 @@ from qmsr_oracle.degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inne
 from qmsr_oracle.spaces import Space
 from solvers.topk import separation_targets, solve_top_k_batch
 from solvers.topk.separation_batch import separation_batch
-from solvers.intervals import STATUS_OPTIMAL, _score, hull_intervals, score_of, segment_intervals
+from solvers.intervals import STATUS_OPTIMAL, _score_auto, hull_intervals, score_of, segment_intervals
 from solvers.realise import hit_points
 
 __all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "space_intervals", "solve_arrays", "finish_run",
@@ -374,7 +374,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     moved = (targets != raw) & (vertex == 0)
     if np.any(moved):  # G and a were validated by the intervals' call
         lam[moved] = hit_points(G[moved], a[moved], lam[moved], lam_to[moved], targets[moved])
-    scores = _score(G, a, lam)
+    scores = _score_auto(G, a, lam)
     weights = lam[:, 1:].copy()
     weights[weights < 0] = 0.0
     # certified: the bound is proven optimal AND the realised weights, re-scored, reach it

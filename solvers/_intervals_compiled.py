@@ -31,7 +31,7 @@ from numba import njit
 
 from solvers.intervals import _DEP_TOL, _STATUS_DTYPE, STATUS_MAX_ITER, STATUS_OPTIMAL, IntervalResult
 
-__all__ = ["gram_checks_of", "hull_intervals_of", "segment_intervals_of"]
+__all__ = ["bilinear_rows", "gram_checks_of", "hull_intervals_of", "score_rows", "segment_intervals_of"]
 
 # status codes of the kernels (solvers.intervals turns them into strings)
 OPTIMAL = 0
@@ -105,6 +105,26 @@ def _score(g, a, lam, n):
     if quad > 0:
         return num / np.sqrt(quad)
     return np.nan
+
+
+@njit(**_JIT)
+def score_rows(G, a, lam):
+    """:func:`solvers.intervals._score` of every row (the same bits)."""
+    N, n = lam.shape
+    out = np.empty(N)
+    for r in range(N):
+        out[r] = _score(G[r], a[r], lam[r], n)
+    return out
+
+
+@njit(**_JIT)
+def bilinear_rows(G, x, y):
+    """:func:`solvers.intervals._bilinear` of every row (the same bits)."""
+    N, n = x.shape
+    out = np.empty(N)
+    for r in range(N):
+        out[r] = _bilinear(G[r], x[r], y[r], n)
+    return out
 
 
 @njit(**_JIT)

@@ -220,7 +220,8 @@ def _gram_row_checks(G: np.ndarray):
     for s in range(0, N, _BLOCK):
         g = G[s:s + _BLOCK]
         finite[s:s + g.shape[0]] = np.isfinite(g).all(axis=(1, 2))
-        asym[s:s + g.shape[0]] = np.abs(g - np.swapaxes(g, 1, 2)).max(axis=(1, 2))
+        with np.errstate(invalid="ignore"):  # inf - inf in a non-finite row: NaN, and `finite` says why
+            asym[s:s + g.shape[0]] = np.abs(g - np.swapaxes(g, 1, 2)).max(axis=(1, 2))
     return finite, asym
 
 
@@ -397,6 +398,20 @@ def _score(G: np.ndarray, a: np.ndarray, lam: np.ndarray) -> np.ndarray:
     ok = quad > 0
     out[ok] = num[ok] / np.sqrt(quad[ok])
     return out
+
+
+def _score_auto(G: np.ndarray, a: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """:func:`_score` by the compiled row kernel from :data:`COMPILED_MIN_ROWS` rows (the same bits)."""
+    if lam.shape[0] >= COMPILED_MIN_ROWS:
+        return _compiled().score_rows(*(np.ascontiguousarray(x, dtype=np.float64) for x in (G, a, lam)))
+    return _score(G, a, lam)
+
+
+def _bilinear_auto(G: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:func:`_bilinear` by the compiled row kernel from :data:`COMPILED_MIN_ROWS` rows (the same bits)."""
+    if x.shape[0] >= COMPILED_MIN_ROWS:
+        return _compiled().bilinear_rows(*(np.ascontiguousarray(v, dtype=np.float64) for v in (G, x, y)))
+    return _bilinear(G, x, y)
 
 
 def _passive_solve(G: np.ndarray, idx: np.ndarray, b: np.ndarray, P: np.ndarray):

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._validate import check_int, check_real
-from .intervals import _bilinear, _dot, _quad, _score, _validate_gram_batch
+from .intervals import _bilinear_auto, _dot, _score_auto, _validate_gram_batch
 
 __all__ = [
     "RealiseResult",
@@ -107,8 +107,8 @@ def _segment_scalars(G, a, lam_from, lam_to, target, tol):
     """
     n0 = _dot(a, lam_from)
     n1 = _dot(a, lam_to)
-    q00 = _quad(G, lam_from)
-    q11 = _quad(G, lam_to)
+    q00 = _bilinear_auto(G, lam_from, lam_from)  # (_quad's numbers)
+    q11 = _bilinear_auto(G, lam_to, lam_to)
     s_from = _ratio(n0, q00)
     s_to = _ratio(n1, q11)
     for s, name in ((s_from, "lam_from"), (s_to, "lam_to")):
@@ -196,7 +196,7 @@ def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> Re
     """
     G, a, lam_from, lam_to, target, max_iter, tol = _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol)
     t, lam, status = _hit_core(G, a, lam_from, lam_to, target, max_iter, tol)
-    return RealiseResult(status=status, value=_score(G, a, lam), solution=lam, t=t)
+    return RealiseResult(status=status, value=_score_auto(G, a, lam), solution=lam, t=t)
 
 
 def hit_points(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> np.ndarray:
@@ -224,7 +224,7 @@ def _hit_core(G, a, lam_from, lam_to, target, max_iter, tol):
     """Bisection of :func:`hit_scores` on checked arrays: ``(t, lam, status)``."""
     N = a.shape[0]
     n0, n1, q00, q11, s_from, s_to = _segment_scalars(G, a, lam_from, lam_to, target, tol)
-    q01 = _bilinear(G, lam_from, lam_to)
+    q01 = _bilinear_auto(G, lam_from, lam_to)
 
     status = np.full(N, STATUS_MAX_ITER, dtype="<U8")
     t = np.zeros(N)

@@ -61,3 +61,23 @@ def test_segments_through_the_origin(monkeypatch):
     ref, got = _both(monkeypatch, G, a, lam_from, lam_to, target)
     _same(ref, got)
     assert np.array_equal(got.value[np.isfinite(got.value)], score_of(G, a, got.solution)[np.isfinite(got.value)])
+
+
+def test_compiled_score_and_bilinear_rows_are_the_numpy_ones(monkeypatch):
+    """``_score_auto`` / ``_bilinear_auto`` (realisation, the oracle's final scores) from the threshold on:
+    the same bits as the numpy reference, NaN where the fused feature vanishes, signed zeros kept."""
+    import solvers.intervals as iv
+
+    rng = np.random.default_rng(12)
+    X, t, G, a = _instances(rng, 500, 16, "mixed")
+    lam = rng.dirichlet(np.ones(G.shape[1]), 500)
+    lam[:50] = 0.0  # quad = 0: NaN
+    lam[50:60, 0] = -0.0
+    a = a.copy()
+    a[60:70] = 0.0  # score 0 (sign of the zero kept)
+    a[70:80] = -0.0
+    y = rng.dirichlet(np.ones(G.shape[1]), 500)
+    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", 0)
+    s1, b1 = iv._score_auto(G, a, lam), iv._bilinear_auto(G, lam, y)
+    assert s1.tobytes() == iv._score(G, a, lam).tobytes() and b1.tobytes() == iv._bilinear(G, lam, y).tobytes()
+    assert np.isnan(s1[:50]).all() and np.isfinite(s1[50:]).all()
