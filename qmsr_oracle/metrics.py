@@ -47,6 +47,7 @@ array([0.6606,    nan])
 from __future__ import annotations
 
 import numbers
+import sys
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -145,13 +146,17 @@ class _Ranked(NamedTuple):
 
 
 #: Rankings of at least this many rows sort sample by sample in compiled code
-#: (:mod:`solvers._rank_compiled`; the same order); smaller ones use ``np.lexsort``.
+#: (:mod:`solvers._rank_compiled`; the same order) in a process that has numba loaded already
+#: (its start-up, ~0.6 s, is paid); smaller ones use ``np.lexsort``.
 COMPILED_MIN_ROWS = 16384
+#: ... and from this many rows in any process (a parent that only evaluates its workers' chunks,
+#: ``--jobs N``, keeps numba out).
+COMPILED_MIN_ROWS_COLD = 1 << 18
 
 
 def _descending_order(scores: np.ndarray, offsets: np.ndarray, seg: np.ndarray) -> np.ndarray:
     """Rows sorted by (sample, -score), ties in index order (``np.lexsort((-scores, seg))``; finite scores)."""
-    if scores.size < COMPILED_MIN_ROWS:
+    if scores.size < (COMPILED_MIN_ROWS if "numba" in sys.modules else max(COMPILED_MIN_ROWS, COMPILED_MIN_ROWS_COLD)):
         return np.lexsort((-scores, seg))  # a stable sort: ties keep the index order
     from solvers._rank_compiled import segment_order
 

@@ -31,7 +31,11 @@ def test_compiled_order_is_lexsort(monkeypatch, seed):
     seg = np.repeat(np.arange(offsets.size - 1), np.diff(offsets))
     want = np.lexsort((np.arange(scores.size), -scores, seg))  # the definition: (sample, -score, index)
     monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS", 0)
+    monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS_COLD", 0)
     got = metrics._descending_order(scores, offsets, seg)
+    import sys
+
+    assert "solvers._rank_compiled" in sys.modules  # the compiled path ran
     assert np.array_equal(got, want)
     monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS", 10 ** 9)
     assert np.array_equal(metrics._descending_order(scores, offsets, seg), want)
@@ -45,7 +49,22 @@ def test_metrics_are_the_same_bits_either_way(monkeypatch):
     out = {}
     for threshold in (0, 10 ** 9):
         monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS", threshold)
+        monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS_COLD", threshold)
         per, _ = metrics.evaluate_samples(scores, iou, offsets)
         avg, _ = metrics.evaluate_samples(scores, iou, offsets, ties="average")
         out[threshold] = [per[k].tobytes() for k in metrics.METRIC_KEYS] + [avg[k].tobytes() for k in metrics.METRIC_KEYS]
     assert out[0] == out[10 ** 9]
+
+
+def test_a_process_without_numba_ranks_a_chunk_with_lexsort():
+    """A --jobs parent evaluates its workers' chunks (~21k rows on paper-test) without loading numba."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np, sys\n"
+            "import qmsr_oracle.metrics as m\n"
+            "off = np.arange(0, 30001, 100)\n"
+            "m.evaluate_samples(np.random.default_rng(0).random(30000), np.zeros(30000), off)\n"
+            "print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
