@@ -180,9 +180,14 @@ def same_targets(dirs) -> bool:
 
     def content(path):
         items = {}
+
+        def take(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                v = obj[()]
+                items[name] = v.tolist() if getattr(v, "dtype", None) == object else np.asarray(v).tobytes()
+
         with h5py.File(path, "r") as f:
-            f.visititems(lambda name, obj: items.__setitem__(name, obj[()].tobytes())
-                         if isinstance(obj, h5py.Dataset) else None)
+            f.visititems(take)
         return items
 
     for space in ("single", "unrestricted"):
