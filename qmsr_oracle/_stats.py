@@ -490,7 +490,7 @@ def reduce_slab(cache, slab: _Slab, *, block: int = _BLOCK, compiled: bool = Tru
     pair_counts = cache.iou_offsets[samples + 1] - cache.iou_offsets[samples]
     img = np.searchsorted(slab.images, cache.sample_image[samples])
     if not np.array_equal(pair_counts, np.diff(image_start)[img]):
-        return _reduce_slab_blas(cache, slab, block=block)  # (the format forbids it; the reference path says why)
+        return _reduce_slab_blas(cache, slab, block=block)  # a guard only: open_cache refuses such a cache
     # the distinct (image, query) pairs, by image then query
     n_q = max(int(slab.queries.size), 1)
     key = img.astype(np.int64) * n_q + np.searchsorted(slab.queries, cache.sample_query[samples])
