@@ -26,6 +26,8 @@ writes each chunk's own rows, so the order changes nothing.
 
 from __future__ import annotations
 
+import os
+
 import contextlib
 import functools
 import sys
@@ -189,6 +191,12 @@ def map_chunks(fn, tasks, *, jobs: int | None = None, backend: str | None = None
         else:
             from joblib import Parallel, delayed
 
+            # an interrupted run (Ctrl-C) leaves the workers' queue semaphores to loky's resource
+            # tracker, which unlinks them and then warns "There appear to be N leaked semaphore
+            # objects" on stderr after our one-line `interrupted`; the tracker (started here with this
+            # environment) is told not to: the clean-up itself still happens. A user's own
+            # PYTHONWARNINGS is kept.
+            os.environ.setdefault("PYTHONWARNINGS", "ignore:resource_tracker:UserWarning")
             par = Parallel(n_jobs=min(jobs, len(todo)), backend="loky", return_as="generator_unordered")
             for i, result in par(delayed(_indexed)(fn, i, tasks[i]) for i in todo):
                 finished(i, result)

@@ -202,3 +202,23 @@ def test_several_spaces_chunked_equal_each_alone(cache, tmp_path, capsys):
         alone = tmp_path / f"{space}.h5"
         assert run(capsys, "solve", "--cache", cache, "--space", space, "--out", alone, "--quiet")[0] == 0
         assert_same_h5(alone, both / f"targets-{space}.h5")
+
+
+def test_loky_runs_tell_the_resource_tracker_not_to_warn_and_keep_a_users_filter():
+    """An interrupted --jobs N run prints one line: loky's resource tracker, started with this process's
+    environment, is told not to add its "leaked semaphore" warning (it still cleans up); a user's own
+    PYTHONWARNINGS is left as it is."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, time\n"
+            "from qmsr_oracle._chunks import map_chunks\n"
+            "map_chunks(time.sleep, [0.0, 0.0], jobs=2, progress=False)\n"
+            "print(os.environ.get('PYTHONWARNINGS'))")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.strip() == "ignore:resource_tracker:UserWarning"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**env, "PYTHONWARNINGS": "default"})
+    assert out.stdout.strip() == "default"
