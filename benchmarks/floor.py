@@ -176,25 +176,15 @@ def one_command_run(cache, out_dir, env, *, jobs: int = 1) -> dict:
 
 def same_targets(dirs) -> bool:
     """Whether the targets files of both spaces hold the same datasets, bit for bit, in every folder."""
-    import h5py
-
-    def content(path):
-        items = {}
-
-        def take(name, obj):
-            if isinstance(obj, h5py.Dataset):
-                v = obj[()]
-                items[name] = v.tolist() if getattr(v, "dtype", None) == object else np.asarray(v).tobytes()
-
-        with h5py.File(path, "r") as f:
-            f.visititems(take)
-        return items
+    from benchmarks.solve_identity import compare_files
 
     for space in ("single", "unrestricted"):
-        first = content(pathlib.Path(dirs[0]) / f"targets-{space}.h5")
+        first = pathlib.Path(dirs[0]) / f"targets-{space}.h5"
         for d in dirs[1:]:
-            if content(pathlib.Path(d) / f"targets-{space}.h5") != first:
-                raise AnswerMismatch(f"floor: targets-{space}.h5 in {d} differs from the one in {dirs[0]}")
+            diff = compare_files(first, pathlib.Path(d) / f"targets-{space}.h5", attrs=False)
+            if diff:
+                raise AnswerMismatch(f"floor: targets-{space}.h5 in {d} differs from the one in {dirs[0]} "
+                                     f"({', '.join(diff[:3])})")
     return True
 
 

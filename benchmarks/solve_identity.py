@@ -118,8 +118,8 @@ def _same_bits(a, b) -> bool:
     return np.array_equal(a, b)
 
 
-def compare_files(old, new) -> list[str]:
-    """Datasets and attributes of two HDF5 files that differ (empty: identical)."""
+def compare_files(old, new, *, attrs: bool = True) -> list[str]:
+    """Datasets (and root attributes, with ``attrs``) of two HDF5 files that differ (empty: identical)."""
     import h5py
 
     diff = []
@@ -131,10 +131,19 @@ def compare_files(old, new) -> list[str]:
         for n in sorted(set(names_f) & set(names_g)):
             if isinstance(f[n], h5py.Dataset) and not _same_bits(f[n][()], g[n][()]):
                 diff.append(n)
-        for key in sorted(set(f.attrs) | set(g.attrs)):
+        for key in sorted(set(f.attrs) | set(g.attrs)) if attrs else ():
             if key not in f.attrs or key not in g.attrs or not _same_bits(f.attrs[key], g.attrs[key]):
                 diff.append(f"attrs/{key}")
     return diff
+
+
+def _describe(name, a, b) -> str:
+    """``name``, with the largest absolute difference and how many values differ for float arrays of one shape."""
+    if a.dtype.kind != "f" or b.dtype.kind != "f" or a.shape != b.shape:
+        return name
+    d = np.abs(np.where(np.isnan(a) & np.isnan(b), 0.0, a.astype(np.float64) - b))
+    changed = int(np.count_nonzero(d != 0)) if d.size else 0
+    return f"{name} (max |diff| {float(np.nanmax(d)) if d.size else 0.0:.1e} in {changed} of {d.size})"
 
 
 def main(argv=None):
@@ -182,7 +191,7 @@ def main(argv=None):
                 same = np.array_equal(a.view(np.uint64 if a.itemsize == 8 else np.uint32),
                                       b.view(np.uint64 if b.itemsize == 8 else np.uint32))
             if not same:
-                diff.append(f)
+                diff.append(_describe(f, a, b))
         bad += bool(diff)
         print(f"{'SAME' if not diff else 'DIFF'} {key}  {secs:.2f} s  ({timing})"
               + (f"  differs: {', '.join(diff)}" if diff else ""), flush=True)
