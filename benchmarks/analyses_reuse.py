@@ -37,7 +37,7 @@ def main(argv=None):
     p.add_argument("--split", default="test")
     args = p.parse_args(argv)
     if args.cache is None:
-        from qmsr_oracle._defaults import default_cache
+        from qmsr_oracle.datasets import default_cache
 
         args.cache = default_cache(progress=False)
     stats = load_stats(args.cache)

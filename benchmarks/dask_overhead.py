@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from distributed import LocalCluster
 
-    from qmsr_oracle._defaults import default_cache
+    from qmsr_oracle.datasets import default_cache
     from qmsr_oracle._stats import write_stats
 
     path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)

@@ -25,7 +25,7 @@ import numpy as np
 
 import qmsr_oracle._stats as stats_mod
 from benchmarks._common import load_average, machine, warm_file, write_results
-from qmsr_oracle._defaults import default_cache
+from qmsr_oracle.datasets import default_cache
 
 
 def _timed(path):

@@ -41,7 +41,7 @@ FIELDS = ("weights", "scores", "ndcg", "bound", "margin", "certified", "pair_off
 
 
 def _cases(paper_test):
-    from qmsr_oracle._defaults import default_cache
+    from qmsr_oracle.datasets import default_cache
 
     small = pathlib.Path(default_cache()).with_suffix("").with_suffix(".stats.h5")
     cases = []

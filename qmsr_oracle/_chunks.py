@@ -156,7 +156,7 @@ def map_chunks(fn, tasks, *, jobs: int | None = None, backend: str | None = None
         else:
             sink(i, result)
 
-    from qmsr_oracle._progress import progress_bar
+    from qmsr_oracle._util.progress import progress_bar
 
     bar = progress_bar(total=len(tasks), desc=label or "chunks", unit="chunk", enable=progress)
 

@@ -15,7 +15,7 @@ import shlex
 import sys
 import time
 
-from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle._util.jsonutil import clean_json
 
 __all__ = ["add_analyze_parser"]
 
@@ -28,7 +28,7 @@ def _f(x) -> str:
 
 def _out_dir(args) -> pathlib.Path | None:
     """``--out``, checked before any work (nothing is created until the results are written)."""
-    from qmsr_oracle._atomic import check_out_dir
+    from qmsr_oracle._util.atomic import check_out_dir
 
     return None if args.out is None else check_out_dir(args.out)
 
@@ -94,7 +94,7 @@ def _journalled(journal):
 
 
 def _emit(args, name: str, data: dict, md: str, journal=None) -> None:
-    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._util.atomic import atomic_output
 
     data = clean_json(data)
     out = _out_dir(args)
@@ -247,7 +247,7 @@ def cmd_complementarity(args) -> int:
 
 
 def cmd_transfer(args) -> int:
-    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._util.atomic import atomic_output
     from qmsr_oracle.analyses.router_report import table3_markdown
     from qmsr_oracle.analyses.transfer import transfer_of_router
     from qmsr_oracle.cli import _resolve_input

@@ -21,7 +21,7 @@ _POSITIVE = _int_at_least(1, "a count")
 
 
 def cmd_train(args) -> int:
-    from qmsr_oracle._atomic import check_out_dir
+    from qmsr_oracle._util.atomic import check_out_dir
     from qmsr_oracle.router import TrainConfig, save_router, train_router
 
     out = pathlib.Path(args.out)
@@ -44,7 +44,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from qmsr_oracle._jsonutil import clean_json
+    from qmsr_oracle._util.jsonutil import clean_json
     from qmsr_oracle.router import evaluate_router, load_router
     from qmsr_oracle.router.evaluate import format_table
 

@@ -18,7 +18,7 @@ while it runs:
   complete. A killed run leaves it here, never beside the output; a resumed
   run writes it again from the start (the chunks come from the journal).
 
-The final output is written atomically (:mod:`qmsr_oracle._atomic`) once
+The final output is written atomically (:mod:`qmsr_oracle._util.atomic`) once
 every chunk is done, and the journal is removed after it. Without
 ``--resume`` an existing journal is reported and the run refuses to start
 (one line); with ``--resume`` the journal must record the same manifest,
@@ -39,7 +39,7 @@ import sys
 
 import numpy as np
 
-from qmsr_oracle._atomic import OutputError, _reason
+from qmsr_oracle._util.atomic import OutputError, _reason
 
 __all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result"]
 

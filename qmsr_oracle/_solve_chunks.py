@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from qmsr_oracle._ragged import ragged_rows
+from solvers.ragged import ragged_rows
 from qmsr_oracle.cache import CacheError
 
 __all__ = ["solve_task", "solve_chunked", "solve_streamed", "solve_in_memory", "resolve_source", "Source"]
@@ -347,9 +347,9 @@ def solve_streamed(source, rows, spaces, *, solver, split, iou, iou_offsets, cac
 
     import h5py
 
-    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._util.atomic import atomic_output
     from qmsr_oracle._chunks import map_chunks
-    from qmsr_oracle._h5rows import row_runs
+    from qmsr_oracle._util.h5rows import row_runs
     from qmsr_oracle._journal import partial_path
     from qmsr_oracle.oracle import finish_run
     from qmsr_oracle.targets import TargetsStream

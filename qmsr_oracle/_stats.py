@@ -66,7 +66,7 @@ import h5py
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from qmsr_oracle._ragged import ragged_rows
+from solvers.ragged import ragged_rows
 from qmsr_oracle.cache import CacheError, open_cache
 from solvers.exact_dots import _certify, certify_vectors, dtype_granule, exact_dots, exact_gram, upper_gram
 from solvers.rowsum import row_dots
@@ -855,12 +855,12 @@ def reduce_to_file(path, out, *, split: str = "all", max_candidates: int = 4096,
                    progress: bool = False) -> dict:
     """``write_stats(reduce_cache(path, ...), out)``, streamed: the statistics are never held in memory (issue 12 §4).
 
-    The temporary output (:func:`qmsr_oracle._atomic.atomic_output`; inside
+    The temporary output (:func:`qmsr_oracle._util.atomic.atomic_output`; inside
     ``journal``'s folder when there is one, :meth:`~qmsr_oracle._journal.Journal.partial`)
     gets the attributes, the index datasets, and ``stats/gram`` and
     ``stats/a`` created at their final shapes; each chunk's Gram rows (a
     contiguous block: a chunk is a range of images) and dot rows (its
-    samples' pairs, wherever they lie: :func:`qmsr_oracle._h5rows.write_rows`)
+    samples' pairs, wherever they lie: :func:`qmsr_oracle._util.h5rows.write_rows`)
     are written as the chunk arrives, in any order, and the result dropped.
     The file is renamed to ``out`` once every chunk is written. Every
     dataset and attribute equals, bit for bit, what
@@ -870,9 +870,9 @@ def reduce_to_file(path, out, *, split: str = "all", max_candidates: int = 4096,
 
     Returns ``{"n_samples", "timings"}``.
     """
-    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._util.atomic import atomic_output
     from qmsr_oracle._chunks import current
-    from qmsr_oracle._h5rows import write_rows
+    from qmsr_oracle._util.h5rows import write_rows
     from qmsr_oracle._journal import partial_path
 
     split = _split_iv(split)
@@ -1037,7 +1037,7 @@ _CACHE_INDEX = {"samples/cache_index": "sample_index", "images/cache_index": "im
 
 def write_stats(stats: Stats, out) -> pathlib.Path:
     """Write ``stats`` to ``out`` atomically (temporary file, then rename)."""
-    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._util.atomic import atomic_output
 
     out = pathlib.Path(out)
     with atomic_output(out) as tmp:
@@ -1261,7 +1261,7 @@ def _with_cache(stats: Stats, cache) -> Stats:
 
 def _rebuild(sib, cache, scope, reason, *, split, progress) -> Stats:
     """Reduce ``cache`` for ``scope`` again and rewrite its stale statistics file ``sib`` (notice on stderr)."""
-    from qmsr_oracle._atomic import OutputError, check_out_file
+    from qmsr_oracle._util.atomic import OutputError, check_out_file
 
     try:
         check_out_file(sib, what="the statistics file")

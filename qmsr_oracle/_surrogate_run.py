@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from qmsr_oracle._ragged import ragged_rows
-from qmsr_oracle._progress import progress_bar
+from solvers.ragged import ragged_rows
+from qmsr_oracle._util.progress import progress_bar
 from solvers.intervals import score_of
 from solvers.surrogate import solve_surrogate
 

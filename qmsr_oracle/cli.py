@@ -9,7 +9,7 @@ Subcommands: ``synth``, ``reduce``, ``solve``, ``report baselines``,
   never a traceback. Argument errors name the subcommand and its ``--help``
   instead of printing the usage block.
 * Output paths are checked before any work starts, and nothing is created
-  when a command fails (see :mod:`qmsr_oracle._atomic`).
+  when a command fails (see :mod:`qmsr_oracle._util.atomic`).
 * Progress bars are drawn only when stderr is a terminal (``--quiet``: never).
 * A closed stdout (``qmsr-oracle solve ... | head -1``) ends the command
   quietly with status 141, what a shell reports for a program killed by
@@ -27,7 +27,7 @@ import pathlib
 import sys
 import time
 
-from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle._util.jsonutil import clean_json
 
 __all__ = ["main", "build_parser"]
 
@@ -43,13 +43,13 @@ class UserError(ValueError):
 
 def _progress(args) -> bool:
     """Progress bars: not with ``--quiet``, and only when stderr is a terminal."""
-    from qmsr_oracle._progress import interactive
+    from qmsr_oracle._util.progress import interactive
 
     return not getattr(args, "quiet", False) and interactive()
 
 
 def _resolve_input(args) -> pathlib.Path:
-    from qmsr_oracle._defaults import default_cache
+    from qmsr_oracle.datasets import default_cache
 
     if getattr(args, "cache", None):
         return pathlib.Path(args.cache)
@@ -58,7 +58,7 @@ def _resolve_input(args) -> pathlib.Path:
 
 def _check_out(out, *inputs) -> pathlib.Path | None:
     """``--out`` as a file: writable, and not one of the inputs (checked before any work)."""
-    from qmsr_oracle._atomic import check_out_file
+    from qmsr_oracle._util.atomic import check_out_file
 
     if out is None:
         return None
@@ -182,7 +182,7 @@ def _solve_outs(out, names, *inputs) -> list:
     * several spaces: ``--out`` is an existing folder (``DIR/targets-{space}.h5``)
       or a template containing ``{space}``; the files must differ.
     """
-    from qmsr_oracle._atomic import check_out_dir
+    from qmsr_oracle._util.atomic import check_out_dir
 
     if out is None:
         return [None] * len(names)
@@ -359,7 +359,7 @@ def cmd_synth(args) -> int:
 
 def cmd_report(args) -> int:
     from qmsr_oracle import reports
-    from qmsr_oracle._atomic import check_out_dir
+    from qmsr_oracle._util.atomic import check_out_dir
 
     out_dir = check_out_dir(args.out if args.out else "reports")
     kw = dict(n_jobs=args.jobs, progress=_progress(args), split=args.split)
@@ -630,7 +630,7 @@ def _stdout_gone() -> int:
 
 def main(argv=None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 verify failed, 2 bad input)."""
-    from qmsr_oracle._atomic import OutputError
+    from qmsr_oracle._util.atomic import OutputError
 
     try:
         args = build_parser().parse_args(argv)
@@ -658,7 +658,7 @@ def main(argv=None) -> int:
         print(f"qmsr-oracle: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        from qmsr_oracle._progress import interactive
+        from qmsr_oracle._util.progress import interactive
 
         # a bar may have left the cursor mid-line on a terminal
         print(("\n" if interactive() else "") + "qmsr-oracle: interrupted", file=sys.stderr)

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from qmsr_oracle import metrics
-from qmsr_oracle._ragged import ragged_rows
+from solvers.ragged import ragged_rows
 from qmsr_oracle.degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.spaces import Space
 from solvers.topk import separation_targets, solve_top_k_batch

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle._util.jsonutil import clean_json
 
 from qmsr_oracle._stats import load_stats
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
@@ -80,7 +80,7 @@ def _stats_iv(cache, split, progress):
 
 def _write(out_dir: pathlib.Path, stem: str, md: str, data: dict, png=None) -> dict:
     """Write the report's files (the folder is created only now, after every computation)."""
-    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._util.atomic import atomic_output
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out_dir / f"{stem}.md", "json": out_dir / f"{stem}.json"}

@@ -117,7 +117,7 @@ def _write_head(f, targets: Targets) -> None:
 
 def write_targets(targets: Targets, out) -> pathlib.Path:
     """Write ``targets`` to ``out``, replacing it atomically."""
-    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._util.atomic import atomic_output
 
     out = pathlib.Path(out)
     with atomic_output(out) as tmp:
@@ -139,7 +139,7 @@ class TargetsStream:
     that chunk's weights (row by row: the same values as from the whole
     array); :meth:`finish` writes the attributes and the per-sample datasets
     of the finished run. The caller opens and renames the file
-    (:func:`qmsr_oracle._atomic.atomic_output`).
+    (:func:`qmsr_oracle._util.atomic.atomic_output`).
     """
 
     def __init__(self, f, n_pairs: int, K: int):
@@ -151,8 +151,8 @@ class TargetsStream:
         self.score = f.create_dataset("pairs/score", shape=(n_pairs,), dtype=np.float64)
 
     def put(self, rows, weights, scores, runs=None) -> None:
-        """Pairs ``rows`` of the run get ``weights`` [len(rows), K] and ``scores`` (``runs``: :func:`~qmsr_oracle._h5rows.row_runs` of ``rows``)."""
-        from qmsr_oracle._h5rows import row_runs, write_rows
+        """Pairs ``rows`` of the run get ``weights`` [len(rows), K] and ``scores`` (``runs``: :func:`~qmsr_oracle._util.h5rows.row_runs` of ``rows``)."""
+        from qmsr_oracle._util.h5rows import row_runs, write_rows
 
         weights = np.ascontiguousarray(weights, dtype=np.float64)
         scores = np.ascontiguousarray(scores, dtype=np.float64)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import ndcg_score
 
-from qmsr_oracle._atomic import OutputError, atomic_output, check_out_dir, check_out_file
+from qmsr_oracle._util.atomic import OutputError, atomic_output, check_out_dir, check_out_file
 from qmsr_oracle.cli import build_parser, main
 from tests.cachegen import build_arrays, write_h5_cache
 
@@ -244,7 +244,7 @@ def test_ctrl_c_says_interrupted_on_its_own_line_and_exits_130(capsys, monkeypat
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cli, "cmd_solve", interrupted)
-    monkeypatch.setattr("qmsr_oracle._progress.interactive", lambda stream=None: True)
+    monkeypatch.setattr("qmsr_oracle._util.progress.interactive", lambda stream=None: True)
     code, out, err = _run(capsys, "solve", "--cache", str(small_cache[0]), "--space", "raw")
     assert code == 130 and out == ""
     assert err.splitlines() == ["partial", "qmsr-oracle: interrupted"]

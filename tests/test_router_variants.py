@@ -488,7 +488,7 @@ def test_by_category_split_against_a_direct_computation(cat, tmp_path, capsys):
 
 def test_evaluation_json_round_trip(cat):
     """`evaluate --json` rebuilds the evaluation it printed (the Table 2 report files are made that way)."""
-    from qmsr_oracle._jsonutil import clean_json
+    from qmsr_oracle._util.jsonutil import clean_json
     from qmsr_oracle.router.evaluate import RouterEvaluation, format_table
 
     _, disjoint, _, t_dis, _ = cat

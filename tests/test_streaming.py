@@ -29,8 +29,8 @@ import numpy as np
 import pytest
 
 import qmsr_oracle._surrogate_run as surrogate_run
-from qmsr_oracle._atomic import atomic_output
-from qmsr_oracle._h5rows import row_runs, write_rows
+from qmsr_oracle._util.atomic import atomic_output
+from qmsr_oracle._util.h5rows import row_runs, write_rows
 from qmsr_oracle._solve_chunks import resolve_source, solve_chunked, solve_streamed
 from qmsr_oracle._stats import reduce_cache, reduce_to_file, write_stats
 from qmsr_oracle.spaces import parse_space

@@ -175,7 +175,7 @@ def test_a_cell_does_not_depend_on_the_other_cells(tiny):
 
 
 def test_generate_writes_what_the_generator_yields(tmp_path, tiny, capsys, monkeypatch):
-    import qmsr_oracle._progress as progress_mod
+    import qmsr_oracle._util.progress as progress_mod
 
     monkeypatch.setattr(progress_mod, "interactive", lambda stream=None: True)  # a bar is drawn only on a terminal
     path = generate("tiny", seed=0, out=tmp_path / "tiny.h5", progress=True)

@@ -52,7 +52,7 @@ import time
 
 import numpy as np
 
-from qmsr_oracle._ragged import ragged_rows
+from solvers.ragged import ragged_rows
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space, space_intervals
 from qmsr_oracle.spaces import parse_space
 from solvers.intervals import STATUS_OPTIMAL, IntervalResult

@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle._util.jsonutil import clean_json
 
 __all__ = ["full_report", "FIG7_SAMPLES"]
 

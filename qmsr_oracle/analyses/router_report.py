@@ -261,7 +261,7 @@ def router_report(cache, out_dir, *, router, shared=None, analysis=None, split="
         data[key] = None if val is None or hasattr(val, "meta") else str(val)
     if command:
         data["command"] = command
-    from qmsr_oracle._jsonutil import clean_json
+    from qmsr_oracle._util.jsonutil import clean_json
 
     data = clean_json(data)
     fig = _figure(data, rho)

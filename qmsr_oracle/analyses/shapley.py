@@ -228,7 +228,7 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
         ``seconds`` counts this call only; ``counts`` holds the game's work
         during it and ``subsets_shared`` the subsets it already knew.
     """
-    from qmsr_oracle._progress import progress_bar
+    from qmsr_oracle._util.progress import progress_bar
 
     if method not in METHODS:
         raise ValueError(f"`--method`: unknown method `{method}`; choose one of {', '.join(METHODS)}")

@@ -15,7 +15,7 @@ import pathlib
 import h5py
 import numpy as np
 
-from qmsr_oracle._progress import progress_bar
+from qmsr_oracle._util.progress import progress_bar
 from qmsr_oracle.cache.errors import _READ_ERRORS, _invalid, _reading
 from qmsr_oracle.cache.rules import (
     _FEATURE_DTYPES, FORMAT, VERSION, _first_bad_iou, _first_bad_length, _first_bad_offset,

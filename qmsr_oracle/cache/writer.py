@@ -14,7 +14,7 @@ import pathlib
 import h5py
 import numpy as np
 
-from qmsr_oracle._atomic import commit, create_h5, temp_name
+from qmsr_oracle._util.atomic import commit, create_h5, temp_name
 from qmsr_oracle.cache.errors import _READ_ERRORS
 from qmsr_oracle.cache.rules import (
     _FEATURE_DTYPES, FORMAT, VERSION, _first_bad_iou, _first_bad_length, _first_bad_offset,

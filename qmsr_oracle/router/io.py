@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import pathlib
 
-from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle._util.jsonutil import clean_json
 from qmsr_oracle.router.model import Router, RouterConfig
 
 __all__ = ["save_router", "load_router", "WEIGHTS_NAME", "CONFIG_NAME", "ROUTER_FORMAT"]
@@ -22,7 +22,7 @@ ROUTER_FORMAT = "qmsr-router"
 
 
 def _atomic_write(path: pathlib.Path, write):
-    from qmsr_oracle._atomic import atomic_output
+    from qmsr_oracle._util.atomic import atomic_output
 
     with atomic_output(path) as tmp:
         write(str(tmp))

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from qmsr_oracle._progress import progress_bar
+from qmsr_oracle._util.progress import progress_bar
 from qmsr_oracle.router import losses as L
 from qmsr_oracle.router.data import batch, check_no_held_out, check_targets, fingerprint, held_out_samples, load_split
 from qmsr_oracle.router.model import Router, RouterConfig

@@ -304,7 +304,7 @@ def synth_stats(preset, *, seed: int = 0, split_mode: str = "random", splits=Non
     qmsr_oracle.Stats
         With ``cache_path=None``.
     """
-    from qmsr_oracle._progress import progress_bar
+    from qmsr_oracle._util.progress import progress_bar
     from qmsr_oracle._stats import Stats
 
     preset, seed, split_mode, splits, images_per_chunk = _iter_synth_chunks_iv(
@@ -367,7 +367,7 @@ def generate(preset, *, seed: int = 0, split_mode: str = "random", out, progress
         The written cache.
     """
     from qmsr_oracle.cache import CacheWriter
-    from qmsr_oracle._progress import progress_bar
+    from qmsr_oracle._util.progress import progress_bar
 
     preset, seed, split_mode, _, images_per_chunk = _iter_synth_chunks_iv(
         preset, seed, split_mode, None, images_per_chunk)

@@ -23,7 +23,7 @@ def data_home() -> pathlib.Path:
 
 def _check_home(home: pathlib.Path, path: pathlib.Path) -> None:
     """Refuse, before generating anything, a home the default data cannot be written to."""
-    from qmsr_oracle._atomic import OutputError, check_out_dir, check_out_file
+    from qmsr_oracle._util.atomic import OutputError, check_out_dir, check_out_file
 
     try:
         check_out_dir(home, what="`QMSR_ORACLE_HOME`")
@@ -43,7 +43,7 @@ def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.
     The one-line notice that the data is being generated is printed on
     stderr whatever ``progress`` says (it explains a long first run);
     ``progress`` only switches the bars. A home that cannot be written is
-    refused (:class:`~qmsr_oracle._atomic.OutputError`) before any work.
+    refused (:class:`~qmsr_oracle._util.atomic.OutputError`) before any work.
     """
     from qmsr_oracle import synth
 

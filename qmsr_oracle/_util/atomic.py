@@ -78,7 +78,7 @@ def check_out_file(out, *, what: str = "`--out`") -> pathlib.Path:
     ...     check_out_file(tmp)
     Traceback (most recent call last):
     ...
-    qmsr_oracle._atomic.OutputError: `--out` ... is a folder; give a file name
+    qmsr_oracle._util.atomic.OutputError: `--out` ... is a folder; give a file name
     """
     out = pathlib.Path(out)
     if out.is_dir():
