@@ -34,7 +34,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     import qmsr_oracle
     import solvers
-    from qmsr_oracle._stats import load_stats
+    from qmsr_oracle.stats import load_stats
     from qmsr_oracle.oracle import solve_space
     from qmsr_oracle.spaces import parse_space
 

@@ -24,7 +24,7 @@ import sys
 import time
 
 from benchmarks._common import machine
-from qmsr_oracle._stats import load_stats
+from qmsr_oracle.stats import load_stats
 from qmsr_oracle.analyses import SubsetGame, removal_curves
 
 RESULTS = pathlib.Path(__file__).parent / "results"

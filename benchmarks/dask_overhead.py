@@ -40,7 +40,7 @@ from benchmarks._common import load_average, machine, warm_file, write_results
 
 
 def _reduce(path, split, chunk_size, **kw):
-    from qmsr_oracle._stats import reduce_cache
+    from qmsr_oracle.stats import reduce_cache
 
     t0 = time.perf_counter()
     st = reduce_cache(path, split=split, chunk_size=chunk_size, **kw)
@@ -48,7 +48,8 @@ def _reduce(path, split, chunk_size, **kw):
 
 
 def _solve(stats_path, split, chunk_size, **kw):
-    from qmsr_oracle._solve_chunks import resolve_source, solve_chunked
+    from qmsr_oracle.stats import resolve_source
+    from qmsr_oracle._solve_chunks import solve_chunked
     from qmsr_oracle.spaces import parse_space
 
     t0 = time.perf_counter()
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
     from distributed import LocalCluster
 
     from qmsr_oracle.datasets import default_cache
-    from qmsr_oracle._stats import write_stats
+    from qmsr_oracle.stats import write_stats
 
     path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)
     load_start = load_average()

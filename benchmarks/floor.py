@@ -190,7 +190,7 @@ def same_targets(dirs) -> bool:
 
 def check_statistics(cache, stats_path, *, n_images, seed, first_gram, reference=None) -> dict:
     """The statistics file against an element-wise fixed-order recomputation on a seeded sample of images."""
-    from qmsr_oracle._stats import read_stats
+    from qmsr_oracle.stats import read_stats
     from qmsr_oracle.cache import open_cache
     from solvers.rowsum import row_dots
 

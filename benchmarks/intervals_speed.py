@@ -131,7 +131,7 @@ def main(argv=None) -> int:
     p.add_argument("--name", default="intervals_speed", help="results file stem under benchmarks/results/")
     args = p.parse_args(argv)
 
-    from qmsr_oracle._stats import load_stats
+    from qmsr_oracle.stats import load_stats
     from qmsr_oracle.degenerate import DEGENERATE_TOL
     from qmsr_oracle.oracle import _gather
     from qmsr_oracle.spaces import parse_space

@@ -33,7 +33,7 @@ import numpy as np
 from benchmarks._checks import AnswerMismatch, check_exact_answer
 from benchmarks._common import load_average, machine, peak_rss_gb, plain_paper_baseline, surrogate_defaults, write_results
 from qmsr_oracle.cache import open_cache
-from qmsr_oracle._stats import reduce_cache
+from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.oracle import solve_space, solve_spaces
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run, write_targets

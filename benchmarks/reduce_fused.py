@@ -3,7 +3,7 @@
 ``reduce_slab`` now converts each candidate's K+1 stored rows to float64
 once and forms its Gram and text dots from that buffer in one compiled pass
 (``solvers.fused_gram``); the baseline is the batched-BLAS path
-(``qmsr_oracle._stats._reduce_slab_blas``: a float64 slab, numpy's stacked
+(``qmsr_oracle.stats._reduce._reduce_slab_blas``: a float64 slab, numpy's stacked
 ``matmul``, then one product per image with its texts). Both run the same
 pipeline (``reduce_cache``, one process, one job) after a warm-up read of
 the file and a warm-up reduction of its first images (numba's cached code
@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-import qmsr_oracle._stats as stats_mod
+import qmsr_oracle.stats._reduce as stats_mod
 from benchmarks._common import load_average, machine, warm_file, write_results
 from qmsr_oracle.datasets import default_cache
 

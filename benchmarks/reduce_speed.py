@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 from benchmarks._common import load_average, machine, warm_file
-import qmsr_oracle._stats as stats_mod
+import qmsr_oracle.stats._reduce as stats_mod
 from qmsr_oracle.datasets import default_cache
 from solvers.exact_dots import upper_gram
 from solvers.rowsum import row_dots

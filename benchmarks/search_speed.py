@@ -60,7 +60,7 @@ print(t1 - t0, t2 - t1)
 def capture(stats_path, split):
     """The oracle's search batches of both spaces: [(space, lo, hi, gain, offsets), ...]."""
     import qmsr_oracle.oracle as oracle
-    from qmsr_oracle._stats import load_stats
+    from qmsr_oracle.stats import load_stats
     from qmsr_oracle.spaces import parse_space
 
     stats = load_stats(stats_path)

@@ -70,7 +70,7 @@ def _stats(source):
 
             _LOADED[source] = synth_stats(source.partition(":")[2], seed=0)
         else:
-            from qmsr_oracle._stats import load_stats
+            from qmsr_oracle.stats import load_stats
 
             _LOADED[source] = load_stats(source)
     return _LOADED[source]

@@ -36,7 +36,7 @@ from benchmarks._checks import AnswerMismatch, check_surrogate_below_bound
 from benchmarks._common import (load_average, machine, peak_rss_gb, reset_peak_rss, surrogate_defaults,
                                 write_results)
 from benchmarks.oracle_speed import _baseline, scored_rows
-from qmsr_oracle._stats import load_stats
+from qmsr_oracle.stats import load_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
 

@@ -46,7 +46,7 @@ import numpy as np
 
 from benchmarks._common import machine, peak_rss_gb
 from benchmarks.oracle_speed import _baseline
-from qmsr_oracle._stats import load_stats
+from qmsr_oracle.stats import load_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
 from solvers.surrogate import SurrogateOptions

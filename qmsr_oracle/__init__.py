@@ -9,7 +9,7 @@ import importlib
 
 _EXPORTS = {
     "qmsr_oracle.cache": ("CacheError", "CacheReader", "CacheWriter", "open_cache", "write_cache"),
-    "qmsr_oracle._stats": ("Stats", "load_stats", "read_stats", "reduce_cache", "write_stats"),
+    "qmsr_oracle.stats": ("Stats", "load_stats", "read_stats", "reduce_cache", "write_stats"),
     "qmsr_oracle.oracle": ("OracleRun", "solve_space", "solve_spaces"),
     "qmsr_oracle.spaces": ("SPACES", "Space", "parse_space"),
     "qmsr_oracle.targets": ("Targets", "distillation_targets", "read_targets", "write_targets"),

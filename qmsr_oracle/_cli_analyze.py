@@ -40,7 +40,7 @@ def _load(args, split=None, *, journal=None, name=None, **options):
     analysis records in it), and a cache that has to be reduced (no valid statistics file
     beside it) is reduced as the journal's first step, so ``--resume`` does not reduce again.
     """
-    from qmsr_oracle._stats import load_stats
+    from qmsr_oracle.stats import load_stats
     from qmsr_oracle.cli import _progress, _resolve_input
 
     src = _resolve_input(args)
@@ -78,7 +78,7 @@ def _open_journal(journal, args, name: str, src, **options):
     if journal is None:
         return None
     from qmsr_oracle._chunks import current
-    from qmsr_oracle._stats import cache_identity
+    from qmsr_oracle.stats import cache_identity
 
     journal.path.parent.mkdir(parents=True, exist_ok=True)
     return journal.open({"command": f"analyze {name}", "input": str(pathlib.Path(src).resolve()),
@@ -277,7 +277,7 @@ def cmd_transfer(args) -> int:
 
 def cmd_report_all(args, src, out_dir) -> int:
     """``report all``: the self-contained HTML page (called by ``cli.cmd_report``)."""
-    from qmsr_oracle._stats import load_stats
+    from qmsr_oracle.stats import load_stats
     from qmsr_oracle.analyses.report import full_report
 
     if args.solvers is not None:

@@ -4,7 +4,7 @@ A run writing ``OUT`` (a file or a report folder) keeps ``OUT.journal/``
 while it runs:
 
 * ``manifest.json``: what the run is (command, the input's path and
-  identity, :func:`qmsr_oracle._stats.cache_identity`, the options that
+  identity, :func:`qmsr_oracle.stats.cache_identity`, the options that
   change its numbers, and the chunk plan);
 * ``chunk-NNNNNN.npz``: the result of task N (its arrays, and its other
   values as JSON; no pickle: ``np.load(allow_pickle=False)`` reads it back),

@@ -30,16 +30,13 @@ per-sample values: the same bits, in memory bounded by the chunk (issue
 
 from __future__ import annotations
 
-import os
-import pathlib
 import time
 
 import numpy as np
 
 from solvers.ragged import ragged_rows
-from qmsr_oracle.cache import CacheError
 
-__all__ = ["solve_task", "solve_chunked", "solve_streamed", "solve_in_memory", "resolve_source", "Source"]
+__all__ = ["solve_task", "solve_chunked", "solve_streamed", "solve_in_memory"]
 
 _PAIR = ("weights", "scores")
 _SAMPLE = ("bound", "margin", "degenerate", "certified")
@@ -47,45 +44,6 @@ _SAMPLE = ("bound", "margin", "degenerate", "certified")
 
 # ----------------------------------------------------------------------------
 # workers
-
-
-def _read_source(source, rows, timings):
-    """``(G [pairs, K+1, K+1], a, iou, offsets)`` of the samples ``rows`` of ``source`` (seconds into ``timings``)."""
-    kind, what = source
-    if kind == "arrays":
-        return what["G"], what["a"], what["iou"], what["offsets"]
-    from qmsr_oracle import _stats
-
-    t0 = time.perf_counter()
-    if kind == "stats-file":  # statistics the parent read from this file: the chunk's rows of it, if unchanged
-        st = os.stat(what["path"])
-        if (st.st_size, st.st_mtime_ns) != (what["size"], what["mtime_ns"]):
-            raise CacheError("changed since this run read it (size or modification time); rerun the command",
-                             path=what["path"])
-        # read_rows takes sorted distinct rows: read those, then give the chunk's order (repeats included)
-        rows, back = np.unique(np.asarray(what["rows"], dtype=np.int64), return_inverse=True)
-        G, a, iou, offsets = _stats.read_rows(what["path"], rows)
-        if not np.array_equal(back.ravel(), np.arange(rows.size)):  # out of order, or repeated
-            pairs, offsets = ragged_rows(offsets, back.ravel())
-            G, a, iou = G[pairs], a[pairs], iou[pairs]
-        timings["read"] = time.perf_counter() - t0
-        return G, a, iou, offsets
-    if kind == "stats":
-        out = _stats.read_rows(what, rows)
-        timings["read"] = time.perf_counter() - t0
-        return out
-    from qmsr_oracle.cache import open_cache
-
-    with open_cache(what) as cache:
-        sub = _stats._subset(cache.candidate_offsets, cache.sample_image, cache.iou_offsets, rows)
-        gram, a, t_read, t_reduce = _stats._reduce_part(cache, sub.images, rows)
-        timings["read"] = t_read
-        timings["reduce"] = t_reduce
-        pair_rows = sub.pair_rows
-        offsets = sub.iou_offsets
-        counts = np.diff(offsets)
-        cand = np.repeat(sub.cand_offsets[sub.sample_image] - offsets[:-1], counts) + np.arange(offsets[-1])
-        return gram[cand], a, cache.iou[pair_rows], offsets
 
 
 def solve_task(task: dict) -> dict:
@@ -98,10 +56,11 @@ def solve_task(task: dict) -> dict:
     timings.
     """
     from qmsr_oracle.oracle import solve_arrays
+    from qmsr_oracle.stats import read_source  # h5py: loaded by the workers that read, not by `--help`
 
     t0 = time.perf_counter()
     timings: dict = {}
-    G, a, iou, offsets = _read_source(task["source"], task["rows"], timings)
+    G, a, iou, offsets = read_source(task["source"], task["rows"], timings)
     out = {"timings": timings, "n_spaces": len(task["spaces"])}
     checked, plain = False, G.dtype == np.float64 and a.dtype == np.float64
     for j, space in enumerate(task["spaces"]):
@@ -414,7 +373,7 @@ def _file_rows(stats, rows):
     b = stats.backing
     if b is None:
         return None
-    from qmsr_oracle._stats import held_rows
+    from qmsr_oracle.stats import held_rows
 
     file_rows = held_rows(b["sample_index"], b["n_samples"], stats.cache_samples(rows))
     return None if np.any(file_rows < 0) else file_rows
@@ -452,71 +411,3 @@ def solve_in_memory(stats, rows, spaces, *, solver, split, k=10, jobs=None, prog
                          cache_rows=stats.cache_samples(rows), k=k, rng=rng, chunk_size=chunk_size, jobs=jobs,
                          progress=progress, task_arrays=task_arrays, journal=part,
                          manifest={"samples": [int(rows.size), int(rows.sum()) if rows.size else 0]}, **options)
-
-
-# ----------------------------------------------------------------------------
-# where a command's samples are read from
-
-
-class Source:
-    """What a ``solve`` reads: ``kind`` ("stats" or "cache"), ``path``, the split's ``rows`` and the index."""
-
-    def __init__(self, kind, path, rows, experts, iou, iou_offsets, cache_rows, cache_path, identity):
-        self.kind, self.path, self.rows, self.experts = kind, pathlib.Path(path), rows, tuple(experts)
-        self.iou, self.iou_offsets, self.cache_rows = iou, iou_offsets, cache_rows
-        self.cache_path, self.identity = cache_path, identity
-
-    @property
-    def task_source(self):
-        return (self.kind, str(self.path.resolve()))  # absolute: a Dask worker may run in another folder
-
-    def manifest(self) -> dict:
-        return {"input": str(self.path.resolve()), "input_kind": self.kind, "input_identity": self.identity}
-
-
-def resolve_source(src, split: str, *, progress=False) -> Source:
-    """The file ``solve`` reads ``split`` from: a statistics file, the valid ``X.stats.h5`` beside a cache, or the cache.
-
-    The same choices as :func:`qmsr_oracle._stats.load_stats` (a stale
-    statistics file beside the cache is rebuilt first, with its notice).
-    """
-    from qmsr_oracle import _stats
-    from qmsr_oracle.cache import open_cache
-
-    src = pathlib.Path(src)
-    path = None
-    if _stats.file_format(src) == _stats.STATS_FORMAT:
-        _stats._refuse_stale(src)
-        path, cache_path = src, None
-    else:
-        sib = _stats.sibling_stats(src)
-        if sib.is_file():
-            scope = _stats._scope_of(sib) or "all"
-            if scope == "all" or scope == split:
-                if _stats.stale_reason(sib, src) is not None:
-                    _stats.load_stats(src, split=split, progress=progress)  # rebuilds it, with its notice
-                if _stats.stale_reason(sib, src) is None:
-                    path, cache_path = sib, src.resolve()
-    if path is not None:
-        head = _stats._header(path)
-        if not (head["split"] == "all" or head["split"] == split):
-            raise _stats._ScopeError(_stats._scope_refusal(head["split"], split, f"statistics file {path}"))
-        st = _stats.read_rows(path, None, index_only=True)
-        splits = st["split"]
-        rows = np.arange(splits.size, dtype=np.int64) if split == "all" else np.flatnonzero(splits == split)
-        rows = rows.astype(np.int64)
-        cache_rows = rows.copy() if st["sample_index"] is None else st["sample_index"][rows]
-        if cache_path is None:
-            cache_path = pathlib.Path(head["cache"]) if head["cache"] else None
-        return Source("stats", path, rows, st["experts"], st["iou"], st["iou_offsets"], cache_rows, cache_path,
-                      _stats.cache_identity(path))
-    with open_cache(src) as cache:
-        rows = (np.arange(cache.n_samples) if split == "all" else np.flatnonzero(cache.split == split)).astype(np.int64)
-        if split == "all":
-            # every text row must be valid, also those no sample uses (the format's rule, as reduce_cache checks);
-            # the workers read only their samples' rows
-            unused = np.setdiff1d(np.arange(cache.n_queries), cache.sample_query)
-            for r in range(0, unused.size, 4096):
-                cache.read_text(unused[r:r + 4096])
-        return Source("cache", src.resolve(), rows, cache.experts, cache.iou.copy(), cache.iou_offsets.copy(),
-                      rows.copy(), src.resolve(), _stats.cache_identity(src))

@@ -203,7 +203,8 @@ def _solve_outs(out, names, *inputs) -> list:
 
 
 def cmd_solve(args) -> int:
-    from qmsr_oracle._solve_chunks import resolve_source, solve_streamed
+    from qmsr_oracle.stats import resolve_source
+    from qmsr_oracle._solve_chunks import solve_streamed
     from qmsr_oracle.oracle import SEPARATION_TOL
     from qmsr_oracle.spaces import parse_space
 
@@ -278,7 +279,7 @@ def cmd_solve(args) -> int:
 
 
 def cmd_reduce(args) -> int:
-    from qmsr_oracle._stats import reduce_to_file
+    from qmsr_oracle.stats import reduce_to_file
 
     out = _check_out(args.out, args.cache)
     journal = _journal(args, out)
@@ -429,7 +430,7 @@ def _same_file(a, b) -> bool:
 
 
 def cmd_verify(args) -> int:
-    from qmsr_oracle._stats import STATS_FORMAT, file_format
+    from qmsr_oracle.stats import STATS_FORMAT, file_format
     from qmsr_oracle.verify import verify_targets
 
     if file_format(args.cache) == STATS_FORMAT:

@@ -59,7 +59,7 @@ def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.
         synth.generate(DEFAULT_PRESET, seed=DEFAULT_SEED, out=path, progress=progress)
     if not statistics:
         return path
-    from qmsr_oracle._stats import reduce_to_file, stale_reason
+    from qmsr_oracle.stats import reduce_to_file, stale_reason
 
     # statistics made from another version of the cache (or recording none) are rebuilt
     reason = stale_reason(stats_path, path) if stats_path.exists() else None

@@ -20,7 +20,7 @@ import numpy as np
 
 from qmsr_oracle._util.jsonutil import clean_json
 
-from qmsr_oracle._stats import load_stats
+from qmsr_oracle.stats import load_stats
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
 from qmsr_oracle.spaces import parse_space
 

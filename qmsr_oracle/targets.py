@@ -223,7 +223,7 @@ def distillation_targets(cache, *, space, solver="exact", experts=None, split="t
     Targets
         The same fields as a targets file written by ``qmsr-oracle solve --out``.
     """
-    from qmsr_oracle._stats import Stats, load_stats
+    from qmsr_oracle.stats import Stats, load_stats
     from qmsr_oracle.oracle import solve_space
     from qmsr_oracle.spaces import parse_space
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from qmsr_oracle import metrics
-from qmsr_oracle._stats import ragged_rows
+from solvers.ragged import ragged_rows
 from qmsr_oracle.cache import open_cache
 from qmsr_oracle.targets import read_targets
 from solvers.rowsum import row_dots

@@ -1,6 +1,6 @@
 """Rows of ragged groups: the index arithmetic of every offsets array (numpy only).
 
-Kept apart from :mod:`qmsr_oracle._stats` (which needs h5py) so that the
+Kept apart from :mod:`qmsr_oracle.stats` (which needs h5py) so that the
 oracle, and the command line's start-up, import nothing heavier than numpy.
 """
 

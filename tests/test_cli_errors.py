@@ -21,7 +21,7 @@ import sys
 import numpy as np
 import pytest
 
-from qmsr_oracle._stats import reduce_cache, write_stats
+from qmsr_oracle.stats import reduce_cache, write_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run, write_targets

@@ -24,7 +24,7 @@ import pytest
 from scipy.optimize import nnls
 
 from qmsr_oracle import metrics
-from qmsr_oracle._stats import reduce_cache
+from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.cli import main
 from qmsr_oracle.oracle import CERTIFY_TOL, DEGENERATE_TOL, SEPARATION_TOL, solve_space
 from qmsr_oracle.spaces import parse_space

@@ -17,7 +17,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from qmsr_oracle._stats import read_slab, reduce_cache, reduce_images, reduce_slab
+from qmsr_oracle.stats import read_slab, reduce_cache, reduce_images, reduce_slab
 from qmsr_oracle.cache import open_cache
 from solvers.exact_dots import (certify_vectors, dtype_granule, exact_dots, exact_gram, granule, upper_gram)
 from solvers.rowsum import row_dots
@@ -256,7 +256,7 @@ def test_floor_check_passes_on_the_statistics_and_fails_on_a_flipped_bit(tmp_pat
     import h5py
 
     from benchmarks.floor import AnswerMismatch, check_statistics, floor
-    from qmsr_oracle._stats import write_stats
+    from qmsr_oracle.stats import write_stats
 
     path = _hostile_cache(tmp_path, "float16", 1.0)
     stats = write_stats(reduce_cache(path), tmp_path / "s.stats.h5")

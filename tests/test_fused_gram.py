@@ -14,7 +14,8 @@ import re
 import numpy as np
 import pytest
 
-from qmsr_oracle._stats import _reduce_slab_blas, read_slab, reduce_cache, reduce_slab
+from qmsr_oracle.stats._reduce import _reduce_slab_blas
+from qmsr_oracle.stats import read_slab, reduce_cache, reduce_slab
 from qmsr_oracle.cache import open_cache
 from solvers.fused_gram import fused_gram_dots, pair_rows
 from solvers.rowsum import row_dots
@@ -29,7 +30,7 @@ def _bits(x) -> bytes:
 @pytest.fixture(autouse=True)
 def _compiled_always(monkeypatch):
     """Small caches take the compiled pass too (``reduce_cache`` uses it from COMPILED_MIN_CANDIDATES on)."""
-    import qmsr_oracle._stats as stats_mod
+    import qmsr_oracle.stats._reduce as stats_mod
 
     monkeypatch.setattr(stats_mod, "COMPILED_MIN_CANDIDATES", 0)
 
@@ -141,7 +142,7 @@ def test_negative_zero_dots_keep_their_sign(tmp_path):
 
 
 def test_the_threshold_picks_the_path_and_not_the_numbers(tmp_path, monkeypatch):
-    import qmsr_oracle._stats as stats_mod
+    import qmsr_oracle.stats._reduce as stats_mod
 
     path = _hostile_cache(tmp_path, "float16", 1.0, zeros=True, name="thr")
     calls = []

@@ -121,7 +121,8 @@ def test_sigkill_then_resume_equals_uninterrupted(cache, tmp_path, capsys, what,
 
 def _reduce_tasks(monkeypatch):
     """The reduce chunks this process runs from now on (the cache has no statistics file beside it)."""
-    from qmsr_oracle import _chunks, _stats
+    from qmsr_oracle import _chunks
+    import qmsr_oracle.stats._reduce as _stats
 
     ran = []
     real = _chunks.run_pinned

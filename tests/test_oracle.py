@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from qmsr_oracle import metrics
-from qmsr_oracle._stats import reduce_cache
+from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import distillation_targets, read_targets, targets_of_run, write_targets

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import qmsr_oracle._surrogate_run as surrogate_run
-from qmsr_oracle._stats import reduce_cache, write_stats
+from qmsr_oracle.stats import reduce_cache, write_stats
 from qmsr_oracle.cli import main
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space

@@ -9,7 +9,7 @@ import pytest
 
 import h5py
 
-from qmsr_oracle._stats import reduce_cache
+from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.reports import baselines_report, coverage_report, gain_coverage
 from qmsr_oracle.spaces import parse_space

@@ -20,8 +20,9 @@ import h5py
 import numpy as np
 import pytest
 
-import qmsr_oracle._stats as stats_mod
-from qmsr_oracle._stats import (
+import qmsr_oracle.stats as stats_mod
+import qmsr_oracle.stats._load as stats_load
+from qmsr_oracle.stats import (
     cache_identity, load_stats, read_stats, reduce_cache, sibling_stats, stale_reason, write_stats,
 )
 from qmsr_oracle.cache.reader import CacheReader
@@ -262,7 +263,7 @@ def test_matching_sibling_is_read_instead_of_reducing(cache, monkeypatch, capsys
     def no_reduce(*a, **k):
         raise AssertionError("reduced although a matching statistics file lies beside the cache")
 
-    monkeypatch.setattr(stats_mod, "reduce_cache", no_reduce)
+    monkeypatch.setattr(stats_load, "reduce_cache", no_reduce)
     count = _Counting(monkeypatch)
     code, out, err = _run(capsys, "solve", "--cache", path, "--space", "unrestricted", "--json", "--quiet")
     assert code == 0 and err == "" and count.rows("candidates").size == 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qmsr_oracle._stats import load_stats, read_stats, reduce_cache, write_stats
+from qmsr_oracle.stats import load_stats, read_stats, reduce_cache, write_stats
 from solvers.projections import project_capped_simplex
 from tests.cachegen import build_arrays, write_h5_cache
 

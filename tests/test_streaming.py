@@ -31,8 +31,9 @@ import pytest
 import qmsr_oracle._surrogate_run as surrogate_run
 from qmsr_oracle._util.atomic import atomic_output
 from qmsr_oracle._util.h5rows import row_runs, write_rows
-from qmsr_oracle._solve_chunks import resolve_source, solve_chunked, solve_streamed
-from qmsr_oracle._stats import reduce_cache, reduce_to_file, write_stats
+from qmsr_oracle.stats import resolve_source
+from qmsr_oracle._solve_chunks import solve_chunked, solve_streamed
+from qmsr_oracle.stats import reduce_cache, reduce_to_file, write_stats
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run, write_targets
 from tests.cachegen import build_arrays, write_h5_cache
@@ -128,7 +129,7 @@ def test_reduce_killed_then_resumed_is_bitwise_and_leaves_nothing_beside_the_out
 
 def test_reduce_failure_mid_stream_leaves_no_output(cache, tmp_path, monkeypatch):
     """A chunk that fails after others were written: nothing at the output path, no temporary file."""
-    from qmsr_oracle import _stats
+    import qmsr_oracle.stats._reduce as _stats
 
     real = _stats._reduce_task
     calls = []
@@ -321,7 +322,7 @@ def test_cache_identity_hashed_by_slabs_keeps_the_digest(cache, monkeypatch):
     import functools
     import hashlib
 
-    from qmsr_oracle import _stats
+    import qmsr_oracle.stats._identity as _stats
 
     def whole(path):  # the digest as computed before: whole datasets, their bytes concatenated
         h = hashlib.sha256()

@@ -23,7 +23,7 @@ import pytest
 from scipy.optimize import nnls
 
 from qmsr_oracle import metrics
-from qmsr_oracle._stats import reduce_cache
+from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.oracle import CERTIFY_TOL, solve_space
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import read_targets, targets_of_run, write_targets

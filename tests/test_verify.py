@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from qmsr_oracle._stats import reduce_cache
+from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.cli import main
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space

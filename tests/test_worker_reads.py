@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from qmsr_oracle import _chunks
-from qmsr_oracle._stats import read_stats, reduce_cache, write_stats
+from qmsr_oracle.stats import read_stats, reduce_cache, write_stats
 from qmsr_oracle.cache import CacheError
 from qmsr_oracle.oracle import solve_spaces
 from qmsr_oracle.spaces import parse_space

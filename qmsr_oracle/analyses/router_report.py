@@ -104,7 +104,7 @@ def router_report_data(cache, router, *, shared=None, analysis=None, split="test
         ``shared`` and ``analysis`` may be None (stated under ``missing``).
     """
     from qmsr_oracle import metrics
-    from qmsr_oracle._stats import STATS_FORMAT, file_format, load_stats
+    from qmsr_oracle.stats import STATS_FORMAT, file_format, load_stats
     from qmsr_oracle.analyses.transfer import transfer_of_router
     from qmsr_oracle.router.data import load_split
     from qmsr_oracle.router.evaluate import _category_parts, evaluate_router

@@ -176,7 +176,7 @@ def router_split(router, cache, split, *, cache_path=None, progress=False):
     are read from the feature cache (``cache_path``, or ``cache`` itself when it is one). Refuses,
     in one line, a cache lacking the router's experts, an empty split, or another D.
     """
-    from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format, load_stats
+    from qmsr_oracle.stats import STATS_FORMAT, Stats, file_format, load_stats
     from qmsr_oracle.router.data import load_split
 
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)

@@ -7,7 +7,7 @@ for hard routing (Eq. 7; the straight-through vector of Eq. 12 in training)
 or :math:`p^\\tau_c` for the soft branch (Eq. 13). With
 :math:`\\lambda_c = (1 - \\rho_c, \\rho_c m_c)`, the Gram :math:`G_c` of the
 candidate's K+1 unit features and their dots :math:`a_c` with the unit text
-(:mod:`qmsr_oracle._stats`),
+(:mod:`qmsr_oracle.stats`),
 
 .. math::
 

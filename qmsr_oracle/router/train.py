@@ -328,13 +328,13 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
     TrainResult
     """
     from qmsr_oracle import load_stats, read_targets
-    from qmsr_oracle._stats import Stats
+    from qmsr_oracle.stats import Stats
     from qmsr_oracle.targets import Targets
 
     cfg = config or TrainConfig()
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
     if cache_path is None and not isinstance(cache, Stats):
-        from qmsr_oracle._stats import STATS_FORMAT, file_format
+        from qmsr_oracle.stats import STATS_FORMAT, file_format
         if file_format(cache) != STATS_FORMAT:
             cache_path = pathlib.Path(cache)
     tg = targets if isinstance(targets, Targets) else read_targets(targets)
