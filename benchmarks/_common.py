@@ -122,7 +122,7 @@ def plain_paper_baseline(raw, experts, text, iou, *, steps=None, lr=None, gamma=
     betas = d["betas"] if betas is None else betas
     eps = d["eps"] if eps is None else eps
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the surrogate runs on CPU (`qmsr_oracle._surrogate_run`)
+    torch.set_num_threads(1)  # as the surrogate runs on CPU (`qmsr_oracle.oracle._surrogate`)
     try:
         return _plain_loop(raw, experts, text, iou, steps, lr, gamma, k, truncate, betas, eps)
     finally:

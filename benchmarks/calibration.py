@@ -46,6 +46,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from qmsr_oracle import load_stats, parse_space, solve_space, synth  # noqa: E402
+from qmsr_oracle.execution import Execution  # noqa: E402
 
 METRICS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
 HEADER = ("N@5", "N@10", "Top1", "R@1", "R@3")
@@ -70,7 +71,7 @@ def oracle_rows(stats, split, n_jobs):
     out = []
     for name in ("single", "unrestricted"):
         t0 = time.perf_counter()
-        run = solve_space(stats, parse_space(name, stats.experts), solver="exact", split=split, n_jobs=n_jobs)
+        run = solve_space(stats, parse_space(name, stats.experts), solver="exact", split=split, execution=Execution(jobs=n_jobs))
         out.append((name, run.mean_bound, run.summary.metrics["ndcg@10"], time.perf_counter() - t0, run.status))
     return out
 

@@ -39,24 +39,24 @@ import numpy as np
 from benchmarks._common import load_average, machine, warm_file, write_results
 
 
-def _reduce(path, split, chunk_size, **kw):
+def _reduce(path, split, execution):
     from qmsr_oracle.stats import reduce_cache
 
     t0 = time.perf_counter()
-    st = reduce_cache(path, split=split, chunk_size=chunk_size, **kw)
+    st = reduce_cache(path, split=split, execution=execution)
     return time.perf_counter() - t0, st
 
 
-def _solve(stats_path, split, chunk_size, **kw):
+def _solve(stats_path, split, execution):
     from qmsr_oracle.stats import resolve_source
-    from qmsr_oracle._solve_chunks import solve_chunked
+    from qmsr_oracle.oracle._chunked import solve_chunked
     from qmsr_oracle.spaces import parse_space
 
     t0 = time.perf_counter()
     src = resolve_source(stats_path, split)
     space = parse_space("single", src.experts)
     run = solve_chunked(src.task_source, src.rows, space, solver="exact", split=split, iou=src.iou,
-                        iou_offsets=src.iou_offsets, cache_rows=src.cache_rows, chunk_size=chunk_size, **kw)
+                        iou_offsets=src.iou_offsets, cache_rows=src.cache_rows, execution=execution)
     return time.perf_counter() - t0, run
 
 
@@ -85,8 +85,12 @@ def main(argv=None) -> int:
     path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)
     load_start = load_average()
     warm_file(path)  # warm-up: the file in the page cache for every backend
-    backends = {"in-process": dict(n_jobs=1), "loky": dict(n_jobs=args.jobs, backend="loky"),
-                "dask LocalCluster": dict(n_jobs=args.jobs, backend="dask")}
+    from qmsr_oracle.execution import Execution
+
+    c = args.chunk_size
+    backends = {"in-process": Execution(jobs=1, chunk_size=c),
+                "loky": Execution(jobs=args.jobs, chunk_size=c, backend="loky"),
+                "dask LocalCluster": Execution(jobs=args.jobs, chunk_size=c, backend="dask")}
     rows = {}
     with tempfile.TemporaryDirectory(prefix="qmsr-dask-overhead-") as tmp:
         t0 = time.perf_counter()
@@ -94,11 +98,12 @@ def main(argv=None) -> int:
                                silence_logs=logging.CRITICAL, host="127.0.0.1")
         cluster_start = time.perf_counter() - t0
         try:
-            backends["dask existing"] = dict(n_jobs=args.jobs, backend="dask", scheduler=cluster.scheduler_address)
+            backends["dask existing"] = Execution(jobs=args.jobs, chunk_size=c, backend="dask",
+                                                  scheduler=cluster.scheduler_address)
             # reduce
             ref = None
-            for name, kw in backends.items():
-                seconds, st = _reduce(path, args.split, args.chunk_size, **kw)
+            for name, ex in backends.items():
+                seconds, st = _reduce(path, args.split, ex)
                 if ref is None:
                     ref = st
                     stats_path = write_stats(st, pathlib.Path(tmp) / "stats.h5")
@@ -108,9 +113,8 @@ def main(argv=None) -> int:
                 print(f"reduce {name}: {seconds:.2f} s", file=sys.stderr, flush=True)
             # exact solve (single) from the statistics file
             ref_run = None
-            for name, kw in backends.items():
-                kw = {("jobs" if k == "n_jobs" else k): v for k, v in kw.items()}
-                seconds, run = _solve(stats_path, args.split, args.chunk_size, **kw)
+            for name, ex in backends.items():
+                seconds, run = _solve(stats_path, args.split, ex)
                 if ref_run is None:
                     ref_run = run
                 elif not _same_run(ref_run, run):

@@ -132,8 +132,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from qmsr_oracle.stats import load_stats
-    from qmsr_oracle.degenerate import DEGENERATE_TOL
-    from qmsr_oracle.oracle import _gather
+    from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL
+    from qmsr_oracle.oracle._api import _gather
     from qmsr_oracle.spaces import parse_space
     import solvers.intervals as iv
 

@@ -33,6 +33,7 @@ import numpy as np
 from benchmarks._checks import AnswerMismatch, check_exact_answer
 from benchmarks._common import load_average, machine, peak_rss_gb, plain_paper_baseline, surrogate_defaults, write_results
 from qmsr_oracle.cache import open_cache
+from qmsr_oracle.execution import Execution
 from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.oracle import solve_space, solve_spaces
 from qmsr_oracle.spaces import parse_space
@@ -92,7 +93,7 @@ def main(argv=None):
     # both spaces as `solve --space single,unrestricted` runs them: one gather, the Gram checks once
     t0 = time.perf_counter()
     both = solve_spaces(stats, [parse_space(sp, stats.experts) for sp in ("single", "unrestricted")],
-                        split=args.split, n_jobs=args.jobs)
+                        split=args.split, execution=Execution(jobs=args.jobs))
     t_both = time.perf_counter() - t0
     for sp, run in zip(("single", "unrestricted"), both):
         t_solve = sum(v for key, v in run.timings.items())  # its share of t_both

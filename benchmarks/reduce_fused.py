@@ -30,7 +30,7 @@ from qmsr_oracle.datasets import default_cache
 
 def _timed(path):
     t0 = time.perf_counter()
-    s = stats_mod.reduce_cache(path, n_jobs=1)
+    s = stats_mod.reduce_cache(path)
     return time.perf_counter() - t0, s
 
 

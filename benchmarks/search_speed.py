@@ -3,7 +3,7 @@
 On a statistics file (``reduce``'s output) the exact solver's searches are
 captured as the oracle makes them (``solve_space`` of both spaces with
 ``solve_top_k_batch`` wrapped: the score intervals of
-:func:`qmsr_oracle.oracle.space_intervals`, inner intervals of degenerate
+:func:`qmsr_oracle.oracle._exact.space_intervals`, inner intervals of degenerate
 rows, normalised gains), then each batch is searched by the Python code
 (``_compiled=False``, the reference) and by the compiled code
 (``_compiled=True``), interleaved ``--repeat`` times after a warm-up, the
@@ -59,7 +59,7 @@ print(t1 - t0, t2 - t1)
 
 def capture(stats_path, split):
     """The oracle's search batches of both spaces: [(space, lo, hi, gain, offsets), ...]."""
-    import qmsr_oracle.oracle as oracle
+    import qmsr_oracle.oracle._exact as oracle
     from qmsr_oracle.stats import load_stats
     from qmsr_oracle.spaces import parse_space
 

@@ -68,7 +68,7 @@ def _journal(args, name: str):
         if getattr(args, "resume", False):
             raise UserError("`--resume` needs `--out`: the journal of a run is kept beside its output")
         return None
-    from qmsr_oracle._journal import Journal
+    from qmsr_oracle.execution.journal import Journal
 
     return Journal(out / name, resume=getattr(args, "resume", False), command="qmsr-oracle")
 
@@ -77,20 +77,20 @@ def _open_journal(journal, args, name: str, src, **options):
     """Record (or, with ``--resume``, check) what this analysis is: input, its identity and the options."""
     if journal is None:
         return None
-    from qmsr_oracle._chunks import current
+    from qmsr_oracle.execution import current
     from qmsr_oracle.stats import cache_identity
 
     journal.path.parent.mkdir(parents=True, exist_ok=True)
     return journal.open({"command": f"analyze {name}", "input": str(pathlib.Path(src).resolve()),
                          "input_identity": cache_identity(src), "split": args.split,
-                         "seed": getattr(args, "seed", None), "chunk_size": current()["chunk_size"], **options})
+                         "seed": getattr(args, "seed", None), "chunk_size": current().chunk_size, **options})
 
 
 def _journalled(journal):
     """The chunk settings of an analysis: its solves are the steps of ``journal``."""
-    from qmsr_oracle._chunks import settings
+    from qmsr_oracle.execution import using
 
-    return settings(journal=journal)
+    return using(journal=journal)
 
 
 def _emit(args, name: str, data: dict, md: str, journal=None) -> None:
@@ -144,7 +144,7 @@ def cmd_removal(args) -> int:
     t0 = time.perf_counter()
     with _journalled(journal):
         curves = expert_removal(stats, solver=args.solver, split=args.split, experts=args.experts,
-                                reuse=not args.no_reuse, n_jobs=args.jobs, rng=args.seed, progress=_bars(args))
+                                reuse=not args.no_reuse, rng=args.seed, progress=_bars(args))
     data = curves["unrestricted"].as_dict()
     data["single"] = curves["single"].as_dict()
     data.update(solver=args.solver, split=args.split, experts=list(curves["unrestricted"].players),
@@ -188,7 +188,7 @@ def cmd_shapley(args) -> int:
     with _journalled(journal):
         res = expert_shapley(stats, space=args.space, solver=args.solver, split=args.split, experts=args.experts,
                              method=args.method, budget=args.budget, n_permutations=args.permutations, seed=args.seed,
-                             reuse=not args.no_reuse, n_jobs=args.jobs, progress=_bars(args),
+                             reuse=not args.no_reuse, progress=_bars(args),
                              log=lambda line: print(line, file=sys.stderr))
     data = res.as_dict()
     data.update(space=args.space, solver=args.solver, split=args.split, budget=args.budget, cache=str(src))
@@ -234,7 +234,7 @@ def cmd_complementarity(args) -> int:
 
         with _journalled(journal):
             run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=args.solver,
-                              split=args.split, n_jobs=args.jobs, rng=args.seed, progress=_bars(args))
+                              split=args.split, rng=args.seed, progress=_bars(args))
         targets = targets_of_run(run)
     data = complementarity(stats, targets, min_weight=args.min_weight)
     data.update(targets=args.targets, cache=str(src))
@@ -288,7 +288,7 @@ def cmd_report_all(args, src, out_dir) -> int:
         raise ValueError(f"`--shapley-budget` must be a positive number of seconds; found {budget!r}")
     if orders is not None and orders < 2:
         raise ValueError(f"`--shapley-permutations` must be an integer >= 2; found {orders!r}")
-    paths = full_report(stats, src, out_dir, split=args.split, n_jobs=args.jobs, progress=_bars(args),
+    paths = full_report(stats, src, out_dir, split=args.split, progress=_bars(args),
                         shapley_budget=900.0 if budget is None else budget, shapley_permutations=orders,
                         removal_from=getattr(args, "removal", None), coverage_from=getattr(args, "coverage", None),
                         command=_command(), log=lambda line: print(line, file=sys.stderr))

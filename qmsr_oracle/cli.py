@@ -203,8 +203,9 @@ def _solve_outs(out, names, *inputs) -> list:
 
 
 def cmd_solve(args) -> int:
+    from qmsr_oracle.execution import current
+    from qmsr_oracle.oracle._chunked import solve_streamed
     from qmsr_oracle.stats import resolve_source
-    from qmsr_oracle._solve_chunks import solve_streamed
     from qmsr_oracle.oracle import SEPARATION_TOL
     from qmsr_oracle.spaces import parse_space
 
@@ -231,7 +232,8 @@ def cmd_solve(args) -> int:
     # streamed: each chunk's pairs go into the targets files as the chunk finishes (peak memory: one chunk)
     runs = solve_streamed(source.task_source, source.rows, spaces, solver=args.solver, split=args.split,
                           iou=source.iou, iou_offsets=source.iou_offsets, cache_rows=source.cache_rows, outs=outs,
-                          cache_path=source.cache_path, rng=args.seed, journal=journal, manifest=manifest,
+                          cache_path=source.cache_path, rng=args.seed, execution=current().replace(journal=journal),
+                          manifest=manifest,
                           progress=_progress(args), **options)
     # the chunks' shared stages (each chunk read and reduced once for every space): in the first run's
     # timings, moved to the shared ones
@@ -279,13 +281,15 @@ def cmd_solve(args) -> int:
 
 
 def cmd_reduce(args) -> int:
+    from qmsr_oracle.execution import current
     from qmsr_oracle.stats import reduce_to_file
 
     out = _check_out(args.out, args.cache)
     journal = _journal(args, out)
     t0 = time.perf_counter()
     # streamed: each chunk's rows go into the output as the chunk finishes (peak memory: one chunk)
-    done = reduce_to_file(args.cache, out, split=args.split, progress=_progress(args), journal=journal)
+    done = reduce_to_file(args.cache, out, split=args.split, progress=_progress(args),
+                          execution=current().replace(journal=journal))
     journal.remove()
     what = "" if args.split == "all" else f" (split '{args.split}' only)"
     print(f"statistics of {done['n_samples']} samples{what} written to {out} ({time.perf_counter() - t0:.2f} s)",
@@ -295,7 +299,7 @@ def cmd_reduce(args) -> int:
 
 def _journal(args, out):
     """The journal of this run beside ``out`` (``--resume``; None without an output), checked before any work."""
-    from qmsr_oracle._journal import Journal
+    from qmsr_oracle.execution.journal import Journal
 
     resume = getattr(args, "resume", False)
     if out is None:
@@ -305,28 +309,20 @@ def _journal(args, out):
     return Journal(out, resume=resume, command="qmsr-oracle")
 
 
-def _chunk_settings(args) -> dict:
-    """The chunk options of a command (``qmsr_oracle._chunks.settings``); absent options keep the defaults."""
+def _execution(args):
+    """The command's :class:`~qmsr_oracle.execution.Execution` from its chunk options (absent ones: the defaults)."""
+    from qmsr_oracle.execution import Execution
+
     if getattr(args, "scheduler", None) is not None and getattr(args, "backend", None) != "dask":
         raise UserError(f"`--scheduler` {args.scheduler} needs `--backend dask`")
-    return {"jobs": getattr(args, "jobs", None), "chunk_size": getattr(args, "chunk_size", None),
-            "backend": getattr(args, "backend", None), "scheduler": getattr(args, "scheduler", None)}
-
-
-def _dask_cluster(args):
-    """With ``--backend dask`` and no ``--scheduler``: one LocalCluster for the whole command (started on first use)."""
-    import contextlib
-
-    if getattr(args, "backend", None) != "dask" or getattr(args, "scheduler", None) is not None:
-        return contextlib.nullcontext()
-    from qmsr_oracle._dask_backend import keep_cluster
-
-    return keep_cluster(n_workers=getattr(args, "jobs", None))
+    given = {"jobs": getattr(args, "jobs", None), "chunk_size": getattr(args, "chunk_size", None),
+             "backend": getattr(args, "backend", None), "scheduler": getattr(args, "scheduler", None)}
+    return Execution(**{k: v for k, v in given.items() if v is not None})
 
 
 def add_chunk_options(q, *, resume: bool = True) -> None:
     """``--jobs``, ``--chunk-size`` and (``resume``) ``--resume`` of a command that runs over chunks."""
-    from qmsr_oracle._chunks import BACKENDS, DEFAULT_CHUNK_SIZE
+    from qmsr_oracle.execution import DEFAULT_CHUNK_SIZE, backend_names
 
     q.add_argument("--jobs", type=_JOBS, default=1,
                    help="worker processes over the chunks (results do not depend on it, bit for bit)")
@@ -334,7 +330,7 @@ def add_chunk_options(q, *, resume: bool = True) -> None:
                    help="images (reduce) or samples (solvers; the surrogate rounds it to whole groups of 512 "
                    "samples) per chunk: the unit of work, of memory and of the journal; chunk boundaries depend on "
                    "it alone, and the numbers on neither it nor --jobs")
-    q.add_argument("--backend", choices=BACKENDS, default="loky",
+    q.add_argument("--backend", choices=backend_names(), default="loky",
                    help="how chunks run: `loky` (joblib worker processes on this machine, with --jobs > 1) or "
                    "`dask` (tasks on a Dask distributed cluster: a LocalCluster of --jobs worker processes started "
                    "for the command and closed after it, or the cluster of --scheduler); the same numbers, bit for bit")
@@ -363,7 +359,7 @@ def cmd_report(args) -> int:
     from qmsr_oracle._util.atomic import check_out_dir
 
     out_dir = check_out_dir(args.out if args.out else "reports")
-    kw = dict(n_jobs=args.jobs, progress=_progress(args), split=args.split)
+    kw = dict(progress=_progress(args), split=args.split)
     router_only = [f"--{n}" for n in ("router", "shared", "analysis", "bootstrap", "seed")
                    if getattr(args, n) is not None]
     if args.which != "all" and any(getattr(args, k) is not None for k in
@@ -645,10 +641,11 @@ def main(argv=None) -> int:
         raise
     from qmsr_oracle.cache import CacheError  # h5py: not needed for `--help` or an argument error
 
-    from qmsr_oracle._chunks import settings
+    from qmsr_oracle.execution import get_backend, using
 
     try:
-        with settings(**_chunk_settings(args)), _dask_cluster(args):
+        # one execution for the whole command; a backend's session (Dask: one LocalCluster) spans it too
+        with using(_execution(args)) as ex, get_backend(ex.backend).session(jobs=ex.jobs, scheduler=ex.scheduler):
             code = args.func(args)
         sys.stdout.flush()
         return code

@@ -469,7 +469,7 @@ def evaluate_samples(scores, iou, offsets, *, ties="stable") -> tuple[dict, np.n
 
     Each sample's values depend on its own pairs only, so the samples may be
     evaluated in any chunks and the values joined (a streamed solve,
-    :mod:`qmsr_oracle._solve_chunks`): :func:`summarise` of the joined
+    :mod:`qmsr_oracle.oracle._chunked`): :func:`summarise` of the joined
     arrays is :func:`evaluate` of the whole, bit for bit.
     """
     scores, iou, offsets, ties = _evaluate_iv(scores, iou, offsets, ties)

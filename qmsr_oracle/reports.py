@@ -95,7 +95,7 @@ def _write(out_dir: pathlib.Path, stem: str, md: str, data: dict, png=None) -> d
     return paths
 
 
-def baselines_report(cache, out_dir, *, split="test", n_jobs=1, progress=False) -> dict:
+def baselines_report(cache, out_dir, *, split="test", execution=None, progress=False) -> dict:
     """Write ``baselines.md`` / ``baselines.json`` (Table 1's fixed rows)."""
     stats = _stats_iv(cache, split, progress)
     names = ["raw"] + [f"fixed:{e}" for e in stats.experts] + ["uniform"]
@@ -131,7 +131,7 @@ def _by_source(values: np.ndarray, sources: np.ndarray) -> dict:
     return out
 
 
-def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, progress=False) -> dict:
+def coverage_report(cache, out_dir, *, solvers="exact", split="test", execution=None, progress=False) -> dict:
     """Write ``coverage.md`` / ``coverage.json`` / ``coverage.png`` (Table 4)."""
     solvers = solvers_iv(solvers)
     stats = _stats_iv(cache, split, progress)
@@ -144,7 +144,7 @@ def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, 
         for space in ("single", "unrestricted"):
             t0 = time.perf_counter()
             run = solve_space(stats, parse_space(space, stats.experts), solver=solver, split=split,
-                              n_jobs=n_jobs, progress=progress)
+                              execution=execution, progress=progress)
             runs[(solver, space)] = run
             col[space] = {"ndcg@10": run.summary.metrics["ndcg@10"], "bound@10": run.mean_bound,
                           "n_tight": run.n_tight, "n_degenerate": run.n_degenerate,

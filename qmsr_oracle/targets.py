@@ -35,7 +35,7 @@ import h5py
 import numpy as np
 
 __all__ = ["Targets", "targets_of_run", "targets_attrs", "write_targets", "TargetsStream", "read_targets",
-           "distillation_targets", "TARGETS_FORMAT"]
+           "TARGETS_FORMAT"]
 
 TARGETS_FORMAT = "qmsr-targets"
 
@@ -202,32 +202,3 @@ def read_targets(path) -> Targets:
                        offsets=f["pairs/offsets"][()], weights=f["pairs/weights"][()],
                        rho=f["pairs/rho"][()], q=f["pairs/q"][()], score=f["pairs/score"][()], attrs=attrs,
                        certified=f["samples/certified"][()] if "samples/certified" in f else None)
-
-
-def distillation_targets(cache, *, space, solver="exact", experts=None, split="train", n_jobs=1, progress=False, **options) -> Targets:
-    """Oracle distillation targets (rho*, q* = W*/rho*, paper Eq. 11) of a cache.
-
-    Parameters
-    ----------
-    cache : path or Stats
-        A v1 cache, a statistics file, or statistics already loaded.
-    space : str
-        ``"single"`` or ``"unrestricted"`` (any registered space works).
-    solver : {"exact", "surrogate"}
-    experts : sequence of str, optional
-        Allowed expert subset.
-    split : {"train", "val", "test", "all"}
-
-    Returns
-    -------
-    Targets
-        The same fields as a targets file written by ``qmsr-oracle solve --out``.
-    """
-    from qmsr_oracle.stats import Stats, load_stats
-    from qmsr_oracle.oracle import solve_space
-    from qmsr_oracle.spaces import parse_space
-
-    stats = cache if isinstance(cache, Stats) else load_stats(cache, split=split, progress=progress)
-    sp = parse_space(space, stats.experts, experts=experts)
-    run = solve_space(stats, sp, solver=solver, split=split, n_jobs=n_jobs, progress=progress, **options)
-    return targets_of_run(run, cache_path=stats.cache_path)

@@ -18,7 +18,7 @@ import pytest
 
 from qmsr_oracle import load_stats, parse_space, solve_space
 from qmsr_oracle.analyses import SubsetGame
-from qmsr_oracle.oracle import space_intervals
+from qmsr_oracle.oracle._exact import space_intervals
 from tests.cachegen import build_arrays, write_h5_cache
 
 

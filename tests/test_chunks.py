@@ -1,10 +1,10 @@
-"""The chunk engine (qmsr_oracle._chunks): fixed plans, task order, journal hook, workers really used."""
+"""The chunk engine (qmsr_oracle.execution): fixed plans, task order, journal hook, workers really used."""
 
 import os
 
 import pytest
 
-from qmsr_oracle._chunks import map_chunks, plan_chunks
+from qmsr_oracle.execution import Execution, map_chunks, plan_chunks
 from tests._chunk_fns import fail_on, square_with_pid
 
 
@@ -25,10 +25,10 @@ def test_plan_refuses_bad_size():
 def test_loky_results_in_task_order_from_other_processes():
     # the first tasks sleep longest, so they finish last: order must still be the task order
     tasks = [(i, 0.3 if i < 2 else 0.0) for i in range(6)]
-    out = map_chunks(square_with_pid, tasks, jobs=2)
+    out = map_chunks(square_with_pid, tasks, execution=Execution(jobs=2))
     assert [r[0] for r in out] == [i * i for i in range(6)]
     assert os.getpid() not in {r[1] for r in out}
-    serial = map_chunks(square_with_pid, tasks, jobs=1)
+    serial = map_chunks(square_with_pid, tasks, execution=Execution(jobs=1))
     assert {r[1] for r in serial} == {os.getpid()}
 
 
@@ -47,7 +47,7 @@ class DictJournal:
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_journal_skips_done_tasks_and_records_new(jobs):
     j = DictJournal({1: ("from journal", 0), 4: ("also", 0)})
-    out = map_chunks(square_with_pid, [(i, 0) for i in range(6)], jobs=jobs, journal=j)
+    out = map_chunks(square_with_pid, [(i, 0) for i in range(6)], execution=Execution(jobs=jobs, journal=j))
     assert out[1] == ("from journal", 0) and out[4] == ("also", 0)
     assert [out[i][0] for i in (0, 2, 3, 5)] == [0, 4, 9, 25]
     assert sorted(j.put_order) == [0, 2, 3, 5]
@@ -56,14 +56,14 @@ def test_journal_skips_done_tasks_and_records_new(jobs):
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_worker_error_propagates(jobs):
     with pytest.raises(ValueError, match="task 3 is bad"):
-        map_chunks(fail_on, list(range(6)), jobs=jobs)
+        map_chunks(fail_on, list(range(6)), execution=Execution(jobs=jobs))
 
 
 def test_bad_backend_and_scheduler_without_dask():
     with pytest.raises(ValueError, match="--backend"):
-        map_chunks(fail_on, [0], backend="spark")
+        map_chunks(fail_on, [0], execution=Execution(backend="spark"))
     with pytest.raises(ValueError, match="--scheduler"):
-        map_chunks(fail_on, [0], scheduler="tcp://127.0.0.1:1")
+        map_chunks(fail_on, [0], execution=Execution(scheduler="tcp://127.0.0.1:1"))
 
 
 @pytest.mark.parametrize("jobs", [1, 2])
@@ -78,7 +78,8 @@ def test_sink_gets_every_result_once_after_its_put_and_nothing_is_returned(jobs)
             assert i in j.put_order  # journalled before it is handed on
         got[i] = r
 
-    out = map_chunks(square_with_pid, [(i, 0.05 if i == 0 else 0) for i in range(6)], jobs=jobs, journal=j, sink=sink)
+    out = map_chunks(square_with_pid, [(i, 0.05 if i == 0 else 0) for i in range(6)],
+                     execution=Execution(jobs=jobs, journal=j), sink=sink)
     assert out is None
     assert sorted(got) == list(range(6))
     assert got[1] == ("from journal", 0) and got[4] == ("also", 0)
@@ -92,4 +93,4 @@ def test_sink_error_stops_the_run():
             raise OSError("disk full")
 
     with pytest.raises(OSError, match="disk full"):
-        map_chunks(square_with_pid, [(i, 0) for i in range(5)], jobs=1, sink=sink)
+        map_chunks(square_with_pid, [(i, 0) for i in range(5)], execution=Execution(jobs=1), sink=sink)

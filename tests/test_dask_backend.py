@@ -19,7 +19,7 @@ import pytest
 
 distributed = pytest.importorskip("distributed")
 
-from qmsr_oracle._dask_backend import DaskBackendError, dask_map, describe_task  # noqa: E402
+from qmsr_oracle.execution._dask import DaskBackendError, dask_map, describe_task  # noqa: E402
 from tests import _dask_tasks  # noqa: E402
 
 DEADLINE_S = 120
@@ -199,7 +199,7 @@ def test_describe_task(task, where):
 
 
 def test_keep_cluster_serves_every_map_with_one_cluster_and_closes_it():
-    from qmsr_oracle import _dask_backend
+    import qmsr_oracle.execution._dask as _dask_backend
 
     starts = []
     original = _dask_backend._local_cluster

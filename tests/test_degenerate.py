@@ -26,7 +26,8 @@ from scipy.optimize import nnls
 from qmsr_oracle import metrics
 from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.cli import main
-from qmsr_oracle.oracle import CERTIFY_TOL, DEGENERATE_TOL, SEPARATION_TOL, solve_space
+from qmsr_oracle.oracle import CERTIFY_TOL, SEPARATION_TOL, solve_space
+from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run, write_targets
 from qmsr_oracle.verify import verify_targets
@@ -732,7 +733,7 @@ def test_many_anti_raw_candidates_beyond_the_combination_cap(built):
     the sample is certified only if [-1, 1] confirms, else left out and counted.
     Here [-1, 1] does not confirm (its bound is 1.0, the optimum is below for
     ``single``): left out, kept at Raw, bounded."""
-    from qmsr_oracle.degenerate import MAX_COMBOS
+    from qmsr_oracle.oracle._degenerate import MAX_COMBOS
 
     path, stats = built["many_anti_raw"]
     assert 2 ** 7 > MAX_COMBOS
@@ -872,7 +873,7 @@ def _oracle_cache(tmp_path):
 def test_node_limit_is_not_reported_as_certified(tmp_path, monkeypatch, max_nodes):
     """A search stopped at its node limit returned a reachable list whose value went
     into `bound` as if certified; now it is NaN and counted in `n_uncertified`."""
-    import qmsr_oracle.oracle as oracle
+    import qmsr_oracle.oracle._exact as oracle
 
     path, stats = _oracle_cache(tmp_path)
     space = parse_space("unrestricted", stats.experts)
@@ -893,7 +894,7 @@ def test_nnls_iteration_limit_is_not_reported_as_certified(tmp_path, monkeypatch
     """An interval whose NNLS stopped at `max_iter` is only a lower estimate of the
     reachable one; its sample is certified only when [-1, 1] for that candidate
     changes nothing."""
-    import qmsr_oracle.oracle as oracle
+    import qmsr_oracle.oracle._exact as oracle
 
     path, stats = _oracle_cache(tmp_path)
     space = parse_space("unrestricted", stats.experts)

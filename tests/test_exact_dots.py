@@ -17,6 +17,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
+from qmsr_oracle.execution import Execution
 from qmsr_oracle.stats import read_slab, reduce_cache, reduce_images, reduce_slab
 from qmsr_oracle.cache import open_cache
 from solvers.exact_dots import (certify_vectors, dtype_granule, exact_dots, exact_gram, granule, upper_gram)
@@ -217,7 +218,7 @@ def test_reduce_cache_gives_the_fixed_order_statistics_bit_for_bit(tmp_path, dty
     path = _hostile_cache(tmp_path, dtype, scale, zeros=zeros)
     g, a, old_a = _reference_stats(path)
     for max_candidates, n_jobs in ((4096, 1), (5, 2), (1, 1)):
-        st = reduce_cache(path, max_candidates=max_candidates, n_jobs=n_jobs)
+        st = reduce_cache(path, max_candidates=max_candidates, execution=Execution(jobs=n_jobs))
         assert _bits(st.gram) == _bits(g), (max_candidates, n_jobs)
         assert _bits(st.a) == _bits(a), (max_candidates, n_jobs)
     # the dots equal the former unit-text dots to rounding (|a| <= 1; a few ulps of 1)

@@ -14,6 +14,7 @@ import re
 import numpy as np
 import pytest
 
+from qmsr_oracle.execution import Execution
 from qmsr_oracle.stats._reduce import _reduce_slab_blas
 from qmsr_oracle.stats import read_slab, reduce_cache, reduce_slab
 from qmsr_oracle.cache import open_cache
@@ -110,7 +111,7 @@ def test_shared_queries_and_images_without_samples(tmp_path):
     path = write_h5_cache(tmp_path / "shared.h5", arrays, dtype="float16")
     g_ref, a_ref, _ = _reference_stats(path)
     for max_candidates, n_jobs in ((4096, 1), (7, 2)):  # the workers get the choice with their task
-        st = reduce_cache(path, max_candidates=max_candidates, n_jobs=n_jobs)
+        st = reduce_cache(path, max_candidates=max_candidates, execution=Execution(jobs=n_jobs))
         assert _bits(st.gram) == _bits(g_ref) and _bits(st.a) == _bits(a_ref)
     with open_cache(path) as c:
         slab = read_slab(c, np.arange(c.n_images), np.arange(c.n_samples)[::-1])

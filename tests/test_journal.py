@@ -24,9 +24,9 @@ import sys
 import numpy as np
 import pytest
 
-import qmsr_oracle._surrogate_run as surrogate_run
-from qmsr_oracle import _journal
-from qmsr_oracle._journal import Journal, JournalError, decode_result, encode_result
+import qmsr_oracle.oracle._surrogate as surrogate_run
+import qmsr_oracle.execution.journal as _journal
+from qmsr_oracle.execution.journal import Journal, JournalError, decode_result, encode_result
 from qmsr_oracle.cli import main
 from tests.cachegen import build_arrays, write_h5_cache
 from tests.test_parallel import _untimed, assert_same_h5
@@ -35,7 +35,8 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 KILL_AFTER_FIRST_CHUNK = """
 import os, signal, sys
-from qmsr_oracle import _journal, _surrogate_run
+from qmsr_oracle import _journal
+from qmsr_oracle.oracle import _surrogate as _surrogate_run
 if os.environ.get("TEST_SURROGATE_GROUP"):
     _surrogate_run.GROUP = int(os.environ["TEST_SURROGATE_GROUP"])
 _put = _journal.Journal._put
@@ -102,7 +103,7 @@ def test_sigkill_then_resume_equals_uninterrupted(cache, tmp_path, capsys, what,
 
     # the resumed run computes only what is missing: spy on the tasks it runs
     ran = []
-    from qmsr_oracle import _chunks
+    import qmsr_oracle.execution._loky as _chunks  # the backend that runs a one-job map's tasks
 
     real = _chunks.run_pinned
     monkeypatch.setattr(_chunks, "run_pinned", lambda fn, task: ran.append(task) or real(fn, task))
@@ -121,7 +122,7 @@ def test_sigkill_then_resume_equals_uninterrupted(cache, tmp_path, capsys, what,
 
 def _reduce_tasks(monkeypatch):
     """The reduce chunks this process runs from now on (the cache has no statistics file beside it)."""
-    from qmsr_oracle import _chunks
+    import qmsr_oracle.execution._loky as _chunks  # the backend that runs a one-job map's tasks
     import qmsr_oracle.stats._reduce as _stats
 
     ran = []
@@ -171,7 +172,7 @@ def test_shapley_and_complementarity_killed_then_resumed(cache, tmp_path, capsys
     argv = [*argv, "--cache", cache]
     ref, out = tmp_path / "ref", tmp_path / "out"
     ran_all = []
-    from qmsr_oracle import _chunks
+    import qmsr_oracle.execution._loky as _chunks  # the backend that runs a one-job map's tasks
 
     real = _chunks.run_pinned
     monkeypatch.setattr(_chunks, "run_pinned", lambda fn, task: ran_all.append(task) or real(fn, task))

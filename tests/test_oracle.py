@@ -11,7 +11,8 @@ from qmsr_oracle import metrics
 from qmsr_oracle.stats import reduce_cache
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
 from qmsr_oracle.spaces import parse_space
-from qmsr_oracle.targets import distillation_targets, read_targets, targets_of_run, write_targets
+from qmsr_oracle.oracle import distillation_targets
+from qmsr_oracle.targets import read_targets, targets_of_run, write_targets
 from qmsr_oracle.verify import verify_targets
 from tests.cachegen import build_arrays, write_h5_cache
 

@@ -16,7 +16,8 @@ import h5py
 import numpy as np
 import pytest
 
-import qmsr_oracle._surrogate_run as surrogate_run
+import qmsr_oracle.oracle._surrogate as surrogate_run
+from qmsr_oracle.execution import Execution
 from qmsr_oracle.stats import reduce_cache, write_stats
 from qmsr_oracle.cli import main
 from qmsr_oracle.oracle import solve_space
@@ -143,7 +144,8 @@ def test_surrogate_restarts_seeded_by_group_not_by_worker(cache, monkeypatch):
     got = {}
     for seed in (0, 1):
         serial = solve_space(st, sp, solver="surrogate", split="test", rng=seed, restarts=2, max_iter=5)
-        chunked = solve_space(st, sp, solver="surrogate", split="test", rng=seed, restarts=2, max_iter=5, n_jobs=2)
+        chunked = solve_space(st, sp, solver="surrogate", split="test", rng=seed, restarts=2, max_iter=5,
+                             execution=Execution(jobs=2))
         assert np.array_equal(serial.weights, chunked.weights) and np.array_equal(serial.scores, chunked.scores)
         got[seed] = serial.weights
     assert not np.array_equal(got[0], got[1])  # a chunking that dropped the seed would make these equal
@@ -171,12 +173,12 @@ def test_analyze_removal_same_for_any_jobs(cache, capsys, solver, monkeypatch):
 
 
 def test_solve_space_in_memory_jobs_equal_serial(cache):
-    """The analyses' path: ``solve_space(..., n_jobs=2)`` on statistics in memory."""
+    """The analyses' path: ``solve_space(..., execution=Execution(jobs=2))`` on statistics in memory."""
     st = reduce_cache(cache)
     sp = parse_space("unrestricted", st.experts)
     samples = np.array([0, 5, 6, 7, 30, 59])  # an explicit, non-contiguous subset
     a = solve_space(st, sp, split="all", samples=samples)
-    b = solve_space(st, sp, split="all", samples=samples, n_jobs=2)
+    b = solve_space(st, sp, split="all", samples=samples, execution=Execution(jobs=2))
     for f in ("weights", "scores", "ndcg", "bound", "margin", "certified", "sample_index", "pair_offsets"):
         x, y = getattr(a, f), getattr(b, f)
         assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), f
@@ -213,8 +215,8 @@ def test_loky_runs_tell_the_resource_tracker_not_to_warn_and_keep_a_users_filter
     import sys
 
     code = ("import os, time\n"
-            "from qmsr_oracle._chunks import map_chunks\n"
-            "map_chunks(time.sleep, [0.0, 0.0], jobs=2, progress=False)\n"
+            "from qmsr_oracle.execution import Execution, map_chunks\n"
+            "map_chunks(time.sleep, [0.0, 0.0], execution=Execution(jobs=2), progress=False)\n"
             "print(os.environ.get('PYTHONWARNINGS'))")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)

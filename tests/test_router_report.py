@@ -32,7 +32,8 @@ _DISJOINT = synth.Preset("router-report-test", 32, "float32", _cells({
 
 def _routers(d, cache, variants):
     from qmsr_oracle.router import TrainConfig, save_router, train_router
-    from qmsr_oracle.targets import distillation_targets, write_targets
+    from qmsr_oracle.oracle import distillation_targets
+    from qmsr_oracle.targets import write_targets
 
     targets = write_targets(distillation_targets(cache, space="single", split="train"), d / "train.h5")
     out = {}

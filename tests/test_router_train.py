@@ -16,7 +16,8 @@ from qmsr_oracle.synth.presets import _cells
 from qmsr_oracle.cli import main
 from qmsr_oracle.router import (LossWeights, TrainConfig, evaluate_router, load_router, save_router,
                                 train_router)
-from qmsr_oracle.targets import distillation_targets, read_targets, write_targets
+from qmsr_oracle.oracle import distillation_targets
+from qmsr_oracle.targets import read_targets, write_targets
 
 torch.set_num_threads(1)
 

@@ -15,7 +15,8 @@ from qmsr_oracle.synth.presets import _cells
 from qmsr_oracle.router import TrainConfig, load_router, train_router
 from qmsr_oracle.router.data import batch, load_split
 from qmsr_oracle.router.train import _soft_state, step_losses
-from qmsr_oracle.targets import distillation_targets, read_targets, write_targets
+from qmsr_oracle.oracle import distillation_targets
+from qmsr_oracle.targets import read_targets, write_targets
 from tests.test_router_train import FAST, PRESET
 
 torch.set_num_threads(1)

@@ -28,11 +28,12 @@ import h5py
 import numpy as np
 import pytest
 
-import qmsr_oracle._surrogate_run as surrogate_run
+import qmsr_oracle.oracle._surrogate as surrogate_run
+from qmsr_oracle.execution import DEFAULT_CHUNK_SIZE, Execution
 from qmsr_oracle._util.atomic import atomic_output
 from qmsr_oracle._util.h5rows import row_runs, write_rows
 from qmsr_oracle.stats import resolve_source
-from qmsr_oracle._solve_chunks import solve_chunked, solve_streamed
+from qmsr_oracle.oracle._chunked import solve_chunked, solve_streamed
 from qmsr_oracle.stats import reduce_cache, reduce_to_file, write_stats
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run, write_targets
@@ -143,7 +144,7 @@ def test_reduce_failure_mid_stream_leaves_no_output(cache, tmp_path, monkeypatch
     monkeypatch.setattr(_stats, "_reduce_task", failing)
     out = tmp_path / "x.h5"
     with pytest.raises(OSError):
-        reduce_to_file(cache, out, chunk_size=2)
+        reduce_to_file(cache, out, execution=Execution(chunk_size=2))
     assert len(calls) == 3 and list(tmp_path.iterdir()) == []
 
 
@@ -169,12 +170,12 @@ def big_cache(tmp_path_factory):
 def test_streamed_reduce_peak_memory_is_far_below_the_statistics(big_cache, tmp_path):
     K1 = 10
     stats_bytes = 1500 * 16 * K1 * K1 * 8 + 3000 * 16 * K1 * 8  # gram + a, float64
-    assembled = _peak(lambda: reduce_cache(big_cache, chunk_size=16))
-    streamed = _peak(lambda: reduce_to_file(big_cache, tmp_path / "s.h5", chunk_size=16))
+    assembled = _peak(lambda: reduce_cache(big_cache, execution=Execution(chunk_size=16)))
+    streamed = _peak(lambda: reduce_to_file(big_cache, tmp_path / "s.h5", execution=Execution(chunk_size=16)))
     assert assembled >= stats_bytes  # the in-memory statistics are held (the measurement sees them)
     assert streamed < 0.25 * stats_bytes, (streamed, stats_bytes)
     ref = tmp_path / "ref.h5"
-    write_stats(reduce_cache(big_cache, chunk_size=16), ref)
+    write_stats(reduce_cache(big_cache, execution=Execution(chunk_size=16)), ref)
     assert_same_h5(ref, tmp_path / "s.h5")
 
 
@@ -187,7 +188,7 @@ def _reference_targets(src, split, names, outs, *, solver="exact", seed=None, ch
     spaces = [parse_space(n, source.experts) for n in names]
     runs = solve_chunked(source.task_source, source.rows, spaces, solver=solver, split=split, iou=source.iou,
                          iou_offsets=source.iou_offsets, cache_rows=source.cache_rows, rng=seed,
-                         chunk_size=chunk_size, jobs=jobs)
+                         execution=Execution(chunk_size=chunk_size or DEFAULT_CHUNK_SIZE, jobs=jobs))
     for r, out in zip(runs, outs):
         write_targets(targets_of_run(r, cache_path=source.cache_path), out)
     return runs
@@ -287,7 +288,7 @@ def test_streamed_solve_peak_memory_is_far_below_its_pairs(big_cache, tmp_path):
     out_bytes = n_pairs * (K * 8 + 8 + K * 4 + 8)  # weights, rho, q, score
     space = [parse_space("uniform", source.experts)]
     kw = dict(solver="exact", split="all", iou=source.iou, iou_offsets=source.iou_offsets,
-              cache_rows=source.cache_rows, chunk_size=16, jobs=2)
+              cache_rows=source.cache_rows, execution=Execution(chunk_size=16, jobs=2))
 
     def assembled():
         (r,) = solve_chunked(source.task_source, source.rows, space, **kw)

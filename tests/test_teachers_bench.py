@@ -17,7 +17,8 @@ from qmsr_oracle import load_stats, metrics, synth
 from qmsr_oracle.router import LossWeights, TrainConfig, train_router
 from qmsr_oracle.router.data import check_targets, fingerprint
 from qmsr_oracle.synth.presets import _cells
-from qmsr_oracle.targets import distillation_targets, read_targets, write_targets
+from qmsr_oracle.oracle import distillation_targets
+from qmsr_oracle.targets import read_targets, write_targets
 
 torch.set_num_threads(1)
 

@@ -318,7 +318,7 @@ def test_realised_weights_short_of_the_bound_are_bounded_not_certified(worlds, t
     """When the realisation misses its targets (here: bisection cut to 2 halvings),
     a sample whose re-scored NDCG falls below its bound is *bounded*: bound an
     upper bound, realised a lower bound, the gap reported; status `bounded`."""
-    import qmsr_oracle.oracle as oracle
+    import qmsr_oracle.oracle._exact as oracle
 
     path, _, _, stats = worlds[13]
     space = parse_space("single", stats.experts)

@@ -294,7 +294,8 @@ def routers(tmp_path_factory):
 
     from qmsr_oracle import synth
     from qmsr_oracle.router import TrainConfig, save_router, train_router
-    from qmsr_oracle.targets import distillation_targets, write_targets
+    from qmsr_oracle.oracle import distillation_targets
+    from qmsr_oracle.targets import write_targets
     from tests.test_router_train import FAST, PRESET
 
     torch.set_num_threads(1)

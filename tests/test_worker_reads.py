@@ -1,6 +1,6 @@
 """Chunked solves of statistics read from a file: each worker reads its own rows of it (issue 12 §3).
 
-The analyses and ``solve_spaces(..., n_jobs > 1)`` solve statistics held in
+The analyses and ``solve_spaces(..., execution=Execution(jobs=2))`` solve statistics held in
 memory. When those were read from a statistics file (``Stats.backing``), a
 chunk's task names the file and its rows instead of carrying the chunk's
 arrays, and the worker reads them (``read_rows``). Checked here: the tasks
@@ -17,7 +17,8 @@ import os
 import numpy as np
 import pytest
 
-from qmsr_oracle import _chunks
+import qmsr_oracle.oracle._chunked as chunked
+from qmsr_oracle.execution import current, using
 from qmsr_oracle.stats import read_stats, reduce_cache, write_stats
 from qmsr_oracle.cache import CacheError
 from qmsr_oracle.oracle import solve_spaces
@@ -38,14 +39,14 @@ def files(tmp_path_factory):
 def _sources(monkeypatch):
     """The kinds of source of every task handed to ``map_chunks`` (tasks run in worker processes)."""
     seen = []
-    real = _chunks.map_chunks
+    real = chunked.map_chunks
 
     def spy(fn, tasks, **kw):
         tasks = list(tasks)
         seen.extend(t["source"][0] for t in tasks)
         return real(fn, tasks, **kw)
 
-    monkeypatch.setattr(_chunks, "map_chunks", spy)
+    monkeypatch.setattr(chunked, "map_chunks", spy)
     return seen
 
 
@@ -71,8 +72,8 @@ def test_workers_read_their_rows_and_match_in_process(files, monkeypatch, which,
         samples = np.concatenate([samples[5:9], samples[:6]])
     ref = solve_spaces(stats, spaces, split=split, samples=samples)  # in process, from the arrays
     seen = _sources(monkeypatch)
-    with _chunks.settings(chunk_size=3):
-        got = solve_spaces(stats, spaces, split=split, samples=samples, n_jobs=2)
+    with using(chunk_size=3):
+        got = solve_spaces(stats, spaces, split=split, samples=samples, execution=current().replace(jobs=2))
     assert seen and set(seen) == {"stats-file"}  # no chunk's arrays went through the parent
     _same(got, ref)
 
@@ -84,8 +85,8 @@ def test_statistics_made_in_memory_still_send_arrays(files, monkeypatch):
     space = parse_space("single", stats.experts)
     ref = solve_spaces(stats, [space], split="all")
     seen = _sources(monkeypatch)
-    with _chunks.settings(chunk_size=5):
-        got = solve_spaces(stats, [space], split="all", n_jobs=2)
+    with using(chunk_size=5):
+        got = solve_spaces(stats, [space], split="all", execution=current().replace(jobs=2))
     assert seen and set(seen) == {"arrays"}
     _same(got, ref)
 
@@ -97,5 +98,5 @@ def test_a_file_changed_after_reading_is_refused(files, tmp_path):
     stats = read_stats(copy)
     st = os.stat(copy)
     os.utime(copy, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # as a rewrite of the file would
-    with _chunks.settings(chunk_size=4), pytest.raises(CacheError, match="changed since this run read it"):
-        solve_spaces(stats, [parse_space("single", stats.experts)], split="all", n_jobs=2)
+    with using(chunk_size=4), pytest.raises(CacheError, match="changed since this run read it"):
+        solve_spaces(stats, [parse_space("single", stats.experts)], split="all", execution=current().replace(jobs=2))

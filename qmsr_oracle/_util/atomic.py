@@ -150,7 +150,7 @@ def atomic_output(out, *, tmp=None):
     ``tmp``: the temporary path to use instead of a fresh random one (on the
     same file system as ``out``; a file left there by a killed run is
     replaced). A streamed output keeps it in the run's journal folder
-    (:mod:`qmsr_oracle._journal`), so that a killed run leaves no stray
+    (:mod:`qmsr_oracle.execution.journal`), so that a killed run leaves no stray
     temporary file beside ``out`` and its partial output goes with the
     journal.
 

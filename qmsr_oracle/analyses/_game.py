@@ -53,7 +53,8 @@ import time
 import numpy as np
 
 from solvers.ragged import ragged_rows
-from qmsr_oracle.oracle import SEPARATION_TOL, solve_space, space_intervals
+from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
+from qmsr_oracle.oracle._exact import space_intervals
 from qmsr_oracle.spaces import parse_space
 from solvers.intervals import STATUS_OPTIMAL, IntervalResult
 
@@ -125,7 +126,7 @@ class SubsetGame:
         Reuse intervals and sample values of solved supersets (exact solver
         only; see the module docstring); ``"samples"``: the sample rule only
         (the benchmark's baseline). The values do not depend on it.
-    n_jobs, rng
+    execution, rng
         Passed to :func:`~qmsr_oracle.oracle.solve_space` (``rng``: the
         surrogate's seed, the same for every subset).
 
@@ -146,10 +147,10 @@ class SubsetGame:
     """
 
     def __init__(self, stats, *, space="unrestricted", solver="exact", split="test", players=None,
-                 reuse=True, n_jobs=1, rng=0):
+                 reuse=True, execution=None, rng=0):
         self.rows = _game_iv(stats, space, solver, split)
         self.stats, self.space, self.solver, self.split = stats, space, solver, split
-        self.n_jobs, self.rng = n_jobs, rng
+        self.execution, self.rng = execution, rng
         if players is None:
             players = stats.experts
         self.players = parse_space(space, stats.experts, experts=players).allowed
@@ -218,7 +219,7 @@ class SubsetGame:
     def _solve(self, mask, samples):
         """Fresh run of subset ``mask`` on ``samples`` (indices into ``rows``; None: all)."""
         rows = self.rows if samples is None else self.rows[samples]
-        run = solve_space(self.stats, self._space(mask), solver=self.solver, split=self.split, n_jobs=self.n_jobs,
+        run = solve_space(self.stats, self._space(mask), solver=self.solver, split=self.split, execution=self.execution,
                           rng=self.rng, samples=None if samples is None else rows)
         if self.solver == "exact":  # the surrogate computes no intervals; its "search" is the optimisation
             self.interval_solves += int(run.pair_offsets[-1])
@@ -252,7 +253,7 @@ class SubsetGame:
             status[new], degenerate[new] = iv.status, iv.degenerate
             self.interval_solves += int(new.size)
         ivs = IntervalResult(status=status, lo=lo, hi=hi, lam_lo=lam_lo, lam_hi=lam_hi, degenerate=degenerate)
-        run = solve_space(self.stats, space, solver="exact", split=self.split, n_jobs=self.n_jobs,
+        run = solve_space(self.stats, space, solver="exact", split=self.split, execution=self.execution,
                           samples=self.rows[again], intervals=ivs)
         if not np.array_equal(run.pair_offsets, sub):  # the statistics' pair order is the game's
             raise RuntimeError("the oracle's pairs differ from the game's")

@@ -99,7 +99,7 @@ def removal_curves(game: SubsetGame, *, progress=None) -> RemovalCurves:
 
 
 def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=GAME_SPACES, reuse=True,
-                   n_jobs=1, rng=0, progress=False, games=None) -> dict:
+                   execution=None, rng=0, progress=False, games=None) -> dict:
     """Removal curves of each space in ``spaces`` (``analyze removal``).
 
     Parameters
@@ -120,7 +120,7 @@ def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=
     for space in spaces:
         t0 = time.perf_counter()
         game = SubsetGame(stats, space=space, solver=solver, split=split, players=experts, reuse=reuse,
-                          n_jobs=n_jobs, rng=rng)
+                          execution=execution, rng=rng)
         K = game.K
         with progress_bar(total=K + K * (K + 1), desc=f"removal {space}", unit="subset",
                           enable=progress) as bar:

@@ -290,7 +290,7 @@ def _seed_game(game, removal):
         game.seed(cur, step["ndcg@10"])
 
 
-def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, shapley_permutations, solvers,
+def _collect(stats, cache, out_dir, *, split, execution, progress, shapley_budget, shapley_permutations, solvers,
              min_weight, log, removal_from=None, coverage_from=None):
     from qmsr_oracle import reports
     from qmsr_oracle.analyses._game import SubsetGame
@@ -308,12 +308,12 @@ def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, 
     games = {}
     if removal_from is not None:
         removal = earlier_removal(removal_from, stats, cache, split)
-        games["unrestricted"] = SubsetGame(stats, space="unrestricted", split=split, n_jobs=n_jobs)
+        games["unrestricted"] = SubsetGame(stats, space="unrestricted", split=split, execution=execution)
         _seed_game(games["unrestricted"], removal)
     timings["earlier"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     log("report: Table 1 baselines")
-    base = json.loads(pathlib.Path(reports.baselines_report(cache, out_dir, split=split, n_jobs=n_jobs)["json"]).read_text())
+    base = json.loads(pathlib.Path(reports.baselines_report(cache, out_dir, split=split, execution=execution)["json"]).read_text())
     timings["baselines"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if coverage_from is not None:
@@ -325,14 +325,14 @@ def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, 
     else:
         log(f"report: Table 4 gain coverage ({', '.join(solvers)})")
         cov = json.loads(pathlib.Path(reports.coverage_report(cache, out_dir, solvers=",".join(solvers), split=split,
-                                                              n_jobs=n_jobs, progress=progress)["json"]).read_text())
+                                                              execution=execution, progress=progress)["json"]).read_text())
     timings["coverage"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if removal_from is not None:
         log(f"report: expert removal (exact) from {removal_from}")
     else:
         log("report: expert removal (exact)")
-        rem = expert_removal(stats, split=split, n_jobs=n_jobs, progress=progress, games=games)
+        rem = expert_removal(stats, split=split, execution=execution, progress=progress, games=games)
         removal = {space: c.as_dict() for space, c in rem.items()}
         del games["single"]  # its intervals' memory back; Shapley plays the unrestricted game
     timings["removal"] = time.perf_counter() - t0
@@ -349,7 +349,7 @@ def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, 
     for solver in solvers:
         log(f"report: complementarity and expert use ({solver} targets)")
         run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=solver, split=split,
-                          n_jobs=n_jobs, progress=progress)
+                          execution=execution, progress=progress)
         runs[solver] = run
         comp[solver] = complementarity(stats, targets_of_run(run), min_weight=min_weight)
         use[solver] = _expert_use(run, stats.experts, min_weight)
@@ -502,7 +502,7 @@ def _render(data, images, command):
     return "\n".join(parts) + "\n", "\n".join(md) + "\n"
 
 
-def full_report(stats, cache, out_dir, *, split="test", n_jobs=1, progress=False, shapley_budget=900.0,
+def full_report(stats, cache, out_dir, *, split="test", execution=None, progress=False, shapley_budget=900.0,
                 shapley_permutations=None, solvers=("exact", "surrogate"), min_weight=0.05,
                 command="qmsr-oracle report all", log=None, removal_from=None, coverage_from=None) -> dict:
     """Write ``report.html`` (self-contained), ``report.md``, ``report.json`` and the PNGs to ``out_dir``.
@@ -526,7 +526,7 @@ def full_report(stats, cache, out_dir, *, split="test", n_jobs=1, progress=False
     log = log or (lambda line: None)
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    data = clean_json(_collect(stats, cache, out_dir, split=split, n_jobs=n_jobs, progress=progress,
+    data = clean_json(_collect(stats, cache, out_dir, split=split, execution=execution, progress=progress,
                                shapley_budget=shapley_budget, shapley_permutations=shapley_permutations,
                                solvers=tuple(solvers), min_weight=min_weight, log=log, removal_from=removal_from,
                                coverage_from=coverage_from))

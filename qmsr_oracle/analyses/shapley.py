@@ -200,7 +200,7 @@ class ShapleyResult:
 
 
 def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test", experts=None, method="auto",
-                   budget=900.0, n_permutations=None, seed=0, reuse=True, n_jobs=1, progress=False,
+                   budget=900.0, n_permutations=None, seed=0, reuse=True, execution=None, progress=False,
                    log=None, game=None) -> ShapleyResult:
     """Shapley values of the experts for the oracle's mean NDCG@10.
 
@@ -224,7 +224,7 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
     game : SubsetGame, optional
         An existing game to play (its memoised subsets are reused, e.g. the
         removal analysis' in ``report all``); ``space``, ``solver``,
-        ``split``, ``experts``, ``reuse`` and ``n_jobs`` are then its own.
+        ``split``, ``experts``, ``reuse`` and ``execution`` are then its own.
         ``seconds`` counts this call only; ``counts`` holds the game's work
         during it and ``subsets_shared`` the subsets it already knew.
     """
@@ -237,7 +237,7 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
     t0 = time.perf_counter()
     if game is None:
         game = SubsetGame(stats, space=space, solver=solver, split=split, players=experts, reuse=reuse,
-                          n_jobs=n_jobs, rng=seed)
+                          execution=execution, rng=seed)
         before = {"subsets_solved": 0, "interval_solves": 0, "search_solves": 0}
     else:
         before = game.counts()

@@ -11,10 +11,32 @@ candidate and the K+1 dots ``a`` of its features with the unit text feature. Thi
 - :mod:`._load`: statistics for a command (:func:`load_stats`: a file, a fresh sibling, or a reduction).
 """
 
-from qmsr_oracle.stats._file import STATS_FORMAT, STATS_VERSION, REDUCTION, reduce_to_file, stale_reason, write_stats, read_rows, read_stats, file_format
+from qmsr_oracle.stats._file import (
+    REDUCTION,
+    STATS_FORMAT,
+    STATS_VERSION,
+    file_format,
+    read_rows,
+    read_stats,
+    reduce_to_file,
+    stale_reason,
+    write_stats,
+)
 from qmsr_oracle.stats._identity import cache_identity, sibling_stats
 from qmsr_oracle.stats._load import Source, load_stats, read_source, resolve_source
-from qmsr_oracle.stats._model import SPLITS, held_rows, Stats
-from qmsr_oracle.stats._reduce import CandidateRows, TextRows, candidate_gram, text_rows, image_dots, read_slab, reduce_slab, reduce_images, SLAB_CANDIDATES, COMPILED_MIN_CANDIDATES, reduce_cache
+from qmsr_oracle.stats._model import SPLITS, Stats, held_rows
+from qmsr_oracle.stats._reduce import (
+    COMPILED_MIN_CANDIDATES,
+    SLAB_CANDIDATES,
+    CandidateRows,
+    TextRows,
+    candidate_gram,
+    image_dots,
+    read_slab,
+    reduce_cache,
+    reduce_images,
+    reduce_slab,
+    text_rows,
+)
 
 __all__ = ['STATS_FORMAT', 'STATS_VERSION', 'REDUCTION', 'reduce_to_file', 'stale_reason', 'write_stats', 'read_rows', 'read_stats', 'file_format', 'cache_identity', 'sibling_stats', 'load_stats', 'Source', 'resolve_source', 'read_source', 'SPLITS', 'held_rows', 'Stats', 'CandidateRows', 'TextRows', 'candidate_gram', 'text_rows', 'image_dots', 'read_slab', 'reduce_slab', 'reduce_images', 'SLAB_CANDIDATES', 'COMPILED_MIN_CANDIDATES', 'reduce_cache']

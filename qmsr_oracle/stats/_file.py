@@ -1,13 +1,29 @@
 """The statistics file (HDF5): :func:`write_stats`, :func:`read_stats`, row reads and the header."""
 
 from __future__ import annotations
+
 import os
 import pathlib
+
 import h5py
 import numpy as np
+
+from qmsr_oracle._util.atomic import atomic_output
+from qmsr_oracle._util.h5rows import write_rows
 from qmsr_oracle.cache import CacheError, open_cache
-from qmsr_oracle.stats._model import SPLITS, Stats, _ScopeError, _compose, _scope_refusal, _split_iv, _subset, _subset_index
+from qmsr_oracle.execution import Execution, current
+from qmsr_oracle.execution.journal import partial_path
 from qmsr_oracle.stats._identity import _IDENTITY_ATTRS, _identity_diff
+from qmsr_oracle.stats._model import (
+    SPLITS,
+    Stats,
+    _compose,
+    _scope_refusal,
+    _ScopeError,
+    _split_iv,
+    _subset,
+    _subset_index,
+)
 from qmsr_oracle.stats._reduce import _index_of, _plan_reduction, _run_reduction
 
 __all__ = ['STATS_FORMAT', 'STATS_VERSION', 'REDUCTION', 'reduce_to_file', 'stale_reason', 'write_stats', 'read_rows', 'read_stats', 'file_format']
@@ -26,13 +42,12 @@ STATS_VERSION = 1
 REDUCTION = "exact-dots-1"
 
 
-def reduce_to_file(path, out, *, split: str = "all", max_candidates: int = 4096, n_jobs: int | None = None,
-                   chunk_size: int | None = None, backend: str | None = None, scheduler=None, journal=None,
+def reduce_to_file(path, out, *, split: str = "all", max_candidates: int = 4096, execution: Execution | None = None,
                    progress: bool = False) -> dict:
     """``write_stats(reduce_cache(path, ...), out)``, streamed: the statistics are never held in memory (issue 12 §4).
 
     The temporary output (:func:`qmsr_oracle._util.atomic.atomic_output`; inside
-    ``journal``'s folder when there is one, :meth:`~qmsr_oracle._journal.Journal.partial`)
+    the execution's journal's folder when there is one, :meth:`~qmsr_oracle.execution.journal.Journal.partial`)
     gets the attributes, the index datasets, and ``stats/gram`` and
     ``stats/a`` created at their final shapes; each chunk's Gram rows (a
     contiguous block: a chunk is a range of images) and dot rows (its
@@ -46,17 +61,13 @@ def reduce_to_file(path, out, *, split: str = "all", max_candidates: int = 4096,
 
     Returns ``{"n_samples", "timings"}``.
     """
-    from qmsr_oracle._util.atomic import atomic_output
-    from qmsr_oracle._chunks import current
-    from qmsr_oracle._util.h5rows import write_rows
-    from qmsr_oracle._journal import partial_path
-
     split = _split_iv(split)
-    chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
+    ex = current() if execution is None else execution
+    journal = ex.journal
     path, out = pathlib.Path(path), pathlib.Path(out)
     with open_cache(path) as cache:
         K1 = cache.K + 1
-        rp = _plan_reduction(cache, path, split, chunk_size, max_candidates, journal)
+        rp = _plan_reduction(cache, path, split, ex.chunk_size, max_candidates, journal)
         index = _index_of(cache, rp, copy=False)
         head = Stats(experts=tuple(cache.experts), gram=None, a=None, cache_path=path.resolve(),
                      cache_identity=rp.identity, **index)
@@ -74,8 +85,7 @@ def reduce_to_file(path, out, *, split: str = "all", max_candidates: int = 4096,
                 def put_a(rows, values):
                     write_rows(ds_a, rows, values)
 
-                timings = _run_reduction(rp, put_gram, put_a, n_jobs=n_jobs, backend=backend, scheduler=scheduler,
-                                         journal=journal, progress=progress)
+                timings = _run_reduction(rp, put_gram, put_a, execution=ex, progress=progress)
         return {"n_samples": head.n_samples, "timings": timings}
 
 
@@ -187,7 +197,7 @@ def read_rows(path, rows, *, index_only: bool = False):
     """The pairs of the sample rows ``rows`` of a statistics file: ``(G [pairs, K+1, K+1], a, iou, offsets)``.
 
     Reads only the Gram and dot rows of those samples (a chunk's worker,
-    :mod:`qmsr_oracle._solve_chunks`); the values are those of
+    :mod:`qmsr_oracle.oracle._chunked`); the values are those of
     :func:`read_stats`, bit for bit. ``index_only``: a dict of the file's
     ``experts``, ``split``, ``iou``, ``iou_offsets`` and ``sample_index``
     (None when the file holds every sample in the cache's order).

@@ -1,9 +1,11 @@
 """The identity of a cache (size, modification time, content fingerprint) that a statistics file records."""
 
 from __future__ import annotations
+
 import hashlib
 import os
 import pathlib
+
 import h5py
 import numpy as np
 

@@ -10,11 +10,12 @@ import time
 import numpy as np
 
 from qmsr_oracle.cache import CacheError, open_cache
-from solvers.ragged import ragged_rows
+from qmsr_oracle.execution import current
 from qmsr_oracle.stats._file import STATS_FORMAT, _header, file_format, read_rows, read_stats, stale_reason, write_stats
-from qmsr_oracle.stats._model import Stats, _ScopeError, _scope_refusal, _split_iv, _subset
 from qmsr_oracle.stats._identity import _identity_diff, cache_identity, sibling_stats
+from qmsr_oracle.stats._model import Stats, _scope_refusal, _ScopeError, _split_iv, _subset
 from qmsr_oracle.stats._reduce import _reduce_part, reduce_cache
+from solvers.ragged import ragged_rows
 
 __all__ = ['load_stats', 'Source', 'resolve_source', 'read_source']
 
@@ -60,11 +61,9 @@ def load_stats(path, *, split: str | None = None, progress: bool = False) -> Sta
         if reason is not None and covers:
             return _rebuild(sib, path, scope, reason, split=split, progress=progress)
     # reduced for this run alone: a journalled analysis (``analyze --out``) keeps it as its first step
-    from qmsr_oracle._chunks import current
-
-    journal = current()["journal"]
+    ex = current()
     return reduce_cache(path, split=want, progress=progress,
-                        journal=journal.next_part() if journal is not None else None)
+                        execution=ex.replace(journal=ex.journal.next_part() if ex.journal is not None else None))
 
 
 def _scope_of(stats_path) -> str | None:
@@ -92,7 +91,7 @@ def _rebuild(sib, cache, scope, reason, *, split, progress) -> Stats:
         writable = str(exc)
     _notice(f"{sib} is stale: {reason}; "
             + ("rebuilding it" if writable is None else f"reducing the cache instead ({writable})"))
-    stats = reduce_cache(cache, split=scope, progress=progress)
+    stats = reduce_cache(cache, split=scope, progress=progress, execution=current().replace(journal=None))
     if writable is None:
         try:
             write_stats(stats, sib)

@@ -1,9 +1,12 @@
 """The statistics of a cache in memory: :class:`Stats` (per-candidate Gram, per-pair text dots, the index) and its splits."""
 
 from __future__ import annotations
+
 import pathlib
 from dataclasses import dataclass, field
+
 import numpy as np
+
 from solvers.ragged import ragged_rows
 
 __all__ = ['SPLITS', 'held_rows', 'Stats']

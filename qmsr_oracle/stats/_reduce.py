@@ -1,17 +1,21 @@
 """The reduction of a cache to its sufficient statistics, chunk by chunk (:func:`reduce_cache`)."""
 
 from __future__ import annotations
+
 import pathlib
 import time
 from dataclasses import dataclass
+
 import numpy as np
 from threadpoolctl import threadpool_limits
-from solvers.ragged import ragged_rows
+
 from qmsr_oracle.cache import open_cache
-from solvers.exact_dots import _certify, certify_vectors, dtype_granule, exact_dots, exact_gram, upper_gram
-from solvers.rowsum import row_dots
-from qmsr_oracle.stats._model import Stats, _Subset, _split_iv, _subset, _subset_index
+from qmsr_oracle.execution import Execution, current, map_chunks
 from qmsr_oracle.stats._identity import cache_identity
+from qmsr_oracle.stats._model import Stats, _split_iv, _Subset, _subset, _subset_index
+from solvers.exact_dots import _certify, certify_vectors, dtype_granule, exact_dots, exact_gram, upper_gram
+from solvers.ragged import ragged_rows
+from solvers.rowsum import row_dots
 
 __all__ = ['CandidateRows', 'TextRows', 'candidate_gram', 'text_rows', 'image_dots', 'read_slab', 'reduce_slab', 'reduce_images', 'SLAB_CANDIDATES', 'COMPILED_MIN_CANDIDATES', 'reduce_cache']
 
@@ -440,7 +444,7 @@ class _ReducePlan:
 
 def _plan_reduction(cache, path: pathlib.Path, split: str, chunk_size: int, max_candidates: int, journal) -> _ReducePlan:
     """The chunks of a reduction of ``cache`` for ``split``; ``journal`` (if any) is opened with its manifest."""
-    from qmsr_oracle._chunks import plan_chunks
+    from qmsr_oracle.execution import plan_chunks
 
     identity = cache_identity(path)
     if split == "all":
@@ -471,15 +475,13 @@ def _plan_reduction(cache, path: pathlib.Path, split: str, chunk_size: int, max_
     return _ReducePlan(split, identity, sub, plan, chunk_rows, tasks)
 
 
-def _run_reduction(rp: _ReducePlan, put_gram, put_a, *, n_jobs, backend, scheduler, journal, progress) -> dict:
+def _run_reduction(rp: _ReducePlan, put_gram, put_a, *, execution, progress) -> dict:
     """Run the chunks of ``rp``, handing each chunk's rows to ``put_gram(c0, c1, gram)`` and ``put_a(pair_rows, a)``.
 
-    Each result is dropped once handed over (:func:`qmsr_oracle._chunks.map_chunks`'s
+    Each result is dropped once handed over (:func:`qmsr_oracle.execution.map_chunks`'s
     ``sink``): the caller's process holds one chunk's statistics at a time.
     Returns the summed ``read`` and ``reduce`` seconds of the chunks and the wall time.
     """
-    from qmsr_oracle._chunks import map_chunks
-
     seconds = {"read": 0.0, "reduce": 0.0}
     sub = rp.sub
 
@@ -491,8 +493,7 @@ def _run_reduction(rp: _ReducePlan, put_gram, put_a, *, n_jobs, backend, schedul
         seconds["reduce"] += float(res["reduce"])
 
     t_start = time.perf_counter()
-    map_chunks(_reduce_task, rp.tasks, jobs=n_jobs, backend=backend, scheduler=scheduler, journal=journal,
-               progress=progress, label="reduce", sink=sink)
+    map_chunks(_reduce_task, rp.tasks, execution=execution, progress=progress, label="reduce", sink=sink)
     return {"read": seconds["read"], "reduce": seconds["reduce"], "reduce_wall": time.perf_counter() - t_start}
 
 
@@ -515,8 +516,7 @@ def _index_of(cache, rp: _ReducePlan, *, copy: bool = True) -> dict:
                          cache.query_labels, sub.samples, sub.images, sub.cand_rows)
 
 
-def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs: int | None = None,
-                 chunk_size: int | None = None, backend: str | None = None, scheduler=None, journal=None,
+def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, execution: Execution | None = None,
                  progress: bool = False) -> Stats:
     """Reduce a v1 cache to its sufficient statistics, chunk by chunk of images.
 
@@ -532,15 +532,15 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         as the full reduction's rows of it.
     max_candidates : int
         Memory bound: feature rows reduced at a time in a worker (a slab).
-    n_jobs, chunk_size, backend, scheduler, journal
-        The chunks (:func:`qmsr_oracle._chunks.plan_chunks`: ``chunk_size``
-        images each, default ``DEFAULT_CHUNK_SIZE``) and how they run
-        (:func:`qmsr_oracle._chunks.map_chunks`: ``n_jobs`` loky workers or
-        Dask; each worker reads its images from the file itself); None:
-        the command's settings (:func:`qmsr_oracle._chunks.settings`). The
-        numbers depend on none of them. ``journal``: a
-        :class:`qmsr_oracle._journal.Journal`, opened here with the run's
-        manifest (cache identity, split, chunk plan).
+    execution : Execution or None
+        The chunks (``execution.chunk_size`` images each) and how they run
+        (:func:`qmsr_oracle.execution.map_chunks`: ``jobs`` loky workers or
+        Dask; each worker reads its images from the file itself); None: the
+        context's (:func:`qmsr_oracle.execution.current`). The numbers
+        depend on none of it. Its ``journal`` (a
+        :class:`~qmsr_oracle.execution.journal.Journal` or one of its parts)
+        is opened here with the run's manifest (cache identity, split,
+        chunk plan).
 
     In each chunk, one thread reads the next slab while the current one is
     reduced (:func:`_reduce_part`: :func:`read_slab`, :func:`reduce_slab`). An
@@ -554,13 +554,11 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
     them to a file without holding them at all (``reduce --out``).
     """
     split = _split_iv(split)
-    from qmsr_oracle._chunks import current
-
-    chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
+    ex = current() if execution is None else execution
     path = pathlib.Path(path)
     with open_cache(path) as cache:
         K = cache.K
-        rp = _plan_reduction(cache, path, split, chunk_size, max_candidates, journal)
+        rp = _plan_reduction(cache, path, split, ex.chunk_size, max_candidates, ex.journal)
         gram = np.empty((int(rp.sub.cand_offsets[-1]), K + 1, K + 1), dtype=np.float64)
         a = np.empty((int(rp.sub.iou_offsets[-1]), K + 1), dtype=np.float64)
 
@@ -570,8 +568,7 @@ def reduce_cache(path, *, split: str = "all", max_candidates: int = 4096, n_jobs
         def put_a(rows, values):
             a[rows] = values
 
-        timings = _run_reduction(rp, put_gram, put_a, n_jobs=n_jobs, backend=backend, scheduler=scheduler,
-                                 journal=journal, progress=progress)
+        timings = _run_reduction(rp, put_gram, put_a, execution=ex, progress=progress)
         index = _index_of(cache, rp)
         return Stats(experts=tuple(cache.experts), gram=gram, a=a, cache_path=path.resolve(), timings=timings,
                      cache_identity=rp.identity, **index)

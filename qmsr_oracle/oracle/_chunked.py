@@ -1,105 +1,35 @@
-"""The solvers over fixed chunks of samples (issue 12 §3, §5): ``solve --jobs N``, journalled and resumable.
-
-A chunk is a task naming its source and its sample rows; the worker reads
-those samples itself and solves them:
-
-* ``("stats", path)``: a statistics file; the worker reads its samples'
-  Gram and dot rows (``_stats.read_rows``);
-* ``("cache", path)``: a feature cache; the worker reduces its samples'
-  images itself (``_stats._reduce_part``), so reading, reducing and solving
-  all run in the workers;
-* ``("arrays", ...)``: statistics already in memory (the analyses, which
-  solve many subsets of one reduction): the chunk's arrays travel with the
-  task (joblib memory-maps large ones for its workers).
-
-Chunks: the exact solver and fixed spaces take ``chunk_size`` consecutive
-samples (each sample's result depends on its own pairs only, so any
-chunking gives the same numbers); the surrogate takes whole groups of its
-run (:func:`qmsr_oracle._surrogate_run.surrogate_groups`, sorted by
-candidate count, seeded by group index), ``max(1, chunk_size // GROUP)``
-groups per chunk, so its numbers are those of the unchunked run whatever
-``--jobs`` and ``--chunk-size``. :func:`solve_chunked` (the library's
-chunked path) assembles the whole per-pair arrays in the parent and
-computes metrics and summaries once over them; :func:`solve_streamed`
-(``solve`` on the command line) writes each chunk's per-pair results into
-the targets files as the chunk arrives and keeps only per-sample arrays,
-the metrics computed chunk by chunk and the means over the joined
-per-sample values: the same bits, in memory bounded by the chunk (issue
-12 §4).
-"""
+"""Chunked solves: fixed chunks of samples run by the execution layer, streamed into a targets file or assembled in memory."""
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
 
+from qmsr_oracle import metrics
+from qmsr_oracle.execution import Execution, current, map_chunks, plan_chunks
+from qmsr_oracle.execution.journal import partial_path
+from qmsr_oracle._util.atomic import atomic_output
+from qmsr_oracle._util.h5rows import row_runs
+from qmsr_oracle.oracle._arrays import _PAIR, _SAMPLE, solve_task
+from qmsr_oracle.oracle._result import finish_run
+from qmsr_oracle.oracle import _surrogate  # its GROUP read at call time (tests set it)
+from qmsr_oracle.oracle._surrogate import surrogate_groups
 from solvers.ragged import ragged_rows
 
-__all__ = ["solve_task", "solve_chunked", "solve_streamed", "solve_in_memory"]
-
-_PAIR = ("weights", "scores")
-_SAMPLE = ("bound", "margin", "degenerate", "certified")
-
-
-# ----------------------------------------------------------------------------
-# workers
-
-
-def solve_task(task: dict) -> dict:
-    """Solve one chunk: read its samples from ``task["source"]`` once and run the solver for each space.
-
-    Returns one flat dict (arrays and numbers: what a journal stores):
-    ``"{j}:{key}"`` for space j's per-pair (``weights``, ``scores``) and
-    per-sample (``bound``, ``margin``, ``degenerate``, ``certified``)
-    results and its counts and ``timings``, and the chunk's ``read``
-    timings.
-    """
-    from qmsr_oracle.oracle import solve_arrays
-    from qmsr_oracle.stats import read_source  # h5py: loaded by the workers that read, not by `--help`
-
-    t0 = time.perf_counter()
-    timings: dict = {}
-    G, a, iou, offsets = read_source(task["source"], task["rows"], timings)
-    out = {"timings": timings, "n_spaces": len(task["spaces"])}
-    checked, plain = False, G.dtype == np.float64 and a.dtype == np.float64
-    for j, space in enumerate(task["spaces"]):
-        t_space: dict = {}
-        solver = "fixed" if space.kind == "fixed" else task["solver"]
-        if solver == "surrogate":
-            from qmsr_oracle._surrogate_run import _finish, run_surrogate_groups
-
-            t1 = time.perf_counter()
-            weights = run_surrogate_groups(space, G, a, iou, offsets, task["groups"], task["rng"], **task["options"])
-            res = _finish(G, a, weights, offsets.size - 1)
-            t_space["search"] = time.perf_counter() - t1
-        else:
-            extra = {"checked": True} if checked and solver == "exact" else {}
-            res = solve_arrays(space, solver, G, a, iou, offsets, timings=t_space, k=task["k"], rng=task["rng"],
-                               **task["options"], **extra)
-            checked |= solver == "exact" and plain
-        for key in (*_PAIR, *_SAMPLE, "n_tight", "n_uncertified"):
-            out[f"{j}:{key}"] = res.get(key)
-        out[f"{j}:timings"] = t_space
-    out["seconds"] = time.perf_counter() - t0
-    return out
-
-
-# ----------------------------------------------------------------------------
-# the parent
+__all__ = ['solve_chunked', 'solve_streamed', 'solve_in_memory']
 
 
 def _plan(spaces, solver, counts, chunk_size):
     """``[(positions of the chunk's samples, groups or None)]``: the chunk plan over the run's samples."""
-    from qmsr_oracle._chunks import plan_chunks
 
     n = counts.size
     if solver == "surrogate" and any(space.kind != "fixed" for space in spaces):
-        from qmsr_oracle._surrogate_run import GROUP, surrogate_groups
 
         groups = surrogate_groups(counts)
         plan = []
-        for g0, g1 in plan_chunks(len(groups), max(1, int(chunk_size) // GROUP)):
+        for g0, g1 in plan_chunks(len(groups), max(1, int(chunk_size) // _surrogate.GROUP)):
             pos = np.sort(np.concatenate(groups[g0:g1]))
             # each group as positions among the chunk's (sorted) samples, in the group's order
             plan.append((pos, [(g, np.searchsorted(pos, groups[g])) for g in range(g0, g1)]))
@@ -139,9 +69,7 @@ def _prepare(source, rows, spaces, *, solver, iou_offsets, k, rng, chunk_size, j
     pairs is built here (three int64 arrays as long as the pairs, the
     largest allocation of a streamed solve before).
     """
-    from qmsr_oracle._chunks import current
 
-    chunk_size = current()["chunk_size"] if chunk_size is None else int(chunk_size)
     rows = np.asarray(rows, dtype=np.int64)
     iou_offsets = np.asarray(iou_offsets, dtype=np.int64)
     offsets = np.zeros(rows.size + 1, dtype=np.int64)
@@ -167,26 +95,23 @@ def _shared_timings(timings: dict, res: dict) -> None:
 
 
 def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cache_rows, k=10, rng=None,
-                  chunk_size=None, jobs=None, backend=None, scheduler=None, journal=None, manifest=None,
-                  progress=False, task_arrays=None, **options):
+                  execution: Execution | None = None, manifest=None, progress=False, task_arrays=None, **options):
     """Solve each of ``spaces`` on the samples ``rows`` of ``source`` in chunks: one :class:`~qmsr_oracle.oracle.OracleRun` per space.
 
     Each chunk's samples are read once for all the spaces. ``iou`` and
     ``iou_offsets`` are the source's index (all its pairs); ``cache_rows``
-    the cache's rows of ``rows``. ``journal`` is opened with ``manifest``
-    plus the chunk plan. The results equal
+    the cache's rows of ``rows``. ``execution`` (None: the context's) runs
+    the chunks; its journal is opened with ``manifest`` plus the chunk plan. The results equal
     :func:`qmsr_oracle.oracle.solve_spaces` on the same samples, bit for bit.
     """
-    from qmsr_oracle._chunks import map_chunks
-    from qmsr_oracle.oracle import finish_run
 
+    ex = current() if execution is None else execution
     rows, spaces, offsets, plan, tasks = _prepare(
-        source, rows, spaces, k=k, rng=rng, chunk_size=chunk_size, solver=solver, iou_offsets=iou_offsets,
-        journal=journal, manifest=manifest, task_arrays=task_arrays, options=options)
+        source, rows, spaces, k=k, rng=rng, chunk_size=ex.chunk_size, solver=solver, iou_offsets=iou_offsets,
+        journal=ex.journal, manifest=manifest, task_arrays=task_arrays, options=options)
     run_iou = np.asarray(iou)[ragged_rows(iou_offsets, rows)[0]]
     t0 = time.perf_counter()
-    results = map_chunks(solve_task, tasks, jobs=jobs, backend=backend, scheduler=scheduler, journal=journal,
-                         progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}")
+    results = map_chunks(solve_task, tasks, execution=ex, progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}")
     wall = time.perf_counter() - t0
     shared: dict = {}
     for res in results:
@@ -228,7 +153,6 @@ class _SpaceStream:
         self.timings: dict = {}
 
     def add(self, res, pos, pairs, runs, iou, offsets) -> None:
-        from qmsr_oracle import metrics
 
         j = self.j
         scores = np.ascontiguousarray(res[f"{j}:scores"], dtype=np.float64)
@@ -269,7 +193,6 @@ class _SpaceStream:
         return out
 
     def evaluated(self):
-        from qmsr_oracle import metrics
 
         per_sample = self.per_sample
         if per_sample is None:  # no samples
@@ -278,13 +201,12 @@ class _SpaceStream:
 
 
 def solve_streamed(source, rows, spaces, *, solver, split, iou, iou_offsets, cache_rows, outs=None, cache_path=None,
-                   k=10, rng=None, chunk_size=None, jobs=None, backend=None, scheduler=None, journal=None,
-                   manifest=None, progress=False, **options):
+                   k=10, rng=None, execution: Execution | None = None, manifest=None, progress=False, **options):
     """:func:`solve_chunked` for the command line: each chunk's results written to the targets files as it arrives.
 
     ``outs``: a targets file per space (None: none for it). Each file is
-    created at the start (inside ``journal``'s folder until complete,
-    :meth:`~qmsr_oracle._journal.Journal.partial`) with its per-pair
+    created at the start (inside the execution's journal's folder until
+    complete, :meth:`~qmsr_oracle.execution.journal.Journal.partial`) with its per-pair
     datasets at their final size; every chunk's weights, ``rho``, ``q`` and
     scores are written at its pairs' rows as it finishes, in any order
     (:class:`qmsr_oracle.targets.TargetsStream`), and the chunk's metrics
@@ -302,19 +224,15 @@ def solve_streamed(source, rows, spaces, *, solver, split, iou, iou_offsets, cac
     per-sample results, summary and counts; its per-pair ``weights``,
     ``scores`` and ``iou`` are None (they are in the targets file).
     """
-    import contextlib
 
-    import h5py
+    import h5py  # loaded by a streamed solve only, not by `import qmsr_oracle.oracle`
 
-    from qmsr_oracle._util.atomic import atomic_output
-    from qmsr_oracle._chunks import map_chunks
-    from qmsr_oracle._util.h5rows import row_runs
-    from qmsr_oracle._journal import partial_path
-    from qmsr_oracle.oracle import finish_run
-    from qmsr_oracle.targets import TargetsStream
+    from qmsr_oracle.targets import TargetsStream  # h5py, as above
 
+    ex = current() if execution is None else execution
+    journal = ex.journal
     rows, spaces, offsets, plan, tasks = _prepare(
-        source, rows, spaces, k=k, rng=rng, chunk_size=chunk_size, solver=solver, iou_offsets=iou_offsets,
+        source, rows, spaces, k=k, rng=rng, chunk_size=ex.chunk_size, solver=solver, iou_offsets=iou_offsets,
         journal=journal, manifest=manifest, task_arrays=None, options=options)
     iou = np.asarray(iou)
     outs = [None] * len(spaces) if outs is None else list(outs)
@@ -345,8 +263,7 @@ def solve_streamed(source, rows, spaces, *, solver, split, iou, iou_offsets, cac
                 stream.add(res, pos, pairs, runs, chunk_iou, sub)
 
         t0 = time.perf_counter()
-        map_chunks(solve_task, tasks, jobs=jobs, backend=backend, scheduler=scheduler, journal=journal,
-                   progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}", sink=sink)
+        map_chunks(solve_task, tasks, execution=ex, progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}", sink=sink)
         wall = time.perf_counter() - t0
         runs = []
         for j, (space, stream) in enumerate(zip(spaces, streams)):
@@ -373,28 +290,26 @@ def _file_rows(stats, rows):
     b = stats.backing
     if b is None:
         return None
-    from qmsr_oracle.stats import held_rows
+    from qmsr_oracle.stats import held_rows  # h5py, as above
 
     file_rows = held_rows(b["sample_index"], b["n_samples"], stats.cache_samples(rows))
     return None if np.any(file_rows < 0) else file_rows
 
 
-def solve_in_memory(stats, rows, spaces, *, solver, split, k=10, jobs=None, progress=False, rng=None,
-                    chunk_size=None, **options):
-    """:func:`solve_chunked` over statistics in memory (``solve_spaces(..., n_jobs > 1)``, or a journalled command).
+def solve_in_memory(stats, rows, spaces, *, solver, split, k=10, execution: Execution | None = None, progress=False,
+                    rng=None, **options):
+    """:func:`solve_chunked` over statistics in memory (a solve with ``Execution.chunked``).
 
-    When the command keeps a journal (:func:`qmsr_oracle._chunks.settings`),
-    this solve is its next step (:meth:`qmsr_oracle._journal.Journal.next_part`).
+    When the execution keeps a journal, this solve is its next step
+    (:meth:`qmsr_oracle.execution.journal.Journal.next_part`).
     """
-    from qmsr_oracle._chunks import current
 
-    journal = current()["journal"]
-    part = journal.next_part() if journal is not None else None
+    ex = current() if execution is None else execution
+    part = ex.journal.next_part() if ex.journal is not None else None
     rows = np.asarray(rows, dtype=np.int64)
     pair_rows, offsets = ragged_rows(stats.iou_offsets, rows)
 
-    cur = current()
-    workers = int(cur["jobs"] if jobs is None else jobs) > 1 or cur["backend"] == "dask"
+    workers = ex.jobs > 1 or ex.backend == "dask"
     file_rows = _file_rows(stats, rows) if workers else None
 
     def task_arrays(pos):
@@ -408,6 +323,7 @@ def solve_in_memory(stats, rows, spaces, *, solver, split, k=10, jobs=None, prog
                            "offsets": sub})
 
     return solve_chunked(None, rows, spaces, solver=solver, split=split, iou=stats.iou, iou_offsets=stats.iou_offsets,
-                         cache_rows=stats.cache_samples(rows), k=k, rng=rng, chunk_size=chunk_size, jobs=jobs,
-                         progress=progress, task_arrays=task_arrays, journal=part,
+                         cache_rows=stats.cache_samples(rows), k=k, rng=rng, execution=ex.replace(journal=part),
+                         progress=progress, task_arrays=task_arrays,
                          manifest={"samples": [int(rows.size), int(rows.sum()) if rows.size else 0]}, **options)
+

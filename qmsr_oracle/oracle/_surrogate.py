@@ -1,20 +1,26 @@
-"""Run the surrogate kernel (``solvers.surrogate``) over ragged samples.
-
-Samples are sorted by candidate count and padded in groups of similar
-length, so padding stays small; each group gets its own seed, spawned from
-the run's seed, so the result does not depend on ``n_jobs``.
-"""
+"""The paper's surrogate oracle (LambdaNDCG@10, Eq. 15) over groups of samples, seeded per group."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
-from solvers.ragged import ragged_rows
 from qmsr_oracle._util.progress import progress_bar
+from qmsr_oracle.oracle._result import _tick
 from solvers.intervals import score_of
-from solvers.surrogate import solve_surrogate
+from solvers.ragged import ragged_rows
 
-__all__ = ["run_surrogate", "surrogate_groups", "group_seed", "solve_group", "GROUP"]
+__all__ = ['GROUP', 'run_surrogate', 'surrogate_groups', 'group_seed', 'solve_group', 'run_surrogate_groups']
+
+
+def _solve_surrogate(space, G, a, iou, offsets, *, timings, rng=None, progress=False, **options):
+
+    t0 = time.perf_counter()
+    out = run_surrogate(space, G, a, iou, offsets, rng=rng, progress=progress, **options)
+    _tick(timings, "search", t0)
+    return out
+
 
 GROUP = 512
 
@@ -50,6 +56,8 @@ def group_seed(seed, g: int) -> np.random.SeedSequence:
 
 
 def solve_group(space, G, a, iou, offsets, idx, seed_seq, *, device="cpu", **options) -> np.ndarray:
+    from solvers.surrogate import solve_surrogate  # torch: loaded by the first surrogate solve only
+
     """Surrogate weights [rows of ``idx``'s samples, K] of one group (sample positions ``idx``, in its order).
 
     Returns the weights of the pairs of ``idx``'s samples, concatenated in
@@ -110,3 +118,4 @@ def _finish(G, a, weights, n):
     lam = np.concatenate([(1.0 - weights.sum(axis=1))[:, None], weights], axis=1)
     scores = score_of(G, a, lam)
     return dict(weights=weights, scores=scores, bound=None, margin=None, n_tight=0, degenerate=np.zeros(n, dtype=bool))
+

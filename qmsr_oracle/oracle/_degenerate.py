@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solvers.topk import solve_top_k_batch
 from solvers.intervals import segment_intervals, segment_origin_dist2
+from solvers.topk import solve_top_k_batch
 
 __all__ = ["DEGENERATE_TOL", "InnerIntervals", "best_points", "clear_segments", "inner_intervals"]
 

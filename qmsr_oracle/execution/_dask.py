@@ -1,6 +1,6 @@
 """Run chunk tasks on a Dask distributed cluster (issue 12 §3, ``--backend dask``).
 
-:func:`dask_map` is the Dask side of :func:`qmsr_oracle._chunks.map_chunks`
+:func:`dask_map` is the Dask side of :func:`qmsr_oracle.execution.map_chunks`
 (the shared interface of ``engine-spec``): the same module-level function
 over the same small, picklable tasks (a cache path, chunk bounds, options;
 workers read their own chunk from the HDF5 file), the results in task order.
@@ -38,7 +38,7 @@ import asyncio
 import contextlib
 import logging
 
-__all__ = ["DaskBackendError", "dask_map", "keep_cluster", "describe_task", "DEFAULT_WORKERS", "CONNECT_TIMEOUT"]
+__all__ = ["DaskBackendError", "dask_map", "keep_cluster", "describe_task", "DEFAULT_WORKERS", "CONNECT_TIMEOUT", "DASK"]
 
 #: Worker processes of the LocalCluster started when no ``--scheduler`` is given.
 DEFAULT_WORKERS = 2
@@ -273,3 +273,27 @@ def _raise_failed(fut, where: str):
         raise DaskBackendError(f"{where}: the Dask task was {fut.status} (scheduler or workers gone?)")
     msg = _one_line(exc) or "(no message)"
     raise DaskBackendError(f"{where} failed on a Dask worker: {type(exc).__name__}: {msg}{_hint(exc)}") from None
+
+
+class _Dask:
+    """The ``dask`` backend (registered lazily: :data:`~qmsr_oracle.execution.EXTERNAL_BACKENDS`)."""
+
+    name = "dask"
+    remote = True
+    supports_scheduler = True
+
+    def run(self, fn, tasks, *, jobs, scheduler, on_result, keep) -> None:
+        import functools
+
+        from qmsr_oracle.execution._pinned import run_pinned
+
+        pinned = functools.partial(run_pinned, fn)
+        index = [i for i, _ in tasks]
+        dask_map(pinned, [t for _, t in tasks], scheduler=scheduler, n_workers=jobs if scheduler is None else None,
+                 on_result=lambda j, r: on_result(index[j], r), keep=keep)
+
+    def session(self, *, jobs, scheduler):
+        return keep_cluster(n_workers=jobs) if scheduler is None else contextlib.nullcontext()
+
+
+DASK = _Dask()

@@ -1,0 +1,186 @@
+"""The exact oracle in named stages: score intervals, the certified top-k search, separation targets, realisation, certification."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from qmsr_oracle import metrics
+from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
+from qmsr_oracle.oracle._result import CERTIFY_TOL, SEPARATION_TOL, _tick
+from solvers.intervals import STATUS_OPTIMAL, _score_auto, hull_intervals, segment_intervals
+from solvers.ragged import ragged_rows
+from solvers.realise import hit_points
+from solvers.topk import separation_targets, solve_top_k_batch
+from solvers.topk.separation_batch import separation_batch
+
+__all__ = ['space_intervals']
+
+
+def _normalised_gains(iou, offsets):
+    """Gains divided by their sample's largest IoU (float64; 0 for an all-zero sample).
+
+    NDCG is invariant to a sample's gain scale; the search's tolerances
+    (``SAME_VALUE``, the search's own ``_SAME``) are absolute on DCG values,
+    so they become relative to the sample's scale here: a sample gets the
+    same verdict and value whatever the scale of its IoUs (a power-of-two
+    scale gives bitwise-identical gains).
+    """
+    gain = np.asarray(iou, dtype=np.float64)
+    counts = np.diff(offsets)
+    top = np.zeros(counts.size)
+    nonempty = counts > 0
+    if gain.size:
+        top[nonempty] = np.maximum.reduceat(gain, offsets[:-1][nonempty])
+    scale = np.repeat(np.where(top > 0, top, 1.0), counts)
+    return gain / scale
+
+
+def _spread_equal_gains(listed, gain, lo, hi):
+    """``listed`` with each run of equal gains re-ordered by decreasing ``hi`` (then ``lo``, then index).
+
+    The DCG of the list is unchanged (the same gains at the same positions).
+    """
+    listed = np.asarray(listed, dtype=np.int64)
+    g = gain[listed]
+    out = listed.copy()
+    start = 0
+    for p in range(1, listed.size + 1):
+        if p == listed.size or g[p] != g[start]:
+            run = listed[start:p]
+            out[start:p] = run[np.lexsort((run, -lo[run], -hi[run]))]
+            start = p
+    return out
+
+
+def space_intervals(space, G, a, *, checked=False):
+    """The per-candidate score intervals the exact solver searches over (``space``'s allowed vertices).
+
+    ``segment_intervals`` for ``single``, ``hull_intervals`` otherwise, with
+    ``tol=DEGENERATE_TOL``: the one call behind :func:`solve_space`, so a
+    caller computing intervals itself (``solve_space(..., intervals=...)``)
+    gets the same arrays bit for bit. ``checked``: G and a already validated.
+    """
+    intervals = segment_intervals if space.kind == "single" else hull_intervals
+    return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL, _checked=checked)
+
+
+def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, checked=False,
+                 intervals=None, rng=None, **unknown):
+    # ``rng`` is accepted for a uniform solver signature: the exact solver draws nothing
+    if unknown:
+        raise ValueError(f"the exact solver takes no option {', '.join(f'`{n}`' for n in sorted(unknown))}")
+    t0 = time.perf_counter()
+    n = offsets.size - 1
+    mask = space.vertex_mask
+    iv = space_intervals(space, G, a, checked=checked) if intervals is None else intervals
+    if iv.lo.shape != (G.shape[0],):
+        raise ValueError(f"`intervals` must hold one row per candidate pair ({G.shape[0]}); found {iv.lo.shape}")
+    sample_of = np.repeat(np.arange(n), np.diff(offsets))
+    gain = _normalised_gains(iou, offsets)
+    raw = a[:, 0] / np.sqrt(G[:, 0, 0])
+    lo, hi = iv.lo.copy(), iv.hi.copy()
+    lam_lo, lam_hi = iv.lam_lo.copy(), iv.lam_hi.copy()
+    # Rows whose [lo, hi] is not exact: degenerate ones (the origin is within
+    # DEGENERATE_TOL of the action set: the cosine is undefined or
+    # ill-conditioned there, and the reachable set may not be an interval)
+    # and rows whose NNLS stopped at max_iter. They get inner scores
+    # (reachable and realisable: `inner_intervals` and its points, or the
+    # computed interval, attained at feasible points) and an outer interval,
+    # [-1, 1], which holds every reachable score. The search on the inner
+    # scores gives a reachable list; the outer search bounds every list.
+    deg = iv.degenerate
+    unsure = deg | (iv.status != STATUS_OPTIMAL)
+    vertex = np.zeros(lo.size, dtype=np.int64)  # rows realised by a vertex: its expert (1..K)
+    rows = np.flatnonzero(deg)
+    if rows.size:
+        inner = inner_intervals(G, a, gain, sample_of, mask, rows)
+        lo[rows], hi[rows], lam_lo[rows], lam_hi[rows] = inner.lo, inner.hi, inner.lam_lo, inner.lam_hi
+    t0 = _tick(timings, "intervals", t0)
+    top = solve_top_k_batch(lo, hi, gain, offsets, k=k, progress=progress)
+    value, order = top.value.copy(), top.order.copy()
+    if rows.size and inner.points.any():
+        chosen = best_points(lo, hi, gain, offsets, sample_of, rows, inner.points, inner.vcos, value, order,
+                             top.order_offsets, k)
+        on = np.flatnonzero(chosen)
+        lo[on] = hi[on] = inner.vcos[np.searchsorted(rows, on), chosen[on]]
+        vertex[on] = chosen[on]
+    # upper: a proven upper bound of the optimal DCG@k (NaN: none); solved:
+    # the search's list reaches it (up to SAME_VALUE)
+    solved = top.status == "optimal"
+    upper = np.where(solved, value, np.nan)
+    check = np.flatnonzero(np.bincount(sample_of, weights=unsure, minlength=n) > 0)
+    if check.size:
+        sub_rows, sub = ragged_rows(offsets, check)
+        u = unsure[sub_rows]
+        outer = solve_top_k_batch(np.where(u, np.minimum(lo[sub_rows], -1.0), lo[sub_rows]),
+                                  np.where(u, np.maximum(hi[sub_rows], 1.0), hi[sub_rows]),
+                                  gain[sub_rows], sub, k=k)
+        # the inner list is reachable whatever its search status: the outer
+        # optimum bounds every reachable list, so equality certifies it
+        ok = outer.status == "optimal"
+        solved[check] = ok & (outer.value <= value[check] + SAME_VALUE)
+        upper[check] = np.where(solved[check], value[check], np.where(ok, outer.value, np.nan))
+    idcg = metrics.idcg_at_k(gain, offsets, k=k)
+    scored = idcg > 0
+    deg_sample = np.bincount(sample_of, weights=deg, minlength=n) > 0
+    left_out = scored & deg_sample & ~solved  # kept at Raw
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bound = np.where(scored, upper / np.where(scored, idcg, 1.0), np.nan)
+    t0 = _tick(timings, "search", t0)
+    margin = np.full(n, np.nan)
+    todo = np.flatnonzero(scored & ~left_out)
+    # every list without a tight pair at once (`separation_batch`: the same
+    # numbers as `separation_targets`); the others one by one below
+    done, targets, margin_done = separation_batch(lo, hi, raw, offsets, order, top.order_offsets, todo, k=k)
+    margin[todo[done]] = margin_done[done]
+    for s in todo[~done]:
+        r0, r1 = offsets[s], offsets[s + 1]
+        listed = order[top.order_offsets[s]:top.order_offsets[s + 1]]
+        sep = separation_targets(lo[r0:r1], hi[r0:r1], listed, preferred=raw[r0:r1], k=k)
+        if sep.n_forced:
+            # equal gains may swap places at no cost: a forced tie (a target
+            # between exact ties, which bisection cannot hit exactly) may
+            # disappear when the wider candidates go first
+            spread = _spread_equal_gains(listed, gain[r0:r1], lo[r0:r1], hi[r0:r1])
+            if not np.array_equal(spread, listed):
+                try:
+                    alt = separation_targets(lo[r0:r1], hi[r0:r1], spread, preferred=raw[r0:r1], k=k)
+                except ValueError:  # the re-ordered list is not reachable: keep the search's
+                    alt = None
+                if (alt is not None and alt.status != "not_separated"
+                        and (alt.n_forced, -alt.max_margin) < (sep.n_forced, -sep.max_margin)):
+                    sep = alt
+        targets[r0:r1] = sep.solution
+        margin[s] = sep.max_margin
+    vertex[left_out[sample_of]] = 0  # a sample left out keeps Raw, even where a point was chosen
+    if rows.size:
+        # a target in the gap between the clear segments' interval and an
+        # extending vertex is realised by the vertex (`inner_intervals`)
+        t = targets[rows]
+        free = ~left_out[sample_of[rows]] & (vertex[rows] == 0)  # not already at a chosen point
+        vertex[rows] = np.where(free & (inner.vertex_lo > 0) & (t < inner.cut_lo), inner.vertex_lo, vertex[rows])
+        vertex[rows] = np.where(free & (inner.vertex_hi > 0) & (t > inner.cut_hi), inner.vertex_hi, vertex[rows])
+    up = targets >= raw
+    lam_to = np.where(up[:, None], lam_hi, lam_lo)
+    lam = np.zeros_like(lam_to)
+    lam[:, 0] = 1.0
+    at = np.flatnonzero(vertex)
+    lam[at] = 0.0
+    lam[at, vertex[at]] = 1.0
+    moved = (targets != raw) & (vertex == 0)
+    if np.any(moved):  # G and a were validated by the intervals' call
+        lam[moved] = hit_points(G[moved], a[moved], lam[moved], lam_to[moved], targets[moved])
+    scores = _score_auto(G, a, lam)
+    weights = lam[:, 1:].copy()
+    weights[weights < 0] = 0.0
+    # certified: the bound is proven optimal AND the realised weights, re-scored, reach it
+    realised = np.full(n, np.nan)  # NDCG@k of the realised scores (ndcg_at_k's numbers; its IDCG is idcg)
+    realised[scored] = metrics.dcg_at_k(scores, gain, offsets, k=k)[scored] / idcg[scored]
+    certified = scored & solved & (realised >= bound - CERTIFY_TOL)
+    n_tight = int(np.sum(margin[np.isfinite(margin)] < SEPARATION_TOL))
+    _tick(timings, "realise", t0)
+    return dict(weights=weights, scores=scores, bound=bound, margin=margin, n_tight=n_tight, degenerate=left_out,
+                n_uncertified=int(np.sum(scored & ~solved & ~deg_sample)), certified=certified)
+
