@@ -14,6 +14,15 @@ candidate's K+1 unit features (index 0 = Raw):
 Any space may be restricted to a subset of experts (``--experts A,B``). The
 CLI's choices and every "unknown space" message come from ``sorted(SPACES)``.
 
+Every space has a *kind* (:data:`KINDS`), which says how the oracle treats it:
+``fixed`` (scored with one action, not searched), ``single`` (searched over
+the score segments Raw-to-expert, the surrogate's ``single`` runner, at most
+one expert per realised row) and ``unrestricted`` (searched over the convex
+hull of Raw and the experts, the ``unrestricted`` runner). A new kind is one
+:class:`Kind` entry (its interval kernel in :mod:`solvers.intervals`, its
+surrogate runner in :data:`solvers.surrogate.RUNNERS`) and a parser in
+:data:`SPACES`; the oracle, ``verify`` and the analyses read these entries.
+
 Examples
 --------
 >>> s = parse_space("single", ("A", "B", "C"), experts=["C", "A"])
@@ -29,7 +38,53 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Space", "SPACES", "parse_space", "space_names"]
+__all__ = ["Space", "SPACES", "SPACE_KIND", "Kind", "KINDS", "kind_of", "parse_space", "space_names", "searched_kinds"]
+
+
+@dataclass(frozen=True)
+class Kind:
+    """How the oracle treats the spaces of one kind.
+
+    Attributes
+    ----------
+    name : str
+        The kind's name (``Space.kind``).
+    searched : bool
+        Whether the oracle searches it (False: every candidate gets the space's one action).
+    intervals : str or None
+        The score-interval kernel of :mod:`solvers.intervals` (``segment_intervals``,
+        ``hull_intervals``) of a searched kind.
+    surrogate : str or None
+        The surrogate's runner (a key of :data:`solvers.surrogate.RUNNERS`).
+    one_expert : bool
+        Whether a realised row holds at most one expert (``verify`` checks it).
+    """
+
+    name: str
+    searched: bool
+    intervals: str | None = None
+    surrogate: str | None = None
+    one_expert: bool = False
+
+    def interval_kernel(self):
+        """The kernel function ``(G, a, *, allowed, tol, _checked) -> IntervalResult``."""
+        if self.intervals is None:
+            raise ValueError(f"space kind `{self.name}` is not searched: it has no score intervals")
+        import solvers.intervals  # numpy only; kept out of `import qmsr_oracle.spaces` (the CLI's help)
+
+        return getattr(solvers.intervals, self.intervals)
+
+
+KINDS = {
+    "fixed": Kind("fixed", searched=False),
+    "single": Kind("single", searched=True, intervals="segment_intervals", surrogate="single", one_expert=True),
+    "unrestricted": Kind("unrestricted", searched=True, intervals="hull_intervals", surrogate="unrestricted"),
+}
+
+
+def searched_kinds() -> tuple[str, ...]:
+    """The kinds the oracle searches, in registry order (the analyses' games are over these)."""
+    return tuple(name for name, kind in KINDS.items() if kind.searched)
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,7 +134,7 @@ class Space:
 def _raw(experts, allowed, arg):
     lam = np.zeros(len(experts) + 1)
     lam[0] = 1.0
-    return Space("raw", "fixed", experts, (), lam)
+    return Space("raw", SPACE_KIND["raw"], experts, (), lam)
 
 
 def _uniform(experts, allowed, arg):
@@ -88,7 +143,7 @@ def _uniform(experts, allowed, arg):
     lam = np.zeros(len(experts) + 1)
     for e in allowed:
         lam[1 + experts.index(e)] = 1.0 / len(allowed)
-    return Space("uniform", "fixed", experts, allowed, lam)
+    return Space("uniform", SPACE_KIND["uniform"], experts, allowed, lam)
 
 
 def _fixed(experts, allowed, arg):
@@ -98,15 +153,15 @@ def _fixed(experts, allowed, arg):
         raise ValueError(f"`--space`: unknown expert `{arg}` in `fixed:{arg}`; experts: {', '.join(experts)}")
     lam = np.zeros(len(experts) + 1)
     lam[1 + experts.index(arg)] = 1.0
-    return Space(f"fixed:{arg}", "fixed", experts, (arg,), lam)
+    return Space(f"fixed:{arg}", SPACE_KIND["fixed"], experts, (arg,), lam)
 
 
 def _single(experts, allowed, arg):
-    return Space("single", "single", experts, allowed)
+    return Space("single", SPACE_KIND["single"], experts, allowed)
 
 
 def _unrestricted(experts, allowed, arg):
-    return Space("unrestricted", "unrestricted", experts, allowed)
+    return Space("unrestricted", SPACE_KIND["unrestricted"], experts, allowed)
 
 
 SPACES = {
@@ -116,6 +171,22 @@ SPACES = {
     "single": _single,
     "unrestricted": _unrestricted,
 }
+
+
+#: The kind (a key of :data:`KINDS`) of each registered space.
+SPACE_KIND = {"raw": "fixed", "uniform": "fixed", "fixed": "fixed", "single": "single", "unrestricted": "unrestricted"}
+
+
+def kind_of(label: str) -> Kind:
+    """The :class:`Kind` of a space's name or label (``single``, ``single[A,B]``, ``fixed:NAME``, ``raw``).
+
+    >>> kind_of("single[A,C]").one_expert, kind_of("fixed:B").searched
+    (True, False)
+    """
+    base = str(label).split("[", 1)[0].partition(":")[0]
+    if base not in SPACE_KIND:
+        raise ValueError(f"`--space`: unknown space `{label}`; choose one of {', '.join(space_names())}")
+    return KINDS[SPACE_KIND[base]]
 
 
 def space_names() -> list[str]:

@@ -24,7 +24,6 @@ exactly, as the solver ranked them (the lower index first).
 
 from __future__ import annotations
 
-import pathlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +31,7 @@ import numpy as np
 from qmsr_oracle import metrics
 from solvers.ragged import ragged_rows
 from qmsr_oracle.cache import open_cache
+from qmsr_oracle.spaces import kind_of
 from qmsr_oracle.targets import read_targets
 from solvers.rowsum import row_dots
 
@@ -148,7 +148,7 @@ def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyRepo
         allowed = np.array([e in t.allowed for e in cache.experts])
         if not allowed.all():
             bad(np.any(np.abs(w[:, ~allowed]) > 0, axis=1), "`pairs/weights`: weight on an expert the space did not allow")
-        if t.space.split("[")[0] == "single":
+        if kind_of(t.space).one_expert:
             bad((np.abs(w) > 0).sum(axis=1) > 1, "`pairs/weights`: more than one expert in a `single` row")
         rho = w.sum(axis=1)
         bad(np.abs(t.rho - rho) > tol, "`pairs/rho` differs from the row sum of `pairs/weights`")

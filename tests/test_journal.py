@@ -35,7 +35,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 KILL_AFTER_FIRST_CHUNK = """
 import os, signal, sys
-from qmsr_oracle import _journal
+from qmsr_oracle.execution import journal as _journal
 from qmsr_oracle.oracle import _surrogate as _surrogate_run
 if os.environ.get("TEST_SURROGATE_GROUP"):
     _surrogate_run.GROUP = int(os.environ["TEST_SURROGATE_GROUP"])

@@ -29,14 +29,15 @@ import pathlib
 import re
 import secrets
 
-__all__ = ["OutputError", "check_out_file", "check_out_dir", "atomic_output", "temp_name", "create_h5", "commit"]
+__all__ = ["OutputError", "os_error_reason", "check_out_file", "check_out_dir", "atomic_output", "temp_name", "create_h5",
+           "commit"]
 
 
 class OutputError(OSError):
     """An output path that cannot be written (one line, naming the user's path)."""
 
 
-def _reason(exc: BaseException) -> str:
+def os_error_reason(exc: BaseException) -> str:
     """The OS's reason in an ``OSError``, without file names (h5py's messages bury it, and name the temporary file)."""
     text = str(exc)
     m = re.search(r"errno = (\d+)", text)
@@ -61,7 +62,7 @@ def _probe(folder: pathlib.Path, *, what: str, user_path) -> None:
     try:
         fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except OSError as exc:
-        raise OutputError(f"{what} {user_path}: cannot create files in {folder} ({_reason(exc)})") from None
+        raise OutputError(f"{what} {user_path}: cannot create files in {folder} ({os_error_reason(exc)})") from None
     os.close(fd)
     os.unlink(probe)
 
@@ -118,7 +119,7 @@ def check_out_dir(out, *, what: str = "`--out`") -> pathlib.Path:
 def _output_error(exc: BaseException, out: pathlib.Path) -> OutputError:
     if getattr(exc, "errno", None) == errno.EISDIR or out.is_dir():
         return OutputError(f"{out} is a folder; give a file name")
-    return OutputError(f"cannot write {out} ({_reason(exc)})")
+    return OutputError(f"cannot write {out} ({os_error_reason(exc)})")
 
 
 def create_h5(tmp: pathlib.Path, out: pathlib.Path):

@@ -53,6 +53,7 @@ import time
 import numpy as np
 
 from solvers.ragged import ragged_rows
+from qmsr_oracle.spaces import searched_kinds
 from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
 from qmsr_oracle.oracle._exact import space_intervals
 from qmsr_oracle.spaces import parse_space
@@ -65,7 +66,7 @@ __all__ = ["SubsetGame", "GAME_SPACES", "SOURCES"]
 SOURCES = 4
 
 #: The spaces a game may restrict (the ones with a search over expert weights).
-GAME_SPACES = ("single", "unrestricted")
+GAME_SPACES = searched_kinds()  # the searched kinds of qmsr_oracle.spaces.KINDS
 
 
 def _game_iv(stats, space, solver, split):

@@ -39,7 +39,7 @@ import sys
 
 import numpy as np
 
-from qmsr_oracle._util.atomic import OutputError, _reason
+from qmsr_oracle._util.atomic import OutputError, os_error_reason
 
 __all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result"]
 
@@ -156,7 +156,7 @@ class Journal:
             self.path.mkdir()
             self._write_atomic(mfile, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
         except OSError as exc:
-            raise OutputError(f"journal {self.path}: cannot create it ({_reason(exc)})") from None
+            raise OutputError(f"journal {self.path}: cannot create it ({os_error_reason(exc)})") from None
         return self
 
     # -- the map_chunks hook
@@ -187,7 +187,7 @@ class Journal:
         try:
             self._write_atomic(self.path / name, encode_result(result))
         except OSError as exc:
-            raise OutputError(f"journal {self.path}: cannot write {what} ({_reason(exc)}); the chunks written "
+            raise OutputError(f"journal {self.path}: cannot write {what} ({os_error_reason(exc)}); the chunks written "
                               "so far are kept: rerun the same command with --resume") from None
         self._done.add(name)
 
@@ -256,7 +256,7 @@ class JournalPart:
         try:
             j._write_atomic(j.path / name, json.dumps(manifest, sort_keys=True).encode())
         except OSError as exc:
-            raise OutputError(f"journal {j.path}: cannot write {name} ({_reason(exc)}); the chunks written "
+            raise OutputError(f"journal {j.path}: cannot write {name} ({os_error_reason(exc)}); the chunks written "
                               "so far are kept: rerun the same command with --resume") from None
         j._done.add(name)
         return self

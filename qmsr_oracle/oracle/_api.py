@@ -16,7 +16,7 @@ from qmsr_oracle.spaces import Space, parse_space
 if TYPE_CHECKING:
     from qmsr_oracle.targets import Targets
 
-__all__ = ['solve_space', 'solve_spaces', 'distillation_targets']
+__all__ = ["solve_space", "solve_spaces", "distillation_targets"]
 
 
 def _gather(stats, samples):

@@ -12,7 +12,7 @@ from qmsr_oracle.oracle._result import OracleRun, finish_run
 from qmsr_oracle.oracle._surrogate import _finish, _solve_surrogate, run_surrogate_groups
 from qmsr_oracle.spaces import Space
 
-__all__ = ['SOLVERS', 'solve_gathered', 'solve_arrays', 'solve_task']
+__all__ = ["SOLVERS", "solve_gathered", "solve_arrays", "solve_task"]
 
 
 SOLVERS = {"exact": _solve_exact, "surrogate": _solve_surrogate}

@@ -18,7 +18,7 @@ from qmsr_oracle.oracle import _surrogate  # its GROUP read at call time (tests 
 from qmsr_oracle.oracle._surrogate import surrogate_groups
 from solvers.ragged import ragged_rows
 
-__all__ = ['solve_chunked', 'solve_streamed', 'solve_in_memory']
+__all__ = ["solve_chunked", "solve_streamed", "solve_in_memory"]
 
 
 def _plan(spaces, solver, counts, chunk_size):

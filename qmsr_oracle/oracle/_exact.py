@@ -6,16 +6,17 @@ import time
 
 import numpy as np
 
+from qmsr_oracle.spaces import KINDS
 from qmsr_oracle import metrics
 from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.oracle._result import CERTIFY_TOL, SEPARATION_TOL, _tick
-from solvers.intervals import STATUS_OPTIMAL, _score_auto, hull_intervals, segment_intervals
+from solvers.intervals import STATUS_OPTIMAL, _score_auto
 from solvers.ragged import ragged_rows
 from solvers.realise import hit_points
 from solvers.topk import separation_targets, solve_top_k_batch
 from solvers.topk.separation_batch import separation_batch
 
-__all__ = ['space_intervals']
+__all__ = ["space_intervals"]
 
 
 def _normalised_gains(iou, offsets):
@@ -62,7 +63,7 @@ def space_intervals(space, G, a, *, checked=False):
     caller computing intervals itself (``solve_space(..., intervals=...)``)
     gets the same arrays bit for bit. ``checked``: G and a already validated.
     """
-    intervals = segment_intervals if space.kind == "single" else hull_intervals
+    intervals = KINDS[space.kind].interval_kernel()
     return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL, _checked=checked)
 
 

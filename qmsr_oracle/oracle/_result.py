@@ -10,7 +10,7 @@ import numpy as np
 from qmsr_oracle import metrics
 from qmsr_oracle.spaces import Space
 
-__all__ = ['SEPARATION_TOL', 'CERTIFY_TOL', 'OracleRun', 'finish_run']
+__all__ = ["SEPARATION_TOL", "CERTIFY_TOL", "OracleRun", "finish_run"]
 
 
 #: Separations below this may not survive re-scoring in floating point.

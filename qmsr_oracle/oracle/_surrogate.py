@@ -6,12 +6,13 @@ import time
 
 import numpy as np
 
+from qmsr_oracle.spaces import KINDS
 from qmsr_oracle._util.progress import progress_bar
 from qmsr_oracle.oracle._result import _tick
 from solvers.intervals import score_of
 from solvers.ragged import ragged_rows
 
-__all__ = ['GROUP', 'run_surrogate', 'surrogate_groups', 'group_seed', 'solve_group', 'run_surrogate_groups']
+__all__ = ["GROUP", "run_surrogate", "surrogate_groups", "group_seed", "solve_group", "run_surrogate_groups"]
 
 
 def _solve_surrogate(space, G, a, iou, offsets, *, timings, rng=None, progress=False, **options):
@@ -78,7 +79,7 @@ def solve_group(space, G, a, iou, offsets, idx, seed_seq, *, device="cpu", **opt
         m = r1 - r0
         Gp[j, :m], ap[j, :m], yp[j, :m], mask[j, :m] = G[r0:r1], a[r0:r1], iou[r0:r1], True
     # the history's loss is not used here: not computing it saves a softplus per pair and step
-    res = solve_surrogate(Gp, ap, yp, mask, space=space.kind, allowed=space.vertex_mask,
+    res = solve_surrogate(Gp, ap, yp, mask, space=KINDS[space.kind].surrogate, allowed=space.vertex_mask,
                           rng=np.random.default_rng(seed_seq), device=device, **{"track_loss": False, **options})
     return np.concatenate([res.solution[j, :counts[s]] for j, s in enumerate(idx)], axis=0)
 

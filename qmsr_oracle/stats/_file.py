@@ -26,7 +26,8 @@ from qmsr_oracle.stats._model import (
 )
 from qmsr_oracle.stats._reduce import _index_of, _plan_reduction, _run_reduction
 
-__all__ = ['STATS_FORMAT', 'STATS_VERSION', 'REDUCTION', 'reduce_to_file', 'stale_reason', 'write_stats', 'read_rows', 'read_stats', 'file_format']
+__all__ = ["STATS_FORMAT", "STATS_VERSION", "REDUCTION", "reduce_to_file", "stale_reason", "write_stats", "read_rows",
+           "read_stats", "file_format"]
 
 
 STATS_FORMAT = "qmsr-stats"

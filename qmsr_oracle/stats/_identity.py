@@ -9,7 +9,7 @@ import pathlib
 import h5py
 import numpy as np
 
-__all__ = ['cache_identity', 'sibling_stats']
+__all__ = ["cache_identity", "sibling_stats"]
 
 
 #: Datasets whose contents enter the fingerprint (the index, labels and splits the statistics copy).

@@ -17,7 +17,7 @@ from qmsr_oracle.stats._model import Stats, _scope_refusal, _ScopeError, _split_
 from qmsr_oracle.stats._reduce import _reduce_part, reduce_cache
 from solvers.ragged import ragged_rows
 
-__all__ = ['load_stats', 'Source', 'resolve_source', 'read_source']
+__all__ = ["load_stats", "Source", "resolve_source", "read_source"]
 
 
 def _notice(text: str) -> None:

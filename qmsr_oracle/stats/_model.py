@@ -9,7 +9,7 @@ import numpy as np
 
 from solvers.ragged import ragged_rows
 
-__all__ = ['SPLITS', 'held_rows', 'Stats']
+__all__ = ["SPLITS", "held_rows", "Stats"]
 
 
 #: The ``split`` arguments: one split, or ``"all"`` (every sample).

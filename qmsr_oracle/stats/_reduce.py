@@ -17,7 +17,8 @@ from solvers.exact_dots import _certify, certify_vectors, dtype_granule, exact_d
 from solvers.ragged import ragged_rows
 from solvers.rowsum import row_dots
 
-__all__ = ['CandidateRows', 'TextRows', 'candidate_gram', 'text_rows', 'image_dots', 'read_slab', 'reduce_slab', 'reduce_images', 'SLAB_CANDIDATES', 'COMPILED_MIN_CANDIDATES', 'reduce_cache']
+__all__ = ["CandidateRows", "TextRows", "candidate_gram", "text_rows", "image_dots", "read_slab", "reduce_slab",
+           "reduce_images", "SLAB_CANDIDATES", "COMPILED_MIN_CANDIDATES", "reduce_cache"]
 
 
 @dataclass(frozen=True, eq=False)
