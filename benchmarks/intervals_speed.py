@@ -5,13 +5,13 @@ candidate pairs, K + 1 = 10) this times, in one process and on the same
 arrays, the three parts of the interval stage of ``solve --space
 single,unrestricted``:
 
-* the validation of ``G`` and ``a`` (``solvers.intervals._validate_gram_batch``,
+* the validation of ``G`` and ``a`` (``solvers.intervals._api._validate_gram_batch``,
   done once for both spaces),
 * ``segment_intervals`` (``single``) and ``hull_intervals`` (``unrestricted``)
   on validated rows,
 
-each with ``_impl="numpy"`` (the reference in ``solvers.intervals``) and
-``_impl="compiled"`` (``solvers._intervals_compiled``), best of
+each with ``compiled=False`` (the reference in ``solvers.intervals._reference``) and
+``compiled=True`` (``solvers.intervals._compiled``), best of
 ``--repeats`` after a warm-up. The answer is checked: every field of the two
 results must be equal byte for byte (exit 1 otherwise). The intervals of the
 arithmetic before the compiled kernels (``einsum`` and numpy's pairwise sums
@@ -50,6 +50,7 @@ import json, time
 t0 = time.perf_counter()
 import numpy as np
 import solvers.intervals as iv
+import solvers.intervals._api as api
 t1 = time.perf_counter()
 import numba
 t2 = time.perf_counter()
@@ -57,9 +58,9 @@ rng = np.random.default_rng(0)
 X = rng.standard_normal((64, 12, 10)); X /= np.linalg.norm(X, axis=1, keepdims=True)
 G = np.einsum("ndi,ndj->nij", X, X); G = 0.5 * (G + G.transpose(0, 2, 1)); a = X[:, 0, :].copy()
 m = np.ones(10, bool)
-t3 = time.perf_counter(); iv._validate_gram_batch(G, a, "a", compiled=True)
-t4 = time.perf_counter(); iv.segment_intervals(G, a, allowed=m, _checked=True, _impl="compiled")
-t5 = time.perf_counter(); iv.hull_intervals(G, a, allowed=m, _checked=True, _impl="compiled")
+t3 = time.perf_counter(); api._validate_gram_batch(G, a, "a", compiled=True)
+t4 = time.perf_counter(); iv.segment_intervals(G, a, allowed=m, _checked=True, compiled=True)
+t5 = time.perf_counter(); iv.hull_intervals(G, a, allowed=m, _checked=True, compiled=True)
 t6 = time.perf_counter()
 print(json.dumps({"import_numba_s": t2 - t1, "first_validation_s": t4 - t3, "first_single_s": t5 - t4,
                   "first_unrestricted_s": t6 - t5, "total_s": (t2 - t1) + (t6 - t3)}))
@@ -102,15 +103,15 @@ def check_same(got, ref, name: str) -> None:
 
 def _former_arithmetic(fn):
     """``fn()`` with the NNLS sums of the reference before this change (einsum, numpy's pairwise sums)."""
-    import solvers.intervals as iv
+    import solvers.intervals._reference as ref
 
-    saved = iv._matvec, iv._rowsum
-    iv._matvec = lambda G, x: np.einsum("nij,nj->ni", G, x)
-    iv._rowsum = lambda x: x.sum(axis=-1)
+    saved = ref._matvec, ref._rowsum
+    ref._matvec = lambda G, x: np.einsum("nij,nj->ni", G, x)
+    ref._rowsum = lambda x: x.sum(axis=-1)
     try:
         return fn()
     finally:
-        iv._matvec, iv._rowsum = saved
+        ref._matvec, ref._rowsum = saved
 
 
 def _delta(new, old) -> dict:
@@ -136,6 +137,8 @@ def main(argv=None) -> int:
     from qmsr_oracle.oracle import _gather
     from qmsr_oracle.spaces import parse_space
     import solvers.intervals as iv
+    from solvers._jit import COMPILED_MIN_SIZE
+    from solvers.intervals._api import _validate_gram_batch
 
     load_before = load_average()
     stats = load_stats(args.stats, split=args.split)
@@ -143,25 +146,25 @@ def main(argv=None) -> int:
     N = int(a.shape[0])
 
     # warm-up: compile or load the kernels, touch the arrays
-    for impl in ("compiled", "numpy"):
-        iv.segment_intervals(G[:2000], a[:2000], _impl=impl)
-        iv.hull_intervals(G[:2000], a[:2000], _impl=impl)
+    for compiled in (True, False):
+        iv.segment_intervals(G[:2000], a[:2000], compiled=compiled)
+        iv.hull_intervals(G[:2000], a[:2000], compiled=compiled)
     rows = []
     report = {"command": "python -m benchmarks." + pathlib.Path(__file__).stem + " " + " ".join(sys.argv[1:] if argv is None else argv),
               "machine": machine(), "stats": str(args.stats), "split": args.split, "pairs": N, "K1": int(a.shape[1]),
-              "repeats": args.repeats, "threshold_rows": iv.COMPILED_MIN_ROWS}
-    t_np, _ = _best(lambda: iv._validate_gram_batch(G, a, "a", compiled=False), args.repeats)
-    t_c, _ = _best(lambda: iv._validate_gram_batch(G, a, "a", compiled=True), args.repeats)
+              "repeats": args.repeats, "threshold_rows": COMPILED_MIN_SIZE["intervals"].cold}
+    t_np, _ = _best(lambda: _validate_gram_batch(G, a, "a", compiled=False), args.repeats)
+    t_c, _ = _best(lambda: _validate_gram_batch(G, a, "a", compiled=True), args.repeats)
     rows.append(("validation (G, a)", t_np, t_c))
     checks = {}
     for name, fn in (("single", iv.segment_intervals), ("unrestricted", iv.hull_intervals)):
         mask = parse_space(name, stats.experts).vertex_mask
-        def run(impl, fn=fn, mask=mask):
-            return fn(G, a, allowed=mask, tol=DEGENERATE_TOL, _checked=True, _impl=impl)
-        t_np, ref = _best(lambda: run("numpy"), args.repeats)
-        t_c, got = _best(lambda: run("compiled"), args.repeats)
+        def run(compiled, fn=fn, mask=mask):
+            return fn(G, a, allowed=mask, tol=DEGENERATE_TOL, _checked=True, compiled=compiled)
+        t_np, ref = _best(lambda: run(False), args.repeats)
+        t_c, got = _best(lambda: run(True), args.repeats)
         check_same(got, ref, name)
-        former = _former_arithmetic(lambda: run("numpy"))
+        former = _former_arithmetic(lambda: run(False))
         checks[name] = {"compiled_equals_numpy_bitwise": True, "vs_former_arithmetic": _delta(ref, former),
                         "n_max_iter": int((ref.status != iv.STATUS_OPTIMAL).sum()),
                         "n_degenerate": int(ref.degenerate.sum())}
@@ -198,7 +201,7 @@ def main(argv=None) -> int:
            f"(total {fc['total_s']:.2f} s). Empty cache (compiling): validation {fe['first_validation_s']:.2f} s, "
            f"`single` {fe['first_single_s']:.2f} s, `unrestricted` {fe['first_unrestricted_s']:.2f} s (total "
            f"{fe['total_s']:.2f} s, once per installation: the machine code is cached beside the module). Below "
-           f"{iv.COMPILED_MIN_ROWS:,} rows `_impl=\"auto\"` keeps the numpy reference (the same bits)."]
+           f"{COMPILED_MIN_SIZE['intervals'].cold:,} rows `compiled=None` keeps the numpy reference (the same bits)."]
     js, mdp = write_results(args.name, report, md)
     print("\n".join(md))
     print(f"\nwrote {js} and {mdp}", file=sys.stderr)

@@ -5,8 +5,8 @@ captured as the oracle makes them (``solve_space`` of both spaces with
 ``solve_top_k_batch`` wrapped: the score intervals of
 :func:`qmsr_oracle.oracle.space_intervals`, inner intervals of degenerate
 rows, normalised gains), then each batch is searched by the Python code
-(``_compiled=False``, the reference) and by the compiled code
-(``_compiled=True``), interleaved ``--repeat`` times after a warm-up, the
+(``compiled=False``, the reference) and by the compiled code
+(``compiled=True``), interleaved ``--repeat`` times after a warm-up, the
 fastest of each reported. The answer is checked: status, lists, node
 counts and the bits of the values must be equal, else one line and exit 1.
 
@@ -50,7 +50,7 @@ import numpy as np
 from solvers.topk import solve_top_k_batch
 t1 = time.perf_counter()
 r = solve_top_k_batch(np.array([0.5, 0.0, 0.0]), np.array([0.6, 0.4, 0.55]), np.array([0.0, 1.0, 0.6]),
-                      np.array([0, 3]), k=2, _compiled=True)
+                      np.array([0, 3]), k=2, compiled=True)
 t2 = time.perf_counter()
 assert r.order.tolist() == [0, 1], r.order
 print(t1 - t0, t2 - t1)
@@ -142,12 +142,12 @@ def main(argv=None):
         warm = slice(0, min(offsets.size, 201))
         for c in (False, True):  # warm-up: a few samples each way
             solve_top_k_batch(lo[:offsets[warm][-1]], hi[:offsets[warm][-1]], gain[:offsets[warm][-1]],
-                              offsets[warm], _compiled=c)
+                              offsets[warm], compiled=c)
         t_py, t_nb, ref = [], [], None
         for r in range(args.repeat):
             for c in ((False, True) if r % 2 == 0 else (True, False)):
                 t0 = time.perf_counter()
-                res = solve_top_k_batch(lo, hi, gain, offsets, _compiled=c)
+                res = solve_top_k_batch(lo, hi, gain, offsets, compiled=c)
                 (t_nb if c else t_py).append(time.perf_counter() - t0)
                 if ref is None:
                     ref = res
@@ -176,7 +176,7 @@ def main(argv=None):
           f"`{report['command']}`", "",
           f"statistics `{args.stats}`, split `{args.split}`: the oracle's search batches of both spaces "
           f"(`solve_top_k_batch` as `solve_space` calls it), each searched by the Python branch and bound "
-          f"(`_compiled=False`) and by the compiled one, interleaved {args.repeat} times after a warm-up; the "
+          f"(`compiled=False`) and by the compiled one, interleaved {args.repeat} times after a warm-up; the "
           "fastest of each. Status, lists, node counts and value bits identical.", "",
           "| space | samples | nodes | max nodes | Python (s) | compiled (s) | ratio |",
           "|---|---|---|---|---|---|---|"]

@@ -47,13 +47,13 @@ array([0.6606,    nan])
 from __future__ import annotations
 
 import numbers
-import sys
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 
 from solvers.dcg import discounts as _position_discounts
+from solvers.ranking import descending_order
 
 __all__ = [
     "GAINS",
@@ -145,33 +145,12 @@ class _Ranked(NamedTuple):
     g_count: np.ndarray  # [G] rows in the group
 
 
-#: Rankings of at least this many rows sort sample by sample in compiled code
-#: (:mod:`solvers._rank_compiled`; the same order) in a process that has numba loaded already
-#: (its start-up, ~0.6 s, is paid); smaller ones use ``np.lexsort``.
-COMPILED_MIN_ROWS = 16384
-#: ... and from this many rows in any process (a parent that only evaluates its workers' chunks,
-#: ``--jobs N``, keeps numba out).
-COMPILED_MIN_ROWS_COLD = 1 << 18
-
-
-def _descending_order(scores: np.ndarray, offsets: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    """Rows sorted by (sample, -score), ties in index order (``np.lexsort((-scores, seg))``; finite scores)."""
-    if scores.size < (COMPILED_MIN_ROWS if "numba" in sys.modules else max(COMPILED_MIN_ROWS, COMPILED_MIN_ROWS_COLD)):
-        return np.lexsort((-scores, seg))  # a stable sort: ties keep the index order
-    from solvers._rank_compiled import segment_order
-
-    # -score as an int64 of the same order: -0.0 becomes +0.0 (equal scores tie), then the IEEE
-    # bit pattern with the magnitude bits of negatives flipped is monotone in the value
-    bits = (-scores + 0.0).view(np.int64)
-    return segment_order(bits ^ ((bits >> 63) & np.int64(0x7FFFFFFFFFFFFFFF)), offsets)
-
-
 def _rank(scores: np.ndarray, offsets: np.ndarray, ties: str) -> _Ranked:
     n_samples = offsets.size - 1
     n = scores.size
     seg = np.repeat(np.arange(n_samples), np.diff(offsets))
     index = np.arange(n)
-    order = _descending_order(scores, offsets, seg)
+    order = descending_order(scores, offsets, seg)
     pos = index - offsets[seg]
     start = TIES[ties](scores[order], seg)
     gid = np.cumsum(start) - 1

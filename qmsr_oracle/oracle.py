@@ -44,6 +44,7 @@ value is a lower bound of the exact optimum.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -55,7 +56,8 @@ from qmsr_oracle.degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inne
 from qmsr_oracle.spaces import Space
 from solvers.topk import separation_targets, solve_top_k_batch
 from solvers.topk.separation_batch import separation_batch
-from solvers.intervals import STATUS_OPTIMAL, _score_auto, hull_intervals, score_of, segment_intervals
+from solvers.intervals import STATUS_OPTIMAL, hull_intervals, score_of, segment_intervals
+from solvers.intervals._api import _score_rows
 from solvers.realise import hit_points
 
 __all__ = ["OracleRun", "SOLVERS", "solve_space", "solve_spaces", "space_intervals", "solve_arrays", "finish_run",
@@ -271,6 +273,15 @@ def space_intervals(space, G, a, *, checked=False):
     return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL, _checked=checked)
 
 
+def _search_map(n_jobs):
+    """The top-k search's ``map_chunks``: None (this process) for one job, else ``n_jobs`` loky workers."""
+    if int(n_jobs) <= 1:
+        return None
+    from qmsr_oracle._chunks import map_chunks  # (as solve_spaces imports it)
+
+    return functools.partial(map_chunks, jobs=int(n_jobs), backend="loky")
+
+
 def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress=False, checked=False,
                  intervals=None, **_):
     t0 = time.perf_counter()
@@ -300,7 +311,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
         inner = inner_intervals(G, a, gain, sample_of, mask, rows)
         lo[rows], hi[rows], lam_lo[rows], lam_hi[rows] = inner.lo, inner.hi, inner.lam_lo, inner.lam_hi
     t0 = _tick(timings, "intervals", t0)
-    top = solve_top_k_batch(lo, hi, gain, offsets, k=k, n_jobs=n_jobs, progress=progress)
+    top = solve_top_k_batch(lo, hi, gain, offsets, k=k, progress=progress, map_chunks=_search_map(n_jobs))
     value, order = top.value.copy(), top.order.copy()
     if rows.size and inner.points.any():
         chosen = best_points(lo, hi, gain, offsets, sample_of, rows, inner.points, inner.vcos, value, order,
@@ -318,7 +329,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
         u = unsure[sub_rows]
         outer = solve_top_k_batch(np.where(u, np.minimum(lo[sub_rows], -1.0), lo[sub_rows]),
                                   np.where(u, np.maximum(hi[sub_rows], 1.0), hi[sub_rows]),
-                                  gain[sub_rows], sub, k=k, n_jobs=n_jobs)
+                                  gain[sub_rows], sub, k=k, map_chunks=_search_map(n_jobs))
         # the inner list is reachable whatever its search status: the outer
         # optimum bounds every reachable list, so equality certifies it
         ok = outer.status == "optimal"
@@ -374,7 +385,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, n_jobs=1, progress
     moved = (targets != raw) & (vertex == 0)
     if np.any(moved):  # G and a were validated by the intervals' call
         lam[moved] = hit_points(G[moved], a[moved], lam[moved], lam_to[moved], targets[moved])
-    scores = _score_auto(G, a, lam)
+    scores = _score_rows(G, a, lam)
     weights = lam[:, 1:].copy()
     weights[weights < 0] = 0.0
     # certified: the bound is proven optimal AND the realised weights, re-scored, reach it

@@ -30,13 +30,28 @@ Eq.        what                                    function
 =========  ======================================  ====================================================
 
 Modules: ``projections`` (capped simplex, unit interval), ``intervals``
-(batched Gram-form NNLS and per-candidate score intervals; ``_intervals_compiled``:
-the same per row, compiled with numba, bit for bit), ``topk``
-(certified top-k search and target scores; ``topk.references``: MILP and
-brute-force references, for the tests), ``realise`` (weights hitting target
-scores), ``surrogate`` (LambdaNDCG@10, the paper's oracle), ``dcg`` (the
-DCG discount, one definition), ``rowsum`` (row-deterministic sums and dot
-products), ``convex_checks`` (cvxpy + Clarabel
-references, for the tests) and ``_validate`` (the input checks shared by
-the ``_<fn>_iv`` helpers).
+(batched Gram-form NNLS and per-candidate score intervals: a package of
+``_api``, the numpy ``_reference`` and its fixed-order ``_rows``, the numba
+twin ``_compiled`` and the shared ``_result``), ``topk`` (certified top-k
+search and target scores; ``topk._compiled``: its numba twin;
+``topk.references``: MILP and brute-force references, for the tests),
+``realise`` (weights hitting target scores; ``realise_compiled``: its
+bisection in numba), ``ranking`` (the stable per-sample descending sort of
+the metrics; ``ranking_compiled``), ``fused_gram`` (the reduction's Grams and
+text dots in one pass; ``fused_gram_compiled``: its kernel), ``surrogate``
+(LambdaNDCG@10, the paper's oracle), ``dcg`` (the DCG discount, one
+definition), ``rowsum`` (row-deterministic sums and dot products),
+``exact_dots`` (certified exact Grams and dots), ``ragged`` (the rows of
+ragged groups), ``convex_checks`` (cvxpy + Clarabel references, for the
+tests), ``_validate`` (the input checks shared by the ``_<fn>_iv`` helpers)
+and ``_jit`` (the numba options of every compiled twin and the one table of
+sizes from which ``compiled=None`` runs them).
+
+Compiled twins: ``X_compiled.py`` beside its reference ``X.py``, or
+``_compiled.py`` inside a family package; each entry point takes
+``compiled: bool | None = None`` (True/False force a path, None chooses by
+size from ``_jit.COMPILED_MIN_SIZE``), and both paths give the same bits.
+Compiled modules import numba at their top and are imported inside
+functions, when a compiled path first runs. Nothing here starts a pool of
+workers: ``topk.solve_top_k_batch`` takes the caller's ``map_chunks``.
 """

@@ -84,7 +84,7 @@ def score_box(lo, hi, gain=None):
 
 def as_float64_tensor(x, name: str, device):
     """`x` (a tensor or ndarray of real numbers) as a float64 torch tensor on `device`."""
-    import torch
+    import torch  # start-up: torch only where a tensor is checked
 
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(x)
@@ -97,7 +97,7 @@ def as_float64_tensor(x, name: str, device):
 
 def check_iou_torch(iou, mask) -> None:
     """Every valid (``mask``) entry of the tensor `iou` lies in [0, 1] (NaN does not)."""
-    import torch
+    import torch  # start-up: torch only where a tensor is checked
 
     bad = mask & ~((iou >= 0) & (iou <= 1))
     if bool(bad.any()):

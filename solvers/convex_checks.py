@@ -27,6 +27,7 @@ Examples
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,9 +128,7 @@ def _allowed_mask(allowed, n: int) -> np.ndarray:
 
 
 def _solve(problem, variable) -> tuple[str, np.ndarray]:
-    import warnings
-
-    import cvxpy as cp
+    import cvxpy as cp  # start-up: cvxpy (seconds to import) only when a reference solve runs
 
     with warnings.catch_warnings():
         # "Solution may be inaccurate": reported through the status instead
@@ -188,7 +187,7 @@ def cvx_project_capped_simplex(x) -> ConvexCheckResult:
     array([[0.333333, 0.333333, 0.333333],
            [0.      , 0.2     , 0.3     ]])
     """
-    import cvxpy as cp
+    import cvxpy as cp  # start-up: cvxpy (seconds to import) only when a reference solve runs
 
     x = _cvx_project_capped_simplex_iv(x)
     x2 = np.atleast_2d(x)
@@ -249,7 +248,7 @@ def cvx_nnls_gram(G, b, *, allowed=None) -> ConvexCheckResult:
     >>> round(float(res.value), 8), np.round(res.solution, 6) + 0.0
     (0.64, array([0.6, 0. ]))
     """
-    import cvxpy as cp
+    import cvxpy as cp  # start-up: cvxpy (seconds to import) only when a reference solve runs
 
     G, b, allowed = _gram_problem_iv(G, b, allowed, "b")
     V = gram_factor(G)
@@ -298,7 +297,7 @@ def cvx_max_score(G, a, *, allowed=None) -> ConvexCheckResult:
     >>> round(float(res.value), 8)
     1.0
     """
-    import cvxpy as cp
+    import cvxpy as cp  # start-up: cvxpy (seconds to import) only when a reference solve runs
 
     G, a, allowed = _gram_problem_iv(G, a, allowed, "a")
     V = gram_factor(G)
@@ -342,7 +341,7 @@ def cvx_min_norm_hull(G, *, allowed=None) -> ConvexCheckResult:
     >>> round(float(res.value), 6)
     0.707107
     """
-    import cvxpy as cp
+    import cvxpy as cp  # start-up: cvxpy (seconds to import) only when a reference solve runs
 
     G = _square_symmetric(G, "G")
     allowed = _allowed_mask(allowed, G.shape[0])

@@ -33,7 +33,7 @@ def discount(ranks) -> np.ndarray:
 
 def discount_torch(ranks):
     """Torch twin of :func:`discount`: a float64 tensor of the shape of the tensor `ranks`."""
-    import torch
+    import torch  # start-up: torch only for the torch twin
 
     return 1.0 / torch.log2(ranks.to(torch.float64) + 2.0)
 

@@ -56,11 +56,12 @@ __all__ = ["fused_gram_dots", "pair_rows"]
 #: float64 value of every float16 bit pattern (index = the pattern as uint16).
 _F16_TABLE = np.arange(1 << 16, dtype=np.uint16).view(np.float16).astype(np.float64)
 
-def _kernel():
-    """The compiled kernel (numba imported and its cached machine code loaded on first use)."""
-    from solvers._fused_kernels import _fused
 
-    return _fused
+def _kernel():
+    """The compiled kernel (:func:`solvers.fused_gram_compiled.fused`), imported on first use (numba: start-up cost)."""
+    from solvers.fused_gram_compiled import fused  # numba: imported when a reduction first runs it
+
+    return fused
 
 
 def pair_rows(image_start: np.ndarray, pair_image: np.ndarray) -> np.ndarray:

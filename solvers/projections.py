@@ -92,7 +92,7 @@ def project_capped_simplex_torch(x):
     map, including the dependence of the threshold on ``x``, so the gradient
     is the Jacobian of the exact projection. Works on any device and dtype.
     """
-    import torch
+    import torch  # start-up: torch only for the torch twins
 
     k = x.shape[-1]
     if k == 0:
@@ -111,7 +111,7 @@ def simplex_threshold_torch(u):
     theta = (sum of the r+1 largest - 1) / (r+1) for the last r with
     ``u_r - (sum_{i<=r} u_i - 1) / (r+1) > 0``.
     """
-    import torch
+    import torch  # start-up: torch only for the torch twins
 
     k = u.shape[-1]
     css = torch.cumsum(u, dim=-1) - 1.0
@@ -123,6 +123,6 @@ def simplex_threshold_torch(u):
 
 def project_unit_interval_torch(x):
     """Torch version of :func:`project_unit_interval` (differentiable clamp)."""
-    import torch
+    import torch  # start-up: torch only for the torch twins
 
     return torch.clamp(x, 0.0, 1.0)

@@ -35,7 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._validate import check_int, check_real
-from .intervals import _bilinear_auto, _dot, _score_auto, _validate_gram_batch
+from ._jit import use_compiled
+from .intervals._api import _bilinear_rows, _score_rows, _validate_gram_batch
+from .intervals._rows import _dot
 
 __all__ = [
     "RealiseResult",
@@ -97,7 +99,7 @@ def _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol):
     return G, a, lam_from, lam_to, target, max_iter, tol
 
 
-def _segment_scalars(G, a, lam_from, lam_to, target, tol):
+def _segment_scalars(G, a, lam_from, lam_to, target, tol, compiled=None):
     """The segment's scalars and endpoint scores; the endpoint and target checks of :func:`hit_scores`.
 
     ``N(t) = n0 + t (n1 - n0)`` and ``Q(t) = q00 (1-t)^2 + 2 q01 t (1-t) +
@@ -107,8 +109,8 @@ def _segment_scalars(G, a, lam_from, lam_to, target, tol):
     """
     n0 = _dot(a, lam_from)
     n1 = _dot(a, lam_to)
-    q00 = _bilinear_auto(G, lam_from, lam_from)  # (_quad's numbers)
-    q11 = _bilinear_auto(G, lam_to, lam_to)
+    q00 = _bilinear_rows(G, lam_from, lam_from, compiled=compiled)  # (_quad's numbers)
+    q11 = _bilinear_rows(G, lam_to, lam_to, compiled=compiled)
     s_from = _ratio(n0, q00)
     s_to = _ratio(n1, q11)
     for s, name in ((s_from, "lam_from"), (s_to, "lam_to")):
@@ -128,14 +130,15 @@ def _segment_scalars(G, a, lam_from, lam_to, target, tol):
 
 
 def _ratio(num, quad):
-    """``num / sqrt(quad)`` where ``quad > 0``, else NaN (the arithmetic of ``intervals._score``)."""
+    """``num / sqrt(quad)`` where ``quad > 0``, else NaN (the arithmetic of ``intervals._rows._score``)."""
     out = np.full(num.shape, np.nan)
     ok = quad > 0
     out[ok] = num[ok] / np.sqrt(quad[ok])
     return out
 
 
-def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> RealiseResult:
+def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13,
+               compiled: bool | None = None) -> RealiseResult:
     """Find points on segments of actions whose scores equal given targets.
 
     For every row, bisection on :math:`t \\in [0, 1]` for
@@ -170,6 +173,12 @@ def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> Re
         Stop a row when :math:`|\\cos(\\lambda(t)) - \\mathrm{target}| \\le`
         ``tol``; a target within ``tol`` of an endpoint score returns that
         endpoint exactly.
+    compiled : bool or None, default None
+        True: the compiled bisection and row kernels
+        (:mod:`solvers.realise_compiled`, :mod:`solvers.intervals._compiled`);
+        False: the numpy loop; None: by the batch's size
+        (:data:`solvers._jit.COMPILED_MIN_SIZE`). The same bits either way
+        (``tests/test_realise_compiled.py``).
 
     Returns
     -------
@@ -195,11 +204,12 @@ def hit_scores(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> Re
     ('endpoint', 0.0)
     """
     G, a, lam_from, lam_to, target, max_iter, tol = _hit_scores_iv(G, a, lam_from, lam_to, target, max_iter, tol)
-    t, lam, status = _hit_core(G, a, lam_from, lam_to, target, max_iter, tol)
-    return RealiseResult(status=status, value=_score_auto(G, a, lam), solution=lam, t=t)
+    t, lam, status = _hit_core(G, a, lam_from, lam_to, target, max_iter, tol, compiled)
+    return RealiseResult(status=status, value=_score_rows(G, a, lam, compiled=compiled), solution=lam, t=t)
 
 
-def hit_points(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> np.ndarray:
+def hit_points(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13,
+               compiled: bool | None = None) -> np.ndarray:
     """:func:`hit_scores`' ``solution`` for inputs already validated (the oracle's fast path).
 
     ``G`` [N, n, n] and ``a`` [N, n] must be float64 arrays that passed the
@@ -207,24 +217,25 @@ def hit_points(G, a, lam_from, lam_to, target, *, max_iter=200, tol=1e-13) -> np
     positive diagonal); the endpoints and targets are still checked (a
     target outside the endpoint scores raises as in :func:`hit_scores`).
     The same numbers as ``hit_scores(...).solution``, bit for bit, without
-    re-validating ``G`` and without scoring the result.
+    re-validating ``G`` and without scoring the result (``compiled`` as there).
     """
     N = a.shape[0]
     target = np.broadcast_to(np.asarray(target, dtype=np.float64), (N,))
     return _hit_core(G, a, np.asarray(lam_from, dtype=np.float64), np.asarray(lam_to, dtype=np.float64),
-                     target, max_iter, tol)[1]
+                     target, max_iter, tol, compiled)[1]
 
 
-#: Batches of at least this many bisected rows run the compiled loop (:mod:`solvers._realise_compiled`,
-#: the same bits); smaller ones the vectorised numpy loop (no numba start-up for small caches).
-COMPILED_MIN_ROWS = 4096
+def _hit_core(G, a, lam_from, lam_to, target, max_iter, tol, compiled=None):
+    """Bisection of :func:`hit_scores` on checked arrays: ``(t, lam, status)``.
 
-
-def _hit_core(G, a, lam_from, lam_to, target, max_iter, tol):
-    """Bisection of :func:`hit_scores` on checked arrays: ``(t, lam, status)``."""
+    ``compiled``: the bisection runs :func:`solvers.realise_compiled.bisect_rows`
+    (None: from the ``"realise"`` threshold of :data:`solvers._jit.COMPILED_MIN_SIZE`,
+    in bisected rows) or the vectorised numpy loop below; the quadratic forms
+    and scores likewise (threshold ``"intervals"``). The same bits either way.
+    """
     N = a.shape[0]
-    n0, n1, q00, q11, s_from, s_to = _segment_scalars(G, a, lam_from, lam_to, target, tol)
-    q01 = _bilinear_auto(G, lam_from, lam_to)
+    n0, n1, q00, q11, s_from, s_to = _segment_scalars(G, a, lam_from, lam_to, target, tol, compiled)
+    q01 = _bilinear_rows(G, lam_from, lam_to, compiled=compiled)
 
     status = np.full(N, STATUS_MAX_ITER, dtype="<U8")
     t = np.zeros(N)
@@ -242,8 +253,8 @@ def _hit_core(G, a, lam_from, lam_to, target, max_iter, tol):
         t_hi = np.ones(rows.size)
         best_t = np.where(np.abs(s_from[rows] - tg) <= np.abs(s_to[rows] - tg), 0.0, 1.0)
         best_err = np.minimum(np.abs(s_from[rows] - tg), np.abs(s_to[rows] - tg))
-        if rows.size >= COMPILED_MIN_ROWS:  # the same operations row by row, compiled: the same bits
-            from solvers._realise_compiled import bisect_rows
+        if use_compiled(compiled, "realise", rows.size):  # the same operations row by row, compiled: the same bits
+            from solvers.realise_compiled import bisect_rows  # numba: imported when the compiled loop first runs
 
             bisect_rows(sign, tg, r0, r1, p00, p01, p11, best_t, best_err, int(max_iter), float(tol))
             t[rows] = best_t

@@ -418,7 +418,17 @@ def _batch(rng, n_samples):
     return parts, lo, hi, gain, offsets
 
 
-def test_batch_matches_single_and_is_independent_of_n_jobs():
+def loky_map(n_jobs: int):
+    """A ``map_chunks`` running the tasks on ``n_jobs`` joblib (loky) workers, results in task order."""
+    from joblib import Parallel, delayed
+
+    def map_chunks(fn, tasks):
+        return Parallel(n_jobs=n_jobs, backend="loky")(delayed(fn)(t) for t in tasks)
+
+    return map_chunks
+
+
+def test_batch_matches_single_and_is_independent_of_how_chunks_run():
     rng = np.random.default_rng(12)
     parts, lo, hi, gain, offsets = _batch(rng, 24)
     res = solve_top_k_batch(lo, hi, gain, offsets, k=10)
@@ -428,9 +438,14 @@ def test_batch_matches_single_and_is_independent_of_n_jobs():
         one = solve_top_k(l, h, g, k=10)
         np.testing.assert_array_equal(res.order[res.order_offsets[s]:res.order_offsets[s + 1]], one.order)
         assert res.value[s] == one.value and res.status[s] == one.status and res.n_nodes[s] == one.n_nodes
-    par = solve_top_k_batch(lo, hi, gain, offsets, k=10, n_jobs=2)
-    for name in ("status", "value", "order_offsets", "order", "n_nodes"):
-        np.testing.assert_array_equal(getattr(par, name), getattr(res, name))
+    seen = []
+    par = solve_top_k_batch(lo, hi, gain, offsets, k=10, map_chunks=loky_map(2))
+    mapped = solve_top_k_batch(lo, hi, gain, offsets, k=10, compiled=False,
+                               map_chunks=lambda fn, tasks: seen.append(len(tasks)) or [fn(t) for t in tasks])
+    assert seen == [24]  # the batch went through the mapper, one chunk per sample (the Python search's rule)
+    for other in (par, mapped):
+        for name in ("status", "value", "order_offsets", "order", "n_nodes"):
+            np.testing.assert_array_equal(getattr(other, name), getattr(res, name))
 
 
 def test_batch_of_no_samples():
@@ -591,8 +606,12 @@ LO, HI, G = np.array([0.1, 0.2]), np.array([0.3, 0.4]), np.array([0.5, 0.0])
      "`offsets` must be non-decreasing; found 2 > 1 at row 1"),
     (lambda: solve_top_k_batch(LO, HI, G, [0.0, 2.0]), ValueError,
      "`offsets` must be a non-empty 1-D integer array; found dtype float64, shape (2,)"),
-    (lambda: solve_top_k_batch(LO, HI, G, [0, 2], n_jobs=0), ValueError,
-     "`n_jobs` must be a non-zero integer (joblib's convention); found 0"),
+    (lambda: solve_top_k_batch(LO, HI, G, [0, 2], map_chunks=2), TypeError,
+     "`map_chunks` must be None or a callable map_chunks(fn, tasks); found 2"),
+    (lambda: solve_top_k_batch(LO, HI, G, [0, 2], map_chunks=lambda fn, tasks: []), ValueError,
+     "`map_chunks` must return one result per task (1); found 0"),
+    (lambda: solve_top_k_batch(LO, HI, G, [0, 2], compiled="yes"), ValueError,
+     "`compiled` must be True, False or None; found 'yes'"),
     (lambda: separation_targets(LO, HI, [0], k=10), ValueError, "`order` must have min(k, n) = 2 entries; found 1"),
     (lambda: separation_targets(LO, HI, [0, 0]), ValueError, "`order` must not repeat an index"),
     (lambda: separation_targets(LO, HI, [0, 2]), ValueError, "`order` entries must be in [0, 2); found 2 at row 1"),

@@ -239,10 +239,11 @@ def test_nnls_dependent_columns_fallback(instances, kind, monkeypatch):
     # set; the dependent-pivot rule (coefficient 0) and the blocking of stalled
     # columns must still give scipy's optimum
     import solvers.intervals as intervals
+    import solvers.intervals._reference as reference
 
     X, t, G, a = instances[kind]
     seen = {"dependent": 0}
-    solve = intervals._passive_solve
+    solve = reference._passive_solve
 
     def counting(G_, idx, b_, P_):
         s, dep = solve(G_, idx, b_, P_)
@@ -250,7 +251,7 @@ def test_nnls_dependent_columns_fallback(instances, kind, monkeypatch):
         seen["dependent"] += int(dep.sum())
         return s, dep
 
-    monkeypatch.setattr(intervals, "_passive_solve", counting)
+    monkeypatch.setattr(reference, "_passive_solve", counting)
     res = intervals.nnls_gram_batch(G, a, tol=0.0)
     assert seen["dependent"] > 0  # the fallback was exercised
     assert np.all(res.status == STATUS_OPTIMAL)
@@ -260,7 +261,7 @@ def test_nnls_dependent_columns_fallback(instances, kind, monkeypatch):
 
 
 def test_passive_solve_singular_systems():
-    from solvers.intervals import _passive_solve
+    from solvers.intervals._reference import _passive_solve
 
     rng = np.random.default_rng(71)
     N, D, n = 200, 4, 8

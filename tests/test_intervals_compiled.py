@@ -1,9 +1,9 @@
-"""The compiled interval kernels (``solvers._intervals_compiled``) against the numpy reference, bit for bit.
+"""The compiled interval kernels (``solvers.intervals._compiled``) against the numpy reference, bit for bit.
 
-``segment_intervals`` and ``hull_intervals`` run numba kernels from
-``COMPILED_MIN_ROWS`` rows (``_impl="auto"``, or always with
-``_impl="compiled"``); ``_impl="numpy"`` is the readable reference in
-``solvers.intervals``. Both must give the same bytes for every field on
+``segment_intervals`` and ``hull_intervals`` run numba kernels from the
+``"intervals"`` threshold of ``solvers._jit.COMPILED_MIN_SIZE`` on
+(``compiled=None``, or always with ``compiled=True``); ``compiled=False`` is
+the readable reference in ``solvers.intervals._reference``. Both must give the same bytes for every field on
 seeded batches with hostile rows: duplicate experts, an expert equal to
 ``-Raw`` (degenerate), ``D < K + 1`` (singular Gram), all-negative and
 all-positive cosines, tiny and huge scales, ``max_iter = 1`` (the NNLS stops),
@@ -20,8 +20,10 @@ import re
 import numpy as np
 import pytest
 
-import solvers.intervals as iv
+import solvers.intervals._api as api
+from solvers import _jit
 from solvers.intervals import STATUS_MAX_ITER, hull_intervals, segment_intervals
+from solvers.intervals._rows import _gram_checks, _quad
 
 FIELDS = ("status", "lo", "hi", "lam_lo", "lam_hi", "degenerate", "expert_lo", "expert_hi")
 
@@ -101,7 +103,7 @@ def _masks(rng, N, n):
 
 
 def _both(fn, G, a, **kw):
-    return fn(G, a, **kw, _impl="compiled"), fn(G, a, **kw, _impl="numpy")
+    return fn(G, a, **kw, compiled=True), fn(G, a, **kw, compiled=False)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -185,24 +187,24 @@ def test_compiled_rows_do_not_depend_on_the_batch():
     rng = np.random.default_rng(3)
     pick = rng.choice(len(a), 150)
     for fn in (segment_intervals, hull_intervals):
-        whole = fn(G, a, _impl="compiled")
-        part = fn(G[pick], a[pick], _impl="compiled")
+        whole = fn(G, a, compiled=True)
+        part = fn(G[pick], a[pick], compiled=True)
         for f in ("lo", "hi", "lam_lo", "lam_hi", "degenerate", "status"):
             assert _bits_equal(getattr(part, f), getattr(whole, f)[pick]), f
-        one = fn(G[pick[0]], a[pick[0]], _impl="compiled")
+        one = fn(G[pick[0]], a[pick[0]], compiled=True)
         assert _bits_equal(one.lam_hi[0], whole.lam_hi[pick[0]])
 
 
 def test_auto_switches_at_the_row_threshold(monkeypatch):
-    """``_impl="auto"``: numpy below ``COMPILED_MIN_ROWS`` rows (no numba import), compiled from there."""
+    """``compiled=None``: numpy below the ``"intervals"`` threshold (no numba import), compiled from there."""
     calls = []
-    real = iv._compiled
-    monkeypatch.setattr(iv, "_compiled", lambda: calls.append(1) or real())
+    real = api._compiled
+    monkeypatch.setattr(api, "_compiled", lambda: calls.append(1) or real())
     G, a = _batch(14, N=100)
-    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", len(a) + 1)
+    monkeypatch.setitem(_jit.COMPILED_MIN_SIZE, "intervals", _jit.MinSize(len(a) + 1, len(a) + 1, "rows"))
     small = hull_intervals(G, a)
     assert calls == []
-    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", len(a))
+    monkeypatch.setitem(_jit.COMPILED_MIN_SIZE, "intervals", _jit.MinSize(len(a), len(a), "rows"))
     big = hull_intervals(G, a)
     assert len(calls) == 2  # the validation and the kernel
     assert_same(big, small)
@@ -223,7 +225,7 @@ def test_auto_in_a_fresh_process_keeps_numba_out_below_the_threshold():
 
 
 def _hull_in_worker(G, a):
-    return hull_intervals(G, a, _impl="compiled"), segment_intervals(G, a, _impl="compiled")
+    return hull_intervals(G, a, compiled=True), segment_intervals(G, a, compiled=True)
 
 
 def test_loky_workers_give_the_same_bits():
@@ -234,12 +236,12 @@ def test_loky_workers_give_the_same_bits():
     parts = [(0, 90), (90, 151), (151, len(a))]
     got = Parallel(n_jobs=2, backend="loky")(delayed(_hull_in_worker)(G[s:e], a[s:e]) for s, e in parts)
     for (s, e), (h, g) in zip(parts, got):
-        assert_same(h, hull_intervals(G[s:e], a[s:e], _impl="numpy"))
-        assert_same(g, segment_intervals(G[s:e], a[s:e], _impl="numpy"))
+        assert_same(h, hull_intervals(G[s:e], a[s:e], compiled=False))
+        assert_same(g, segment_intervals(G[s:e], a[s:e], compiled=False))
 
 
 def test_gram_checks_compiled_equal_numpy():
-    from solvers import _intervals_compiled as C
+    from solvers.intervals import _compiled as C
 
     G, _ = _batch(13, N=100)
     G = G.copy()
@@ -248,7 +250,7 @@ def test_gram_checks_compiled_equal_numpy():
     G[5, 6, 6] = -2.0  # negative diagonal
     G[6, 0, 3] = np.nan
     G[7, 9, 9] = np.inf
-    (finite, asym, pos, scale), (finite_r, asym_r, pos_r, scale_r) = C.gram_checks_of(G), iv._gram_checks(G)
+    (finite, asym, pos, scale), (finite_r, asym_r, pos_r, scale_r) = C.gram_checks_of(G), _gram_checks(G)
     assert _bits_equal(finite, finite_r) and _bits_equal(pos, pos_r) and _bits_equal(scale, scale_r)
     assert _bits_equal(asym[finite_r], asym_r[finite_r])  # (a non-finite row is refused before its asym is read)
     assert finite_r.sum() == len(G) - 2 and not finite_r[6] and not finite_r[7]
@@ -256,7 +258,7 @@ def test_gram_checks_compiled_equal_numpy():
     assert asym_r[3] == pytest.approx(1e-3, rel=1e-6) and (asym_r[finite_r] < 1e-15).sum() == len(G) - 3
 
 
-@pytest.mark.parametrize("impl", ["compiled", "numpy"])
+@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize(("G", "a", "msg"), [
     (np.array([[1.0, 0.5], [0.0, 1.0]]), np.zeros(2), "`G` must be symmetric; row 0 has |G - G.T| max 0.5"),
     (np.stack([np.eye(2), np.diag([1.0, 0.0])]), np.zeros(2), "`G` must have a positive diagonal; row 1 has min 0.0"),
@@ -264,21 +266,22 @@ def test_gram_checks_compiled_equal_numpy():
      "`G` must have a positive diagonal; row 1 has min -3.0"),
     (np.stack([np.eye(2), np.array([[1.0, np.inf], [np.inf, 1.0]])]), np.zeros(2), "`G` must be finite; row 1 is not"),
 ])
-def test_validation_messages_are_the_same_for_both(impl, G, a, msg):
+def test_validation_messages_are_the_same_for_both(compiled, G, a, msg):
     for fn in (segment_intervals, hull_intervals):
         with pytest.raises(ValueError, match=re.escape(msg)):
-            fn(G, a, _impl=impl)
-    with pytest.raises(ValueError, match="`_impl` must be 'auto', 'compiled' or 'numpy'"):
-        hull_intervals(np.eye(2), np.zeros(2), _impl="cuda")
+            fn(G, a, compiled=compiled)
+    for fn in (segment_intervals, hull_intervals):
+        with pytest.raises(ValueError, match=re.escape("`compiled` must be True, False or None; found 'cuda'")):
+            fn(np.eye(2), np.zeros(2), compiled="cuda")
 
 
 def test_fma_or_reordering_would_be_seen():
     """The batches are sensitive: summing ``_bilinear`` in another order, or fusing its
     multiply-adds, changes bits of the scores (so the bit-for-bit tests can fail)."""
     G, a = _batch(0)
-    ref = hull_intervals(G, a, _impl="numpy")
+    ref = hull_intervals(G, a, compiled=False)
     lam = ref.lam_hi
-    quad = iv._quad(G, lam)
+    quad = _quad(G, lam)
     rev = np.zeros(len(a))  # the same sums, right to left
     n = a.shape[1]
     for i in range(n - 1, -1, -1):
@@ -297,13 +300,13 @@ def test_the_benchmark_check_fails_on_a_tampered_answer():
     from benchmarks.intervals_speed import AnswerMismatch, check_same
 
     G, a = _batch(16, N=60)
-    ref = hull_intervals(G, a, _impl="numpy")
-    check_same(hull_intervals(G, a, _impl="compiled"), ref, "unrestricted")
+    ref = hull_intervals(G, a, compiled=False)
+    check_same(hull_intervals(G, a, compiled=True), ref, "unrestricted")
     hi = ref.hi.copy()
     hi[7] = np.nextafter(hi[7], 2.0)  # one ulp in one row
     with pytest.raises(AnswerMismatch, match="differ in \\['hi'\\]"):
         check_same(dataclasses.replace(ref, hi=hi), ref, "unrestricted")
-    seg = segment_intervals(G, a, _impl="numpy")
+    seg = segment_intervals(G, a, compiled=False)
     with pytest.raises(AnswerMismatch, match="expert_hi"):
         check_same(dataclasses.replace(seg, expert_hi=seg.expert_hi + 1), seg, "single")
 

@@ -1,7 +1,8 @@
-"""The compiled per-sample ranking (``solvers._rank_compiled``) is ``np.lexsort``'s order, row for row.
+"""The compiled per-sample ranking (``solvers.ranking_compiled``) is ``np.lexsort``'s order, row for row.
 
-``qmsr_oracle.metrics`` ranks batches of at least ``COMPILED_MIN_ROWS`` rows
-sample by sample in compiled code on integer keys made from the scores. A
+``solvers.ranking.descending_order`` (``qmsr_oracle.metrics``' sort) ranks
+batches from the ``"ranking"`` threshold of ``solvers._jit.COMPILED_MIN_SIZE``
+on sample by sample in compiled code on integer keys made from the scores. A
 key that ordered -0.0 before +0.0, flipped the order of negative scores, or
 a sort that was not stable (ties in index order) would move some row here.
 """
@@ -12,6 +13,8 @@ import numpy as np
 import pytest
 
 import qmsr_oracle.metrics as metrics
+from solvers import _jit
+from solvers.ranking import descending_order
 
 
 def _hostile(rng, n_samples=400):
@@ -30,15 +33,16 @@ def test_compiled_order_is_lexsort(monkeypatch, seed):
     scores, offsets = _hostile(np.random.default_rng(seed))
     seg = np.repeat(np.arange(offsets.size - 1), np.diff(offsets))
     want = np.lexsort((np.arange(scores.size), -scores, seg))  # the definition: (sample, -score, index)
-    monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS", 0)
-    monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS_COLD", 0)
-    got = metrics._descending_order(scores, offsets, seg)
+    monkeypatch.setitem(_jit.COMPILED_MIN_SIZE, "ranking", _jit.MinSize(0, 0, "rows"))
+    got = descending_order(scores, offsets, seg)
     import sys
 
-    assert "solvers._rank_compiled" in sys.modules  # the compiled path ran
+    assert "solvers.ranking_compiled" in sys.modules  # the compiled path ran
     assert np.array_equal(got, want)
-    monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS", 10 ** 9)
-    assert np.array_equal(metrics._descending_order(scores, offsets, seg), want)
+    assert np.array_equal(descending_order(scores, offsets, compiled=True), want)
+    monkeypatch.setitem(_jit.COMPILED_MIN_SIZE, "ranking", _jit.MinSize(10 ** 9, 10 ** 9, "rows"))
+    assert np.array_equal(descending_order(scores, offsets, seg), want)
+    assert np.array_equal(descending_order(scores, offsets, compiled=False), want)
 
 
 def test_metrics_are_the_same_bits_either_way(monkeypatch):
@@ -48,8 +52,7 @@ def test_metrics_are_the_same_bits_either_way(monkeypatch):
     iou[:: 5] = 0.5  # tied gains
     out = {}
     for threshold in (0, 10 ** 9):
-        monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS", threshold)
-        monkeypatch.setattr(metrics, "COMPILED_MIN_ROWS_COLD", threshold)
+        monkeypatch.setitem(_jit.COMPILED_MIN_SIZE, "ranking", _jit.MinSize(threshold, threshold, "rows"))
         per, _ = metrics.evaluate_samples(scores, iou, offsets)
         avg, _ = metrics.evaluate_samples(scores, iou, offsets, ties="average")
         out[threshold] = [per[k].tobytes() for k in metrics.METRIC_KEYS] + [avg[k].tobytes() for k in metrics.METRIC_KEYS]

@@ -1,7 +1,8 @@
-"""The compiled bisection (``solvers._realise_compiled``) gives the numpy loop's numbers bit for bit.
+"""The compiled bisection (``solvers.realise_compiled``) gives the numpy loop's numbers bit for bit.
 
-``hit_scores`` runs the compiled loop from ``COMPILED_MIN_ROWS`` bisected
-rows on; both paths are forced here on the same inputs: generic segments,
+``hit_scores`` runs the compiled loop from the ``"realise"`` threshold of
+``solvers._jit.COMPILED_MIN_SIZE`` (bisected rows) on; both paths are forced
+here on the same inputs: generic segments,
 targets at and near the endpoints, segments through the origin (the score is
 undefined mid-way), and ``max_iter`` small enough that rows stop unfinished.
 A compiled loop with another operation order, tie rule or stopping rule
@@ -14,15 +15,19 @@ import numpy as np
 import pytest
 
 import solvers.realise as realise
+from solvers import _jit
 from solvers.intervals import hull_intervals, score_of
 from tests.test_realise import _instances
 
 
 def _both(monkeypatch, *args, **kw):
-    monkeypatch.setattr(realise, "COMPILED_MIN_ROWS", 10 ** 9)
+    """(numpy, compiled): forced by the threshold (the default path), then by ``compiled=``."""
+    monkeypatch.setitem(_jit.COMPILED_MIN_SIZE, "realise", _jit.MinSize(10 ** 9, 10 ** 9, "bisected rows"))
     ref = realise.hit_scores(*args, **kw)
-    monkeypatch.setattr(realise, "COMPILED_MIN_ROWS", 0)
+    monkeypatch.setitem(_jit.COMPILED_MIN_SIZE, "realise", _jit.MinSize(0, 0, "bisected rows"))
     got = realise.hit_scores(*args, **kw)
+    _same(ref, realise.hit_scores(*args, **kw, compiled=False))
+    _same(got, realise.hit_scores(*args, **kw, compiled=True))
     return ref, got
 
 
@@ -64,9 +69,10 @@ def test_segments_through_the_origin(monkeypatch):
 
 
 def test_compiled_score_and_bilinear_rows_are_the_numpy_ones(monkeypatch):
-    """``_score_auto`` / ``_bilinear_auto`` (realisation, the oracle's final scores) from the threshold on:
+    """``_score_rows`` / ``_bilinear_rows`` (realisation, the oracle's final scores) from the threshold on:
     the same bits as the numpy reference, NaN where the fused feature vanishes, signed zeros kept."""
-    import solvers.intervals as iv
+    from solvers.intervals._api import _bilinear_rows, _score_rows
+    from solvers.intervals._rows import _bilinear, _score
 
     rng = np.random.default_rng(12)
     X, t, G, a = _instances(rng, 500, 16, "mixed")
@@ -77,7 +83,9 @@ def test_compiled_score_and_bilinear_rows_are_the_numpy_ones(monkeypatch):
     a[60:70] = 0.0  # score 0 (sign of the zero kept)
     a[70:80] = -0.0
     y = rng.dirichlet(np.ones(G.shape[1]), 500)
-    monkeypatch.setattr(iv, "COMPILED_MIN_ROWS", 0)
-    s1, b1 = iv._score_auto(G, a, lam), iv._bilinear_auto(G, lam, y)
-    assert s1.tobytes() == iv._score(G, a, lam).tobytes() and b1.tobytes() == iv._bilinear(G, lam, y).tobytes()
+    monkeypatch.setitem(_jit.COMPILED_MIN_SIZE, "intervals", _jit.MinSize(0, 0, "rows"))
+    s1, b1 = _score_rows(G, a, lam), _bilinear_rows(G, lam, y)
+    assert s1.tobytes() == _score(G, a, lam).tobytes() and b1.tobytes() == _bilinear(G, lam, y).tobytes()
+    s2, b2 = _score_rows(G, a, lam, compiled=True), _bilinear_rows(G, lam, y, compiled=True)
+    assert s2.tobytes() == s1.tobytes() and b2.tobytes() == b1.tobytes()
     assert np.isnan(s1[:50]).all() and np.isfinite(s1[50:]).all()

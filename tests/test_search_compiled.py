@@ -3,7 +3,7 @@
 Issue 12 §2: the numba kernels must give every sample the same ``order``,
 the same ``value`` bits, the same ``status`` and the same ``n_nodes`` as
 :class:`solvers.topk.search._Search` and :func:`solvers.topk.search._solve_one`
-(the reference, ``_compiled=False``), so that targets files and
+(the reference, ``compiled=False``), so that targets files and
 certificates do not change. Compared on thousands of seeded boxes: generic,
 exact ties of interval ends (handed back to Python by the chunk kernel, and
 through the compiled pairwise search of ``_solve_one``), duplicate rows,
@@ -12,7 +12,8 @@ more than 128 candidates after the dominance filter (several bitset words),
 ``k > 64`` (several slot words), tiny and huge scales, and tiny ``max_nodes``
 (both stop at the same node with the same list, the greedy list when
 stopped before the first leaf); plus a paper-test-like batch through
-:func:`solve_top_k_batch` with one and two joblib workers.
+:func:`solve_top_k_batch` in this process and through a ``map_chunks`` of two
+joblib workers.
 
 No tolerance anywhere: equality of bytes.
 """
@@ -22,9 +23,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from solvers import _jit
 from solvers.topk import _compiled, search
 from solvers.topk.search import _masks_from_bool, _solve_one, solve_top_k, solve_top_k_batch
-from tests.test_exact_ranking import gains_for, integer_instance, realistic_instance
+from tests.test_exact_ranking import gains_for, integer_instance, loky_map, realistic_instance
 
 FIELDS = ("status", "order_offsets", "order", "n_nodes")
 
@@ -40,8 +42,8 @@ def assert_same_batch(a, b):
 
 def both(lo, hi, gain, offsets, **kw):
     """(compiled, reference) of one batch, checked identical."""
-    fast = solve_top_k_batch(lo, hi, gain, offsets, _compiled=True, **kw)
-    ref = solve_top_k_batch(lo, hi, gain, offsets, _compiled=False, **kw)
+    fast = solve_top_k_batch(lo, hi, gain, offsets, compiled=True, **kw)
+    ref = solve_top_k_batch(lo, hi, gain, offsets, compiled=False, **kw)
     assert_same_batch(fast, ref)
     return fast, ref
 
@@ -223,7 +225,7 @@ def test_empty_samples_and_empty_batch():
 
 
 def test_paper_test_like_batch_and_two_workers():
-    """A batch like the oracle's (realistic samples, some empty or tiny), 1 and 2 joblib workers, all equal."""
+    """A batch like the oracle's (realistic samples, some empty or tiny), in this process and on 2 joblib workers."""
     rng = np.random.default_rng(20261217)
     parts = []
     for s in range(400):
@@ -235,7 +237,7 @@ def test_paper_test_like_batch_and_two_workers():
             parts.append(realistic_instance(rng, wide=bool(s % 9 == 0)))
     lo, hi, gain, offsets = batch_of(parts)
     fast, ref = both(lo, hi, gain, offsets)
-    par = solve_top_k_batch(lo, hi, gain, offsets, n_jobs=2, _compiled=True)
+    par = solve_top_k_batch(lo, hi, gain, offsets, map_chunks=loky_map(2), compiled=True)
     assert_same_batch(par, ref)
     auto = solve_top_k_batch(lo, hi, gain, offsets)  # 400 samples: the compiled search, automatically
     assert_same_batch(auto, ref)
@@ -250,8 +252,8 @@ def test_strided_inputs_are_accepted():
     rng = np.random.default_rng(8)
     lo, hi, gain, offsets = batch_of([realistic_instance(rng) for _ in range(20)])
     wide = np.stack([lo, hi, gain], axis=1)
-    fast = solve_top_k_batch(wide[:, 0], wide[:, 1], wide[:, 2], offsets, _compiled=True)
-    assert_same_batch(fast, solve_top_k_batch(lo, hi, gain, offsets, _compiled=False))
+    fast = solve_top_k_batch(wide[:, 0], wide[:, 1], wide[:, 2], offsets, compiled=True)
+    assert_same_batch(fast, solve_top_k_batch(lo, hi, gain, offsets, compiled=False))
 
 
 def test_words_from_bool_are_the_python_masks():
@@ -266,7 +268,7 @@ def test_words_from_bool_are_the_python_masks():
 
 def test_automatic_choice():
     """None picks the compiled search for batches of a chunk or more, or once loaded; True/False force."""
-    assert search._use_compiled(search._COMPILED_MIN_SAMPLES, None)
+    assert search._use_compiled(_jit.COMPILED_MIN_SIZE["search"].cold, None)
     assert search._use_compiled(1, True) and not search._use_compiled(10_000, False)
     assert search._use_compiled(1, None)  # this module imported _compiled: it is loaded
 
@@ -278,7 +280,7 @@ def test_benchmark_answer_check_catches_one_changed_bit():
     from benchmarks.search_speed import same
 
     rng = np.random.default_rng(4)
-    res = solve_top_k_batch(*batch_of([realistic_instance(rng) for _ in range(5)]), _compiled=True)
+    res = solve_top_k_batch(*batch_of([realistic_instance(rng) for _ in range(5)]), compiled=True)
     assert same(res, replace(res))
     value = res.value.copy()
     value[2] = np.nextafter(value[2], np.inf)
@@ -289,9 +291,9 @@ def test_benchmark_answer_check_catches_one_changed_bit():
     assert not same(res, replace(res, n_nodes=res.n_nodes + (np.arange(5) == 3)))
 
 
-@pytest.mark.parametrize("n_samples, loads_numba", [(10, False), (search._COMPILED_MIN_SAMPLES, True)])
+@pytest.mark.parametrize("n_samples, loads_numba", [(10, False), (_jit.COMPILED_MIN_SIZE["search"].cold, True)])
 def test_small_batches_do_not_load_numba(n_samples, loads_numba):
-    """In a fresh process a batch below ``_COMPILED_MIN_SAMPLES`` runs the Python search (no numba import)."""
+    """In a fresh process a batch below the ``"search"`` threshold runs the Python search (no numba import)."""
     import subprocess
     import sys
 

@@ -20,7 +20,8 @@ from qmsr_oracle.cli import main
 from qmsr_oracle.oracle import solve_space, solve_spaces
 from qmsr_oracle.spaces import parse_space
 from solvers import intervals as iv
-from solvers.intervals import _bilinear, nnls_gram_batch
+from solvers.intervals import nnls_gram_batch
+from solvers.intervals._rows import _BLOCK, _bilinear
 from solvers.realise import hit_points, hit_scores
 from solvers.topk import separation_targets
 from solvers.topk.separation_batch import separation_batch
@@ -45,7 +46,7 @@ def _bilinear_plain(G, x, y):
 
 def test_blocked_bilinear_is_the_plain_loop_bit_for_bit_across_block_edges():
     rng = np.random.default_rng(0)
-    N = 2 * iv._BLOCK + 17
+    N = 2 * _BLOCK + 17
     G = rng.standard_normal((N, 4, 4))
     x = rng.standard_normal((N, 4))
     x[::5] = 0.0  # zeros and signed zeros in the sums
@@ -61,7 +62,7 @@ def test_blocked_bilinear_is_the_plain_loop_bit_for_bit_across_block_edges():
 
 def test_matvec_rows_do_not_depend_on_the_batch():
     # the NNLS's working set computes G @ lam on a superset of the active rows
-    from solvers.intervals import _matvec
+    from solvers.intervals._rows import _matvec
 
     rng = np.random.default_rng(1)
     G = rng.standard_normal((5000, 10, 10))
@@ -103,7 +104,7 @@ def test_nnls_batch_rows_equal_their_solves_alone():
 
 def _hit_plain(G, a, lam_from, lam_to, target, max_iter=200, tol=1e-13):
     """The whole-batch bisection (every row in every iteration) that the live-row loop replaced."""
-    from solvers.intervals import _quad, _dot, _score
+    from solvers.intervals._rows import _dot, _quad, _score
 
     N = a.shape[0]
     n0, n1 = _dot(a, lam_from), _dot(a, lam_to)

@@ -2,7 +2,7 @@
 
 Issue 12 §2 (the floor): the pure-Python branch and bound spends some 10 us
 of interpreter time per node. This module runs the same search as machine
-code (numba, a well-kept JIT for numerical Python; ``@njit(cache=True)``,
+code (numba, a well-kept JIT for numerical Python; :data:`solvers._jit.NJIT_SEARCH`,
 no ``fastmath``, no threads), with the same rules in the same order, so every
 sample gets the same ``order``, the same ``n_nodes`` and the same status,
 and the values, summed in the same order, the same bits:
@@ -39,6 +39,8 @@ import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
+
+from solvers._jit import NJIT_SEARCH, NJIT_SEARCH_INLINE
 
 __all__ = ["NEEDS_PYTHON", "NODE_LIMIT", "OPTIMAL", "search", "solve_chunk", "words_from_bool"]
 
@@ -85,12 +87,12 @@ def words_from_bool(rows: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _bit(a, j):
     return (a[j >> 6] >> (j & 63)) & 1
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _any_and(a, b):
     for w in range(a.size):
         if a[w] & b[w]:
@@ -98,7 +100,7 @@ def _any_and(a, b):
     return False
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _any_andnot(a, b):
     """``a & ~b`` non-empty."""
     for w in range(a.size):
@@ -107,7 +109,7 @@ def _any_andnot(a, b):
     return False
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _popc_and(a, b):
     c = 0
     for w in range(a.size):
@@ -115,7 +117,7 @@ def _popc_and(a, b):
     return c
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _popc_all(a):
     c = 0
     for w in range(a.size):
@@ -123,7 +125,7 @@ def _popc_all(a):
     return c
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _prefix_word(start, w):
     """Word ``w`` of the mask of bits ``0 .. start - 1``."""
     lo = w * 64
@@ -134,7 +136,7 @@ def _prefix_word(start, w):
     return (np.int64(1) << (start - lo)) - 1
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _next_set(a, r, n_bits):
     """Lowest set bit of ``a`` at or after ``r`` (-1: none)."""
     if r >= n_bits:
@@ -150,7 +152,7 @@ def _next_set(a, r, n_bits):
         word = a[w]
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _hash_slot(keys, tags, mask, tag):
     """Slot of (mask, tag) in the open-addressing table: where it is, or the empty slot it would take."""
     h = tag * np.int64(-7046029254386353131)  # 0x9E3779B97F4A7C15
@@ -174,7 +176,7 @@ def _hash_slot(keys, tags, mask, tag):
         i = (i + 1) & cap1
 
 
-@njit(cache=True)
+@njit(**NJIT_SEARCH)
 def _grown(keys, tags, vals):
     """The table with twice the slots, every entry re-inserted."""
     cap, width = keys.shape
@@ -190,7 +192,7 @@ def _grown(keys, tags, vals):
     return keys2, tags2, vals2
 
 
-@njit(cache=True)
+@njit(**NJIT_SEARCH)
 def _complete(prefix, n_prefix, mask, fill, m, out):
     """:func:`solvers.topk.bounds._complete` into ``out``; returns its length."""
     n = 0
@@ -207,7 +209,7 @@ def _complete(prefix, n_prefix, mask, fill, m, out):
     return n
 
 
-@njit(cache=True)
+@njit(**NJIT_SEARCH)
 def _bound(g, pred, disc, pos, rem, rem_pos, skip, val, m, free):
     """:func:`solvers.topk.bounds._bound` at ``pos`` of the state ``rem`` less item ``skip``.
 
@@ -240,7 +242,7 @@ def _bound(g, pred, disc, pos, rem, rem_pos, skip, val, m, free):
     return b
 
 
-@njit(cache=True)
+@njit(**NJIT_SEARCH)
 def _unlock(j, avail, rem, pred, relevant_succ, out):
     """Available relevant items once ``j`` is placed (``rem`` still holds ``j``), into ``out``."""
     jw, jb = j >> 6, np.int64(1) << (j & 63)
@@ -268,7 +270,7 @@ def _unlock(j, avail, rem, pred, relevant_succ, out):
                 out[w] |= np.int64(1) << (y & 63)
 
 
-@njit(cache=True)
+@njit(**NJIT_SEARCH)
 def _greedy(g, pred, fill, m, positive, full, out):
     """:meth:`_Search._greedy`'s list (the available item of largest gain at each step) into ``out``."""
     nw = full.size
@@ -299,7 +301,7 @@ def _greedy(g, pred, fill, m, positive, full, out):
     return _complete(path, n_path, mask, fill, m, out)
 
 
-@njit(cache=True)
+@njit(**NJIT_SEARCH)
 def search(g, pred, succ, fill, m, disc, max_nodes, strict, same):
     """:meth:`solvers.topk.search._Search.run`: (local list, its length, nodes, stopped).
 
@@ -561,7 +563,7 @@ def search(g, pred, succ, fill, m, disc, max_nodes, strict, same):
     return out, n_best, nodes, stopped
 
 
-@njit(cache=True)
+@njit(**NJIT_SEARCH)
 def _stable_argsort_desc(key):
     """Indices sorting ``key`` by decreasing value, equal values in index order (stable).
 
@@ -582,7 +584,7 @@ def _stable_argsort_desc(key):
     return idx
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _count_at_most(sorted_a, v):
     """Number of entries of the sorted ``sorted_a`` that are ``<= v`` (``searchsorted(side="right")``)."""
     a, b = 0, sorted_a.size
@@ -595,7 +597,7 @@ def _count_at_most(sorted_a, v):
     return a
 
 
-@njit(cache=True, inline="always")
+@njit(**NJIT_SEARCH_INLINE)
 def _count_below(sorted_a, v):
     """Number of entries of the sorted ``sorted_a`` that are ``< v`` (``searchsorted(side="left")``)."""
     a, b = 0, sorted_a.size
@@ -608,7 +610,7 @@ def _count_below(sorted_a, v):
     return a
 
 
-@njit(cache=True)
+@njit(**NJIT_SEARCH)
 def solve_chunk(lo, hi, gain, offsets, k, max_nodes, disc_flat, disc_at, order_at, strict, same):
     """:func:`~solvers.topk.search._solve_one` and :func:`~solvers.dcg.dcg` over a ragged chunk.
 

@@ -60,8 +60,8 @@ def milp_top_k(lo, hi, gain, *, k: int = 10) -> TopKResult:
         ``status`` ``"optimal"`` or HiGHS's message; ``value`` recomputed from
         the list; ``n_nodes`` 1.
     """
-    from scipy.optimize import Bounds, LinearConstraint, milp
-    from scipy.sparse import coo_array
+    from scipy.optimize import Bounds, LinearConstraint, milp  # start-up: scipy only for the MILP reference
+    from scipy.sparse import coo_array  # (scipy, as above)
 
     lo, hi, gain, k = _milp_top_k_iv(lo, hi, gain, k)
     n = lo.size

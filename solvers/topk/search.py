@@ -12,28 +12,30 @@ branch and bound over positions on ``int`` bitmasks (:class:`_Search`:
 pruning, bound, memo, exchange, pull-up, zero-gain, obligation and
 canonical-order rules); when interval ends tie it hands over to
 :mod:`solvers.topk.ties`. :func:`solve_top_k_batch` runs it over a ragged
-batch, in parallel with joblib, with the same numbers whatever ``n_jobs``.
+batch, chunk by chunk, through the caller's ``map_chunks`` (serial in this
+process by default; kernels start no pools), with the same numbers however
+the chunks are run.
 Each rule and why the rules compose: ``docs/exact-oracle.md`` ("Search").
 
 :class:`_Search` is the reference implementation; batches of
-``_COMPILED_MIN_SAMPLES`` samples or more (and every search once it is
-loaded) run its numba-compiled twin, :mod:`solvers.topk._compiled` (the
-same lists, node counts, statuses and value bits; issue 12 §2), imported
-when such a search first runs. For a batch the compiled code also does the
-preparation of each sample without a tie of interval ends; a sample with
-one goes through :func:`_solve_one` (compiled pairwise search, Python tie
-search). The private keyword ``_compiled`` of :func:`solve_top_k_batch`
-forces either (the tests and ``benchmarks/search_speed.py`` compare them).
+256 samples or more (the ``"search"`` entry of
+:data:`solvers._jit.COMPILED_MIN_SIZE`; and every search once it is loaded)
+run its numba-compiled twin, :mod:`solvers.topk._compiled` (the same lists,
+node counts, statuses and value bits; issue 12 §2), imported when such a
+search first runs. For a batch the compiled code also does the preparation
+of each sample without a tie of interval ends; a sample with one goes
+through :func:`_solve_one` (compiled pairwise search, Python tie search).
+``compiled=True`` / ``False`` forces either (the tests and
+``benchmarks/search_speed.py`` compare them).
 """
 
 from __future__ import annotations
 
 import math
-import sys
-from numbers import Integral
 
 import numpy as np
 
+from solvers._jit import use_compiled
 from solvers._validate import check_int, score_box
 from solvers.dcg import dcg, discounts
 from solvers.topk.bounds import _SAME, _bound, _complete, _first
@@ -60,21 +62,19 @@ def _discount_list(m: int) -> list[float]:
     return list(out)
 
 
-#: A batch of at least this many samples (the default ``--chunk-size``) runs
-#: the compiled search even before numba is loaded in the process: its first
-#: use costs about 0.7 s (numba's import and set-up, the kernels loaded from
-#: numba's cache; ``benchmarks/search_speed.py``), the Python search about
-#: 0.5 ms per paper-test sample. Smaller batches in a process that has not
-#: loaded it (``--help``-sized runs, tiny caches, single searches) use the
-#: Python search; the results are the same bit for bit either way.
-_COMPILED_MIN_SAMPLES = 256
+def _use_compiled(n_samples: int, compiled) -> bool:
+    """Whether a search of ``n_samples`` samples runs compiled (``compiled``: True, False or None, automatic).
 
-
-def _use_compiled(n_samples: int, requested) -> bool:
-    """Whether a search of ``n_samples`` samples runs compiled (``requested``: True, False or None, automatic)."""
-    if requested is not None:
-        return bool(requested)
-    return n_samples >= _COMPILED_MIN_SAMPLES or "solvers.topk._compiled" in sys.modules
+    None: the ``"search"`` entry of :data:`solvers._jit.COMPILED_MIN_SIZE`. A
+    batch of a chunk (the default ``--chunk-size``, 256 samples) runs the
+    compiled search even before numba is loaded in the process: its first
+    use costs about 0.7 s (numba's import and set-up, the kernels loaded from
+    numba's cache; ``benchmarks/search_speed.py``), the Python search about
+    0.5 ms per paper-test sample. Smaller batches in a process that has not
+    loaded it (``--help``-sized runs, tiny caches, single searches) use the
+    Python search; the results are the same bit for bit either way.
+    """
+    return use_compiled(compiled, "search", n_samples)
 
 
 _DISCOUNT_ARRAYS: dict[int, np.ndarray] = {}
@@ -134,7 +134,7 @@ def _solve_one(lo: np.ndarray, hi: np.ndarray, gain: np.ndarray, k: int, max_nod
     # a tie: some candidate's upper end equals another item's lower end
     n_equal = right[cand] - np.searchsorted(lo_sorted, hi[cand], side="left")
     if compiled:
-        from solvers.topk import _compiled
+        from solvers.topk import _compiled  # numba: imported when a compiled search first runs
 
         dct = np.ascontiguousarray(dc.T)
         local, n_local, nodes, stopped = _compiled.search(
@@ -350,7 +350,8 @@ def _solve_top_k_iv(lo, hi, gain, k, max_nodes):
     return lo, hi, gain, k, max_nodes
 
 
-def solve_top_k(lo, hi, gain, *, k: int = 10, max_nodes: int = 10_000_000) -> TopKResult:
+def solve_top_k(lo, hi, gain, *, k: int = 10, max_nodes: int = 10_000_000,
+                compiled: bool | None = None) -> TopKResult:
     """Best DCG@k over the rankings the score intervals allow (exact).
 
     .. math::
@@ -373,6 +374,11 @@ def solve_top_k(lo, hi, gain, *, k: int = 10, max_nodes: int = 10_000_000) -> To
     max_nodes : int, default 10_000_000
         Search nodes after which the best list found so far is returned
         with status ``"node_limit"``.
+    compiled : bool or None, default None
+        True: the compiled pairwise search (:func:`solvers.topk._compiled.search`);
+        False: the Python one; None: the compiled one once it is loaded in
+        this process (as :func:`solve_top_k_batch` for one sample). The same
+        result either way.
 
     Returns
     -------
@@ -392,7 +398,7 @@ def solve_top_k(lo, hi, gain, *, k: int = 10, max_nodes: int = 10_000_000) -> To
     ([0, 1], 0.6309)
     """
     lo, hi, gain, k, max_nodes = _solve_top_k_iv(lo, hi, gain, k, max_nodes)
-    status, order, nodes = _solve_one(lo, hi, gain, k, max_nodes, compiled=_use_compiled(1, None))
+    status, order, nodes = _solve_one(lo, hi, gain, k, max_nodes, compiled=_use_compiled(1, compiled))
     return TopKResult(status=status, value=dcg(gain, order), order=order, n_nodes=nodes)
 
 
@@ -417,7 +423,7 @@ def _solve_chunk(lo, hi, gain, offsets, k, max_nodes, compiled):
     order_at = np.zeros(n_samples + 1, dtype=np.int64)
     np.cumsum(room, out=order_at[1:])
     if compiled:
-        from solvers.topk import _compiled
+        from solvers.topk import _compiled  # numba: imported when a compiled search first runs
 
         ms = np.unique(room[room > 0])
         disc_at = np.zeros(int(ms[-1]) + 1 if ms.size else 1, dtype=np.int64)
@@ -447,7 +453,16 @@ def _solve_chunk(lo, hi, gain, offsets, k, max_nodes, compiled):
     return status, value, nodes, length, order
 
 
-def _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes):
+def _solve_chunk_task(task: tuple):
+    """:func:`_solve_chunk` of one task ``(lo, hi, gain, offsets, k, max_nodes, compiled)``.
+
+    Module-level and of plain data (arrays, ints, a bool), so a caller's
+    ``map_chunks`` may run it in another process.
+    """
+    return _solve_chunk(*task)
+
+
+def _solve_top_k_batch_iv(lo, hi, gain, offsets, k, max_nodes, map_chunks):
     lo, hi, gain = score_box(lo, hi, gain)
     try:
         off = np.asarray(offsets)
@@ -463,13 +478,13 @@ def _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes):
         raise ValueError(f"`offsets` must be non-decreasing; found {off[bad[0]]} > {off[bad[0] + 1]} at row {bad[0]}")
     k = check_int(k, "k", low=1)
     max_nodes = check_int(max_nodes, "max_nodes", low=1)
-    if isinstance(n_jobs, bool) or not isinstance(n_jobs, Integral) or n_jobs == 0:
-        raise ValueError(f"`n_jobs` must be a non-zero integer (joblib's convention); found {n_jobs!r}")
-    return lo, hi, gain, off, k, int(n_jobs), max_nodes
+    if map_chunks is not None and not callable(map_chunks):
+        raise TypeError(f"`map_chunks` must be None or a callable map_chunks(fn, tasks); found {map_chunks!r}")
+    return lo, hi, gain, off, k, max_nodes
 
 
-def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, progress: bool = False,
-                      max_nodes: int = 10_000_000, _compiled: bool | None = None) -> TopKBatchResult:
+def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, progress: bool = False, max_nodes: int = 10_000_000,
+                      compiled: bool | None = None, map_chunks=None) -> TopKBatchResult:
     """:func:`solve_top_k` on every sample of a ragged batch.
 
     Parameters
@@ -480,18 +495,24 @@ def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, pr
         Sample ``s`` owns rows ``offsets[s]:offsets[s + 1]``; starts at 0,
         non-decreasing, ends at ``n_pairs``.
     k : int, default 10
-    n_jobs : int, default 1
-        joblib workers over contiguous chunks of samples (``-1``: all
-        cores). The result does not depend on it.
     progress : bool, default False
-        A tqdm bar on stderr (per chunk).
+        A tqdm bar on stderr (per chunk; with a ``map_chunks``, filled when
+        it returns).
     max_nodes : int, default 10_000_000
         Per-sample node limit.
-    _compiled : bool or None, default None
-        Private: True runs the compiled search, False the Python reference
-        (the same results bit for bit, some 10 times slower; for tests and
-        benchmarks); None, the compiled one for batches of
-        ``_COMPILED_MIN_SAMPLES`` samples or more, or once it is loaded.
+    compiled : bool or None, default None
+        True runs the compiled search, False the Python reference (the same
+        results bit for bit, some 10 times slower; for tests and
+        benchmarks); None, the compiled one for batches of 256 samples or
+        more (``"search"`` in :data:`solvers._jit.COMPILED_MIN_SIZE`), or once
+        it is loaded.
+    map_chunks : callable or None, default None
+        How the chunks of samples run: ``map_chunks(fn, tasks)`` must return
+        ``[fn(t) for t in tasks]``, in task order, however it runs them (a
+        pool of worker processes, Dask, a journal); ``fn`` is a module-level
+        function and each task a tuple of arrays and numbers, both picklable.
+        None: one after the other in this process. The chunks and the result
+        do not depend on it.
 
     Returns
     -------
@@ -499,37 +520,29 @@ def solve_top_k_batch(lo, hi, gain, offsets, *, k: int = 10, n_jobs: int = 1, pr
         Per-sample ``status``, ``value`` and ``n_nodes``; the top lists in
         ``order`` (local indices) split by ``order_offsets``.
     """
-    lo, hi, gain, off, k, n_jobs, max_nodes = _solve_top_k_batch_iv(lo, hi, gain, offsets, k, n_jobs, max_nodes)
+    lo, hi, gain, off, k, max_nodes = _solve_top_k_batch_iv(lo, hi, gain, offsets, k, max_nodes, map_chunks)
     n_samples = off.size - 1
-    _compiled = _use_compiled(n_samples, _compiled)
-    from tqdm.auto import tqdm
+    compiled = _use_compiled(n_samples, compiled)
+    from tqdm.auto import tqdm  # start-up: tqdm is not loaded by `--help` nor by small imports
 
-    if n_jobs == 1:
-        # (the compiled search: one chunk per 1,000 samples, its per-chunk set-up is in Python)
-        n_chunks = min(n_samples, -(-n_samples // 1000) if _compiled else 100)
-        bounds = np.linspace(0, n_samples, n_chunks + 1).round().astype(np.int64)
-    else:
-        from joblib import cpu_count
-
-        workers = cpu_count() if n_jobs < 0 else n_jobs
-        bounds = np.linspace(0, n_samples, min(n_samples, 8 * workers) + 1).round().astype(np.int64)
-    chunks = []
+    # (the compiled search: one chunk per 1,000 samples, its per-chunk set-up is in Python)
+    n_chunks = min(n_samples, -(-n_samples // 1000) if compiled else 100)
+    bounds = np.linspace(0, n_samples, n_chunks + 1).round().astype(np.int64)
+    tasks = []
     for c0, c1 in zip(bounds[:-1], bounds[1:]):
         r0, r1 = off[c0], off[c1]
-        chunks.append((lo[r0:r1], hi[r0:r1], gain[r0:r1], off[c0:c1 + 1] - r0))
-    bar = tqdm(total=len(chunks), desc="top-k search", unit="chunk", disable=not progress, leave=False)
-    results = []
-    if n_jobs == 1:
-        for c in chunks:
-            results.append(_solve_chunk(*c, k, max_nodes, _compiled))
+        tasks.append((lo[r0:r1], hi[r0:r1], gain[r0:r1], off[c0:c1 + 1] - r0, k, max_nodes, compiled))
+    bar = tqdm(total=len(tasks), desc="top-k search", unit="chunk", disable=not progress, leave=False)
+    if map_chunks is None:
+        results = []
+        for task in tasks:
+            results.append(_solve_chunk_task(task))
             bar.update(1)
     else:
-        from joblib import Parallel, delayed
-
-        par = Parallel(n_jobs=n_jobs, return_as="generator")
-        for res in par(delayed(_solve_chunk)(*c, k, max_nodes, _compiled) for c in chunks):
-            results.append(res)
-            bar.update(1)
+        results = list(map_chunks(_solve_chunk_task, tasks))
+        if len(results) != len(tasks):
+            raise ValueError(f"`map_chunks` must return one result per task ({len(tasks)}); found {len(results)}")
+        bar.update(len(tasks))
     bar.close()
     if not results:
         results = [_solve_chunk(lo[:0], hi[:0], gain[:0], off[:1], k, max_nodes, False)]

@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from solvers.ragged import ragged_rows
+
 __all__ = ["separation_batch"]
 
 
@@ -81,8 +83,6 @@ def separation_batch(lo, hi, preferred, offsets, order, order_offsets, samples, 
     rows_a = np.where(valid, start[:, None] + order[np.minimum(o_idx, max(order.size - 1, 0))], 0)
     lo_a, hi_a, pref_a = lo[rows_a], hi[rows_a], preferred[rows_a]
     # unlisted rows of these samples and their largest lo
-    from solvers.ragged import ragged_rows
-
     sub_rows, sub_off = ragged_rows(offsets, samples)
     listed = np.zeros(lo.size, dtype=bool)
     listed[rows_a[valid]] = True

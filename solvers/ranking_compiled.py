@@ -1,4 +1,4 @@
-"""Compiled per-sample ranking for :mod:`qmsr_oracle.metrics` (numba; imported only for large batches).
+"""Compiled per-sample ranking of :func:`solvers.ranking.descending_order` (numba; imported only for large batches).
 
 ``segment_order(key, offsets)`` is ``np.lexsort((key, seg))`` for rows
 grouped by sample (``seg`` non-decreasing): a stable sort of each sample's
@@ -11,8 +11,12 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from solvers._jit import NJIT_ROWS
 
-@numba.njit(cache=True, nogil=True)
+__all__ = ["segment_order"]
+
+
+@numba.njit(**NJIT_ROWS)
 def segment_order(key, offsets):
     """Row indices sorted by (sample, key), stable: the order ``np.lexsort((key, seg))`` gives."""
     out = np.empty(key.size, np.int64)

@@ -1,8 +1,8 @@
-"""Compiled bisection of :func:`solvers.realise.hit_scores` (numba; imported only for large batches).
+"""Compiled bisection of :func:`solvers.realise.hit_scores` (numba; imported only when a compiled path runs).
 
 Row by row, the operations of ``solvers.realise._hit_core``'s vectorised
 loop in the same order (``x ** 2`` written ``x * x``, which numpy's square
-is), so the results are the same bits; no fast-math.
+is), so the results are the same bits; no fast-math (:data:`solvers._jit.NJIT_ROWS`).
 """
 
 from __future__ import annotations
@@ -10,8 +10,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from solvers._jit import NJIT_ROWS
 
-@numba.njit(cache=True, nogil=True)
+
+@numba.njit(**NJIT_ROWS)
 def bisect_rows(sign, tg, r0, r1, p00, p01, p11, best_t, best_err, max_iter, tol):
     """Bisect every row in place: ``best_t`` / ``best_err`` enter as the better endpoint and leave as the hit."""
     for i in range(tg.size):

@@ -1,12 +1,23 @@
-"""Compiled kernels of :mod:`solvers.fused_gram` (numba; imported only when a reduction runs)."""
+"""Compiled kernel of :func:`solvers.fused_gram.fused_gram_dots` (numba; imported only when a reduction runs).
+
+Compiled with re-association and contraction (:data:`solvers._jit.NJIT_FUSED`):
+exact only where :mod:`solvers.exact_dots` certifies the rows, as
+:mod:`solvers.fused_gram`'s notes explain. The batched-BLAS reference it is
+checked against is ``qmsr_oracle._stats._reduce_slab_blas``
+(``tests/test_fused_gram.py``).
+"""
 
 from __future__ import annotations
 
 import numba
 import numpy as np
 
+from solvers._jit import NJIT_FUSED, NJIT_FUSED_INLINE
 
-@numba.njit(cache=True, nogil=True, inline="always")
+__all__ = ["fused"]
+
+
+@numba.njit(**NJIT_FUSED_INLINE)
 def _load(raw16, ex16, raw32, ex32, is16, table, c, x):
     D = x.shape[1]
     K = x.shape[0] - 1
@@ -24,8 +35,8 @@ def _load(raw16, ex16, raw32, ex32, is16, table, c, x):
                 x[e + 1, d] = np.float64(ex32[c, e, d])
 
 
-@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-def _fused(raw16, ex16, raw32, ex32, is16, table, image_start, pair_image, pair_query, pair_start,
+@numba.njit(**NJIT_FUSED)
+def fused(raw16, ex16, raw32, ex32, is16, table, image_start, pair_image, pair_query, pair_start,
            image_pairs, text, gram, dots):
     n_img = image_start.size - 1
     k1 = gram.shape[1]

@@ -1,11 +1,13 @@
 """Compiled per-row kernels behind :func:`solvers.intervals.segment_intervals` and ``hull_intervals``.
 
-The numpy code of :mod:`solvers.intervals` is the readable reference: it
-works on whole blocks of rows, one element-wise operation at a time. The
+The numpy code of :mod:`solvers.intervals._reference` is the readable
+reference: it works on whole blocks of rows, one element-wise operation at a
+time (its sums in the orders of :mod:`solvers.intervals._rows`). The
 kernels here run the same algorithms one row at a time with numba
-(``@njit(cache=True)``: compiled once, then loaded from ``__pycache__``, also
-by loky/Dask workers), with the same floating-point operations in the same
-order, so they give the reference's numbers bit for bit:
+(:data:`solvers._jit.NJIT_INTERVALS`: compiled once, then loaded from
+``__pycache__``, also by loky/Dask workers), with the same floating-point
+operations in the same order, so they give the reference's numbers bit for
+bit:
 
 * no ``fastmath`` and no fused multiply-add (LLVM contracts ``a * b + c``
   only when asked to; numba does not ask);
@@ -29,22 +31,21 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from solvers.intervals import _DEP_TOL, _STATUS_DTYPE, STATUS_MAX_ITER, STATUS_OPTIMAL, IntervalResult
+from solvers._jit import NJIT_INTERVALS
+from solvers.intervals._result import _DEP_TOL, _STATUS_DTYPE, STATUS_MAX_ITER, STATUS_OPTIMAL, IntervalResult
 
 __all__ = ["bilinear_rows", "gram_checks_of", "hull_intervals_of", "score_rows", "segment_intervals_of"]
 
-# status codes of the kernels (solvers.intervals turns them into strings)
+# status codes of the kernels (:func:`_status` turns them into strings)
 OPTIMAL = 0
 MAX_ITER = 1
 
-_JIT = dict(cache=True, error_model="numpy", nogil=True)
-
 
 # ----------------------------------------------------------------------------
-# validation (solvers.intervals._gram_row_checks and the diagonal checks)
+# validation (solvers.intervals._rows._gram_row_checks and the diagonal checks)
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def gram_checks(G, finite, asym, diag_pos, scale):
     """Per row of ``G`` [N, n, n]: all finite, ``max |G - G^T|``, diagonal > 0, ``max |diag|``."""
     N, n = G.shape[0], G.shape[1]
@@ -78,7 +79,7 @@ def gram_checks(G, finite, asym, diag_pos, scale):
 # row kernels shared by both spaces
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _dot(a, lam, n):
     out = a[0] * lam[0]
     for i in range(1, n):
@@ -86,7 +87,7 @@ def _dot(a, lam, n):
     return out
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _bilinear(g, x, y, n):
     """``y @ g @ x``: ``sum_i y_i (sum_j g_ij x_j)``, both sums left to right, from +0 outside."""
     acc = 0.0
@@ -98,7 +99,7 @@ def _bilinear(g, x, y, n):
     return acc
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _score(g, a, lam, n):
     num = _dot(a, lam, n)
     quad = _bilinear(g, lam, lam, n)
@@ -107,9 +108,9 @@ def _score(g, a, lam, n):
     return np.nan
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def score_rows(G, a, lam):
-    """:func:`solvers.intervals._score` of every row (the same bits)."""
+    """:func:`solvers.intervals._rows._score` of every row (the same bits)."""
     N, n = lam.shape
     out = np.empty(N)
     for r in range(N):
@@ -117,9 +118,9 @@ def score_rows(G, a, lam):
     return out
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def bilinear_rows(G, x, y):
-    """:func:`solvers.intervals._bilinear` of every row (the same bits)."""
+    """:func:`solvers.intervals._rows._bilinear` of every row (the same bits)."""
     N, n = x.shape
     out = np.empty(N)
     for r in range(N):
@@ -127,7 +128,7 @@ def bilinear_rows(G, x, y):
     return out
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _rowsum(x, n):
     out = x[0]
     for i in range(1, n):
@@ -136,10 +137,10 @@ def _rowsum(x, n):
 
 
 # ----------------------------------------------------------------------------
-# single: the Raw-expert segments (solvers.intervals._segment_block)
+# single: the Raw-expert segments (solvers.intervals._reference._segment_block)
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _seg_score(rho, a0, ak, g00, g0k, gkk):
     num = (1.0 - rho) * a0 + rho * ak
     q = 1.0 - rho
@@ -149,7 +150,7 @@ def _seg_score(rho, a0, ak, g00, g0k, gkk):
     return np.nan
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _origin_dist2(g00, g0k, gkk):
     """:func:`solvers.intervals.segment_origin_dist2` for one segment."""
     curv = g00 - 2.0 * g0k + gkk
@@ -159,7 +160,7 @@ def _origin_dist2(g00, g0k, gkk):
     return q * q * g00 + 2.0 * rho * (1.0 - rho) * g0k + rho * rho * gkk
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _seg_extreme(sign, raw, c1, cs, rs, ins, allowed, n, lam):
     """``extreme(sign)`` of ``_segment_block``: fills ``lam``, returns the expert (0: Raw)."""
     best_k = -np.inf
@@ -196,7 +197,7 @@ def _seg_extreme(sign, raw, c1, cs, rs, ins, allowed, n, lam):
     return expert
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _segment_score(g, a, lam, n, k):
     """:func:`_score` of a segment point ``lam`` (zero except at 0 and ``k``), the inner sums over two columns.
 
@@ -222,7 +223,7 @@ def _segment_score(g, a, lam, n, k):
     return np.nan
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def segment_rows(G, a, allowed, tol2, lam_lo, lam_hi, expert_lo, expert_hi, degenerate, lo, hi):
     """:func:`solvers.intervals.segment_intervals` on validated rows (``n >= 2``), into the outputs."""
     N, n = a.shape
@@ -265,10 +266,10 @@ def segment_rows(G, a, allowed, tol2, lam_lo, lam_hi, expert_lo, expert_hi, dege
 
 
 # ----------------------------------------------------------------------------
-# unrestricted: Lawson-Hanson NNLS in Gram form (solvers.intervals._nnls_core)
+# unrestricted: Lawson-Hanson NNLS in Gram form (solvers.intervals._reference._nnls_core)
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _passive_solve(g, b, P, n, dep_tol, s_full, dep_full, order, A, r, d, sl, dl):
     """``_passive_solve`` for one row: ``L D L^T`` on the passive columns, dependent ones fixed at 0."""
     p = 0
@@ -311,7 +312,7 @@ def _passive_solve(g, b, P, n, dep_tol, s_full, dep_full, order, A, r, d, sl, dl
         dep_full[order[i]] = dl[i]
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def _nnls_row(g, b, allowed, n, max_iter, tol, dep_tol, lam, P, blocked, w, s, dep, new_l, new_P, order, A, r, d,
               sl, dl):
     """``_nnls_core`` for one row: ``lam`` (filled) is the solution; returns the status code."""
@@ -402,7 +403,7 @@ def _nnls_row(g, b, allowed, n, max_iter, tol, dep_tol, lam, P, blocked, w, s, d
     return status
 
 
-@njit(**_JIT)
+@njit(**NJIT_INTERVALS)
 def hull_rows(G, a, allowed, tol, max_iter, dep_tol, lam_lo, lam_hi, degenerate, status, lo, hi):
     """:func:`solvers.intervals.hull_intervals` on validated rows, into the outputs (``status``: codes)."""
     N, n = a.shape
@@ -519,7 +520,7 @@ def hull_rows(G, a, allowed, tol, max_iter, dep_tol, lam_lo, lam_hi, degenerate,
 
 
 def gram_checks_of(G):
-    """``(finite, asym, diag_pos, scale)`` per row of ``G`` [N, n, n], as ``intervals._gram_checks``."""
+    """``(finite, asym, diag_pos, scale)`` per row of ``G`` [N, n, n], as ``intervals._rows._gram_checks``."""
     N = G.shape[0]
     finite, diag_pos = np.empty(N, dtype=bool), np.empty(N, dtype=bool)
     asym, scale = np.empty(N), np.empty(N)

@@ -1,0 +1,140 @@
+"""The compiled twins' numba options and the one table of sizes that choose them.
+
+Every numba kernel of :mod:`solvers` is a twin of a numpy (or Python)
+reference beside it (``X_compiled.py`` next to ``X.py``, or ``_compiled.py``
+inside a family package) and gives the reference's numbers bit for bit. The
+options each twin is compiled with are named here, so that one place says
+which kernels may re-associate sums and which follow the reference's order;
+the flags are those each kernel was written and tested with
+(``tests/test_*_compiled.py``, ``tests/test_fused_gram.py``): changing one
+changes machine code, and can change bits.
+
+Every entry point with a compiled twin takes ``compiled: bool | None = None``:
+True or False forces the twin or the reference, None chooses by the size of
+the batch from :data:`COMPILED_MIN_SIZE` (:func:`use_compiled`). The two
+paths give the same bits, so the choice is one of start-up cost only:
+importing numba and loading the cached machine code takes 0.6-0.8 s in a
+fresh process, which small batches (tests, tiny caches, ``--help``-sized
+runs) and a ``--jobs N`` parent that only evaluates its workers' chunks do
+not pay.
+
+This module imports no numba (the reference paths read the table); the
+compiled modules import numba at their top and are themselves imported
+inside functions, only when a compiled path runs.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "COMPILED_MIN_SIZE",
+    "MinSize",
+    "NJIT_FUSED",
+    "NJIT_FUSED_INLINE",
+    "NJIT_INTERVALS",
+    "NJIT_ROWS",
+    "NJIT_SEARCH",
+    "NJIT_SEARCH_INLINE",
+    "use_compiled",
+]
+
+# ----------------------------------------------------------------------------
+# numba.njit options (pass as ``@njit(**NJIT_...)``; do not mutate)
+
+#: ``cache=True`` everywhere: compiled once, the machine code kept in the
+#: module's ``__pycache__`` and loaded from there by later processes, loky
+#: and Dask workers included.
+_CACHE = {"cache": True}
+
+#: Row kernels that repeat a numpy reference's operations in its order
+#: (:mod:`solvers.realise_compiled`, :mod:`solvers.ranking_compiled`): no
+#: fast-math (LLVM neither re-associates nor contracts ``a * b + c`` into a
+#: fused multiply-add unless asked to), the GIL released (loky/Dask threads).
+NJIT_ROWS = {**_CACHE, "nogil": True}
+
+#: :mod:`solvers.intervals._compiled`: as :data:`NJIT_ROWS`, with numpy's
+#: error model (a division by zero gives ``inf``/``NaN`` as in numpy, where
+#: the reference's ``np.where`` then discards it, instead of raising).
+NJIT_INTERVALS = {**NJIT_ROWS, "error_model": "numpy"}
+
+#: :func:`solvers.fused_gram_compiled.fused` (the reduction's Gram and dots):
+#: re-association and contraction allowed, so the sums vectorise. Exact only
+#: where :mod:`solvers.exact_dots` certifies the rows (every order gives the
+#: exact value there); the caller recomputes every other entry in the fixed
+#: order (``solvers/fused_gram.py``'s notes).
+NJIT_FUSED = {**NJIT_ROWS, "fastmath": {"reassoc", "contract"}}
+
+#: The fused pass's row loader, inlined into it (a table lookup or a cast:
+#: exact, no arithmetic).
+NJIT_FUSED_INLINE = {**NJIT_ROWS, "inline": "always"}
+
+#: :mod:`solvers.topk._compiled` (the top-k search: comparisons and sums of a
+#: few products in the Python search's order; no fast-math). Its kernels keep
+#: the GIL, as they always have.
+NJIT_SEARCH = dict(_CACHE)
+
+#: The search's small helpers, inlined into their callers.
+NJIT_SEARCH_INLINE = {**_CACHE, "inline": "always"}
+
+
+# ----------------------------------------------------------------------------
+# the sizes from which ``compiled=None`` runs the compiled twin
+
+
+class MinSize(NamedTuple):
+    """From which batch size ``compiled=None`` runs a kernel's compiled twin.
+
+    ``cold`` in a process that has not imported ``paid`` yet, ``warm`` once
+    it has (numba's start-up, or the kernel's own module, is paid then);
+    ``unit`` says what the size counts.
+    """
+
+    cold: int
+    warm: int
+    unit: str
+    paid: str = "numba"
+
+
+#: The one table of thresholds (issue 18). The reduction's (32,768
+#: candidates) is still ``qmsr_oracle._stats.COMPILED_MIN_CANDIDATES``, beside
+#: the batched-BLAS reference it chooses against.
+COMPILED_MIN_SIZE: dict[str, MinSize] = {
+    # segment_intervals / hull_intervals and the checked scores and quadratic forms of
+    # realisation and the oracle: ~0.8 s to start in a fresh process (benchmarks/intervals_speed.py);
+    # a 256-sample chunk of paper-test has ~21,000 rows
+    "intervals": MinSize(1 << 14, 1 << 14, "rows"),
+    # solvers.ranking.descending_order (the metrics' per-sample sort): from 16,384 rows where numba
+    # is loaded already (its ~0.6 s start-up paid); a process without it (a --jobs parent evaluating
+    # its workers' chunks, ~21,000 rows on paper-test) keeps np.lexsort up to 2**18 rows
+    "ranking": MinSize(1 << 18, 16384, "rows"),
+    # solvers.realise.hit_scores' bisection
+    "realise": MinSize(4096, 4096, "bisected rows"),
+    # solvers.topk.solve_top_k_batch: a batch of one chunk (the default --chunk-size, 256 samples)
+    # pays the ~0.7 s start-up (benchmarks/search_speed.py; the Python search costs ~0.5 ms per
+    # sample), and every search does once the compiled search is loaded
+    "search": MinSize(256, 1, "samples", paid="solvers.topk._compiled"),
+}
+
+
+def use_compiled(compiled: bool | None, kernel: str, size: int) -> bool:
+    """Whether a call of ``kernel`` on a batch of ``size`` runs the compiled twin.
+
+    ``compiled``: True or False forces it; None chooses by
+    :data:`COMPILED_MIN_SIZE` (``size >= warm`` once the entry's ``paid``
+    module is imported in this process, else ``size >= cold``).
+
+    Examples
+    --------
+    >>> use_compiled(None, "realise", 10), use_compiled(True, "realise", 10)
+    (False, True)
+    """
+    if compiled is None:
+        t = COMPILED_MIN_SIZE[kernel]
+        return size >= (t.warm if t.paid in sys.modules else t.cold)
+    if isinstance(compiled, (bool, np.bool_)):
+        return bool(compiled)
+    raise ValueError(f"`compiled` must be True, False or None; found {compiled!r}")
