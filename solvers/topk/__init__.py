@@ -22,7 +22,8 @@ NDCG@k oracle value of the sample (the metric of the paper's Sec.
 surrogate of Eq. 15 instead, whose value is a lower bound of this one).
 
 Modules: ``search`` (:func:`solve_top_k`, :func:`solve_top_k_batch`: the
-branch and bound), ``ties`` (the exact search when interval ends tie),
+branch and bound; ``compiled=`` picks it or its numba twin ``_compiled``,
+and a batch's chunks run through the caller's ``map_chunks``), ``ties`` (the exact search when interval ends tie),
 ``reachability`` (the theorem: which top lists a box allows), ``bounds``
 (the search's admissible bounds), ``separation``
 (:func:`separation_targets`), ``results`` (the result dataclasses) and
