@@ -57,7 +57,7 @@ import numpy as np
 
 from solvers.rowsum import row_dots
 
-__all__ = ["ExactGram", "exact_gram", "exact_dots", "certify_vectors", "granule", "dtype_granule", "as_float64",
+__all__ = ["ExactGram", "certify_rows", "exact_gram", "exact_dots", "certify_vectors", "granule", "dtype_granule", "as_float64",
            "upper_gram"]
 
 #: Exactness bound on ``|x|^2 / g_x^2`` (a factor 2 below 2**53: room for the computed norm's rounding).
@@ -101,7 +101,7 @@ def granule(x) -> np.ndarray:
     return np.where(finite, out, 0.0)
 
 
-def _certify(sq, x, base):
+def certify_rows(sq, x, base):
     """The certified granule of each row of ``x`` [..., D] with computed squared norms ``sq`` (0: none).
 
     ``base`` is a granule known for every row (from the stored dtype; 0:
@@ -226,7 +226,7 @@ def exact_gram(x, *, granule_hint: float | None = None) -> ExactGram:
     if n == 0 or D == 0:
         return ExactGram(upper_gram(x64), x64, np.zeros((n, k)), 0)
     g = np.matmul(x64, x64.transpose(0, 2, 1))
-    g_cert = _certify(np.diagonal(g, axis1=1, axis2=2), x64, base)
+    g_cert = certify_rows(np.diagonal(g, axis1=1, axis2=2), x64, base)
     bad = ~(g_cert > 0).all(axis=1) | (g == 0).any(axis=(1, 2)) | ~np.isfinite(g).all(axis=(1, 2))
     if bad.any():
         g[bad] = upper_gram(x64[bad])
@@ -264,4 +264,4 @@ def certify_vectors(t) -> tuple[np.ndarray, np.ndarray]:
     t = np.asarray(t)
     base = dtype_granule(t.dtype)
     t64 = as_float64(t)
-    return t64, _certify(row_dots(t64, t64), t64, base)
+    return t64, certify_rows(row_dots(t64, t64), t64, base)

@@ -894,7 +894,7 @@ def test_nnls_iteration_limit_is_not_reported_as_certified(tmp_path, monkeypatch
     """An interval whose NNLS stopped at `max_iter` is only a lower estimate of the
     reachable one; its sample is certified only when [-1, 1] for that candidate
     changes nothing."""
-    import qmsr_oracle.oracle._exact as oracle
+    import solvers.intervals as oracle  # the kernel the space's kind names (spaces.KINDS), looked up per call
 
     path, stats = _oracle_cache(tmp_path)
     space = parse_space("unrestricted", stats.experts)

@@ -96,7 +96,7 @@ def solve_spaces(stats, spaces, *, solver: str = "exact", split: str = "test", k
     G, a, iou, offsets, cache_rows = _gather(stats, rows)
     t_gather = time.perf_counter() - t0
     return solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, solver=solver, split=split_name, k=k,
-                          progress=progress, rng=rng, t_gather=t_gather, intervals=intervals,
+                          progress=progress, rng=rng, t_gather=t_gather, intervals=intervals, execution=ex,
                           **options)
 
 

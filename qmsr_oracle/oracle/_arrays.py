@@ -19,8 +19,12 @@ SOLVERS = {"exact": _solve_exact, "surrogate": _solve_surrogate}
 
 
 def solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, *, solver, split, k=10, progress=False,
-                   rng=None, t_gather=0.0, intervals=None, **options) -> list[OracleRun]:
-    """Every space's run on the same gathered arrays (the body of :func:`solve_spaces`; a chunk's in a worker)."""
+                   rng=None, t_gather=0.0, intervals=None, execution=None, **options) -> list[OracleRun]:
+    """Every space's run on the same gathered arrays (the body of :func:`solve_spaces`; a chunk's in a worker).
+
+    ``execution``: where the exact search's chunks run when this solve is not
+    chunked itself (None: in this process); not one of the recorded options.
+    """
     runs = []
     # G and a are validated once, by the first exact space's intervals, for all
     # (float64 arrays only: the validation is also their conversion)
@@ -33,6 +37,8 @@ def solve_gathered(spaces, G, a, iou, offsets, rows, cache_rows, *, solver, spli
         extra = {"checked": True} if checked and exact else {}
         if intervals is not None and exact:
             extra["intervals"] = intervals
+        if execution is not None and exact:
+            extra["execution"] = execution
         out = solve_arrays(space, used, G, a, iou, offsets, timings=timings, k=k, progress=progress,
                            rng=rng, **options, **extra)
         runs.append(finish_run(out, space=space, solver=used, split=split, rows=rows, iou=iou, offsets=offsets,

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import functools
+
 import time
 
 import numpy as np
 
+from qmsr_oracle.execution import map_chunks
 from qmsr_oracle.spaces import KINDS
 from qmsr_oracle import metrics
 from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.oracle._result import CERTIFY_TOL, SEPARATION_TOL, _tick
-from solvers.intervals import STATUS_OPTIMAL, _score_auto
+from solvers.intervals import STATUS_OPTIMAL, score_rows
 from solvers.ragged import ragged_rows
 from solvers.realise import hit_points
 from solvers.topk import separation_targets, solve_top_k_batch
@@ -67,8 +70,21 @@ def space_intervals(space, G, a, *, checked=False):
     return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL, _checked=checked)
 
 
+def _search_map(execution):
+    """The top-k search's ``map_chunks``: None (this process) for one in-process job, else the execution's workers.
+
+    Only a solve that is not itself chunked reaches here with several
+    workers (the analyses' solves with reused intervals): the search's
+    chunks then run on the execution's backend, outside its journal (they
+    are not a step of it).
+    """
+    if execution is None or not execution.chunked:
+        return None
+    return functools.partial(map_chunks, execution=execution.replace(journal=None))
+
+
 def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, checked=False,
-                 intervals=None, rng=None, **unknown):
+                 intervals=None, rng=None, execution=None, **unknown):
     # ``rng`` is accepted for a uniform solver signature: the exact solver draws nothing
     if unknown:
         raise ValueError(f"the exact solver takes no option {', '.join(f'`{n}`' for n in sorted(unknown))}")
@@ -99,7 +115,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
         inner = inner_intervals(G, a, gain, sample_of, mask, rows)
         lo[rows], hi[rows], lam_lo[rows], lam_hi[rows] = inner.lo, inner.hi, inner.lam_lo, inner.lam_hi
     t0 = _tick(timings, "intervals", t0)
-    top = solve_top_k_batch(lo, hi, gain, offsets, k=k, progress=progress)
+    top = solve_top_k_batch(lo, hi, gain, offsets, k=k, progress=progress, map_chunks=_search_map(execution))
     value, order = top.value.copy(), top.order.copy()
     if rows.size and inner.points.any():
         chosen = best_points(lo, hi, gain, offsets, sample_of, rows, inner.points, inner.vcos, value, order,
@@ -117,7 +133,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
         u = unsure[sub_rows]
         outer = solve_top_k_batch(np.where(u, np.minimum(lo[sub_rows], -1.0), lo[sub_rows]),
                                   np.where(u, np.maximum(hi[sub_rows], 1.0), hi[sub_rows]),
-                                  gain[sub_rows], sub, k=k)
+                                  gain[sub_rows], sub, k=k, map_chunks=_search_map(execution))
         # the inner list is reachable whatever its search status: the outer
         # optimum bounds every reachable list, so equality certifies it
         ok = outer.status == "optimal"
@@ -173,7 +189,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
     moved = (targets != raw) & (vertex == 0)
     if np.any(moved):  # G and a were validated by the intervals' call
         lam[moved] = hit_points(G[moved], a[moved], lam[moved], lam_to[moved], targets[moved])
-    scores = _score_auto(G, a, lam)
+    scores = score_rows(G, a, lam)
     weights = lam[:, 1:].copy()
     weights[weights < 0] = 0.0
     # certified: the bound is proven optimal AND the realised weights, re-scored, reach it

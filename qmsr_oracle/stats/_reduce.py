@@ -13,7 +13,7 @@ from qmsr_oracle.cache import open_cache
 from qmsr_oracle.execution import Execution, current, map_chunks
 from qmsr_oracle.stats._identity import cache_identity
 from qmsr_oracle.stats._model import Stats, _split_iv, _Subset, _subset, _subset_index
-from solvers.exact_dots import _certify, certify_vectors, dtype_granule, exact_dots, exact_gram, upper_gram
+from solvers.exact_dots import certify_rows, certify_vectors, dtype_granule, exact_dots, exact_gram, upper_gram
 from solvers.ragged import ragged_rows
 from solvers.rowsum import row_dots
 
@@ -231,7 +231,7 @@ def reduce_slab(cache, slab: _Slab, *, block: int = _BLOCK, compiled: bool = Tru
     g, e = fused_gram_dots(raw, experts, image_start, pair_image, pair_query, text.t)
     stacked = _LazyRows(raw, experts)
     # the certificate: the same rule as exact_gram / exact_dots
-    gran = _certify(np.diagonal(g, axis1=1, axis2=2), stacked, _granule_hint(raw, experts))
+    gran = certify_rows(np.diagonal(g, axis1=1, axis2=2), stacked, _granule_hint(raw, experts))
     bad = ~(gran > 0).all(axis=1) | (g == 0).any(axis=(1, 2)) | ~np.isfinite(g).all(axis=(1, 2))
     if bad.any():
         g[bad] = upper_gram(stacked.candidates(np.flatnonzero(bad)))
@@ -269,7 +269,7 @@ class _LazyRows:
         return _stack_features(self.raw[c], self.experts[c])
 
     def __getitem__(self, mask) -> np.ndarray:
-        """The rows of a bool mask [n, K+1] (what :func:`solvers.exact_dots._certify` asks for)."""
+        """The rows of a bool mask [n, K+1] (what :func:`solvers.exact_dots.certify_rows` asks for)."""
         c, i = np.nonzero(mask)
         return self.rows(c, i)
 
