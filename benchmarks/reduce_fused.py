@@ -23,15 +23,31 @@ import time
 
 import numpy as np
 
-import qmsr_oracle.stats._reduce as stats_mod
+import contextlib
+
+from qmsr_oracle.cache import open_cache
+from qmsr_oracle.stats import read_slab, reduce_cache, reduce_slab
+from solvers._jit import COMPILED_MIN_SIZE, MinSize
 from benchmarks._common import load_average, machine, warm_file, write_results
 from qmsr_oracle.datasets import default_cache
 
 
-def _timed(path):
-    t0 = time.perf_counter()
-    s = stats_mod.reduce_cache(path)
-    return time.perf_counter() - t0, s
+@contextlib.contextmanager
+def _reduce_threshold(n):
+    """The size from which reductions take the compiled pass (``solvers._jit.COMPILED_MIN_SIZE["reduce"]``)."""
+    saved = COMPILED_MIN_SIZE["reduce"]
+    COMPILED_MIN_SIZE["reduce"] = MinSize(n, n, saved.unit)
+    try:
+        yield
+    finally:
+        COMPILED_MIN_SIZE["reduce"] = saved
+
+
+def _timed(path, threshold):
+    with _reduce_threshold(threshold):
+        t0 = time.perf_counter()
+        s = reduce_cache(path)
+        return time.perf_counter() - t0, s
 
 
 def main(argv=None) -> int:
@@ -42,20 +58,13 @@ def main(argv=None) -> int:
     path = pathlib.Path(args.cache) if args.cache else default_cache(statistics=False)
     load_before = load_average()
     warm_file(path)  # warm-up: the file in the page cache for both
-    from qmsr_oracle.cache import open_cache
-
     with open_cache(path) as c:  # warm-up of both paths (numba's cached machine code loaded)
         first = np.arange(min(3, c.n_images))
-        slab = stats_mod.read_slab(c, first, np.flatnonzero(np.isin(c.sample_image, first)))
-        stats_mod.reduce_slab(c, slab)
-        stats_mod._reduce_slab_blas(c, slab)
-    new_t, new = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
-    saved = stats_mod.reduce_slab
-    stats_mod.reduce_slab = lambda cache, slab, **kw: stats_mod._reduce_slab_blas(cache, slab)
-    try:
-        old_t, old = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
-    finally:
-        stats_mod.reduce_slab = saved
+        slab = read_slab(c, first, np.flatnonzero(np.isin(c.sample_image, first)))
+        reduce_slab(c, slab, compiled=True)
+        reduce_slab(c, slab, compiled=False)
+    new_t, new = min((_timed(path, 0) for _ in range(args.repeats)), key=lambda x: x[0])
+    old_t, old = min((_timed(path, 1 << 62) for _ in range(args.repeats)), key=lambda x: x[0])
     if new.gram.tobytes() != old.gram.tobytes() or new.a.tobytes() != old.a.tobytes():
         raise SystemExit("reduce_fused: the compiled statistics differ from the batched-BLAS ones")
     report = {"cache": str(path), "n_candidates": int(new.gram.shape[0]), "n_pairs": int(new.a.shape[0]),
@@ -67,7 +76,7 @@ def main(argv=None) -> int:
           f"{report['load_average_after']} after.", "",
           "| reduction (`reduce_cache`, 1 job, in process) | seconds |", "|---|---:|",
           f"| compiled pass per candidate (`solvers.fused_gram`) | {new_t:.2f} |",
-          f"| batched BLAS (`_reduce_slab_blas`, the former path) | {old_t:.2f} |", "",
+          f"| batched BLAS (`slab_statistics(compiled=False)`, the former path) | {old_t:.2f} |", "",
           f"**Speed-up {old_t / new_t:.2f}x** ({report['n_candidates']} candidates, {report['n_pairs']} pairs); "
           "the statistics are bitwise equal."]
     write_results("reduce_fused", report, md)

@@ -27,7 +27,9 @@ import time
 import numpy as np
 
 from benchmarks._common import load_average, machine, warm_file
-import qmsr_oracle.stats._reduce as stats_mod
+import solvers.reduction as reduction
+from qmsr_oracle.stats import reduce_cache
+from solvers._jit import COMPILED_MIN_SIZE, MinSize
 from qmsr_oracle.datasets import default_cache
 from solvers.exact_dots import upper_gram
 from solvers.rowsum import row_dots
@@ -40,7 +42,7 @@ def _former_gram_of(stacked, hint):
     g = upper_gram(stacked)
     norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
     g /= norm[:, :, None] * norm[:, None, :]
-    return g, stats_mod.CandidateRows(stacked, norm, np.zeros(norm.shape))
+    return g, reduction.CandidateRows(stacked, norm, np.zeros(norm.shape))
 
 
 def _former_image_dots(rows, r0, r1, text):
@@ -52,7 +54,7 @@ def _former_image_dots(rows, r0, r1, text):
 
 def _timed(path):
     t0 = time.perf_counter()
-    s = stats_mod.reduce_cache(path)
+    s = reduce_cache(path)
     return time.perf_counter() - t0, s
 
 
@@ -65,14 +67,14 @@ def main(argv=None) -> int:
     load_before = load_average()
     warm_file(path)  # warm-up: the file in the page cache for both
     new_t, new = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
-    saved = stats_mod._gram_of, stats_mod.image_dots, stats_mod.reduce_slab
-    # the former arithmetic runs through the batched path's structure (reduce_slab's compiled pass off)
-    stats_mod._gram_of, stats_mod.image_dots = _former_gram_of, _former_image_dots
-    stats_mod.reduce_slab = lambda cache, slab, **kw: stats_mod._reduce_slab_blas(cache, slab)
+    saved = reduction._gram_of, reduction.image_dots, COMPILED_MIN_SIZE["reduce"]
+    # the former arithmetic runs through the batched path's structure (the compiled pass off)
+    reduction._gram_of, reduction.image_dots = _former_gram_of, _former_image_dots
+    COMPILED_MIN_SIZE["reduce"] = MinSize(1 << 62, 1 << 62, saved[2].unit)
     try:
         old_t, old = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
     finally:
-        stats_mod._gram_of, stats_mod.image_dots, stats_mod.reduce_slab = saved
+        reduction._gram_of, reduction.image_dots, COMPILED_MIN_SIZE["reduce"] = saved
     if new.gram.tobytes() != old.gram.tobytes():
         raise SystemExit("reduce_speed: the Grams differ from the element-wise fixed order's bits")
     err_a = float(np.abs(new.a - old.a).max())

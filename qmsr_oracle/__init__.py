@@ -10,9 +10,10 @@ import importlib
 _EXPORTS = {
     "qmsr_oracle.cache": ("CacheError", "CacheReader", "CacheWriter", "open_cache", "write_cache"),
     "qmsr_oracle.stats": ("Stats", "load_stats", "read_stats", "reduce_cache", "write_stats"),
-    "qmsr_oracle.oracle": ("OracleRun", "solve_space", "solve_spaces"),
+    "qmsr_oracle.oracle": ("OracleRun", "distillation_targets", "solve_space", "solve_spaces"),
+    "qmsr_oracle.execution": ("Execution",),
     "qmsr_oracle.spaces": ("SPACES", "Space", "parse_space"),
-    "qmsr_oracle.targets": ("Targets", "distillation_targets", "read_targets", "write_targets"),
+    "qmsr_oracle.targets": ("Targets", "read_targets", "write_targets"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 

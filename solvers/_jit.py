@@ -99,10 +99,12 @@ class MinSize(NamedTuple):
     paid: str = "numba"
 
 
-#: The one table of thresholds (issue 18). The reduction's (32,768
-#: candidates) is still ``qmsr_oracle._stats.COMPILED_MIN_CANDIDATES``, beside
-#: the batched-BLAS reference it chooses against.
+#: The one table of thresholds.
 COMPILED_MIN_SIZE: dict[str, MinSize] = {
+    # solvers.reduction.slab_statistics (the fused pass) for a whole reduction: a cache of at least this
+    # many candidates (importing numba and loading its machine code takes ~0.6 s, what the fused pass
+    # saves on some 25,000 candidates); decided once per reduction, the workers get it with their task
+    "reduce": MinSize(32768, 32768, "candidates of the cache"),
     # segment_intervals / hull_intervals and the checked scores and quadratic forms of
     # realisation and the oracle: ~0.8 s to start in a fresh process (benchmarks/intervals_speed.py);
     # a 256-sample chunk of paper-test has ~21,000 rows

@@ -3,7 +3,7 @@
 Compiled with re-association and contraction (:data:`solvers._jit.NJIT_FUSED`):
 exact only where :mod:`solvers.exact_dots` certifies the rows, as
 :mod:`solvers.fused_gram`'s notes explain. The batched-BLAS reference it is
-checked against is ``qmsr_oracle._stats._reduce_slab_blas``
+checked against is ``solvers.reduction.slab_statistics(compiled=False)``
 (``tests/test_fused_gram.py``).
 """
 

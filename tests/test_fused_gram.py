@@ -14,8 +14,9 @@ import re
 import numpy as np
 import pytest
 
+from solvers._jit import COMPILED_MIN_SIZE, MinSize
 from qmsr_oracle.execution import Execution
-from qmsr_oracle.stats._reduce import _reduce_slab_blas
+
 from qmsr_oracle.stats import read_slab, reduce_cache, reduce_slab
 from qmsr_oracle.cache import open_cache
 from solvers.fused_gram import fused_gram_dots, pair_rows
@@ -30,10 +31,9 @@ def _bits(x) -> bytes:
 
 @pytest.fixture(autouse=True)
 def _compiled_always(monkeypatch):
-    """Small caches take the compiled pass too (``reduce_cache`` uses it from COMPILED_MIN_CANDIDATES on)."""
-    import qmsr_oracle.stats._reduce as stats_mod
+    """Small caches take the compiled pass too (``reduce_cache`` uses it from the table's "reduce" size on)."""
 
-    monkeypatch.setattr(stats_mod, "COMPILED_MIN_CANDIDATES", 0)
+    monkeypatch.setitem(COMPILED_MIN_SIZE, "reduce", MinSize(0, 0, "candidates"))
 
 
 def test_kernel_equals_exact_products_where_the_rows_are_certified():
@@ -87,7 +87,7 @@ def test_compiled_slab_equals_the_blas_slab_and_the_fixed_order(tmp_path, dtype,
             samples = rng.permutation(np.flatnonzero(np.isin(c.sample_image, images)))
             slab = read_slab(c, images, samples)
             g1, a1 = reduce_slab(c, slab)
-            g0, a0 = _reduce_slab_blas(c, slab)
+            g0, a0 = reduce_slab(c, slab, compiled=False)
             assert _bits(g1) == _bits(g0) and _bits(a1) == _bits(a0)
             cand = np.concatenate([np.arange(c.candidate_offsets[i], c.candidate_offsets[i + 1]) for i in images])
             pairs = np.concatenate([np.arange(c.iou_offsets[s], c.iou_offsets[s + 1]) for s in samples])
@@ -150,7 +150,7 @@ def test_the_threshold_picks_the_path_and_not_the_numbers(tmp_path, monkeypatch)
     real = stats_mod.reduce_slab
     monkeypatch.setattr(stats_mod, "reduce_slab", lambda *a, **kw: calls.append(kw["compiled"]) or real(*a, **kw))
     with_compiled = reduce_cache(path)
-    monkeypatch.setattr(stats_mod, "COMPILED_MIN_CANDIDATES", 10 ** 9)
+    monkeypatch.setitem(COMPILED_MIN_SIZE, "reduce", MinSize(10 ** 9, 10 ** 9, "candidates"))
     without = reduce_cache(path)
     assert calls and set(calls[:len(calls) // 2]) == {True} and set(calls[len(calls) // 2:]) == {False}
     assert _bits(with_compiled.gram) == _bits(without.gram) and _bits(with_compiled.a) == _bits(without.a)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from qmsr_oracle.stats import candidate_gram, image_dots, text_rows
+from solvers.reduction import candidate_gram, image_dots, text_rows
 from solvers.exact_dots import upper_gram
 from solvers.rowsum import fold_sum, row_dots, tree_sum
 

@@ -7,7 +7,6 @@ import time
 import numpy as np
 
 from qmsr_oracle.spaces import KINDS
-from qmsr_oracle._util.progress import progress_bar
 from qmsr_oracle.oracle._result import _tick
 from solvers.intervals import score_of
 from solvers.ragged import ragged_rows
@@ -89,6 +88,8 @@ def _run(space, G, a, iou, offsets, *, rng, progress, device, **options):
     K1 = a.shape[1]
     counts = np.diff(offsets)
     weights = np.zeros((a.shape[0], K1 - 1))
+    from qmsr_oracle._util.progress import progress_bar  # tqdm: not loaded by `import qmsr_oracle.oracle`
+
     bar = progress_bar(total=n, desc=f"surrogate {space.name}", unit="sample", enable=progress)
     for g, idx in enumerate(surrogate_groups(counts)):
         w = solve_group(space, G, a, iou, offsets, idx, group_seed(rng, g), device=device, **options)

@@ -75,21 +75,15 @@ from qmsr_oracle.stats._identity import cache_identity, sibling_stats
 from qmsr_oracle.stats._load import Source, load_stats, read_source, resolve_source
 from qmsr_oracle.stats._model import SPLITS, Stats, held_rows
 from qmsr_oracle.stats._reduce import (
-    COMPILED_MIN_CANDIDATES,
     SLAB_CANDIDATES,
-    CandidateRows,
-    TextRows,
-    candidate_gram,
-    image_dots,
     read_slab,
     reduce_cache,
     reduce_images,
     reduce_slab,
-    text_rows,
 )
 
 __all__ = ["STATS_FORMAT", "STATS_VERSION", "REDUCTION", "reduce_to_file", "stale_reason", "write_stats", "read_rows",
            "read_stats", "file_format", "cache_identity", "sibling_stats", "load_stats", "Source", "resolve_source",
-           "read_source", "SPLITS", "held_rows", "Stats", "CandidateRows", "TextRows", "candidate_gram", "text_rows",
-           "image_dots", "read_slab", "reduce_slab", "reduce_images", "SLAB_CANDIDATES", "COMPILED_MIN_CANDIDATES",
+           "read_source", "SPLITS", "held_rows", "Stats",
+           "read_slab", "reduce_slab", "reduce_images", "SLAB_CANDIDATES",
            "reduce_cache"]

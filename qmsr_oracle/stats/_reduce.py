@@ -13,115 +13,15 @@ from qmsr_oracle.cache import open_cache
 from qmsr_oracle.execution import Execution, current, map_chunks
 from qmsr_oracle.stats._identity import cache_identity
 from qmsr_oracle.stats._model import Stats, _split_iv, _Subset, _subset, _subset_index
-from solvers.exact_dots import certify_rows, certify_vectors, dtype_granule, exact_dots, exact_gram, upper_gram
+from solvers._jit import use_compiled
+from solvers.reduction import BLOCK, slab_statistics
 from solvers.ragged import ragged_rows
-from solvers.rowsum import row_dots
 
-__all__ = ["CandidateRows", "TextRows", "candidate_gram", "text_rows", "image_dots", "read_slab", "reduce_slab",
-           "reduce_images", "SLAB_CANDIDATES", "COMPILED_MIN_CANDIDATES", "reduce_cache"]
-
-
-@dataclass(frozen=True, eq=False)
-class CandidateRows:
-    """The float64 features of a slab of candidates and what :func:`image_dots` needs of them.
-
-    ``v`` [n, K+1, D] (stored values, exactly), ``norm`` [n, K+1] their
-    norms, ``granule`` [n, K+1] the certified granule of each row
-    (:mod:`solvers.exact_dots`; 0: none).
-    """
-
-    v: np.ndarray
-    norm: np.ndarray
-    granule: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
-class TextRows:
-    """Text features as float64 ``t`` [m, D], their norms ``norm`` [m] and certified granules ``granule`` [m]."""
-
-    t: np.ndarray
-    norm: np.ndarray
-    granule: np.ndarray
-
-
-def _stack_features(raw, experts) -> np.ndarray:
-    """Raw and expert features (as stored) stacked into one float64 [n, K+1, D] array (exact)."""
-    n, D = raw.shape
-    out = np.empty((n, experts.shape[1] + 1, D), dtype=np.float64)
-    out[:, 0] = raw
-    out[:, 1:] = experts
-    return out
-
-
-def candidate_gram(raw: np.ndarray, experts: np.ndarray) -> tuple[np.ndarray, CandidateRows]:
-    """Gram of each candidate's unit features, from its stored features.
-
-    .. math::  G_{c,ij} = \\frac{\\sum_d v_{c,i,d}\\, v_{c,j,d}}{\\|v_{c,i}\\|\\, \\|v_{c,j}\\|}
-
-    The Gram of the stored (float16/float32) vectors is summed in float64
-    by batched BLAS where that sum is provably exact, in the fixed order of
-    :mod:`solvers.rowsum` elsewhere (:func:`solvers.exact_dots.exact_gram`;
-    proof in ``docs/exact-dots.md``): the same bits either way, so a
-    candidate's Gram depends on its own features only (bitwise-identical
-    candidates get bitwise-identical Grams, wherever they sit in the
-    cache). Then it is normalised, ``G_ij / (|v_i| |v_j|)`` with
-    ``|v_i| = sqrt(G_ii)``.
-    Returns ``(gram [n, K+1, K+1], rows)`` (:class:`CandidateRows`, for
-    :func:`image_dots`).
-    """
-    return _gram_of(_stack_features(raw, experts), _granule_hint(raw, experts))
-
-
-def _granule_hint(raw, experts) -> float:
-    """A granule of every stored feature value (that of the coarser-grained dtype's finest)."""
-    return min(dtype_granule(raw.dtype), dtype_granule(experts.dtype))
-
-
-def _gram_of(stacked: np.ndarray, hint: float) -> tuple[np.ndarray, CandidateRows]:
-    """:func:`candidate_gram` of features already stacked in float64, every value a multiple of ``hint``."""
-    res = exact_gram(stacked, granule_hint=hint)
-    g = res.gram
-    norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
-    g /= norm[:, :, None] * norm[:, None, :]
-    return g, CandidateRows(res.x, norm, res.granule)
-
-
-def text_rows(text: np.ndarray) -> TextRows:
-    """Stored text features [m, D] as :class:`TextRows` (norms summed in the fixed order)."""
-    t, gran = certify_vectors(text)
-    return TextRows(t, np.sqrt(row_dots(t, t)), gran)
-
-
-def image_dots(rows: CandidateRows, r0: int, r1: int, text: TextRows) -> np.ndarray:
-    """Cosines [r1 - r0, K+1, m] of candidates ``r0:r1``'s features with m texts.
-
-    .. math::  a_{c,i,q} = \\frac{\\sum_d v_{c,i,d}\\, t_{q,d}}{\\|v_{c,i}\\|\\, \\|t_q\\|}
-
-    The dot products of the stored values are exact matrix products where
-    provably exact, fixed-order sums elsewhere
-    (:func:`solvers.exact_dots.exact_dots`): a candidate's value depends
-    only on its features and the text, not on its position among the
-    image's candidates.
-    """
-    if r1 <= r0:  # an image without candidates
-        return np.zeros((0, rows.v.shape[1], text.t.shape[0]))
-    e = exact_dots(rows.v[r0:r1], text.t, x_granule=rows.granule[r0:r1], t_granule=text.granule)
-    return e / (rows.norm[r0:r1, :, None] * text.norm[None, None, :])
-
-
-def _image_chunks(offsets: np.ndarray, max_candidates: int):
-    """Consecutive image ranges ``(j0, j1)`` of at most ``max_candidates`` candidates (an image larger is alone)."""
-    n = offsets.shape[0] - 1
-    i = 0
-    while i < n:
-        j = int(np.searchsorted(offsets, offsets[i] + max_candidates, side="right")) - 1
-        j = max(j, i + 1)
-        yield i, j
-        i = j
+__all__ = ["read_slab", "reduce_slab", "reduce_images", "SLAB_CANDIDATES", "reduce_cache"]
 
 
 def _ramped_chunks(offsets: np.ndarray, max_candidates: int, *, first: int = 256, growth: float = 1.25):
-    """:func:`_image_chunks` with slabs growing from ``first`` candidates by ``growth`` up to ``max_candidates``.
+    """:func:`solvers.reduction.image_chunks` with slabs growing from ``first`` candidates by ``growth`` up to ``max_candidates``.
 
     The reader thread reads slab i + 1 while slab i is reduced, but nothing
     hides the first read of a chunk: a small first slab keeps that wait
@@ -186,140 +86,26 @@ def read_slab(cache, images, samples) -> _Slab:
     return _Slab(images, samples, raw, experts, queries, text)
 
 
-#: Candidates converted to float64 and reduced at a time inside a slab: a buffer that stays in the
-#: CPU's last-level cache for the Gram and the text dots (an image larger than this is alone).
-_BLOCK = 128
-
-
-def reduce_slab(cache, slab: _Slab, *, block: int = _BLOCK, compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def reduce_slab(cache, slab: _Slab, *, block: int = BLOCK, compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The statistics of a slab read by :func:`read_slab` (pure arithmetic: no file access).
 
     Returns ``(gram, a)``: ``gram`` [candidates of ``slab.images`` in the
     cache's order, K+1, K+1] and ``a`` [pairs of ``slab.samples``
-    concatenated in the given sample order, K+1].
-
-    ``compiled`` (default): one compiled pass per candidate
-    (:func:`solvers.fused_gram.fused_gram_dots`: its K+1 rows converted to
-    float64 once, its Gram and its dots with the distinct queries of its
-    image's samples from that buffer), with the certificate of
-    :mod:`solvers.exact_dots` deciding entry by entry: every entry not
-    certified exact (an uncertified row, an exact zero) is recomputed in the
-    fixed order. Otherwise the batched-BLAS path (:func:`_reduce_slab_blas`,
-    ``block`` candidates at a time). Both give the same numbers, bit for bit
-    (``tests/test_fused_gram.py``); every value depends on its own candidate
+    concatenated in the given sample order, K+1]: the kernel
+    :func:`solvers.reduction.slab_statistics` on the slab's arrays
+    (``compiled``: its fused compiled pass; False: its batched-BLAS
+    reference, ``block`` candidates at a time; the same numbers, bit for bit,
+    ``tests/test_fused_gram.py``). Every value depends on its own candidate
     and text only.
     """
-    raw, experts = slab.raw, slab.experts
-    if not compiled or raw.dtype != experts.dtype or raw.dtype not in (np.float16, np.float32) or raw.shape[1] == 0:
-        return _reduce_slab_blas(cache, slab, block=block)
-    from solvers.fused_gram import fused_gram_dots, pair_rows
-
-    n, D = raw.shape
-    samples = slab.samples
     offs = cache.candidate_offsets
+    samples = slab.samples
     image_start = np.concatenate([[0], np.cumsum(offs[slab.images + 1] - offs[slab.images])]).astype(np.int64)
     pair_counts = cache.iou_offsets[samples + 1] - cache.iou_offsets[samples]
     img = np.searchsorted(slab.images, cache.sample_image[samples])
-    if not np.array_equal(pair_counts, np.diff(image_start)[img]):
-        return _reduce_slab_blas(cache, slab, block=block)  # a guard only: open_cache refuses such a cache
-    # the distinct (image, query) pairs, by image then query
-    n_q = max(int(slab.queries.size), 1)
-    key = img.astype(np.int64) * n_q + np.searchsorted(slab.queries, cache.sample_query[samples])
-    ukey, inv = np.unique(key, return_inverse=True)
-    pair_image, pair_query = ukey // n_q, ukey % n_q
-    text = text_rows(slab.text) if samples.size else TextRows(np.zeros((0, D)), np.zeros(0), np.zeros(0))
-    g, e = fused_gram_dots(raw, experts, image_start, pair_image, pair_query, text.t)
-    stacked = _LazyRows(raw, experts)
-    # the certificate: the same rule as exact_gram / exact_dots
-    gran = certify_rows(np.diagonal(g, axis1=1, axis2=2), stacked, _granule_hint(raw, experts))
-    bad = ~(gran > 0).all(axis=1) | (g == 0).any(axis=(1, 2)) | ~np.isfinite(g).all(axis=(1, 2))
-    if bad.any():
-        g[bad] = upper_gram(stacked.candidates(np.flatnonzero(bad)))
-    norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
-    g /= norm[:, :, None] * norm[:, None, :]
-    rows = pair_rows(image_start, pair_image)
-    cand, pair = ragged_rows(image_start, pair_image)[0], np.repeat(np.arange(pair_image.size), np.diff(rows))
-    q = pair_query[pair]
-    ok = (gran[cand] > 0) & (text.granule[q] > 0)[:, None] & (e != 0)
-    if not ok.all():
-        r, i = np.nonzero(~ok)
-        for b in range(0, r.size, 1 << 14):
-            sl = slice(b, b + (1 << 14))
-            e[r[sl], i[sl]] = row_dots(stacked.rows(cand[r[sl]], i[sl]), text.t[q[r[sl]]])
-    e /= norm[cand] * text.norm[q][:, None]
-    return g, e[ragged_rows(rows, inv)[0]]
-
-
-class _LazyRows:
-    """Stored feature rows of a slab as float64, converted only where asked (the fallbacks)."""
-
-    def __init__(self, raw, experts):
-        self.raw, self.experts = raw, experts
-
-    def rows(self, c, i) -> np.ndarray:
-        """Rows ``(c[r], i[r])`` (``i`` 0 = Raw, ``e`` = expert ``e``) as float64 [len(c), D]."""
-        out = np.empty((c.size, self.raw.shape[1]))
-        at_raw = i == 0
-        out[at_raw] = self.raw[c[at_raw]]
-        out[~at_raw] = self.experts[c[~at_raw], i[~at_raw] - 1]
-        return out
-
-    def candidates(self, c) -> np.ndarray:
-        """Candidates ``c``' K+1 rows as float64 [len(c), K+1, D]."""
-        return _stack_features(self.raw[c], self.experts[c])
-
-    def __getitem__(self, mask) -> np.ndarray:
-        """The rows of a bool mask [n, K+1] (what :func:`solvers.exact_dots.certify_rows` asks for)."""
-        c, i = np.nonzero(mask)
-        return self.rows(c, i)
-
-
-def _reduce_slab_blas(cache, slab: _Slab, *, block: int = _BLOCK) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`reduce_slab` by batched BLAS products (the reference of the compiled pass; the same numbers).
-
-    Returns ``(gram, a)``: ``gram`` [candidates of ``slab.images`` in the
-    cache's order, K+1, K+1] and ``a`` [pairs of ``slab.samples``
-    concatenated in the given sample order, K+1]. Images are taken in
-    groups of at most ``block`` candidates, converted to float64 in one
-    reused buffer; one product per image with all its samples' (distinct)
-    queries. Every value depends on its own candidate and text only, so
-    ``block`` does not change a bit.
-    """
-    raw, experts = slab.raw, slab.experts
-    n, D = raw.shape
-    k1 = experts.shape[1] + 1
-    hint = _granule_hint(raw, experts)
-    samples = slab.samples
-    offs = cache.candidate_offsets
-    local = np.concatenate([[0], np.cumsum(offs[slab.images + 1] - offs[slab.images])])
-    pair_counts = cache.iou_offsets[samples + 1] - cache.iou_offsets[samples]
-    starts = np.concatenate([[0], np.cumsum(pair_counts)])
-    gram = np.empty((n, k1, k1), dtype=np.float64)
-    a = np.empty((int(starts[-1]), k1), dtype=np.float64)
-    text = text_rows(slab.text) if samples.size else None
-    img = np.searchsorted(slab.images, cache.sample_image[samples])
     qpos = np.searchsorted(slab.queries, cache.sample_query[samples])
-    order = np.argsort(img, kind="stable")
-    # the samples of image j are order[first[j]:first[j + 1]]
-    first = np.searchsorted(img[order], np.arange(slab.images.size + 1))
-    groups = list(_image_chunks(local, block))
-    buf = np.empty((max([int(local[j1] - local[j0]) for j0, j1 in groups], default=0), k1, D))
-    for j0, j1 in groups:
-        r0, r1 = int(local[j0]), int(local[j1])
-        x = buf[:r1 - r0]
-        x[:, 0] = raw[r0:r1]
-        x[:, 1:] = experts[r0:r1]
-        gram[r0:r1], rows = _gram_of(x, hint)
-        for j in range(j0, j1):
-            grp = order[first[j]:first[j + 1]]
-            if not grp.size:
-                continue
-            qs, inv = np.unique(qpos[grp], return_inverse=True)
-            dots = image_dots(rows, int(local[j]) - r0, int(local[j + 1]) - r0,
-                              TextRows(text.t[qs], text.norm[qs], text.granule[qs]))
-            for s, col in zip(grp, inv):
-                a[starts[s]:starts[s + 1]] = dots[:, :, col]
-    return gram, a
+    return slab_statistics(slab.raw, slab.experts, slab.text, image_start, pair_counts, img, qpos, block=block,
+                           compiled=compiled)
 
 
 def reduce_images(cache, images, samples) -> tuple[np.ndarray, np.ndarray]:
@@ -357,15 +143,9 @@ def reduce_images(cache, images, samples) -> tuple[np.ndarray, np.ndarray]:
 SLAB_CANDIDATES = 4096
 
 
-#: Reductions of caches of at least this many candidates use the compiled pass (:func:`reduce_slab`); smaller ones
-#: the batched-BLAS path, whose start-up is free (importing numba and loading its cached machine code
-#: takes about 0.6 s, what the compiled pass saves on some 25,000 candidates). The same numbers either way.
-COMPILED_MIN_CANDIDATES = 32768
-
-
 def _compiled_for(cache) -> bool:
     """Whether reductions of ``cache`` take the compiled pass (a speed choice: the same numbers)."""
-    return bool(cache.n_candidates >= COMPILED_MIN_CANDIDATES)
+    return use_compiled(None, "reduce", int(cache.n_candidates))  # the table of solvers/_jit.py
 
 
 def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates: int | None = None, *,

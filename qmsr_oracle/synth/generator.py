@@ -260,7 +260,7 @@ def count_images(preset, *, seed: int = 0, split_mode: str = "random", splits=No
 
 def _chunk_stats(chunk: SynthChunk):
     """Gram [n_cand, K+1, K+1] and per-pair dots [n_pairs, K+1] of a chunk, as `reduce_cache` computes them."""
-    from qmsr_oracle.stats import TextRows, candidate_gram, image_dots, text_rows
+    from solvers.reduction import TextRows, candidate_gram, image_dots, text_rows
 
     K = chunk.experts.shape[1]
     # the stored dtype first, exactly as the cache holds the features
