@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from qmsr_oracle import load_stats
-from qmsr_oracle.analyses.report import _f, full_report
+from qmsr_oracle.reports._render import fmt as _f
+from qmsr_oracle.reports.full import full_report
 from qmsr_oracle.cli import main
 from tests.cachegen import build_arrays, write_h5_cache
 

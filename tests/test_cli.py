@@ -237,13 +237,13 @@ def test_cache_writer_uses_the_same_atomic_write(tmp_path):
 
 
 def test_ctrl_c_says_interrupted_on_its_own_line_and_exits_130(capsys, monkeypatch, small_cache):
-    import qmsr_oracle.cli as cli
+    import qmsr_oracle.cli.solve as solve
 
     def interrupted(args):
         print("partial", end="", file=sys.stderr)  # what a bar may leave on the line
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "cmd_solve", interrupted)
+    monkeypatch.setattr(solve, "cmd_solve", interrupted)
     monkeypatch.setattr("qmsr_oracle._progress.interactive", lambda stream=None: True)
     code, out, err = _run(capsys, "solve", "--cache", str(small_cache[0]), "--space", "raw")
     assert code == 130 and out == ""

@@ -11,7 +11,7 @@ import h5py
 
 from qmsr_oracle._stats import reduce_cache
 from qmsr_oracle.oracle import solve_space
-from qmsr_oracle.reports import baselines_report, coverage_report, gain_coverage
+from qmsr_oracle.reports.tables import baselines_report, coverage_report, gain_coverage
 from qmsr_oracle.spaces import parse_space
 
 
@@ -113,7 +113,7 @@ def test_coverage_report_numbers_and_plot(tmp_path, small_cache):
 
 
 def test_coverage_report_defines_gain_coverage_and_shows_a_dash_when_raw_is_perfect(tmp_path):
-    from qmsr_oracle.reports import COVERAGE_DEFINITION
+    from qmsr_oracle.reports.tables import COVERAGE_DEFINITION
     from tests.cachegen import build_arrays, write_h5_cache
 
     # one candidate per image, every IoU positive: every ranking is perfect, Raw included
@@ -138,7 +138,7 @@ def test_surrogate_alone_is_not_called_certified(tmp_path, small_cache):
 
 
 def test_surrogate_single_above_its_unrestricted_is_called_its_optimisation_gap():
-    from qmsr_oracle.reports import _solver_notes
+    from qmsr_oracle.reports.tables import _solver_notes
 
     def col(single, unres):
         return {"single": {"ndcg@10": single}, "unrestricted": {"ndcg@10": unres}}
@@ -152,7 +152,7 @@ def test_surrogate_single_above_its_unrestricted_is_called_its_optimisation_gap(
 def test_plot_draws_steps_and_a_log_count_gap_histogram():
     import matplotlib.pyplot as plt
 
-    from qmsr_oracle.reports import _figure
+    from qmsr_oracle.reports.tables import _figure
 
     v = np.array([0.9, 0.2, np.nan, 0.5])
     fig = _figure({"Raw": v, "gap single": np.array([0.0, 0.0, 0.1, np.nan])})

@@ -81,7 +81,7 @@ METRICS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
 
 
 def test_full_report_numbers(disjoint, tmp_path, capsys):
-    from qmsr_oracle.analyses.transfer import transfer_of_router
+    from qmsr_oracle.router.transfer import transfer_of_router
     from qmsr_oracle.router import evaluate_router
 
     cache, r = disjoint
@@ -169,7 +169,7 @@ def test_full_report_numbers(disjoint, tmp_path, capsys):
 def test_rho_distribution_is_the_routers(disjoint):
     """The histogram counts are those of the router's rho on the split (re-routed independently)."""
     from qmsr_oracle import load_stats
-    from qmsr_oracle.analyses.router_report import router_report_data
+    from qmsr_oracle.reports.router import router_report_data
     from qmsr_oracle.router import load_router
     from qmsr_oracle.router.data import load_split
     from qmsr_oracle.router.train import route_split

@@ -1,4 +1,4 @@
-"""Routing transfer (issue 11 §3, paper Table 3): ``qmsr_oracle.analyses.transfer`` and ``analyze transfer``.
+"""Routing transfer (issue 11 §3, paper Table 3): ``qmsr_oracle.router.transfer`` and ``analyze transfer``.
 
 References are independent of the kernel: scores re-computed from the
 D-dimensional features (fused vector, cosine by numpy), ranks by Python's
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from qmsr_oracle import load_stats
-from qmsr_oracle.analyses.transfer import (PARTS, cross_mask_events, cross_query_events, grouped_bootstrap,
-                                           routing_transfer, stable_ranks, target_candidates, transfer_events)
+from qmsr_oracle.router.transfer import (PARTS, cross_mask_events, cross_query_events, grouped_bootstrap,
+                                         routing_transfer, stable_ranks, target_candidates, transfer_events)
 from qmsr_oracle.cli import main
 from tests.cachegen import build_arrays, write_h5_cache
 

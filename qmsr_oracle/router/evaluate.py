@@ -34,6 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
+
 __all__ = ["RouterEvaluation", "evaluate_router", "oracle_gain_share"]
 
 METRIC_KEYS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
@@ -76,7 +78,7 @@ class RouterEvaluation:
     expert_use: dict
     raw_share: float
     tau_rho: float
-    variant: str = "mask"
+    variant: str = DEFAULT_VARIANT
     by_category: dict | None = None
 
     @classmethod
@@ -88,7 +90,7 @@ class RouterEvaluation:
         return cls(split=obj["split"], n_samples=obj["n_samples"], n_scored=obj["n_scored"],
                    rows={k: obj[k] for k in ("router", "raw", "best_fixed", "uniform", "oracle")},
                    oracle_gain_share=obj["oracle_gain_share"], expert_use=obj["expert_use"],
-                   raw_share=obj["raw_share"], tau_rho=obj["tau_rho"], variant=obj.get("variant", "mask"),
+                   raw_share=obj["raw_share"], tau_rho=obj["tau_rho"], variant=obj.get("variant", DEFAULT_VARIANT),
                    by_category=parts)
 
     def as_json(self) -> dict:
@@ -253,6 +255,14 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
                             variant=router.config.variant, by_category=parts)
 
 
+def _variant_note(name: str) -> str:
+    """After the expert use: which variant, unless the default, and what its "use" means for a soft one."""
+    if name == DEFAULT_VARIANT:
+        return ""
+    soft = name in VARIANTS and VARIANTS[name].soft
+    return f" (variant {name}" + (": argmax of its soft preference)" if soft else ")")
+
+
 def format_table(ev: RouterEvaluation) -> str:
     """Table 1 as text (N@5, N@10, Top1, R@1, R@3), the gain share and the expert use."""
     head = f"{'Method':<28}" + "".join(f"{h:>8}" for h in ("N@5", "N@10", "Top1", "R@1", "R@3"))
@@ -266,8 +276,7 @@ def format_table(ev: RouterEvaluation) -> str:
     total = sum(ev.expert_use.values())
     use = ", ".join(f"{e} {c} ({c / total:.1%})" if total else f"{e} 0" for e, c in ev.expert_use.items())
     lines.append(f"kept at Raw (rho < tau_rho = {ev.tau_rho:g}): {ev.raw_share:.1%}; expert use of the others: {use}"
-                 + ("" if ev.variant == "mask" else f" (variant {ev.variant}"
-                    + (": argmax of its soft preference)" if ev.variant == "analysis" else ")")))
+                 + _variant_note(ev.variant))
     if ev.by_category is not None:
         lines.append("")
         lines.append(f"Table 2, unseen categories (best fixed chosen on the seen val split: "

@@ -13,6 +13,7 @@ import pathlib
 
 from qmsr_oracle._jsonutil import clean_json
 from qmsr_oracle.router.model import Router, RouterConfig
+from qmsr_oracle.router.variants import DEFAULT_VARIANT
 
 __all__ = ["save_router", "load_router", "WEIGHTS_NAME", "CONFIG_NAME", "ROUTER_FORMAT"]
 
@@ -67,7 +68,7 @@ def load_router(path) -> Router:
     try:
         arch = meta["architecture"]
         cfg = RouterConfig(dim=arch["dim"], experts=tuple(arch["experts"]), hidden=arch["hidden"],
-                           perspectives=arch["perspectives"], variant=arch.get("variant", "mask"))
+                           perspectives=arch["perspectives"], variant=arch.get("variant", DEFAULT_VARIANT))
         float(meta["tau_rho"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"`{cfg_path}`: invalid `architecture` or `tau_rho` ({type(exc).__name__}: {exc})") from None

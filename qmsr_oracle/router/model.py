@@ -26,17 +26,18 @@ Padding is zeroed on entry and excluded from the pooled context, so the
 outputs of valid candidates do not depend on padding; the outputs at padded
 positions are zero.
 
-Variants (``RouterConfig.variant``, issue 11 §1; the same parameters, so the
-same initialisation for a seed):
+Variants (``RouterConfig.variant``, issue 11 §1; the registry
+:data:`qmsr_oracle.router.variants.VARIANTS` and its behaviour flags; the same
+parameters, so the same initialisation for a seed):
 
 * ``mask`` (default): the mask-wise router above, hard Top-1 routing
   :math:`e_c = \\arg\\max_e p_{c,e}` at inference (Eq. 6-8).
-* ``shared``: the image-query shared router (paper Table 1, "Image-Query
+* ``shared`` (``per_sample``): the image-query shared router (paper Table 1, "Image-Query
   Shared"): one routing state per sample from the pooled inputs,
   :math:`h^{route}_b = f_{route}([\\operatorname{mean}_c h^{local}_c;\\ g])`,
   so every candidate of a sample gets the same logits (one expert) and the
   same :math:`\\rho`.
-* ``analysis``: the unrestricted analysis router (used by the transfer
+* ``analysis`` (``soft``): the unrestricted analysis router (used by the transfer
   study): no Top-1; a soft expert preference :math:`q_c = p_c` and
   :math:`\\rho_c` per candidate, scored as
   :math:`S_c = \\cos((1 - \\rho_c) \\hat R_c + \\rho_c \\sum_e q_{c,e} \\hat E_{c,e},\\ \\hat T)`.
@@ -56,10 +57,9 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-__all__ = ["Router", "RouterConfig", "RouterOutput", "VARIANTS"]
+from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS, get_variant
 
-#: Router variants (issue 11 §1): mask-wise (default), image-query shared, unrestricted analysis.
-VARIANTS = ("mask", "shared", "analysis")
+__all__ = ["Router", "RouterConfig", "RouterOutput"]
 
 
 @dataclass(frozen=True)
@@ -76,23 +76,22 @@ class RouterConfig:
         Hidden size (256 in the paper).
     perspectives : int
         Number P of learned perspective vectors :math:`w_k` (Eq. 2).
-    variant : {"mask", "shared", "analysis"}
-        See the module docstring.
+    variant : str
+        A name of :data:`~qmsr_oracle.router.variants.VARIANTS`; see the module docstring.
     """
 
     dim: int
     experts: tuple[str, ...]
     hidden: int = 256
     perspectives: int = 16
-    variant: str = "mask"
+    variant: str = DEFAULT_VARIANT
 
     def __post_init__(self):
         for name in ("dim", "hidden", "perspectives"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be a positive integer; found {v!r}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"`--variant` must be one of {', '.join(VARIANTS)}; found `{self.variant}`")
+        get_variant(self.variant)  # ValueError naming the choices
         if len(self.experts) < 1:
             raise ValueError("`experts` must name at least one expert")
         object.__setattr__(self, "experts", tuple(str(e) for e in self.experts))
@@ -101,6 +100,11 @@ class RouterConfig:
         d = asdict(self)
         d["experts"] = list(self.experts)
         return d
+
+    @property
+    def behaviour(self):
+        """The variant's registry entry (:class:`~qmsr_oracle.router.variants.Variant`: its behaviour flags)."""
+        return VARIANTS[self.variant]
 
 
 class RouterOutput(NamedTuple):
@@ -210,7 +214,7 @@ class Router(nn.Module):
         state = torch.stack([s0, s0 - ctx0[:, 0], s0 - ctx0[:, 1]], dim=-1) * 10.0
         h_local = self.f_local(torch.cat([self.f_state(xr), state, h_rel], dim=-1))
         g = masked_mean_max(_pad(h_local, b_of, c_of, B, C), mask)            # permutation-invariant
-        if self.config.variant == "shared":
+        if self.config.behaviour.per_sample:
             # one routing state per sample, from the pooled candidates (mean of h_local, then g)
             h_route = self.f_route(torch.cat([g[:, :H], g], dim=-1))[b_of]
         else:
@@ -226,12 +230,13 @@ class Router(nn.Module):
     def mixing(self, out: RouterOutput) -> torch.Tensor:
         """Training-time expert mix of the main ranking branch [B, C, K].
 
-        ``mask``/``shared``: the straight-through Top-1 vector (Eq. 12, forward
-        one-hot, backward through p); ``analysis``: p itself (no Top-1).
+        Hard variants (``mask``, ``shared``): the straight-through Top-1 vector
+        (Eq. 12, forward one-hot, backward through p); ``soft`` ones (``analysis``):
+        p itself (no Top-1).
         """
         from qmsr_oracle.router.scoring import ste_onehot
 
-        return out.p if self.config.variant == "analysis" else ste_onehot(out.p)
+        return out.p if self.config.behaviour.soft else ste_onehot(out.p)
 
     @torch.no_grad()
     def routing(self, batch, *, tau_rho=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -261,7 +266,7 @@ class Router(nn.Module):
             tau_rho = float(getattr(self, "meta", {}).get("tau_rho", 0.0))
         out = self(batch["raw"], batch["text"], batch["mask"])
         mask = batch["mask"]
-        if self.config.variant == "analysis":
+        if self.config.behaviour.soft:
             q = out.p
         else:
             q = torch.nn.functional.one_hot(out.p.argmax(dim=-1), out.p.shape[-1]).to(out.p.dtype)

@@ -35,6 +35,7 @@ from qmsr_oracle.router.data import batch, check_no_held_out, check_targets, fin
 from qmsr_oracle.router.model import Router, RouterConfig
 from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE
 from qmsr_oracle.router.scoring import fused_scores
+from qmsr_oracle.router.variants import DEFAULT_VARIANT, get_variant
 
 __all__ = ["TrainConfig", "LossWeights", "TrainResult", "train_router", "DEFAULT_EPOCHS", "DEFAULT_PATIENCE",
            "TAU_GRID", "route_split", "route_pairs", "action_scores"]
@@ -63,8 +64,8 @@ class TrainConfig:
     ``soft_fraction`` of the steps (its weight linearly to 0), after which the
     branch is removed. ``soft_rank=False`` trains the hard branch alone from
     the first step (paper Table 5, "Soft Rank: No"; ``train --no-soft-rank``).
-    ``variant`` picks the router (:data:`~qmsr_oracle.router.model.VARIANTS`);
-    the ``analysis`` router's main branch ranks its soft scores (no Top-1).
+    ``variant`` picks the router (:data:`~qmsr_oracle.router.variants.VARIANTS`);
+    a ``soft`` variant's main branch (``analysis``) ranks its soft scores (no Top-1).
     ``category_disjoint`` refuses targets containing a held-out label
     (:data:`qmsr_oracle.synth.HELD_OUT`; ``train --category-disjoint``).
     """
@@ -85,7 +86,7 @@ class TrainConfig:
     perspectives: int = 16
     lambdas: LossWeights = field(default_factory=LossWeights)
     soft_rank: bool = True
-    variant: str = "mask"
+    variant: str = DEFAULT_VARIANT
     category_disjoint: bool = False
 
     def __post_init__(self):
@@ -100,9 +101,7 @@ class TrainConfig:
         for name in ("soft_rank", "category_disjoint"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be True or False; found {getattr(self, name)!r}")
-        from qmsr_oracle.router.model import VARIANTS
-        if self.variant not in VARIANTS:
-            raise ValueError(f"`--variant` must be one of {', '.join(VARIANTS)}; found `{self.variant}`")
+        get_variant(self.variant)  # ValueError naming the choices
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise ValueError(f"`--seed` must be an integer; found {self.seed!r}")
         if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
@@ -258,8 +257,11 @@ def action_scores(data, q, rho, tau_rho):
 
 
 def routed_scores(router, data, tau_rho, *, device="cpu"):
-    """Evaluated scores of ``router`` on ``data`` and its routing: (scores, iou, q, rho before the fallback)."""
-    if router.config.variant == "analysis":
+    """Evaluated scores of ``router`` on ``data`` and its routing: (scores, iou, q, rho before the fallback).
+
+    A ``soft`` variant mixes the experts by its preference (:func:`route_pairs`); the others take the argmax.
+    """
+    if router.config.behaviour.soft:
         q, rho = route_pairs(router, data, device=device)
         s, iou = action_scores(data, q, rho, tau_rho)
     else:

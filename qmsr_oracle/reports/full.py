@@ -6,29 +6,31 @@ as ``report.json`` and ``report.md``: every number shown in an HTML table
 carries the JSON path it comes from (``data-key``), so a test can check the
 page against the JSON. Contents:
 
-* Table 1 baselines (:func:`qmsr_oracle.reports.baselines_report`);
-* Table 4 gain coverage, exact and surrogate (:func:`qmsr_oracle.reports.coverage_report`);
-* expert removal curves (:mod:`.removal`, plot);
-* Shapley values with intervals (:mod:`.shapley`, bar chart);
-* complementary rescue per expert for both solvers' targets (:mod:`.complementarity`, table and plot);
+* Table 1 baselines (:func:`qmsr_oracle.reports.tables.baselines_report`);
+* Table 4 gain coverage, exact and surrogate (:func:`qmsr_oracle.reports.tables.coverage_report`);
+* expert removal curves (:mod:`qmsr_oracle.analyses.removal`, plot);
+* Shapley values with intervals (:mod:`qmsr_oracle.analyses.shapley`, bar chart);
+* complementary rescue per expert for both solvers' targets (:mod:`qmsr_oracle.analyses.complementarity`,
+  table and plot);
 * the distribution of expert use and of :math:`\\rho^*` in the targets;
 * the paper's Fig. 7 view: the change in text-image cosine relative to Raw
   under each expert, candidates ordered by IoU, for a few samples.
+
+Every file is written atomically (:mod:`qmsr_oracle._atomic`), as every other output.
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import io
 import json
-import math
 import pathlib
 import time
 
 import numpy as np
 
 from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle.reports._render import fmt, html_table, md_table, png_bytes, pyplot, write_bytes, write_text
 
 __all__ = ["full_report", "FIG7_SAMPLES"]
 
@@ -49,31 +51,12 @@ window.addEventListener("load", function () {
 </script>"""
 
 
-def _f(x, nd=4) -> str:
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
-
-
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    return buf.getvalue()
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 # ----------------------------------------------------------------------------
 # plots (from the report's JSON object only, so they show the tables' numbers)
 
 
 def _plot_removal(data):
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), squeeze=False)
     for ax, space in zip(axes[0], ("unrestricted", "single")):
         d = data["removal"][space]
@@ -91,13 +74,13 @@ def _plot_removal(data):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    out = _png(fig)
+    out = png_bytes(fig)
     plt.close(fig)
     return out
 
 
 def _plot_shapley(data):
-    plt = _plt()
+    plt = pyplot()
     sh = data["shapley"]
     names = sorted(sh["values"], key=lambda e: -sh["values"][e])
     vals = np.array([sh["values"][e] for e in names])
@@ -114,13 +97,13 @@ def _plot_shapley(data):
     ax.set_title(title + (", 95% intervals)" if yerr is not None else ")"))
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    out = _png(fig)
+    out = png_bytes(fig)
     plt.close(fig)
     return out
 
 
 def _plot_complementarity(data):
-    plt = _plt()
+    plt = pyplot()
     solvers = list(data["complementarity"])
     experts = list(data["experts"])
     fig, axes = plt.subplots(1, len(solvers), figsize=(6.5 * len(solvers), 4.2), squeeze=False)
@@ -135,13 +118,13 @@ def _plot_complementarity(data):
         ax.legend(fontsize=8)
         ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    out = _png(fig)
+    out = png_bytes(fig)
     plt.close(fig)
     return out
 
 
 def _plot_use(data):
-    plt = _plt()
+    plt = pyplot()
     use = data["expert_use"]
     solvers = list(use)
     experts = list(data["experts"])
@@ -164,13 +147,13 @@ def _plot_use(data):
     axes[1].set_title("Expert use in the targets")
     axes[1].legend(fontsize=8)
     fig.tight_layout()
-    out = _png(fig)
+    out = png_bytes(fig)
     plt.close(fig)
     return out
 
 
 def _plot_fig7(data):
-    plt = _plt()
+    plt = pyplot()
     views = data["fig7"]
     fig, axes = plt.subplots(len(views), 1, figsize=(10, 3.2 * len(views)), squeeze=False)
     for ax, v in zip(axes[:, 0], views):
@@ -185,7 +168,7 @@ def _plot_fig7(data):
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7, ncol=3)
     fig.tight_layout()
-    out = _png(fig)
+    out = png_bytes(fig)
     plt.close(fig)
     return out
 
@@ -292,12 +275,10 @@ def _seed_game(game, removal):
 
 def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, shapley_permutations, solvers,
              min_weight, log, removal_from=None, coverage_from=None):
-    from qmsr_oracle import reports
-    from qmsr_oracle.analyses._game import SubsetGame
-    from qmsr_oracle.analyses.complementarity import complementarity
-    from qmsr_oracle.analyses.removal import expert_removal
-    from qmsr_oracle.analyses.shapley import expert_shapley
+    # start-up cost: h5py (statistics, targets) only when the report is made
+    from qmsr_oracle.analyses import SubsetGame, complementarity, expert_removal, expert_shapley
     from qmsr_oracle.oracle import solve_space
+    from qmsr_oracle.reports.tables import baselines_report, coverage_report
     from qmsr_oracle.spaces import parse_space
     from qmsr_oracle.targets import targets_of_run
 
@@ -313,7 +294,7 @@ def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, 
     timings["earlier"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     log("report: Table 1 baselines")
-    base = json.loads(pathlib.Path(reports.baselines_report(cache, out_dir, split=split, n_jobs=n_jobs)["json"]).read_text())
+    base = json.loads(pathlib.Path(baselines_report(cache, out_dir, split=split, n_jobs=n_jobs)["json"]).read_text())
     timings["baselines"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if coverage_from is not None:
@@ -321,11 +302,11 @@ def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, 
         cov = cov_earlier
         png = pathlib.Path(coverage_from).parent / "coverage.png"
         if png.resolve() != (out_dir / "coverage.png").resolve():
-            (out_dir / "coverage.png").write_bytes(png.read_bytes())
+            write_bytes(out_dir / "coverage.png", png.read_bytes())
     else:
         log(f"report: Table 4 gain coverage ({', '.join(solvers)})")
-        cov = json.loads(pathlib.Path(reports.coverage_report(cache, out_dir, solvers=",".join(solvers), split=split,
-                                                              n_jobs=n_jobs, progress=progress)["json"]).read_text())
+        cov = json.loads(pathlib.Path(coverage_report(cache, out_dir, solvers=",".join(solvers), split=split,
+                                                      n_jobs=n_jobs, progress=progress)["json"]).read_text())
     timings["coverage"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if removal_from is not None:
@@ -370,24 +351,8 @@ def _cell(data, path):
     for k in path:
         x = x[k]
     key = ".".join(str(k) for k in path)
-    text = str(x) if isinstance(x, int) and not isinstance(x, bool) else _f(x)
+    text = str(x) if isinstance(x, int) and not isinstance(x, bool) else fmt(x)
     return f'<td data-key="{html.escape(key)}">{text}</td>'
-
-
-def _table(head, rows):
-    out = ["<table>", "<tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
-    for label, cells in rows:
-        out.append(f"<tr><th>{html.escape(label)}</th>" + "".join(cells) + "</tr>")
-    out.append("</table>")
-    return "\n".join(out)
-
-
-def _md_table(head, rows):
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for label, cells in rows:
-        vals = [c.split(">", 1)[1].rsplit("<", 1)[0] for c in cells]
-        lines.append("| " + " | ".join([label] + vals) + " |")
-    return "\n".join(lines)
 
 
 def _sections(data):
@@ -423,8 +388,8 @@ def _sections(data):
                       _cell(data, ("removal", space, "forward", i, "ndcg@10"))]
         rows.append((e, cells))
     r = data["removal"]
-    intro = (f"Exact oracle. All experts: unrestricted {_f(r['unrestricted']['full'])}, single "
-             f"{_f(r['single']['full'])}; Raw alone {_f(r['unrestricted']['raw'])}. Row i of the curves is step i. "
+    intro = (f"Exact oracle. All experts: unrestricted {fmt(r['unrestricted']['full'])}, single "
+             f"{fmt(r['single']['full'])}; Raw alone {fmt(r['unrestricted']['raw'])}. Row i of the curves is step i. "
              f"Work: {r['unrestricted']['interval_solves'] + r['single']['interval_solves']} interval solves, "
              f"{r['unrestricted']['search_solves'] + r['single']['search_solves']} search solves"
              + (f" (in the earlier run {r['from']})." if r.get("from") else "."))
@@ -439,8 +404,8 @@ def _sections(data):
         if sh.get("ci"):
             cells += [_cell(data, ("shapley", "ci", e, 0)), _cell(data, ("shapley", "ci", e, 1))]
         rows.append((e, cells))
-    intro = (f"Game v(S) = oracle NDCG@10 (unrestricted) with the experts S; v(all) {_f(sh['v_all'])}, v(Raw) "
-             f"{_f(sh['v_raw'])}. Method: {sh['method']} ({sh.get('choice', '')})"
+    intro = (f"Game v(S) = oracle NDCG@10 (unrestricted) with the experts S; v(all) {fmt(sh['v_all'])}, v(Raw) "
+             f"{fmt(sh['v_raw'])}. Method: {sh['method']} ({sh.get('choice', '')})"
              + (f", {sh['n_permutations']} orders" if sh.get("n_permutations") else "")
              + f"; {sh['subsets_solved']} subsets"
              + (f" ({sh['subsets_shared']} known from the removal curves)" if sh.get("subsets_shared") else "")
@@ -480,7 +445,7 @@ td{text-align:right;font-variant-numeric:tabular-nums}th{background:#f3f3f3;text
 img{max-width:100%;border:1px solid #eee}code{background:#f6f6f6;padding:1px 4px}"""
 
 
-def _render(data, images, command):
+def _page(data, images, command):
     parts = [f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>qmsr-oracle report</title>"
              f"<style>{_CSS}</style></head><body>",
              "<h1>qmsr-oracle: the action space, analysed</h1>",
@@ -492,8 +457,8 @@ def _render(data, images, command):
         parts += [f"<h2>{html.escape(title)}</h2>", f"<p>{html.escape(intro)}</p>"]
         md += ["", f"## {title}", "", intro]
         if head is not None:
-            parts.append(_table(head, rows))
-            md += ["", _md_table(head, rows)]
+            parts.append(html_table(head, rows))
+            md += ["", md_table(head, rows)]
         if img is not None:
             b64 = base64.b64encode(images[img]).decode()
             parts.append(f'<p><img alt="{html.escape(title)}" src="data:image/png;base64,{b64}"></p>')
@@ -533,13 +498,13 @@ def full_report(stats, cache, out_dir, *, split="test", n_jobs=1, progress=False
     images = {"coverage": (out_dir / "coverage.png").read_bytes(), "removal": _plot_removal(data),
               "shapley": _plot_shapley(data), "complementarity": _plot_complementarity(data), "use": _plot_use(data),
               "fig7": _plot_fig7(data)}
-    page, md = _render(data, images, command)
+    page, md = _page(data, images, command)
     paths = {"html": out_dir / "report.html", "markdown": out_dir / "report.md", "json": out_dir / "report.json"}
     for name, blob in images.items():
         if name != "coverage":
-            (out_dir / f"{name}.png").write_bytes(blob)
+            write_bytes(out_dir / f"{name}.png", blob)
         paths[name] = out_dir / f"{name}.png"
-    paths["json"].write_text(json.dumps(data, indent=2) + "\n")
-    paths["markdown"].write_text(md)
-    paths["html"].write_text(page)
+    write_text(paths["json"], json.dumps(data, indent=2) + "\n")
+    write_text(paths["markdown"], md)
+    write_text(paths["html"], page)
     return paths

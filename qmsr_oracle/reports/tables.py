@@ -1,4 +1,4 @@
-"""Reports: Table 1 baselines and Table 4 gain coverage (Markdown, JSON, PNG).
+"""Table 1 baselines and Table 4 gain coverage (Markdown, JSON, PNG).
 
 * :func:`baselines_report` — the paper's Table 1 rows that need no routing:
   Raw, every fixed expert, Uniform (N@5, N@10, Top1, R@1, R@3).
@@ -11,29 +11,18 @@
 
 from __future__ import annotations
 
-import json
 import math
 import pathlib
 import time
 
 import numpy as np
 
-from qmsr_oracle._jsonutil import clean_json
-
 from qmsr_oracle._stats import load_stats
-from qmsr_oracle.oracle import SEPARATION_TOL, solve_space
+from qmsr_oracle.oracle import SEPARATION_TOL, SOLVERS, solve_space
+from qmsr_oracle.reports._render import METRIC_HEAD, METRIC_KEYS, fmt, pct, pyplot, write_report
 from qmsr_oracle.spaces import parse_space
 
-__all__ = ["baselines_report", "coverage_report", "gain_coverage", "solvers_iv"]
-
-METRIC_KEYS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
-METRIC_HEAD = ("N@5", "N@10", "Top1", "R@1", "R@3")
-
-
-def _f(x, nd=4):
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
-
-
+__all__ = ["baselines_report", "coverage_report", "gain_coverage", "solvers_iv", "COVERAGE_DEFINITION"]
 
 
 def gain_coverage(raw: float, single: float, unrestricted: float) -> float:
@@ -54,8 +43,6 @@ COVERAGE_DEFINITION = ("Gain coverage (paper Eq. 17) = (single − Raw) / (unres
 
 def solvers_iv(solvers) -> list[str]:
     """The ``--solvers`` list: comma-separated (or a sequence), known, each once, at least one."""
-    from qmsr_oracle.oracle import SOLVERS
-
     names = [s.strip() for s in solvers.split(",")] if isinstance(solvers, str) else [str(s).strip() for s in solvers]
     names = [s for s in names if s]
     if not names:
@@ -78,23 +65,6 @@ def _stats_iv(cache, split, progress):
     return stats
 
 
-def _write(out_dir: pathlib.Path, stem: str, md: str, data: dict, png=None) -> dict:
-    """Write the report's files (the folder is created only now, after every computation)."""
-    from qmsr_oracle._atomic import atomic_output
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"markdown": out_dir / f"{stem}.md", "json": out_dir / f"{stem}.json"}
-    with atomic_output(paths["markdown"]) as tmp:
-        tmp.write_text(md)
-    with atomic_output(paths["json"]) as tmp:
-        tmp.write_text(json.dumps(clean_json(data), indent=2) + "\n")
-    if png is not None:
-        paths["png"] = out_dir / f"{stem}.png"
-        with atomic_output(paths["png"]) as tmp:
-            png.savefig(tmp, dpi=110, format="png")
-    return paths
-
-
 def baselines_report(cache, out_dir, *, split="test", n_jobs=1, progress=False) -> dict:
     """Write ``baselines.md`` / ``baselines.json`` (Table 1's fixed rows)."""
     stats = _stats_iv(cache, split, progress)
@@ -114,13 +84,13 @@ def baselines_report(cache, out_dir, *, split="test", n_jobs=1, progress=False) 
         label = {"raw": "Raw", "uniform": f"Uniform-{stats.K}"}.get(r["space"], r["space"].removeprefix("fixed:"))
         rel = (m["ndcg@10"] / raw10 - 1) * 100 if raw10 else float("nan")
         rel_text = f"{rel:+.2f}%" if math.isfinite(rel) else "—"
-        lines.append(f"| {label} | " + " | ".join(_f(m[k]) for k in METRIC_KEYS) + f" | {rel_text} |")
+        lines.append(f"| {label} | " + " | ".join(fmt(m[k]) for k in METRIC_KEYS) + f" | {rel_text} |")
     fixed = rows[1:-1]
     best = max(fixed, key=lambda r: r["metrics"]["ndcg@10"])
     lines += ["", f"Best fixed expert: {best['space'].removeprefix('fixed:')} "
-              f"({_f(best['metrics']['ndcg@10'])} NDCG@10)."]
+              f"({fmt(best['metrics']['ndcg@10'])} NDCG@10)."]
     data = {"split": split, "cache": str(cache), "rows": rows, "best_fixed": best["space"]}
-    return _write(pathlib.Path(out_dir), "baselines", "\n".join(lines) + "\n", data)
+    return write_report(pathlib.Path(out_dir), "baselines", "\n".join(lines) + "\n", data)
 
 
 def _by_source(values: np.ndarray, sources: np.ndarray) -> dict:
@@ -180,9 +150,9 @@ def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, 
              "| Action space | " + " | ".join(f"NDCG@10 ({s})" for s in solvers) + " | "
              + " | ".join(f"Gain coverage ({s})" for s in solvers) + " |",
              "|---|" + "---|" * (2 * len(solvers))]
-    lines.append("| Raw | " + " | ".join(_f(raw10) for _ in solvers) + " | " + " | ".join("—" for _ in solvers) + " |")
+    lines.append("| Raw | " + " | ".join(fmt(raw10) for _ in solvers) + " | " + " | ".join("—" for _ in solvers) + " |")
     for space, label in (("single", "Raw + Single Expert"), ("unrestricted", f"Raw + {stats.K} Experts")):
-        vals = [_f(columns[s][space]["ndcg@10"]) for s in solvers]
+        vals = [fmt(columns[s][space]["ndcg@10"]) for s in solvers]
         covs = [_coverage_cell(columns[s], space) for s in solvers]
         lines.append(f"| {label} | " + " | ".join(vals) + " | " + " | ".join(covs) + " |")
     lines += _solver_notes(columns, solvers)
@@ -190,19 +160,17 @@ def coverage_report(cache, out_dir, *, solvers="exact", split="test", n_jobs=1, 
               "|---|---|" + "---|" * (2 * len(solvers))]
     raw_src = _by_source(raw.ndcg, sources)
     for src, v in raw_src.items():
-        cells = [_f(columns[s][sp]["by_source"][src]) for s in solvers for sp in ("single", "unrestricted")]
-        lines.append(f"| {src} | {_f(v)} | " + " | ".join(cells) + " |")
+        cells = [fmt(columns[s][sp]["by_source"][src]) for s in solvers for sp in ("single", "unrestricted")]
+        lines.append(f"| {src} | {fmt(v)} | " + " | ".join(cells) + " |")
     lines += ["", "![per-sample NDCG@10](coverage.png)"]
     data = {"split": split, "cache": str(cache), "raw": {"ndcg@10": raw10, "by_source": raw_src},
             "solvers": columns, "n_samples": raw.summary.n_samples, "n_scored": raw.summary.n_scored,
             "coverage_definition": COVERAGE_DEFINITION}
     fig = _figure(per_sample)
     try:
-        return _write(out_dir, "coverage", "\n".join(lines) + "\n", data, png=fig)
+        return write_report(out_dir, "coverage", "\n".join(lines) + "\n", data, png=fig)
     finally:
-        import matplotlib.pyplot as plt
-
-        plt.close(fig)
+        pyplot().close(fig)
 
 
 def _coverage_cell(col: dict, space: str) -> str:
@@ -219,39 +187,31 @@ def _solver_notes(columns: dict, solvers) -> list[str]:
     for s in solvers:
         c = columns[s]
         if s == "exact":
-            lines += ["", f"Exact: certified optimum single {_f(c['single']['bound@10'])}, unrestricted "
-                      f"{_f(c['unrestricted']['bound@10'])} (means over the certified samples); certified / bounded "
+            lines += ["", f"Exact: certified optimum single {fmt(c['single']['bound@10'])}, unrestricted "
+                      f"{fmt(c['unrestricted']['bound@10'])} (means over the certified samples); certified / bounded "
                       f"samples: {c['single']['n_certified']} / {c['single']['n_bounded']} (single), "
                       f"{c['unrestricted']['n_certified']} / {c['unrestricted']['n_bounded']} (unrestricted)"
-                      + "".join(f"; mean gap of the bounded {sp} samples {_f(c[sp]['mean_gap'])}"
+                      + "".join(f"; mean gap of the bounded {sp} samples {fmt(c[sp]['mean_gap'])}"
                                 for sp in ("single", "unrestricted") if c[sp]["n_bounded"])
                       + f"; samples with separations below {SEPARATION_TOL:g}: "
                       f"{c['single']['n_tight']} (single), {c['unrestricted']['n_tight']} (unrestricted)."]
         if s == "surrogate":
             single, unres = c["single"]["ndcg@10"], c["unrestricted"]["ndcg@10"]
             if single > unres:
-                lines += ["", f"Surrogate: its single value ({_f(single)}) exceeds its unrestricted value "
-                          f"({_f(unres)}), so its coverage exceeds 100%. This is the surrogate's optimisation "
+                lines += ["", f"Surrogate: its single value ({fmt(single)}) exceeds its unrestricted value "
+                          f"({fmt(unres)}), so its coverage exceeds 100%. This is the surrogate's optimisation "
                           "gap: the unrestricted space contains the single one, so its optimum is at least as "
                           "high; the exact oracle never shows this."]
             if "gap_mean" in c["single"]:
                 lines += ["", "Surrogate optimality gap to the exact bound: "
-                          + "; ".join(f"{sp}: mean {_f(c[sp]['gap_mean'])}, optimal on "
-                                      f"{_pct(c[sp]['share_optimal'])} of samples" for sp in ("single", "unrestricted"))]
+                          + "; ".join(f"{sp}: mean {fmt(c[sp]['gap_mean'])}, optimal on "
+                                      f"{pct(c[sp]['share_optimal'])} of samples" for sp in ("single", "unrestricted"))]
     return lines
-
-
-def _pct(x) -> str:
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x * 100:.1f}%"
 
 
 def _figure(per_sample: dict):
     """Per-sample NDCG@10 distributions (steps) and, with both solvers, the gap histogram (log counts)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     gaps = {k: v for k, v in per_sample.items() if k.startswith("gap")}
     dists = {k: v for k, v in per_sample.items() if not k.startswith("gap")}
     n = 2 if gaps else 1

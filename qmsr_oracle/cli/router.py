@@ -1,9 +1,10 @@
 """``qmsr-oracle train`` and ``qmsr-oracle evaluate``: the student router (issue 10).
 
-Registered by :func:`qmsr_oracle.cli.build_parser` through :func:`add_parsers`
-with its ``parser`` helper; errors are ``ValueError`` with a one-line message
-(``main`` prints it and exits with status 2). The output folder is checked
-before any work starts.
+Errors are ``ValueError`` with a one-line message (``main`` prints it and
+exits with status 2). The output folder is checked before any work starts.
+The variants (``--variant``) come from the registry
+:data:`qmsr_oracle.router.variants.VARIANTS`; torch is imported only when a
+command runs, never for ``--help``.
 """
 
 from __future__ import annotations
@@ -13,28 +14,31 @@ import pathlib
 import sys
 import time
 
-from qmsr_oracle.cli import SPLITS, UserError, _check_device, _int_at_least, _progress, _SEED
+from qmsr_oracle._atomic import check_out_dir
+from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle.cli._common import SEED, SPLITS, UserError, check_device, int_at_least, progress
+from qmsr_oracle.router import DEFAULT_EPOCHS, DEFAULT_PATIENCE  # torch-free (qmsr_oracle.router._defaults)
+from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
 
-__all__ = ["add_parsers"]
+__all__ = ["add_parsers", "cmd_train", "cmd_evaluate"]
 
-_POSITIVE = _int_at_least(1, "a count")
+_POSITIVE = int_at_least(1, "a count")
 
 
 def cmd_train(args) -> int:
-    from qmsr_oracle._atomic import check_out_dir
-    from qmsr_oracle.router import TrainConfig, save_router, train_router
+    from qmsr_oracle.router import TrainConfig, save_router, train_router  # start-up cost: torch
 
     out = pathlib.Path(args.out)
     for inp in (args.cache, args.targets):
         if pathlib.Path(inp).exists() and out.exists() and out.resolve() == pathlib.Path(inp).resolve():
             raise UserError(f"`--out` {out} is an input of this command; refusing to overwrite it")
     check_out_dir(out)
-    _check_device(args.device)
+    check_device(args.device)
     cfg = TrainConfig(epochs=args.epochs, patience=args.patience, seed=args.seed, device=args.device,
                       soft_rank=not args.no_soft_rank, variant=args.variant,
                       category_disjoint=args.category_disjoint)
     t0 = time.perf_counter()
-    res = train_router(args.cache, args.targets, config=cfg, val_split=args.val_split, progress=_progress(args),
+    res = train_router(args.cache, args.targets, config=cfg, val_split=args.val_split, progress=progress(args),
                        log=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
     save_router(res.router, dict(res.meta, seconds=time.perf_counter() - t0), out)
     print(f"router written to {out} (best epoch {res.meta['best_epoch']}, val NDCG@10 "
@@ -44,21 +48,19 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from qmsr_oracle._jsonutil import clean_json
+    # start-up cost: torch
     from qmsr_oracle.router import evaluate_router, load_router
     from qmsr_oracle.router.evaluate import format_table
 
     router = load_router(args.router)
-    ev = evaluate_router(args.cache, router, split=args.split, progress=_progress(args),
+    ev = evaluate_router(args.cache, router, split=args.split, progress=progress(args),
                          by_category=args.by_category_split)
     print(json.dumps(clean_json(ev.as_json())) if args.json else format_table(ev))
     return 0
 
 
 def add_parsers(parser) -> None:
-    """Add ``train`` and ``evaluate`` with the CLI's ``parser(name, help, description)`` helper."""
-    from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE  # no torch for `--help`
-
+    """Add ``train`` and ``evaluate`` with the command line's ``parser(name, help, description)`` factory."""
     q = parser("train", "train the student router on oracle targets (paper Sec. III)",
                "Train the QMSR student router (Raw + text inputs, hard single-expert routing) on the "
                "oracle's targets of the cache's train samples, with early stopping on the val split's "
@@ -73,12 +75,10 @@ def add_parsers(parser) -> None:
     q.add_argument("--epochs", type=_POSITIVE, default=DEFAULT_EPOCHS, help="maximum number of epochs")
     q.add_argument("--patience", type=_POSITIVE, default=DEFAULT_PATIENCE,
                    help="stop after this many epochs without a better val NDCG@10")
-    q.add_argument("--seed", type=_SEED, default=0, help="seed (integer >= 0) of initialisation and batch order")
+    q.add_argument("--seed", type=SEED, default=0, help="seed (integer >= 0) of initialisation and batch order")
     q.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
-    q.add_argument("--variant", default="mask", choices=["mask", "shared", "analysis"],
-                   help="router variant: mask (mask-wise, hard Top-1; the default), shared (image-query shared: "
-                        "one expert and one rho per sample, paper Table 1 \"Image-Query Shared\"), analysis "
-                        "(unrestricted: soft expert preference q_c and rho_c per candidate, no Top-1)")
+    q.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS),
+                   help="router variant: " + ", ".join(f"{v.name} ({v.help})" for v in VARIANTS.values()))
     q.add_argument("--category-disjoint", action="store_true",
                    help="refuse targets of which a sample has one of the eight held-out labels (unseen-category "
                         "protocol, paper Table 2)")

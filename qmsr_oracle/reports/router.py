@@ -11,7 +11,7 @@ distribution of rho) for a trained router on one split:
   the same evaluated scores, :func:`qmsr_oracle.router.train.routed_scores`);
 * **Table 2** (unseen categories), when the cache is category-disjoint and
   the split is ``test`` (``evaluate_router(..., by_category=True)``);
-* **Table 3** (routing transfer, :mod:`qmsr_oracle.analyses.transfer`) of an
+* **Table 3** (routing transfer, :mod:`qmsr_oracle.router.transfer`) of an
   ``analysis`` router;
 * the router's **expert use** (candidates sent to each expert, and kept at
   Raw below ``tau_rho``) and the **distribution of rho** (before the Raw
@@ -21,6 +21,10 @@ A piece that cannot be made (no shared or analysis router given, a cache
 that is not category-disjoint) is listed under ``missing`` with the reason,
 in the JSON and in the Markdown; nothing is filled in for it. Every number
 of the Markdown is formatted from the JSON object written beside it.
+
+Table 3 is also the report of ``analyze transfer`` (:func:`transfer_markdown`).
+The routers each option takes come from the variants' registry
+(:data:`qmsr_oracle.router.variants.VARIANTS`, ``report_option``).
 """
 
 from __future__ import annotations
@@ -30,21 +34,21 @@ import pathlib
 
 import numpy as np
 
-__all__ = ["router_report", "router_report_data", "router_markdown", "table3_markdown", "RHO_BINS"]
+from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle.reports._render import METRIC_HEAD, METRIC_KEYS, fmt, pct, pyplot, write_report
+from qmsr_oracle.router.variants import DEFAULT_VARIANT, variant_of_option
 
-METRIC_KEYS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
-METRIC_HEAD = ("N@5", "N@10", "Top1", "R@1", "R@3")
+__all__ = ["router_report", "router_report_data", "router_markdown", "table3_markdown", "transfer_markdown",
+           "RHO_BINS"]
+
 RHO_BINS = 20
 PART_LABEL = {"rho": "ρ", "q": "q", "rho+q": "ρ+q"}
 SETTING_LABEL = {"cross_mask": "Cross-mask", "cross_query": "Cross-query"}
 
 
-def _f(x, nd=4) -> str:
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
-
-
 def _pct(x) -> str:
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}%"
+    """A share in this report: 2 decimals (Table 3's top-10 losses, the expert use)."""
+    return pct(x, 2)
 
 
 def _ci(ci, fmt) -> str:
@@ -53,7 +57,7 @@ def _ci(ci, fmt) -> str:
 
 def table3_markdown(data: dict) -> list[str]:
     """Table 3 lines from ``analyze transfer``'s JSON object (ΔRank 3 decimals, losses in %)."""
-    d3 = lambda x: _f(x, 3)  # noqa: E731
+    d3 = lambda x: fmt(x, 3)  # noqa: E731
     lines = ["| Setting | Transferred part | ΔRank | 95% CI | Top-10 loss | 95% CI | events | image groups |",
              "|---|---|---|---|---|---|---|---|"]
     for setting in ("cross_mask", "cross_query"):
@@ -68,8 +72,8 @@ def table3_markdown(data: dict) -> list[str]:
         s = data[setting]
         if s.get("mean_rho_change") is not None:
             extra.append(f"{SETTING_LABEL[setting]}: the donors' rho differs from the target's by "
-                         f"{_f(s['mean_rho_change'])} on average, their q by a total variation of "
-                         f"{_f(s['mean_q_change'])}")
+                         f"{fmt(s['mean_rho_change'])} on average, their q by a total variation of "
+                         f"{fmt(s['mean_q_change'])}")
     if "n_samples" in data:
         extra.append(f"{data['n_samples']} samples, {data['n_targets']} targets (IoU above the sample's median "
                      "positive IoU)")
@@ -78,8 +82,13 @@ def table3_markdown(data: dict) -> list[str]:
     return lines + ([""] + ["; ".join(extra) + "."] if extra else [])
 
 
+def transfer_markdown(data: dict, *, command: str) -> str:
+    """The Markdown report of ``analyze transfer`` (Table 3 of its JSON object)."""
+    return "\n".join(["# Routing transfer (Table 3)", "", f"`{command}`", ""] + table3_markdown(data)) + "\n"
+
+
 def _metric_row(label, m) -> str:
-    return f"| {label} | " + " | ".join(_f(m[k]) for k in METRIC_KEYS) + " |"
+    return f"| {label} | " + " | ".join(fmt(m[k]) for k in METRIC_KEYS) + " |"
 
 
 def _rho_histogram(rho: np.ndarray) -> dict:
@@ -103,22 +112,24 @@ def router_report_data(cache, router, *, shared=None, analysis=None, split="test
         ``shared``) and the analysis router of Table 3 (``variant`` ``analysis``);
         ``shared`` and ``analysis`` may be None (stated under ``missing``).
     """
+    # start-up cost: torch (the router) and h5py (the statistics) only when a report is made
     from qmsr_oracle import metrics
     from qmsr_oracle._stats import STATS_FORMAT, file_format, load_stats
-    from qmsr_oracle.analyses.transfer import transfer_of_router
     from qmsr_oracle.router.data import load_split
     from qmsr_oracle.router.evaluate import _category_parts, evaluate_router
     from qmsr_oracle.router.io import load_router
     from qmsr_oracle.router.train import routed_scores
+    from qmsr_oracle.router.transfer import transfer_of_router
 
     if split not in ("test", "val", "train", "all"):
         raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
     loaded = {}
-    for name, r, want in (("--router", router, None), ("--shared", shared, "shared"), ("--analysis", analysis, "analysis")):
+    for name, r in (("--router", router), ("--shared", shared), ("--analysis", analysis)):
         if r is None:
             continue
         r = r if hasattr(r, "meta") else load_router(r)
-        variant = getattr(r.config, "variant", "mask")
+        variant = getattr(r.config, "variant", DEFAULT_VARIANT)
+        want = None if name == "--router" else variant_of_option(name).name   # --router: any variant
         if want is not None and variant != want:
             raise ValueError(f"`{name}` is a `{variant}` router; it must be a `{want}` router "
                              f"(`qmsr-oracle train --variant {want}`)")
@@ -188,7 +199,7 @@ def router_markdown(data: dict, *, command: str | None = None) -> str:
     for key, label in labels:
         if key in t1["rows"]:
             lines.append(_metric_row(label, t1["rows"][key]))
-    lines += ["", f"Oracle gain share (router − Raw) / (oracle − Raw): {_f(t1['oracle_gain_share'])}."]
+    lines += ["", f"Oracle gain share (router − Raw) / (oracle − Raw): {fmt(t1['oracle_gain_share'])}."]
     if data["table2"] is not None:
         t2 = data["table2"]
         lines += ["", "## Table 2: unseen categories", "",
@@ -202,7 +213,7 @@ def router_markdown(data: dict, *, command: str | None = None) -> str:
                     label = f"{p['best_fixed']['name']} (best fixed)"
                 if key in p and key != "shared":
                     lines.append(f"| {part} ({p['n_scored']}) " + _metric_row(label, p[key]))
-            lines.append(f"| {part} ({p['n_scored']}) | oracle gain share | {_f(p['oracle_gain_share'])} |"
+            lines.append(f"| {part} ({p['n_scored']}) | oracle gain share | {fmt(p['oracle_gain_share'])} |"
                          + " |" * (len(METRIC_HEAD) - 1))
     if data["table3"] is not None:
         lines += ["", "## Table 3: routing transfer (analysis router)", ""] + table3_markdown(data["table3"])
@@ -214,8 +225,8 @@ def router_markdown(data: dict, *, command: str | None = None) -> str:
     for e, c in use.items():
         lines.append(f"| {e} | {c} | {_pct(c / total) if total else '—'} |")
     r = data["rho"]
-    lines += ["", f"rho before the fall-back over {r['n']} candidates: mean {_f(r['mean'])}, 10th percentile "
-              f"{_f(r['p10'])}, median {_f(r['median'])}, 90th percentile {_f(r['p90'])} (histogram: `router.png`, "
+    lines += ["", f"rho before the fall-back over {r['n']} candidates: mean {fmt(r['mean'])}, 10th percentile "
+              f"{fmt(r['p10'])}, median {fmt(r['median'])}, 90th percentile {fmt(r['p90'])} (histogram: `router.png`, "
               "counts in `router.json`)."]
     if data["missing"]:
         lines += ["", "## Not in this report", ""] + [f"- {m}" for m in data["missing"]]
@@ -223,11 +234,7 @@ def router_markdown(data: dict, *, command: str | None = None) -> str:
 
 
 def _figure(data: dict, rho: np.ndarray):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 4.2))
     use = data["expert_use"]
     n = data["rho"]["n"]
@@ -253,21 +260,15 @@ def _figure(data: dict, rho: np.ndarray):
 def router_report(cache, out_dir, *, router, shared=None, analysis=None, split="test", n_boot=1000, seed=0,
                   progress=False, command=None) -> dict:
     """Write ``router.md``, ``router.json`` and ``router.png`` into ``out_dir``; returns their paths."""
-    from qmsr_oracle.reports import _write
-
     data, rho = router_report_data(cache, router, shared=shared, analysis=analysis, split=split, n_boot=n_boot,
                                    seed=seed, progress=progress)
     for key, val in (("router", router), ("shared", shared), ("analysis", analysis)):
         data[key] = None if val is None or hasattr(val, "meta") else str(val)
     if command:
         data["command"] = command
-    from qmsr_oracle._jsonutil import clean_json
-
     data = clean_json(data)
     fig = _figure(data, rho)
     try:
-        return _write(pathlib.Path(out_dir), "router", router_markdown(data, command=command), data, png=fig)
+        return write_report(pathlib.Path(out_dir), "router", router_markdown(data, command=command), data, png=fig)
     finally:
-        import matplotlib.pyplot as plt
-
-        plt.close(fig)
+        pyplot().close(fig)

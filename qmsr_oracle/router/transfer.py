@@ -1,4 +1,4 @@
-"""Routing transfer (paper Sec. IV-D, Table 3; issue 11 §3).
+"""Routing transfer (paper Sec. IV-D, Table 3; issue 11 §3): a study of the analysis router.
 
 Does the best routing of a mask depend on the mask and on the query? The
 analysis router gives every candidate :math:`c` of a sample a soft expert
@@ -66,12 +66,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
 from solvers.intervals import score_of
 
 __all__ = ["PARTS", "SETTINGS", "TOP_K", "TransferEvents", "TransferResult", "target_candidates",
            "soft_scores", "stable_ranks", "transfer_events", "cross_mask_events", "cross_query_events",
-           "grouped_bootstrap", "summarise", "routing_transfer", "transfer_of_router"]
+           "grouped_bootstrap", "summarise", "routing_transfer", "transfer_of_router", "TRANSFER_VARIANTS"]
 
+#: The variants the study accepts: a soft preference q and a strength rho of each candidate's own (``analysis``).
+TRANSFER_VARIANTS = tuple(v.name for v in VARIANTS.values() if v.soft and not v.per_sample)
 PARTS = ("rho", "q", "rho+q")
 SETTINGS = ("cross_mask", "cross_query")
 TOP_K = 10
@@ -458,8 +461,9 @@ def transfer_of_router(cache, router, *, split="test", n_boot=1000, seed=0, cach
     :func:`qmsr_oracle.router.train.route_pairs` (``Router.routing``): the soft
     preference :math:`q_c = \\operatorname{softmax}(z_c)` and the raw strength
     :math:`\\rho_c` (no Raw fall-back below ``tau_rho``: the analysis uses the
-    continuous parameters it transfers). Only ``variant == "analysis"``
-    routers are accepted (``ValueError`` otherwise).
+    continuous parameters it transfers). Only routers of a variant of
+    :data:`TRANSFER_VARIANTS` (``analysis``: soft, one decision per candidate)
+    are accepted (``ValueError`` otherwise).
     """
     from qmsr_oracle.router.evaluate import router_split
     from qmsr_oracle.router.io import load_router
@@ -471,10 +475,10 @@ def transfer_of_router(cache, router, *, split="test", n_boot=1000, seed=0, cach
         raise ValueError(f"`--bootstrap` must be a positive integer; found {n_boot!r}")
     if not hasattr(router, "meta"):
         router = load_router(router)
-    variant = getattr(router.config, "variant", "mask")
-    if variant != "analysis":
+    variant = getattr(router.config, "variant", DEFAULT_VARIANT)
+    if variant not in TRANSFER_VARIANTS:
         raise ValueError(f"`--router` is a `{variant}` router; the transfer study needs the unrestricted analysis "
-                         "router (soft q and rho per candidate): `qmsr-oracle train --variant analysis`")
+                         f"router (soft q and rho per candidate): `qmsr-oracle train --variant {TRANSFER_VARIANTS[0]}`")
     # every row (as `evaluate`): the router's data loader indexes the cache's own rows
     stats, samples, cols, data = router_split(router, cache, split, cache_path=cache_path, progress=progress)
     q, rho = route_pairs(router, data, tau_rho=0.0)     # raw strengths: no Raw fall-back in the analysis

@@ -1,0 +1,182 @@
+"""What the commands share: the parser, its help format, value types, errors, exit codes, input and output checks.
+
+The leaf of the command line (every command module imports it; it imports
+no command). Nothing here loads a heavy module at import: the helpers that
+need one (torch for ``--device``, tqdm for the progress bars) import it when
+called.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import shlex
+import sys
+
+from qmsr_oracle._atomic import check_out_file
+from qmsr_oracle._chunks import BACKENDS, DEFAULT_CHUNK_SIZE
+from qmsr_oracle._defaults import default_cache
+from qmsr_oracle._journal import Journal
+
+__all__ = ["EXIT_USAGE", "EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "SPLITS", "UserError", "Parser", "HelpFormatter",
+           "int_at_least", "tolerance", "JOBS", "CHUNK", "SEED", "progress", "resolve_input", "check_out",
+           "check_device", "fmt", "journal", "add_chunk_options", "command_line", "CACHE_HELP", "QUIET_HELP"]
+
+EXIT_USAGE = 2
+EXIT_BROKEN_PIPE = 128 + 13  # SIGPIPE, as the shell reports for `yes | head -1`
+EXIT_INTERRUPTED = 130
+SPLITS = ("test", "train", "val", "all")
+
+CACHE_HELP = ("v1 feature cache or statistics file (from `reduce`) "
+              "(default: the built-in `small` synthetic data in $QMSR_ORACLE_HOME, generated on first use)")
+QUIET_HELP = "no progress bars (bars are drawn only when stderr is a terminal)"
+
+
+class UserError(ValueError):
+    """An error in the command's arguments (printed as one line, exit 2)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors that name the subcommand (exit 2)."""
+
+    def error(self, message):
+        message = " ".join(str(message).split())
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every option's help ends with its default (or says it is required)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if not action.option_strings or "default" in text or action.default is argparse.SUPPRESS:
+            return text
+        if action.required:
+            return text + " (required)"
+        if isinstance(action, argparse._StoreTrueAction):
+            return text + " (default: off)"
+        if action.default is None:
+            return text
+        return text + " (default: %(default)s)"
+
+
+def int_at_least(low: int, what: str):
+    """The ``type=`` of an integer option >= ``low`` (``what`` names it in the error)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer >= {low}; found `{text}`") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer >= {low}; found {value}")
+        return value
+    return parse
+
+
+def tolerance(text: str) -> float:
+    """The ``type=`` of a tolerance: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0; found `{text}`") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0; found `{text}`")
+    return value
+
+
+JOBS = int_at_least(1, "the number of workers")
+CHUNK = int_at_least(1, "the chunk size")
+SEED = int_at_least(0, "the seed")  # one rule for `solve` and `synth` (numpy seeds are >= 0)
+
+
+def progress(args) -> bool:
+    """Progress bars: not with ``--quiet``, and only when stderr is a terminal."""
+    from qmsr_oracle._progress import interactive  # start-up cost: tqdm, not for --help
+
+    return not getattr(args, "quiet", False) and interactive()
+
+
+def resolve_input(args) -> pathlib.Path:
+    """``--cache``, or the built-in data (generated on first use)."""
+    if getattr(args, "cache", None):
+        return pathlib.Path(args.cache)
+    return default_cache(progress=progress(args))
+
+
+def check_out(out, *inputs) -> pathlib.Path | None:
+    """``--out`` as a file: writable, and not one of the inputs (checked before any work)."""
+    if out is None:
+        return None
+    out = check_out_file(out)
+    for inp in inputs:
+        if inp is not None and pathlib.Path(inp).exists() and out.exists() and out.resolve() == pathlib.Path(inp).resolve():
+            raise UserError(f"`--out` {out} is an input of this command; refusing to overwrite it")
+    return out
+
+
+def check_device(device: str) -> None:
+    """A torch device this machine can use (before any work)."""
+    if device == "cpu":
+        return
+    import torch  # start-up cost: only a command given another device than cpu loads torch here
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise UserError(f"`--device`: `{device}` is not a torch device (cpu, cuda, cuda:1, ...)") from None
+    if dev.type == "cuda":
+        if not torch.backends.cuda.is_built():
+            raise UserError(f"`--device {device}`: this torch build has no CUDA support; use --device cpu "
+                            "or install a CUDA build of torch")
+        if not torch.cuda.is_available():
+            raise UserError(f"`--device {device}`: no CUDA GPU is visible to torch; use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise UserError(f"`--device {device}`: only {torch.cuda.device_count()} CUDA device(s) visible")
+    try:
+        torch.empty(1, device=dev)
+    except Exception as exc:  # noqa: BLE001 - any backend failure is the user's device choice
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"`--device {device}`: cannot use it ({reason})") from None
+
+
+def fmt(x) -> str:
+    """A metric in a printed table: 4 decimals, "—" when missing."""
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4f}"
+
+
+def journal(args, out):
+    """The journal of this run beside ``out`` (``--resume``; None without an output), checked before any work."""
+    resume = getattr(args, "resume", False)
+    if out is None:
+        if resume:
+            raise UserError("`--resume` needs `--out`: the journal of a run is kept beside its output")
+        return None
+    return Journal(out, resume=resume, command="qmsr-oracle")
+
+
+def add_chunk_options(q, *, resume: bool = True) -> None:
+    """``--jobs``, ``--chunk-size``, ``--backend``, ``--scheduler`` and (``resume``) ``--resume`` of a command over chunks."""
+    q.add_argument("--jobs", type=JOBS, default=1,
+                   help="worker processes over the chunks (results do not depend on it, bit for bit)")
+    q.add_argument("--chunk-size", type=CHUNK, default=DEFAULT_CHUNK_SIZE, metavar="N",
+                   help="images (reduce) or samples (solvers; the surrogate rounds it to whole groups of 512 "
+                   "samples) per chunk: the unit of work, of memory and of the journal; chunk boundaries depend on "
+                   "it alone, and the numbers on neither it nor --jobs")
+    q.add_argument("--backend", choices=BACKENDS, default="loky",
+                   help="how chunks run: `loky` (joblib worker processes on this machine, with --jobs > 1) or "
+                   "`dask` (tasks on a Dask distributed cluster: a LocalCluster of --jobs worker processes started "
+                   "for the command and closed after it, or the cluster of --scheduler); the same numbers, bit for bit")
+    q.add_argument("--scheduler", metavar="ADDRESS",
+                   help="with --backend dask: an existing Dask scheduler (e.g. tcp://host:8786, from `dask scheduler`); "
+                   "its workers need qmsr-oracle installed and read access to the cache path (default: none; with "
+                   "--backend dask, a LocalCluster started for the command)")
+    if resume:
+        q.add_argument("--resume", action="store_true",
+                       help="continue a killed run from its journal beside the output (OUT.journal/; analyze: "
+                       "DIR/ANALYSIS.journal/); without it, a run refuses to start over an existing journal")
+
+
+def command_line(default: str = "qmsr-oracle analyze") -> str:
+    """This process' command line as a report states it (``default`` when it has no arguments)."""
+    return "qmsr-oracle " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else default

@@ -1,0 +1,92 @@
+"""The parser of every command, and :func:`main` (errors, exit codes, the execution settings of a run)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+
+from qmsr_oracle._atomic import OutputError
+from qmsr_oracle._chunks import settings
+from qmsr_oracle.cli import analyze, reduce, report, router, solve, synth, verify
+from qmsr_oracle.cli._common import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_USAGE, HelpFormatter, Parser,
+                                     UserError)
+
+__all__ = ["main", "build_parser"]
+
+#: The command modules, in ``qmsr-oracle --help``'s order; each adds its parsers with ``add_parsers(parser)``.
+COMMANDS = (solve, reduce, synth, report, verify, analyze, router)
+
+
+def build_parser() -> Parser:
+    p = Parser(prog="qmsr-oracle", description="Privileged ranking oracle for QMSR expert routing.",
+               formatter_class=HelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def parser(name, text, description=None):
+        return sub.add_parser(name, help=text, description=description or text, formatter_class=HelpFormatter)
+
+    for command in COMMANDS:
+        command.add_parsers(parser)
+    return p
+
+
+def _chunk_settings(args) -> dict:
+    """The chunk options of a command (``qmsr_oracle._chunks.settings``); absent options keep the defaults."""
+    if getattr(args, "scheduler", None) is not None and getattr(args, "backend", None) != "dask":
+        raise UserError(f"`--scheduler` {args.scheduler} needs `--backend dask`")
+    return {"jobs": getattr(args, "jobs", None), "chunk_size": getattr(args, "chunk_size", None),
+            "backend": getattr(args, "backend", None), "scheduler": getattr(args, "scheduler", None)}
+
+
+def _dask_cluster(args):
+    """With ``--backend dask`` and no ``--scheduler``: one LocalCluster for the whole command (started on first use)."""
+    if getattr(args, "backend", None) != "dask" or getattr(args, "scheduler", None) is not None:
+        return contextlib.nullcontext()
+    from qmsr_oracle._dask_backend import keep_cluster  # start-up cost: the dask backend, only with --backend dask
+
+    return keep_cluster(n_workers=getattr(args, "jobs", None))
+
+
+def _stdout_gone() -> int:
+    """stdout was closed by the reader (`| head`): silence further writes, exit like SIGPIPE."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+    return EXIT_BROKEN_PIPE
+
+
+def main(argv=None) -> int:
+    """Run the command line; returns the exit status (0 ok, 1 verify failed, 2 bad input)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except BrokenPipeError:  # `--help | head -1`
+        return _stdout_gone()
+    except SystemExit:  # --help (exit 0) or an argument error (exit 2): flush the help text now
+        try:
+            sys.stdout.flush()
+        except BrokenPipeError:
+            return _stdout_gone()
+        raise
+    from qmsr_oracle.cache import CacheError  # start-up cost: h5py, not needed for `--help` or an argument error
+
+    try:
+        with settings(**_chunk_settings(args)), _dask_cluster(args):
+            code = args.func(args)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        return _stdout_gone()
+    except (CacheError, UserError, OutputError, ValueError, TypeError, FileNotFoundError) as exc:
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"qmsr-oracle: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        from qmsr_oracle._progress import interactive  # start-up cost: tqdm
+
+        # a bar may have left the cursor mid-line on a terminal
+        print(("\n" if interactive() else "") + "qmsr-oracle: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED

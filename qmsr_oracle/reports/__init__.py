@@ -1,0 +1,43 @@
+"""Reports: Markdown, JSON, PNG and one HTML page, each written from a JSON object.
+
+* :mod:`.tables` — Table 1 baselines (:func:`baselines_report`) and Table 4
+  gain coverage (:func:`coverage_report`): ``report baselines|coverage``;
+* :mod:`.analyses` — the Markdown of ``analyze removal|shapley|complementarity``;
+* :mod:`.full` — ``report all``, one self-contained page (:func:`full_report`);
+* :mod:`.router` — ``report router`` (:func:`router_report`) and the Table 3
+  of ``analyze transfer``;
+* :mod:`._render` — what they share: number formats, tables, figures and the
+  atomic writes.
+
+The names are loaded on first use (PEP 562): the formatting modules, which
+the command line's analyses registry refers to, import neither h5py nor
+matplotlib nor torch.
+"""
+
+import importlib
+
+_EXPORTS = {
+    "qmsr_oracle.reports.tables": ("baselines_report", "coverage_report", "gain_coverage", "solvers_iv",
+                                   "COVERAGE_DEFINITION"),
+    "qmsr_oracle.reports.analyses": ("removal_markdown", "shapley_markdown", "complementarity_markdown",
+                                     "write_analysis"),
+    "qmsr_oracle.reports.full": ("full_report",),
+    "qmsr_oracle.reports.router": ("router_report", "router_report_data", "router_markdown", "table3_markdown",
+                                   "transfer_markdown"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = [name for names in _EXPORTS.values() for name in names]
+
+
+def __getattr__(name):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'qmsr_oracle.reports' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -1,0 +1,79 @@
+"""The reports of ``analyze removal|shapley|complementarity``: Markdown from each analysis' JSON object.
+
+Each writer takes the JSON object that ``analyze NAME --json`` prints and
+the command that made it, and returns the Markdown that ``analyze NAME``
+prints and writes as ``DIR/NAME.md`` beside ``DIR/NAME.json``
+(:func:`write_analysis`). They are the ``report`` of the analyses'
+registry entries (:data:`qmsr_oracle.analyses.ANALYSES`); the router's
+``transfer`` study is reported by :func:`qmsr_oracle.reports.router.transfer_markdown`.
+
+A leaf of the package: formatting only, it imports no analysis.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle.reports._render import fmt, write_text
+
+__all__ = ["removal_markdown", "shapley_markdown", "complementarity_markdown", "write_analysis"]
+
+
+def removal_markdown(data: dict, *, command: str, experts=None) -> str:
+    """Markdown tables of ``analyze removal``'s JSON object (``experts``: its rows, default ``data["experts"]``)."""
+    experts = data["experts"] if experts is None else experts
+    lines = ["# Expert removal", "", f"`{command}`"]
+    for space, d in (("unrestricted", data), ("single", data.get("single"))):
+        if d is None:
+            continue
+        lines += ["", f"## {space}", "", f"all experts: {fmt(d['full'])}; Raw alone: {fmt(d.get('raw'))}",
+                  "", "| expert | without it | backward: removed | after | forward: added | after |",
+                  "|---|---|---|---|---|---|"]
+        for i, e in enumerate(experts):
+            b, f = d["backward"][i], d["forward"][i]
+            lines.append(f"| {e} | {fmt(d['leave_one_out'][e])} | {b['removed']} | {fmt(b['ndcg@10'])} | "
+                         f"{f['added']} | {fmt(f['ndcg@10'])} |")
+        lines.append(f"\n{d.get('subsets_solved')} subsets, {d.get('interval_solves')} interval solves, "
+                     f"{d.get('search_solves')} search solves, {d.get('seconds', 0):.1f} s")
+    return "\n".join(lines) + "\n"
+
+
+def shapley_markdown(data: dict, *, command: str) -> str:
+    """Markdown table of ``analyze shapley``'s JSON object (values by decreasing size, intervals if sampled)."""
+    ci = data.get("ci")
+    lines = ["# Shapley values of the experts", "", f"`{command}`", "",
+             f"method: {data['method']} ({data.get('choice', '')})", "",
+             f"v(all) = {fmt(data['v_all'])}, v(Raw) = {fmt(data['v_raw'])}; the values sum to "
+             f"{fmt(sum(data['values'].values()))} (v(all) - v(Raw) = {fmt(data['v_all'] - data['v_raw'])})", "",
+             "| expert | Shapley value |" + (" 95% interval |" if ci else ""),
+             "|---|---|" + ("---|" if ci else "")]
+    for e, v in sorted(data["values"].items(), key=lambda kv: -kv[1]):
+        lines.append(f"| {e} | {fmt(v)} |" + (f" [{fmt(ci[e][0])}, {fmt(ci[e][1])}] |" if ci else ""))
+    extra = f", {data['n_permutations']} permutations" if data.get("n_permutations") else ""
+    lines.append(f"\n{data['subsets_solved']} subsets solved{extra}, {data['seconds']:.1f} s")
+    return "\n".join(lines) + "\n"
+
+
+def complementarity_markdown(data: dict, *, command: str) -> str:
+    """Markdown table of ``analyze complementarity``'s JSON object (per expert: events, harmful alone, rescued)."""
+    lines = ["# Complementary rescue", "", f"`{command}`", "",
+             f"targets: {data['space']} ({data['solver']}); events with weight >= {data['min_weight']:g}", "",
+             f"{data['events']} events, {data['harmful_alone']} harmful alone, {data['rescued']} rescued "
+             f"(rate {fmt(data['rate'])})", "",
+             "| expert | events | harmful alone | rescued | rate |", "|---|---|---|---|---|"]
+    for e, d in data["per_expert"].items():
+        rate = d["rescued"] / d["harmful_alone"] if d["harmful_alone"] else float("nan")
+        lines.append(f"| {e} | {d['events']} | {d['harmful_alone']} | {d['rescued']} | {fmt(rate)} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_analysis(out_dir, name: str, data: dict, md: str) -> tuple[pathlib.Path, pathlib.Path]:
+    """Write ``OUT/NAME.json`` (``data``, strict JSON) and ``OUT/NAME.md``; the folder is created only now."""
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = out_dir / f"{name}.json", out_dir / f"{name}.md"
+    write_text(paths[0], json.dumps(clean_json(data), indent=2) + "\n")
+    write_text(paths[1], md)
+    return paths
