@@ -114,7 +114,7 @@ def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=
     dict of str to RemovalCurves
         Keyed by space name.
     """
-    from qmsr_oracle._progress import progress_bar
+    from qmsr_oracle._progress import progress_bar  # start-up cost: tqdm, not for --help
 
     out = {}
     for space in spaces:

@@ -147,7 +147,7 @@ def shapley_permutation(n_players, v, *, n_permutations=None, time_budget=None, 
             break
     c = np.array(rows)
     mean = c.mean(axis=0)
-    from scipy.stats import t as student_t
+    from scipy.stats import t as student_t  # start-up cost: scipy, not for --help
 
     q = float(student_t.ppf(0.5 + _LEVEL / 2, len(rows) - 1))  # Student t: honest for few orders
     half = q * c.std(axis=0, ddof=1) / math.sqrt(len(rows))
@@ -228,7 +228,7 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
         ``seconds`` counts this call only; ``counts`` holds the game's work
         during it and ``subsets_shared`` the subsets it already knew.
     """
-    from qmsr_oracle._progress import progress_bar
+    from qmsr_oracle._progress import progress_bar  # start-up cost: tqdm, not for --help
 
     if method not in METHODS:
         raise ValueError(f"`--method`: unknown method `{method}`; choose one of {', '.join(METHODS)}")

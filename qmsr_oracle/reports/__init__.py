@@ -2,10 +2,10 @@
 
 * :mod:`.tables` — Table 1 baselines (:func:`baselines_report`) and Table 4
   gain coverage (:func:`coverage_report`): ``report baselines|coverage``;
-* :mod:`.analyses` — the Markdown of ``analyze removal|shapley|complementarity``;
+* :mod:`.analyses` — the Markdown of ``analyze NAME`` (removal, shapley,
+  complementarity, transfer's Table 3);
 * :mod:`.full` — ``report all``, one self-contained page (:func:`full_report`);
-* :mod:`.router` — ``report router`` (:func:`router_report`) and the Table 3
-  of ``analyze transfer``;
+* :mod:`.router` — ``report router`` (:func:`router_report`);
 * :mod:`._render` — what they share: number formats, tables, figures and the
   atomic writes.
 
@@ -20,10 +20,9 @@ _EXPORTS = {
     "qmsr_oracle.reports.tables": ("baselines_report", "coverage_report", "gain_coverage", "solvers_iv",
                                    "COVERAGE_DEFINITION"),
     "qmsr_oracle.reports.analyses": ("removal_markdown", "shapley_markdown", "complementarity_markdown",
-                                     "write_analysis"),
+                                     "table3_markdown", "transfer_markdown", "write_analysis"),
     "qmsr_oracle.reports.full": ("full_report",),
-    "qmsr_oracle.reports.router": ("router_report", "router_report_data", "router_markdown", "table3_markdown",
-                                   "transfer_markdown"),
+    "qmsr_oracle.reports.router": ("router_report", "router_report_data", "router_markdown"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 

@@ -1,13 +1,15 @@
-"""The reports of ``analyze removal|shapley|complementarity``: Markdown from each analysis' JSON object.
+"""The reports of ``analyze NAME``: Markdown from each analysis' JSON object.
 
 Each writer takes the JSON object that ``analyze NAME --json`` prints and
 the command that made it, and returns the Markdown that ``analyze NAME``
 prints and writes as ``DIR/NAME.md`` beside ``DIR/NAME.json``
-(:func:`write_analysis`). They are the ``report`` of the analyses'
-registry entries (:data:`qmsr_oracle.analyses.ANALYSES`); the router's
-``transfer`` study is reported by :func:`qmsr_oracle.reports.router.transfer_markdown`.
+(:func:`write_analysis`). They are the ``report`` of the registry entries
+(:data:`qmsr_oracle.analyses.ANALYSES`: removal, shapley, complementarity;
+:data:`qmsr_oracle.router.studies.ROUTER_ANALYSES`: transfer, whose Table 3,
+:func:`table3_markdown`, ``report router`` shows too).
 
-A leaf of the package: formatting only, it imports no analysis.
+A leaf of the package: formatting only, it imports no analysis (the
+command line's ``--help`` lists the analyses through these writers).
 """
 
 from __future__ import annotations
@@ -16,9 +18,13 @@ import json
 import pathlib
 
 from qmsr_oracle._jsonutil import clean_json
-from qmsr_oracle.reports._render import fmt, write_text
+from qmsr_oracle.reports._render import fmt, pct, write_text
 
-__all__ = ["removal_markdown", "shapley_markdown", "complementarity_markdown", "write_analysis"]
+__all__ = ["removal_markdown", "shapley_markdown", "complementarity_markdown", "table3_markdown",
+           "transfer_markdown", "write_analysis"]
+
+PART_LABEL = {"rho": "ρ", "q": "q", "rho+q": "ρ+q"}
+SETTING_LABEL = {"cross_mask": "Cross-mask", "cross_query": "Cross-query"}
 
 
 def removal_markdown(data: dict, *, command: str, experts=None) -> str:
@@ -67,6 +73,47 @@ def complementarity_markdown(data: dict, *, command: str) -> str:
         rate = d["rescued"] / d["harmful_alone"] if d["harmful_alone"] else float("nan")
         lines.append(f"| {e} | {d['events']} | {d['harmful_alone']} | {d['rescued']} | {fmt(rate)} |")
     return "\n".join(lines) + "\n"
+
+
+def _ci(ci, fmt) -> str:
+    return "—" if ci is None or ci[0] is None else f"[{fmt(ci[0])}, {fmt(ci[1])}]"
+
+
+def _loss(x) -> str:
+    """A top-10 loss: a percentage with 2 decimals."""
+    return pct(x, 2)
+
+
+def table3_markdown(data: dict) -> list[str]:
+    """Table 3 lines from ``analyze transfer``'s JSON object (ΔRank 3 decimals, losses in %)."""
+    d3 = lambda x: fmt(x, 3)  # noqa: E731
+    lines = ["| Setting | Transferred part | ΔRank | 95% CI | Top-10 loss | 95% CI | events | image groups |",
+             "|---|---|---|---|---|---|---|---|"]
+    for setting in ("cross_mask", "cross_query"):
+        s = data[setting]
+        for part in ("rho", "q", "rho+q"):
+            p = s[part]
+            lines.append(f"| {SETTING_LABEL[setting]} | {PART_LABEL[part]} | {d3(p['delta_rank'])} | "
+                         f"{_ci(p['delta_rank_ci'], d3)} | {_loss(p['top10_loss'])} | {_ci(p['top10_loss_ci'], _loss)} | "
+                         f"{s['events']} | {s['groups']} |")
+    extra = []
+    for setting in ("cross_mask", "cross_query"):
+        s = data[setting]
+        if s.get("mean_rho_change") is not None:
+            extra.append(f"{SETTING_LABEL[setting]}: the donors' rho differs from the target's by "
+                         f"{fmt(s['mean_rho_change'])} on average, their q by a total variation of "
+                         f"{fmt(s['mean_q_change'])}")
+    if "n_samples" in data:
+        extra.append(f"{data['n_samples']} samples, {data['n_targets']} targets (IoU above the sample's median "
+                     "positive IoU)")
+    if "bootstrap" in data:
+        extra.append(f"{data['bootstrap']} image-grouped bootstrap replicates (seed {data['seed']})")
+    return lines + ([""] + ["; ".join(extra) + "."] if extra else [])
+
+
+def transfer_markdown(data: dict, *, command: str) -> str:
+    """The Markdown report of ``analyze transfer`` (Table 3 of its JSON object)."""
+    return "\n".join(["# Routing transfer (Table 3)", "", f"`{command}`", ""] + table3_markdown(data)) + "\n"
 
 
 def write_analysis(out_dir, name: str, data: dict, md: str) -> tuple[pathlib.Path, pathlib.Path]:

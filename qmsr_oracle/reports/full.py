@@ -24,13 +24,20 @@ from __future__ import annotations
 import base64
 import html
 import json
+import os
 import pathlib
 import time
 
 import numpy as np
 
 from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle.analyses import SubsetGame, complementarity, expert_removal, expert_shapley
+from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.reports._render import fmt, html_table, md_table, png_bytes, pyplot, write_bytes, write_text
+from qmsr_oracle.reports.tables import baselines_report, coverage_report
+from qmsr_oracle.spaces import parse_space
+from qmsr_oracle.targets import targets_of_run
+from solvers.intervals import score_of
 
 __all__ = ["full_report", "FIG7_SAMPLES"]
 
@@ -189,8 +196,6 @@ def _expert_use(run, experts, min_weight):
 
 def _fig7(stats, run, n):
     """Per candidate of a few samples (by IoU): cos under each expert alone minus cos under Raw."""
-    from solvers.intervals import score_of
-
     K = stats.K
     rows, offsets = stats.pairs_of(run.samples)
     pick = np.flatnonzero(np.isfinite(run.ndcg) & (np.diff(offsets) >= 3))[:n]  # the first scored samples
@@ -208,8 +213,6 @@ def _fig7(stats, run, n):
 
 def _earlier(path, what, *, cache, split, check):
     """The JSON of an earlier ``what`` result for this cache and split (``check(data)``: more conditions)."""
-    import os
-
     path = pathlib.Path(path)
     try:
         data = json.loads(path.read_text())
@@ -275,13 +278,6 @@ def _seed_game(game, removal):
 
 def _collect(stats, cache, out_dir, *, split, n_jobs, progress, shapley_budget, shapley_permutations, solvers,
              min_weight, log, removal_from=None, coverage_from=None):
-    # start-up cost: h5py (statistics, targets) only when the report is made
-    from qmsr_oracle.analyses import SubsetGame, complementarity, expert_removal, expert_shapley
-    from qmsr_oracle.oracle import solve_space
-    from qmsr_oracle.reports.tables import baselines_report, coverage_report
-    from qmsr_oracle.spaces import parse_space
-    from qmsr_oracle.targets import targets_of_run
-
     timings = {}
     t0 = time.perf_counter()
     # earlier results first: a wrong file stops the report before any work

@@ -22,8 +22,9 @@ that is not category-disjoint) is listed under ``missing`` with the reason,
 in the JSON and in the Markdown; nothing is filled in for it. Every number
 of the Markdown is formatted from the JSON object written beside it.
 
-Table 3 is also the report of ``analyze transfer`` (:func:`transfer_markdown`).
-The routers each option takes come from the variants' registry
+Table 3 is also the report of ``analyze transfer``
+(:func:`qmsr_oracle.reports.analyses.table3_markdown`). The routers each
+option takes come from the variants' registry
 (:data:`qmsr_oracle.router.variants.VARIANTS`, ``report_option``).
 """
 
@@ -34,57 +35,25 @@ import pathlib
 
 import numpy as np
 
+from qmsr_oracle import metrics
 from qmsr_oracle._jsonutil import clean_json
+from qmsr_oracle._stats import STATS_FORMAT, file_format, load_stats
 from qmsr_oracle.reports._render import METRIC_HEAD, METRIC_KEYS, fmt, pct, pyplot, write_report
+from qmsr_oracle.reports.analyses import table3_markdown
+from qmsr_oracle.router.data import load_split
+from qmsr_oracle.router.evaluate import category_parts, evaluate_router
+from qmsr_oracle.router.io import load_router
+from qmsr_oracle.router.train import routed_scores
+from qmsr_oracle.router.transfer import transfer_of_router
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, variant_of_option
 
-__all__ = ["router_report", "router_report_data", "router_markdown", "table3_markdown", "transfer_markdown",
-           "RHO_BINS"]
+__all__ = ["router_report", "router_report_data", "router_markdown", "RHO_BINS"]
 
 RHO_BINS = 20
-PART_LABEL = {"rho": "ρ", "q": "q", "rho+q": "ρ+q"}
-SETTING_LABEL = {"cross_mask": "Cross-mask", "cross_query": "Cross-query"}
-
 
 def _pct(x) -> str:
-    """A share in this report: 2 decimals (Table 3's top-10 losses, the expert use)."""
+    """A share in this report: 2 decimals (as Table 3's top-10 losses)."""
     return pct(x, 2)
-
-
-def _ci(ci, fmt) -> str:
-    return "—" if ci is None or ci[0] is None else f"[{fmt(ci[0])}, {fmt(ci[1])}]"
-
-
-def table3_markdown(data: dict) -> list[str]:
-    """Table 3 lines from ``analyze transfer``'s JSON object (ΔRank 3 decimals, losses in %)."""
-    d3 = lambda x: fmt(x, 3)  # noqa: E731
-    lines = ["| Setting | Transferred part | ΔRank | 95% CI | Top-10 loss | 95% CI | events | image groups |",
-             "|---|---|---|---|---|---|---|---|"]
-    for setting in ("cross_mask", "cross_query"):
-        s = data[setting]
-        for part in ("rho", "q", "rho+q"):
-            p = s[part]
-            lines.append(f"| {SETTING_LABEL[setting]} | {PART_LABEL[part]} | {d3(p['delta_rank'])} | "
-                         f"{_ci(p['delta_rank_ci'], d3)} | {_pct(p['top10_loss'])} | {_ci(p['top10_loss_ci'], _pct)} | "
-                         f"{s['events']} | {s['groups']} |")
-    extra = []
-    for setting in ("cross_mask", "cross_query"):
-        s = data[setting]
-        if s.get("mean_rho_change") is not None:
-            extra.append(f"{SETTING_LABEL[setting]}: the donors' rho differs from the target's by "
-                         f"{fmt(s['mean_rho_change'])} on average, their q by a total variation of "
-                         f"{fmt(s['mean_q_change'])}")
-    if "n_samples" in data:
-        extra.append(f"{data['n_samples']} samples, {data['n_targets']} targets (IoU above the sample's median "
-                     "positive IoU)")
-    if "bootstrap" in data:
-        extra.append(f"{data['bootstrap']} image-grouped bootstrap replicates (seed {data['seed']})")
-    return lines + ([""] + ["; ".join(extra) + "."] if extra else [])
-
-
-def transfer_markdown(data: dict, *, command: str) -> str:
-    """The Markdown report of ``analyze transfer`` (Table 3 of its JSON object)."""
-    return "\n".join(["# Routing transfer (Table 3)", "", f"`{command}`", ""] + table3_markdown(data)) + "\n"
 
 
 def _metric_row(label, m) -> str:
@@ -112,15 +81,6 @@ def router_report_data(cache, router, *, shared=None, analysis=None, split="test
         ``shared``) and the analysis router of Table 3 (``variant`` ``analysis``);
         ``shared`` and ``analysis`` may be None (stated under ``missing``).
     """
-    # start-up cost: torch (the router) and h5py (the statistics) only when a report is made
-    from qmsr_oracle import metrics
-    from qmsr_oracle._stats import STATS_FORMAT, file_format, load_stats
-    from qmsr_oracle.router.data import load_split
-    from qmsr_oracle.router.evaluate import _category_parts, evaluate_router
-    from qmsr_oracle.router.io import load_router
-    from qmsr_oracle.router.train import routed_scores
-    from qmsr_oracle.router.transfer import transfer_of_router
-
     if split not in ("test", "val", "train", "all"):
         raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
     loaded = {}
@@ -146,7 +106,7 @@ def router_report_data(cache, router, *, shared=None, analysis=None, split="test
         missing.append(f"Table 2: it reports the test split (seen and unseen labels); this report is on `{split}`")
     else:
         try:
-            _category_parts(stats, router, samples, split)
+            category_parts(stats, router, samples, split)
             by_category = True
         except ValueError as exc:
             missing.append(f"Table 2: {exc}")

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from qmsr_oracle import open_cache
+from qmsr_oracle.synth.labels import HELD_OUT
 from solvers.intervals import score_of
 
 __all__ = ["SplitData", "load_split", "check_targets", "fingerprint", "TARGET_SCORE_TOL", "sample_labels",
@@ -222,7 +223,6 @@ def sample_labels(stats, samples) -> np.ndarray:
 
 def held_out_samples(stats, samples) -> np.ndarray:
     """Bool per sample: its query label is one of the eight held-out labels (:data:`qmsr_oracle.synth.HELD_OUT`)."""
-    from qmsr_oracle.synth.labels import HELD_OUT
 
     return np.isin(sample_labels(stats, samples), np.array(HELD_OUT))
 

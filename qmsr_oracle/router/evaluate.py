@@ -34,9 +34,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qmsr_oracle import metrics
+from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format, load_stats
+from qmsr_oracle.oracle import solve_space
+from qmsr_oracle.router.data import held_out_samples, load_split, sample_labels
+from qmsr_oracle.router.io import load_router
+from qmsr_oracle.router.train import routed_scores
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
+from qmsr_oracle.spaces import parse_space
+from qmsr_oracle.synth.labels import HELD_OUT
 
-__all__ = ["RouterEvaluation", "evaluate_router", "oracle_gain_share"]
+__all__ = ["RouterEvaluation", "evaluate_router", "oracle_gain_share", "category_parts", "router_split"]
 
 METRIC_KEYS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
 
@@ -108,11 +116,8 @@ class RouterEvaluation:
         return out
 
 
-def _category_parts(stats, router, samples, split):
+def category_parts(stats, router, samples, split):
     """(seen, unseen) bool masks over the test ``samples``; ValueError unless the cache is category-disjoint."""
-    from qmsr_oracle.router.data import held_out_samples, sample_labels
-    from qmsr_oracle.synth.labels import HELD_OUT
-
     where = stats.cache_path or "the cache"
     if split != "test":
         raise ValueError(f"`--by-category-split` reports the test split (seen and unseen labels); found `--split {split}`")
@@ -144,11 +149,7 @@ def _part_metrics(per_sample: dict, part: np.ndarray) -> tuple[dict, int]:
 
 
 def _by_category(stats, router, samples, split, per_sample_rows):
-    from qmsr_oracle.oracle import solve_space
-    from qmsr_oracle.router.data import held_out_samples
-    from qmsr_oracle.spaces import parse_space
-
-    seen, unseen = _category_parts(stats, router, samples, split)
+    seen, unseen = category_parts(stats, router, samples, split)
     val = stats.select("val")
     val = val[~held_out_samples(stats, val)]
     if val.size == 0:
@@ -178,9 +179,6 @@ def router_split(router, cache, split, *, cache_path=None, progress=False):
     are read from the feature cache (``cache_path``, or ``cache`` itself when it is one). Refuses,
     in one line, a cache lacking the router's experts, an empty split, or another D.
     """
-    from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format, load_stats
-    from qmsr_oracle.router.data import load_split
-
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
     if cache_path is None and not isinstance(cache, Stats) and file_format(cache) != STATS_FORMAT:
         cache_path = pathlib.Path(cache)
@@ -213,12 +211,6 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
         Also report seen-test and unseen-test (Table 2; ``split`` must be
         ``test`` and the cache category-disjoint, else ``ValueError``).
     """
-    from qmsr_oracle import metrics
-    from qmsr_oracle.oracle import solve_space
-    from qmsr_oracle.router.io import load_router
-    from qmsr_oracle.router.train import routed_scores
-    from qmsr_oracle.spaces import parse_space
-
     if split not in ("test", "val", "train", "all"):
         raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
     if not hasattr(router, "meta"):
@@ -226,7 +218,7 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     stats, samples, cols, data = router_split(router, cache, split, cache_path=cache_path, progress=progress)
     experts = tuple(router.meta["experts"])
     if by_category:
-        _category_parts(stats, router, samples, split)          # refuse early, before any solve
+        category_parts(stats, router, samples, split)          # refuse early, before any solve
     tau = float(router.meta["tau_rho"])
     scores, iou, q, rho = routed_scores(router, data, tau)
     expert = q.argmax(axis=1) if q.size else np.zeros(0, dtype=np.int64)

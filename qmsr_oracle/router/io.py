@@ -11,6 +11,10 @@ from __future__ import annotations
 import json
 import pathlib
 
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from qmsr_oracle._atomic import atomic_output
 from qmsr_oracle._jsonutil import clean_json
 from qmsr_oracle.router.model import Router, RouterConfig
 from qmsr_oracle.router.variants import DEFAULT_VARIANT
@@ -23,16 +27,12 @@ ROUTER_FORMAT = "qmsr-router"
 
 
 def _atomic_write(path: pathlib.Path, write):
-    from qmsr_oracle._atomic import atomic_output
-
     with atomic_output(path) as tmp:
         write(str(tmp))
 
 
 def save_router(router: Router, meta: dict, out) -> pathlib.Path:
     """Write ``out/router.safetensors`` and ``out/config.json`` (each replaced atomically)."""
-    from safetensors.torch import save_file
-
     out = pathlib.Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"`--out` {out} exists and is not a folder")
@@ -51,9 +51,6 @@ def load_router(path) -> Router:
     attribute ``meta`` (``meta["tau_rho"]``, ``meta["experts"]``, ...).
     Anything malformed raises ``ValueError`` naming the file.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     path = pathlib.Path(path)
     cfg_path, w_path = path / CONFIG_NAME, path / WEIGHTS_NAME
     for p in (cfg_path, w_path):

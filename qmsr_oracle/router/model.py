@@ -57,6 +57,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from qmsr_oracle.router.scoring import ste_onehot
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS, get_variant
 
 __all__ = ["Router", "RouterConfig", "RouterOutput"]
@@ -234,8 +235,6 @@ class Router(nn.Module):
         (Eq. 12, forward one-hot, backward through p); ``soft`` ones (``analysis``):
         p itself (no Top-1).
         """
-        from qmsr_oracle.router.scoring import ste_onehot
-
         return out.p if self.config.behaviour.soft else ste_onehot(out.p)
 
     @torch.no_grad()

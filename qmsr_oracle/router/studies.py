@@ -16,7 +16,7 @@ import time
 
 from qmsr_oracle._jsonutil import clean_json
 from qmsr_oracle.analyses.registry import Analysis, OptionKit, Session
-from qmsr_oracle.reports.router import transfer_markdown
+from qmsr_oracle.reports.analyses import transfer_markdown
 from qmsr_oracle.router.transfer import TRANSFER_VARIANTS, transfer_of_router
 
 __all__ = ["ROUTER_ANALYSES"]

@@ -29,13 +29,17 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from qmsr_oracle import metrics
 from qmsr_oracle._progress import progress_bar
+from qmsr_oracle._stats import STATS_FORMAT, Stats, file_format, load_stats
 from qmsr_oracle.router import losses as L
 from qmsr_oracle.router.data import batch, check_no_held_out, check_targets, fingerprint, held_out_samples, load_split
 from qmsr_oracle.router.model import Router, RouterConfig
 from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE
 from qmsr_oracle.router.scoring import fused_scores
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, get_variant
+from qmsr_oracle.targets import Targets, read_targets
+from solvers.intervals import score_of
 
 __all__ = ["TrainConfig", "LossWeights", "TrainResult", "train_router", "DEFAULT_EPOCHS", "DEFAULT_PATIENCE",
            "TAU_GRID", "route_split", "route_pairs", "action_scores"]
@@ -227,8 +231,6 @@ def route_split(router, data, *, batch_size=64, device="cpu"):
 
 def hard_scores(data, expert, rho, tau_rho):
     """Float64 scores of the hard actions (Eq. 7-8), rho below ``tau_rho`` set to 0 (Raw)."""
-    from solvers.intervals import score_of
-
     st = data.stats
     rows, _ = st.pairs_of(data.samples)
     rho = np.where(rho < tau_rho, 0.0, rho)
@@ -245,8 +247,6 @@ def action_scores(data, q, rho, tau_rho):
     ``q`` [n_pairs, K] mixes the router's experts (``data.cols[1:]``); for a
     one-hot ``q`` this is :func:`hard_scores` (the same numbers bit for bit).
     """
-    from solvers.intervals import score_of
-
     st = data.stats
     rows, _ = st.pairs_of(data.samples)
     rho = np.where(rho < tau_rho, 0.0, rho)
@@ -273,8 +273,6 @@ def routed_scores(router, data, tau_rho, *, device="cpu"):
 
 
 def _val_ndcg(data, q, rho, tau_rho):
-    from qmsr_oracle import metrics
-
     s, iou = action_scores(data, q, rho, tau_rho)
     return metrics.evaluate(s, iou, data.pair_offsets).metrics["ndcg@10"]
 
@@ -329,14 +327,9 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
     -------
     TrainResult
     """
-    from qmsr_oracle import load_stats, read_targets
-    from qmsr_oracle._stats import Stats
-    from qmsr_oracle.targets import Targets
-
     cfg = config or TrainConfig()
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
     if cache_path is None and not isinstance(cache, Stats):
-        from qmsr_oracle._stats import STATS_FORMAT, file_format
         if file_format(cache) != STATS_FORMAT:
             cache_path = pathlib.Path(cache)
     tg = targets if isinstance(targets, Targets) else read_targets(targets)

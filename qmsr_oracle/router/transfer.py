@@ -465,6 +465,7 @@ def transfer_of_router(cache, router, *, split="test", n_boot=1000, seed=0, cach
     :data:`TRANSFER_VARIANTS` (``analysis``: soft, one decision per candidate)
     are accepted (``ValueError`` otherwise).
     """
+    # start-up cost: torch, only when the study runs (``analyze --help`` lists it through this module)
     from qmsr_oracle.router.evaluate import router_split
     from qmsr_oracle.router.io import load_router
     from qmsr_oracle.router.train import route_pairs
