@@ -34,7 +34,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RouterEvaluation", "evaluate_router", "oracle_gain_share"]
+from qmsr_oracle import metrics
+from qmsr_oracle.stats import STATS_FORMAT, Stats, file_format, load_stats
+from qmsr_oracle.oracle import solve_space
+from qmsr_oracle.router.data import held_out_samples, load_split, sample_labels
+from qmsr_oracle.router.io import load_router
+from qmsr_oracle.router.train import routed_scores
+from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
+from qmsr_oracle.spaces import parse_space
+from qmsr_oracle.synth.labels import HELD_OUT
+
+__all__ = ["RouterEvaluation", "evaluate_router", "oracle_gain_share", "category_parts", "router_split"]
 
 METRIC_KEYS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
 
@@ -76,7 +86,7 @@ class RouterEvaluation:
     expert_use: dict
     raw_share: float
     tau_rho: float
-    variant: str = "mask"
+    variant: str = DEFAULT_VARIANT
     by_category: dict | None = None
 
     @classmethod
@@ -88,7 +98,7 @@ class RouterEvaluation:
         return cls(split=obj["split"], n_samples=obj["n_samples"], n_scored=obj["n_scored"],
                    rows={k: obj[k] for k in ("router", "raw", "best_fixed", "uniform", "oracle")},
                    oracle_gain_share=obj["oracle_gain_share"], expert_use=obj["expert_use"],
-                   raw_share=obj["raw_share"], tau_rho=obj["tau_rho"], variant=obj.get("variant", "mask"),
+                   raw_share=obj["raw_share"], tau_rho=obj["tau_rho"], variant=obj.get("variant", DEFAULT_VARIANT),
                    by_category=parts)
 
     def as_json(self) -> dict:
@@ -106,11 +116,8 @@ class RouterEvaluation:
         return out
 
 
-def _category_parts(stats, router, samples, split):
+def category_parts(stats, router, samples, split):
     """(seen, unseen) bool masks over the test ``samples``; ValueError unless the cache is category-disjoint."""
-    from qmsr_oracle.router.data import held_out_samples, sample_labels
-    from qmsr_oracle.synth.labels import HELD_OUT
-
     where = stats.cache_path or "the cache"
     if split != "test":
         raise ValueError(f"`--by-category-split` reports the test split (seen and unseen labels); found `--split {split}`")
@@ -142,11 +149,7 @@ def _part_metrics(per_sample: dict, part: np.ndarray) -> tuple[dict, int]:
 
 
 def _by_category(stats, router, samples, split, per_sample_rows):
-    from qmsr_oracle.oracle import solve_space
-    from qmsr_oracle.router.data import held_out_samples
-    from qmsr_oracle.spaces import parse_space
-
-    seen, unseen = _category_parts(stats, router, samples, split)
+    seen, unseen = category_parts(stats, router, samples, split)
     val = stats.select("val")
     val = val[~held_out_samples(stats, val)]
     if val.size == 0:
@@ -176,9 +179,6 @@ def router_split(router, cache, split, *, cache_path=None, progress=False):
     are read from the feature cache (``cache_path``, or ``cache`` itself when it is one). Refuses,
     in one line, a cache lacking the router's experts, an empty split, or another D.
     """
-    from qmsr_oracle.stats import STATS_FORMAT, Stats, file_format, load_stats
-    from qmsr_oracle.router.data import load_split
-
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
     if cache_path is None and not isinstance(cache, Stats) and file_format(cache) != STATS_FORMAT:
         cache_path = pathlib.Path(cache)
@@ -211,12 +211,6 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
         Also report seen-test and unseen-test (Table 2; ``split`` must be
         ``test`` and the cache category-disjoint, else ``ValueError``).
     """
-    from qmsr_oracle import metrics
-    from qmsr_oracle.oracle import solve_space
-    from qmsr_oracle.router.io import load_router
-    from qmsr_oracle.router.train import routed_scores
-    from qmsr_oracle.spaces import parse_space
-
     if split not in ("test", "val", "train", "all"):
         raise ValueError(f"`--split` must be one of test, train, val, all; found `{split}`")
     if not hasattr(router, "meta"):
@@ -224,7 +218,7 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     stats, samples, cols, data = router_split(router, cache, split, cache_path=cache_path, progress=progress)
     experts = tuple(router.meta["experts"])
     if by_category:
-        _category_parts(stats, router, samples, split)          # refuse early, before any solve
+        category_parts(stats, router, samples, split)          # refuse early, before any solve
     tau = float(router.meta["tau_rho"])
     scores, iou, q, rho = routed_scores(router, data, tau)
     expert = q.argmax(axis=1) if q.size else np.zeros(0, dtype=np.int64)
@@ -253,6 +247,14 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
                             variant=router.config.variant, by_category=parts)
 
 
+def _variant_note(name: str) -> str:
+    """After the expert use: which variant, unless the default, and what its "use" means for a soft one."""
+    if name == DEFAULT_VARIANT:
+        return ""
+    soft = name in VARIANTS and VARIANTS[name].soft
+    return f" (variant {name}" + (": argmax of its soft preference)" if soft else ")")
+
+
 def format_table(ev: RouterEvaluation) -> str:
     """Table 1 as text (N@5, N@10, Top1, R@1, R@3), the gain share and the expert use."""
     head = f"{'Method':<28}" + "".join(f"{h:>8}" for h in ("N@5", "N@10", "Top1", "R@1", "R@3"))
@@ -266,8 +268,7 @@ def format_table(ev: RouterEvaluation) -> str:
     total = sum(ev.expert_use.values())
     use = ", ".join(f"{e} {c} ({c / total:.1%})" if total else f"{e} 0" for e, c in ev.expert_use.items())
     lines.append(f"kept at Raw (rho < tau_rho = {ev.tau_rho:g}): {ev.raw_share:.1%}; expert use of the others: {use}"
-                 + ("" if ev.variant == "mask" else f" (variant {ev.variant}"
-                    + (": argmax of its soft preference)" if ev.variant == "analysis" else ")")))
+                 + _variant_note(ev.variant))
     if ev.by_category is not None:
         lines.append("")
         lines.append(f"Table 2, unseen categories (best fixed chosen on the seen val split: "

@@ -11,8 +11,13 @@ from __future__ import annotations
 import json
 import pathlib
 
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from qmsr_oracle._util.atomic import atomic_output
 from qmsr_oracle._util.jsonutil import clean_json
 from qmsr_oracle.router.model import Router, RouterConfig
+from qmsr_oracle.router.variants import DEFAULT_VARIANT
 
 __all__ = ["save_router", "load_router", "WEIGHTS_NAME", "CONFIG_NAME", "ROUTER_FORMAT"]
 
@@ -22,16 +27,12 @@ ROUTER_FORMAT = "qmsr-router"
 
 
 def _atomic_write(path: pathlib.Path, write):
-    from qmsr_oracle._util.atomic import atomic_output
-
     with atomic_output(path) as tmp:
         write(str(tmp))
 
 
 def save_router(router: Router, meta: dict, out) -> pathlib.Path:
     """Write ``out/router.safetensors`` and ``out/config.json`` (each replaced atomically)."""
-    from safetensors.torch import save_file
-
     out = pathlib.Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"`--out` {out} exists and is not a folder")
@@ -50,9 +51,6 @@ def load_router(path) -> Router:
     attribute ``meta`` (``meta["tau_rho"]``, ``meta["experts"]``, ...).
     Anything malformed raises ``ValueError`` naming the file.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     path = pathlib.Path(path)
     cfg_path, w_path = path / CONFIG_NAME, path / WEIGHTS_NAME
     for p in (cfg_path, w_path):
@@ -67,7 +65,7 @@ def load_router(path) -> Router:
     try:
         arch = meta["architecture"]
         cfg = RouterConfig(dim=arch["dim"], experts=tuple(arch["experts"]), hidden=arch["hidden"],
-                           perspectives=arch["perspectives"], variant=arch.get("variant", "mask"))
+                           perspectives=arch["perspectives"], variant=arch.get("variant", DEFAULT_VARIANT))
         float(meta["tau_rho"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"`{cfg_path}`: invalid `architecture` or `tau_rho` ({type(exc).__name__}: {exc})") from None
