@@ -49,7 +49,7 @@ def _reduce(path, split, execution):
 
 def _solve(stats_path, split, execution):
     from qmsr_oracle.stats import resolve_source
-    from qmsr_oracle.oracle._chunked import solve_chunked
+    from qmsr_oracle.oracle import solve_chunked
     from qmsr_oracle.spaces import parse_space
 
     t0 = time.perf_counter()

@@ -5,7 +5,7 @@ candidate pairs, K + 1 = 10) this times, in one process and on the same
 arrays, the three parts of the interval stage of ``solve --space
 single,unrestricted``:
 
-* the validation of ``G`` and ``a`` (``solvers.intervals._api.validate_gram_batch``,
+* the validation of ``G`` and ``a`` (``solvers.intervals.validate_gram_batch``,
   done once for both spaces),
 * ``segment_intervals`` (``single``) and ``hull_intervals`` (``unrestricted``)
   on validated rows,
@@ -50,7 +50,6 @@ import json, time
 t0 = time.perf_counter()
 import numpy as np
 import solvers.intervals as iv
-import solvers.intervals._api as api
 t1 = time.perf_counter()
 import numba
 t2 = time.perf_counter()
@@ -58,7 +57,7 @@ rng = np.random.default_rng(0)
 X = rng.standard_normal((64, 12, 10)); X /= np.linalg.norm(X, axis=1, keepdims=True)
 G = np.einsum("ndi,ndj->nij", X, X); G = 0.5 * (G + G.transpose(0, 2, 1)); a = X[:, 0, :].copy()
 m = np.ones(10, bool)
-t3 = time.perf_counter(); api.validate_gram_batch(G, a, "a", compiled=True)
+t3 = time.perf_counter(); iv.validate_gram_batch(G, a, "a", compiled=True)
 t4 = time.perf_counter(); iv.segment_intervals(G, a, allowed=m, _checked=True, compiled=True)
 t5 = time.perf_counter(); iv.hull_intervals(G, a, allowed=m, _checked=True, compiled=True)
 t6 = time.perf_counter()
@@ -133,16 +132,16 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from qmsr_oracle.stats import load_stats
-    from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL
-    from qmsr_oracle.oracle._api import _gather
+    from qmsr_oracle.oracle import DEGENERATE_TOL
     from qmsr_oracle.spaces import parse_space
     import solvers.intervals as iv
     from solvers._jit import COMPILED_MIN_SIZE
-    from solvers.intervals._api import validate_gram_batch
+    from solvers.intervals import validate_gram_batch
 
     load_before = load_average()
     stats = load_stats(args.stats, split=args.split)
-    G, a = _gather(stats, stats.select(args.split))[:2]
+    rows, _ = stats.pairs_of(stats.select(args.split))  # the pairs the oracle gathers for the split
+    G, a = stats.gram[stats.pair_candidate[rows]], stats.a[rows]
     N = int(a.shape[0])
 
     # warm-up: compile or load the kernels, touch the arrays

@@ -59,7 +59,8 @@ print(t1 - t0, t2 - t1)
 
 def capture(stats_path, split):
     """The oracle's search batches of both spaces: [(space, lo, hi, gain, offsets), ...]."""
-    import qmsr_oracle.oracle._exact as oracle
+    import qmsr_oracle.oracle._exact as oracle  # the search's inputs are captured where the exact solver calls it
+    from qmsr_oracle.oracle import solve_space
     from qmsr_oracle.stats import load_stats
     from qmsr_oracle.spaces import parse_space
 
@@ -74,7 +75,7 @@ def capture(stats_path, split):
     oracle.solve_top_k_batch = record
     try:
         for space_name in SPACES:
-            oracle.solve_space(stats, parse_space(space_name, stats.experts), solver="exact", split=split)
+            solve_space(stats, parse_space(space_name, stats.experts), solver="exact", split=split)
     finally:
         oracle.solve_top_k_batch = real
     return calls

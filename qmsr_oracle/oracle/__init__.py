@@ -51,7 +51,8 @@ tolerances, :func:`finish_run`), :mod:`._fixed`, :mod:`._degenerate`,
 from qmsr_oracle.oracle._api import distillation_targets, solve_space, solve_spaces
 from qmsr_oracle.oracle._chunked import solve_chunked, solve_streamed
 from qmsr_oracle.oracle._arrays import SOLVERS
+from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL
 from qmsr_oracle.oracle._result import CERTIFY_TOL, SEPARATION_TOL, OracleRun, finish_run
 
 __all__ = ["OracleRun", "solve_space", "solve_spaces", "distillation_targets", "solve_chunked", "solve_streamed",
-           "SOLVERS", "CERTIFY_TOL", "SEPARATION_TOL", "finish_run"]
+           "SOLVERS", "CERTIFY_TOL", "SEPARATION_TOL", "DEGENERATE_TOL", "finish_run"]
