@@ -742,3 +742,57 @@ def test_docs_example_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     for block in blocks:
         exec(compile(block, "docs/cache-format.md", "exec"), {})
+
+
+# -- the per-process index of validated files (a worker opens its cache once per chunk task)
+
+def _settled_clock(monkeypatch, path):
+    """Make ``path`` look settled (changed long before now) to the reader's clock."""
+    import qmsr_oracle.cache.reader as reader
+
+    ctime = path.stat().st_ctime_ns
+    monkeypatch.setattr(reader.time, "time_ns", lambda: ctime + 10 * reader._SETTLED_NS)
+
+
+def test_a_settled_file_is_validated_once_per_process(spec, monkeypatch):
+    import qmsr_oracle.cache.reader as reader
+
+    path = write_spec(*spec)
+    monkeypatch.setattr(reader, "_VALIDATED", {})
+    loads = []
+    real = reader.CacheReader._load
+    monkeypatch.setattr(reader.CacheReader, "_load", lambda self: loads.append(1) or real(self))
+    with open_cache(path) as c:  # just written: not settled, so validated and not remembered
+        first = (c.iou.copy(), c.split.copy(), c.candidate_offsets.copy())
+    with open_cache(path):
+        pass
+    assert len(loads) == 2 and reader._VALIDATED == {}
+    _settled_clock(monkeypatch, path)
+    for _ in range(3):
+        with open_cache(path) as c:
+            assert np.array_equal(c.iou, first[0]) and np.array_equal(c.split, first[1])
+            assert np.array_equal(c.candidate_offsets, first[2])
+            raw, experts = c.read_candidates(0, 2)  # the feature handles are this file's
+            assert raw.shape[0] == 2 and experts.shape[:2] == (2, c.K)
+            assert not c.iou.flags.writeable
+    assert len(loads) == 3  # validated once more, then remembered
+
+
+def test_a_file_rewritten_in_place_is_validated_again(spec, monkeypatch, tmp_path):
+    import time
+
+    import qmsr_oracle.cache.reader as reader
+
+    path = write_spec(*spec)
+    monkeypatch.setattr(reader, "_VALIDATED", {})
+    _settled_clock(monkeypatch, path)
+    with open_cache(path):
+        pass
+    assert len(reader._VALIDATED) == 1
+    time.sleep(0.05)  # past the file system's timestamp granularity: the rewrite's change time is later
+    with h5py.File(path, "r+") as f:  # same size: the IoU of the first pair out of range
+        iou = f["samples/iou"][()]
+        iou[0] = 2.0
+        f["samples/iou"][...] = iou
+    with pytest.raises(CacheError, match="samples/iou"):
+        open_cache(path)

@@ -10,7 +10,9 @@ one-line message naming the file, the dataset (or attribute) and the row.
 from __future__ import annotations
 
 import contextlib
+import os
 import pathlib
+import time
 
 import h5py
 import numpy as np
@@ -227,6 +229,40 @@ def _gather_rows(ds, rows):
     return out
 
 
+#: What :meth:`CacheReader._load` reads and validates (besides the feature datasets' handles); all read-only.
+_INDEX_FIELDS = ("experts", "K", "n_candidates", "D", "n_queries", "feature_dtype", "n_images", "n_samples",
+                 "n_pairs", "candidate_offsets", "sample_image", "sample_query", "iou_offsets", "iou",
+                 "query_labels", "image_ids", "has_split", "split", "source")
+
+#: The validated index of the files this process opened last (a worker opens its cache once per chunk task),
+#: keyed by the file's identity: path, device, inode, size, modification and change times. A file replaced
+#: or rewritten since (``cp -p`` makes a new inode; any write sets the change time, which no user can set,
+#: to the current time) is read and validated again. Only a file whose change time lies at least
+#: :data:`_SETTLED_NS` before its validation is remembered: a later write then carries a later change time
+#: whatever the file system's timestamp granularity.
+_VALIDATED: dict = {}
+_VALIDATED_MAX = 4
+_SETTLED_NS = 2_000_000_000
+
+
+def _file_key(path: pathlib.Path):
+    """The file's identity, or None when it changed too recently to be told apart from a later change."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    if time.time_ns() - st.st_ctime_ns < _SETTLED_NS:
+        return None
+    return (str(path.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+def _remember(key, fields: dict) -> None:
+    _VALIDATED.pop(key, None)
+    _VALIDATED[key] = fields
+    while len(_VALIDATED) > _VALIDATED_MAX:
+        _VALIDATED.pop(next(iter(_VALIDATED)))
+
+
 class CacheReader:
     """A v1 feature cache opened read-only, structure validated (see `open_cache`).
 
@@ -267,7 +303,16 @@ class CacheReader:
         self._file = None
         self._file = _open_h5(self.path)
         try:
-            self._load()
+            key = _file_key(self.path)
+            known = _VALIDATED.get(key) if key is not None else None
+            if known is None:
+                self._load()
+                if key is not None:
+                    _remember(key, {name: getattr(self, name) for name in _INDEX_FIELDS})
+            else:  # this very file was opened and validated in this process: its index as read then
+                self.__dict__.update(known)
+                f = self._file
+                self._raw, self._experts, self._text = f["candidates/raw"], f["candidates/experts"], f["queries/text"]
         except BaseException:
             self.close()
             raise
