@@ -40,7 +40,7 @@ from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run, write_targets
 
 
-def _baseline(cache_path, samples, *, steps=None):
+def baseline_runs(cache_path, samples, *, steps=None):
     """Plain per-sample baseline on ``samples`` (the surrogate's defaults unless ``steps``): (ndcg, seconds) arrays."""
     nd, secs = [], []
     with open_cache(cache_path) as c:
@@ -122,8 +122,8 @@ def main(argv=None):
     # baseline on a seeded subsample of scored samples, same run
     scored = scored_rows(stats, args.split)
     sub = np.sort(rng.choice(scored, size=min(args.baseline_samples, scored.size), replace=False))
-    _baseline(cache, sub[:2], steps=5)  # warm-up of torch
-    base_nd, base_s = _baseline(cache, sub)
+    baseline_runs(cache, sub[:2], steps=5)  # warm-up of torch
+    base_nd, base_s = baseline_runs(cache, sub)
     exact_sub = solve_space(stats, parse_space("unrestricted", stats.experts), samples=sub)
     if np.any(base_nd > exact_sub.bound + 1e-9):
         print("oracle_speed: answer check FAILED: the plain baseline exceeds the exact bound", file=sys.stderr)

@@ -46,7 +46,7 @@ def _cpu() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def _cli(*argv) -> tuple[float, float]:
+def run_cli(*argv) -> tuple[float, float]:
     """Wall seconds and CPU seconds (user + system, its workers included) of one ``qmsr-oracle`` process."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     c0, t0 = _cpu(), time.perf_counter()
@@ -58,7 +58,7 @@ def _cli(*argv) -> tuple[float, float]:
     return seconds, cpu
 
 
-def _same_h5(a, b) -> bool:
+def same_h5(a, b) -> bool:
     """Every dataset of two HDF5 files equal, bit for bit (NaN where NaN)."""
     def content(path):
         out = {}
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     load_before = load_average()
     with tempfile.TemporaryDirectory(dir=args.tmp) as tmp:
         tmp = pathlib.Path(tmp)
-        _cli("reduce", "--cache", args.cache, "--split", "test", "--out", tmp / "warm.stats.h5", *chunk)  # warm-up
+        run_cli("reduce", "--cache", args.cache, "--split", "test", "--out", tmp / "warm.stats.h5", *chunk)  # warm-up
         steps = [("reduce --split test", lambda j: ["reduce", "--cache", args.cache, "--split", "test",
                                                    "--out", tmp / f"s{j}.stats.h5", "--jobs", j, *chunk],
                   lambda j: tmp / f"s{j}.stats.h5")]
@@ -107,11 +107,11 @@ def main(argv=None) -> int:
             times, cpus = {1: [], 2: []}, {1: [], 2: []}
             for r in range(args.repeats):
                 for j in ((1, 2) if r % 2 == 0 else (2, 1)):
-                    wall, cpu = _cli(*cmd(j))
+                    wall, cpu = run_cli(*cmd(j))
                     times[j].append(wall)
                     cpus[j].append(cpu)
                     loads.append(load_average()[0])
-            same = _same_h5(out(1), out(2))
+            same = same_h5(out(1), out(2))
             if not same:
                 raise SystemExit(f"{name}: --jobs 2 gave other numbers than --jobs 1")
             rows.append({"step": name, "jobs1_s": min(times[1]), "jobs2_s": min(times[2]),

@@ -96,7 +96,7 @@ def fresh(code, env=None):
 def cli_check(before, stats, split):
     """Both codes' ``solve --space single,unrestricted`` (targets identical?) and their ``timings.search``."""
     from benchmarks.solve_identity import compare_files
-    from benchmarks.solve_speed import _solve
+    from benchmarks.solve_speed import solve_timed
 
     root = pathlib.Path(__file__).resolve().parent.parent
     out = {}
@@ -108,7 +108,7 @@ def cli_check(before, stats, split):
         subprocess.run(["tar", "-x", "-C", str(old_dir)], input=archive.stdout, check=True)
         for name, code in (("before", old_dir), ("after", root)):
             (tmp / name / "out").mkdir(parents=True, exist_ok=True)
-            wall, obj = _solve(code, ["--cache", stats, "--split", split, "--space", ",".join(SPACES),
+            wall, obj = solve_timed(code, ["--cache", stats, "--split", split, "--space", ",".join(SPACES),
                                       "--out", str(tmp / name / "out")])
             out[name] = {"wall_seconds": wall, "search_seconds": {r["space"]: r["timings"]["search"]
                                                                    for r in obj["runs"]}}

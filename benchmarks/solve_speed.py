@@ -34,7 +34,7 @@ from benchmarks.solve_identity import compare_files
 SPACES = ("single", "unrestricted")
 
 
-def _solve(code_dir, argv):
+def solve_timed(code_dir, argv):
     """Run ``qmsr_oracle.cli solve`` of the code in ``code_dir``: (wall seconds, JSON object)."""
     env = dict(os.environ, PYTHONPATH=str(code_dir))
     t0 = time.perf_counter()
@@ -77,20 +77,20 @@ def main(argv=None):
         stats = str(pathlib.Path(args.stats).resolve())
         common = ["--cache", stats, "--split", args.split]
         # warm-up (page cache of the statistics file, bytecode compilation of both trees)
-        _solve(old_dir, [*common, "--space", "raw"])
-        _solve(root, [*common, "--space", "raw"])
+        solve_timed(old_dir, [*common, "--space", "raw"])
+        solve_timed(root, [*common, "--space", "raw"])
         before, after = [], []
         for r in range(args.repeat):
             for which in (("old", "new") if r % 2 == 0 else ("new", "old")):
                 if which == "old":
                     walls, objs = [], []
                     for sp in SPACES:
-                        w, o = _solve(old_dir, [*common, "--space", sp, "--out", str(out_dir / f"before-{sp}.h5")])
+                        w, o = solve_timed(old_dir, [*common, "--space", sp, "--out", str(out_dir / f"before-{sp}.h5")])
                         walls.append(w)
                         objs.append(o)
                     before.append((sum(walls), walls, objs))
                 else:
-                    w, o = _solve(root, [*common, "--space", ",".join(SPACES),
+                    w, o = solve_timed(root, [*common, "--space", ",".join(SPACES),
                                          "--out", str(out_dir / "after-{space}.h5")])
                     after.append((w, [w], o["runs"] + [{"timings": o["timings"]}]))
         for sp in SPACES:

@@ -35,7 +35,7 @@ import numpy as np
 from benchmarks._checks import AnswerMismatch, check_surrogate_below_bound
 from benchmarks._common import (load_average, machine, peak_rss_gb, reset_peak_rss, surrogate_defaults,
                                 write_results)
-from benchmarks.oracle_speed import _baseline, scored_rows
+from benchmarks.oracle_speed import baseline_runs, scored_rows
 from qmsr_oracle.stats import load_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
@@ -119,8 +119,8 @@ def main(argv=None):
                                  "ndcg@10": su.summary.metrics["ndcg@10"], "exact": ex.mean_bound})
         scored = scored_rows(stats, args.split)
         bsub = np.sort(rng.choice(scored, size=min(args.baseline_samples, scored.size), replace=False))
-        _baseline(features, bsub[:2], steps=5)  # warm-up of torch
-        b_nd, b_s = _baseline(features, bsub)
+        baseline_runs(features, bsub[:2], steps=5)  # warm-up of torch
+        b_nd, b_s = baseline_runs(features, bsub)
         space = parse_space("unrestricted", stats.experts)
         t0 = time.perf_counter()
         su_b = solve_space(stats, space, solver="surrogate", samples=bsub, rng=args.seed)

@@ -45,7 +45,7 @@ import time
 import numpy as np
 
 from benchmarks._common import machine, peak_rss_gb
-from benchmarks.oracle_speed import _baseline
+from benchmarks.oracle_speed import baseline_runs
 from qmsr_oracle.stats import load_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
@@ -131,8 +131,8 @@ def main(argv=None):
 
     scored = [s for s in rows if stats.iou[stats.iou_offsets[s]:stats.iou_offsets[s + 1]].max() > 0]
     bsub = np.sort(rng.choice(scored, size=min(args.baseline_samples, len(scored)), replace=False))
-    _baseline(features, bsub[:2], steps=5)  # warm-up
-    b_nd, b_s = _baseline(features, bsub, steps=args.baseline_steps)
+    baseline_runs(features, bsub[:2], steps=5)  # warm-up
+    b_nd, b_s = baseline_runs(features, bsub, steps=args.baseline_steps)
     ex_b = solve_space(stats, parse_space("unrestricted", stats.experts), samples=bsub)
     excess_b = float(np.max(b_nd - ex_b.bound, initial=0.0))
     if excess_b > BOUND_SLACK:
@@ -190,7 +190,7 @@ def _header_lines(load_before):
 
 def _cli_runs(args, names):
     """Whole-process surrogate solves of the split per space and ``--jobs`` value; job counts checked equal."""
-    from benchmarks.parallel import _cli, _same_h5
+    from benchmarks.parallel import run_cli, same_h5
 
     jobs = [int(j) for j in args.cli_jobs.split(",") if j]
     out = []
@@ -202,12 +202,12 @@ def _cli_runs(args, names):
                 files[j] = tmp / f"{sp}-{j}.h5"
                 cmd = ["solve", "--cache", args.cache, "--space", sp, "--solver", "surrogate", "--split", args.split,
                        "--seed", str(args.seed), "--out", files[j], "--jobs", j]
-                wall, cpu = _cli(*cmd)
+                wall, cpu = run_cli(*cmd)
                 out.append({"space": sp, "jobs": j, "seconds": wall, "cpu_seconds": cpu,
                             "loadavg_after": os.getloadavg()[0],
                             "command": "qmsr-oracle " + " ".join(str(c) for c in cmd[:-4]) + f" --out OUT --jobs {j}"})
             for j in jobs[1:]:
-                if not _same_h5(files[jobs[0]], files[j]):
+                if not same_h5(files[jobs[0]], files[j]):
                     raise SystemExit(f"surrogate `{sp}`: --jobs {j} gave other numbers than --jobs {jobs[0]}")
             for r in out:
                 if r["space"] == sp:
