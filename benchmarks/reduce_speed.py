@@ -2,7 +2,7 @@
 
 ``reduce_cache`` computes every Gram entry and text dot in a compiled,
 re-associated pass (``solvers.fused_gram``) where that sum is provably exact, which gives the fixed order's bits
-(``solvers.exact_dots``, ``docs/exact-dots.md``). The baseline, timed in the
+(``solvers.exact_dots``, ``docs/theory/exact-dots.md``). The baseline, timed in the
 same run on the same cache through the same pipeline, is the former
 arithmetic: every Gram summed element-wise in the fixed order
 (``solvers.exact_dots.upper_gram``) and every dot with the *unit* text

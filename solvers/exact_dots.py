@@ -6,7 +6,7 @@ slow. This module computes the same numbers, bit for bit, with batched
 matrix products (BLAS ``gemm``), falling back to
 :mod:`solvers.rowsum` only where it cannot prove the two agree.
 
-The certificate (proof in ``docs/exact-dots.md``)
+The certificate (proof in ``docs/theory/exact-dots.md``)
 --------------------------------------------------
 Call a power of two :math:`g_x` a *granule* of a vector :math:`x` when every
 entry of :math:`x` is an integer multiple of :math:`g_x` (every float16 is

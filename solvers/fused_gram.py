@@ -24,7 +24,7 @@ The sums are compiled with re-association (so they vectorise): their order
 is not the fixed order of :mod:`solvers.rowsum`. That is exact wherever the
 certificate of :mod:`solvers.exact_dots` holds (every partial sum is an
 integer multiple of the product of the two rows' granules and representable
-in float64, so every order gives the exact value, ``docs/exact-dots.md``).
+in float64, so every order gives the exact value, ``docs/theory/exact-dots.md``).
 The caller keeps the same rule as the BLAS path: it accepts an entry only
 when both rows are certified and the entry is non-zero, and recomputes every
 other in the fixed order. The float16 -> float64 conversion is a table

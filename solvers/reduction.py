@@ -10,7 +10,7 @@ K experts) and a text row :math:`t_q`,
 
 every sum with the bits of the fixed-order sum of :mod:`solvers.rowsum`
 (exact products by BLAS where :mod:`solvers.exact_dots` certifies them,
-``docs/exact-dots.md``). :func:`slab_statistics` is the kernel of a slab of
+``docs/theory/exact-dots.md``). :func:`slab_statistics` is the kernel of a slab of
 images: the batched-BLAS reference (``compiled=False``) or the fused compiled
 pass of :mod:`solvers.fused_gram` with the same certificate deciding entry by
 entry (``compiled=True``); the same numbers, bit for bit. Nothing here knows
@@ -72,7 +72,7 @@ def candidate_gram(raw: np.ndarray, experts: np.ndarray) -> tuple[np.ndarray, Ca
     The Gram of the stored (float16/float32) vectors is summed in float64
     by batched BLAS where that sum is provably exact, in the fixed order of
     :mod:`solvers.rowsum` elsewhere (:func:`solvers.exact_dots.exact_gram`;
-    proof in ``docs/exact-dots.md``): the same bits either way, so a
+    proof in ``docs/theory/exact-dots.md``): the same bits either way, so a
     candidate's Gram depends on its own features only (bitwise-identical
     candidates get bitwise-identical Grams, wherever they sit in the
     cache). Then it is normalised, ``G_ij / (|v_i| |v_j|)`` with

@@ -1,7 +1,7 @@
 """Tests of the v1 feature cache reader and writers (the package qmsr_oracle/cache/).
 
 Reference layout: `spec_datasets` + `write_spec` below write a cache with plain
-h5py calls, exactly as docs/cache-format.md describes it, independently of our
+h5py calls, exactly as docs/formats/cache.md describes it, independently of our
 writer; broken caches are that layout with one thing changed.
 """
 
@@ -735,10 +735,10 @@ def test_writer_optional_datasets_all_or_nothing(tmp_path):
 
 
 def test_docs_example_runs(tmp_path, monkeypatch):
-    """The example of docs/cache-format.md runs as written."""
-    text = (pathlib.Path(__file__).parents[1] / "docs" / "cache-format.md").read_text()
+    """The example of docs/formats/cache.md runs as written."""
+    text = (pathlib.Path(__file__).parents[1] / "docs" / "formats" / "cache.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert blocks, "docs/cache-format.md has no python example"
+    assert blocks, "docs/formats/cache.md has no python example"
     monkeypatch.chdir(tmp_path)
     for block in blocks:
-        exec(compile(block, "docs/cache-format.md", "exec"), {})
+        exec(compile(block, "docs/formats/cache.md", "exec"), {})

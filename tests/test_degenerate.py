@@ -1,6 +1,6 @@
 """Degenerate and edge-case inputs, end to end (issue "Reliability", part 2).
 
-Every case of ``docs/edge-cases.md`` is written as a v1 cache with raw h5py,
+Every case of ``docs/theory/edge-cases.md`` is written as a v1 cache with raw h5py,
 reduced, solved for ``raw``, ``single`` and ``unrestricted``, written as a
 targets file and re-verified from the features. The certificate is compared
 with an independent brute force: the reachable scores of every candidate are
@@ -518,7 +518,7 @@ def test_sampled_actions_never_beat_the_certificate(built, case, space):
 
 
 # --------------------------------------------------------------------------
-# what each case must do (docs/edge-cases.md)
+# what each case must do (docs/theory/edge-cases.md)
 # --------------------------------------------------------------------------
 
 

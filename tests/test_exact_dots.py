@@ -1,6 +1,6 @@
 """Batched products that equal the fixed-order sums bit for bit (``solvers.exact_dots``, issue 12 section 2).
 
-The claim (``docs/exact-dots.md``): where a row's squared norm is at most
+The claim (``docs/theory/exact-dots.md``): where a row's squared norm is at most
 ``2**52`` times the square of a power of two dividing all its entries, every
 summation order of its dot products is exact, so a BLAS product returns the
 bits of :mod:`solvers.rowsum`'s fixed order. Everything else falls back to

@@ -1,6 +1,6 @@
 """Feature cache, version 1: a validating reader and two atomic writers.
 
-The format (``docs/cache-format.md``) stores, for every image, the features of
+The format (``docs/formats/cache.md``) stores, for every image, the features of
 its C candidate masks under the raw image (:math:`R_c`) and under each of the K
 enhancement experts (:math:`E_{c,e}`), the text feature :math:`T` of every
 query, and for every image--query sample the IoU :math:`Y_c` of each candidate

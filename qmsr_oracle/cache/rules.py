@@ -1,4 +1,4 @@
-"""The rules of the v1 cache format (``docs/cache-format.md``) as pure checks.
+"""The rules of the v1 cache format (``docs/formats/cache.md``) as pure checks.
 
 Constants of the format and one ``_first_bad_*`` function per rule: each
 takes in-memory arrays and returns ``(row, reason)`` of the first violation,

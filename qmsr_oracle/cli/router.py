@@ -66,7 +66,7 @@ def add_parsers(parser) -> None:
                "oracle's targets of the cache's train samples, with early stopping on the val split's "
                f"NDCG@10. Defaults: at most {DEFAULT_EPOCHS} epochs, stop after {DEFAULT_PATIENCE} epochs "
                "without a better val NDCG@10 (on `medium`, 8,000 train samples, the best epoch is reached "
-               "within them: see the README).")
+               "within them: see docs/results/router.md).")
     q.add_argument("--cache", required=True, help="the v1 feature cache (or its statistics file) the targets were made from")
     q.add_argument("--targets", required=True, help="targets file of train samples only (`solve --split train --out`)")
     q.add_argument("--out", required=True, help="router folder to write (router.safetensors + config.json)")

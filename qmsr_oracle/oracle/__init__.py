@@ -36,7 +36,7 @@ Gains are divided by the sample's largest IoU before the search (NDCG is
 scale-invariant, the search's tolerances are absolute), and every score is
 summed row by row in a fixed order, so identical candidates tie exactly and
 the lower index ranks first. The behaviour on every edge case is listed in
-``docs/edge-cases.md``.
+``docs/theory/edge-cases.md``.
 
 The ``surrogate`` solver is the paper's method (LambdaNDCG@10, Eq. 15): its
 value is a lower bound of the exact optimum.

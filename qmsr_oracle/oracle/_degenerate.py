@@ -15,7 +15,7 @@ reachable scores may be two pieces rather than an interval. The oracle
 * the outer interval ``[-1, 1]``, which holds every reachable score.
 
 The sample is certified when the search on the inner scores reaches the
-search on the outer ones (``docs/edge-cases.md``).
+search on the outer ones (``docs/theory/edge-cases.md``).
 """
 
 from __future__ import annotations

@@ -75,7 +75,7 @@ class OracleRun:
         and are bounded (``bound`` from the ``[-1, 1]`` search). A degenerate sample is certified, and solved
         like any other, when the search over safely realisable inner
         intervals matches the search with ``[-1, 1]`` for the degenerate
-        candidates (``docs/edge-cases.md``).
+        candidates (``docs/theory/edge-cases.md``).
     n_uncertified : int
         Other scored samples whose list is not proven optimal: the search
         stopped at its node limit, or an interval's NNLS at its iteration

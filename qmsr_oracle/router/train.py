@@ -49,7 +49,7 @@ TAU_GRID = tuple(round(0.05 * i, 2) for i in range(0, 13))   # 0, 0.05, ..., 0.6
 
 @dataclass(frozen=True)
 class LossWeights:
-    """The lambdas of Eq. 16 (the paper gives none; chosen on validation, see the README)."""
+    """The lambdas of Eq. 16 (the paper gives none; chosen on validation, see docs/router.md)."""
 
     hard: float = 1.0
     soft: float = 1.0

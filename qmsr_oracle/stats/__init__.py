@@ -16,7 +16,7 @@ needs: no D-dimensional work after this reduction. Both are computed from
 the stored values, ``G_ij = <v_i, v_j> / (|v_i| |v_j|)`` and ``a_i = <v_i,
 t> / (|v_i| |t|)``, every dot product with the bits of the fixed-order sum
 (:mod:`solvers.rowsum`), by batched BLAS where that sum is provably exact
-(:mod:`solvers.exact_dots`, ``docs/exact-dots.md``).
+(:mod:`solvers.exact_dots`, ``docs/theory/exact-dots.md``).
 
 The kernel per slab of images is :func:`reduce_images` (``cache``, sorted
 image rows, sample rows of those images). :func:`reduce_cache` cuts the

@@ -37,7 +37,7 @@ STATS_VERSION = 1
 
 
 #: How the statistics were computed. A sibling statistics file made by another reduction is rebuilt
-#: (one-line notice): the exact-dot reduction (``docs/exact-dots.md``) computes the text cosines as
+#: (one-line notice): the exact-dot reduction (``docs/theory/exact-dots.md``) computes the text cosines as
 #: ``dot(v, t) / (|v| |t|)`` from the stored vectors, which differs in the last bit from the earlier
 #: fixed-order sum over unit vectors, so an old file would not give a fresh reduction's bits.
 REDUCTION = "exact-dots-1"

@@ -82,7 +82,7 @@ class Stats:
         Dots of each pair's unit features with its sample's unit text feature.
     candidate_offsets, sample_image, sample_query, iou_offsets, iou, split,
     source, query_labels
-        The cache's index datasets (see ``docs/cache-format.md``); for
+        The cache's index datasets (see ``docs/formats/cache.md``); for
         statistics of a split, restricted to its samples and the images they
         use, renumbered (``sample_query`` and ``query_labels`` keep the
         cache's query rows).

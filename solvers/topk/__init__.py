@@ -31,7 +31,7 @@ and a batch's chunks run through the caller's ``map_chunks``), ``ties`` (the exa
 :func:`~solvers.topk.references.brute_force_top_k`, imported by the tests
 only, as :mod:`solvers.convex_checks` is). The reachability theorem with
 its proof, the search's rules and why they compose, the tie search and
-measured costs: ``docs/exact-oracle.md``.
+measured costs: ``docs/theory/exact-oracle.md``.
 
 Examples
 --------

@@ -4,7 +4,7 @@ State: the items placed so far (a prefix of the list), its value, and the
 unplaced items as ``int`` bitmasks in gain order. :func:`_bound` is the
 release-time relaxation (an item with ``r`` unplaced dominators cannot sit
 before position ``pos + r``), solved exactly; :func:`_prunes` tries a
-cheaper bound first. The argument is in ``docs/exact-oracle.md`` ("Search").
+cheaper bound first. The argument is in ``docs/theory/exact-oracle.md`` ("Search").
 :func:`_complete` fills the free positions once no positive gain is left.
 """
 

@@ -20,7 +20,7 @@ condition and returns the step structure that
 :func:`solvers.topk.separation_targets` builds its scores on.
 
 The proof (necessity, and sufficiency by an explicit construction) is in
-``docs/exact-oracle.md``.
+``docs/theory/exact-oracle.md``.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ canonical-order rules); when interval ends tie it hands over to
 batch, chunk by chunk, through the caller's ``map_chunks`` (serial in this
 process by default; kernels start no pools), with the same numbers however
 the chunks are run.
-Each rule and why the rules compose: ``docs/exact-oracle.md`` ("Search").
+Each rule and why the rules compose: ``docs/theory/exact-oracle.md`` ("Search").
 
 :class:`_Search` is the reference implementation; batches of
 256 samples or more (the ``"search"`` entry of

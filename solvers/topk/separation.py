@@ -1,7 +1,7 @@
 """Target scores that realise a reachable top list with a common margin.
 
 The construction of the reachability theorem's sufficiency proof
-(``docs/exact-oracle.md``): unforced steps get a common margin
+(``docs/theory/exact-oracle.md``): unforced steps get a common margin
 :math:`\\delta`, steps forced by a tight pair get equal scores, and the
 preferred scores (Raw) are kept wherever they fit.
 """

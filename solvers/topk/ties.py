@@ -5,7 +5,7 @@ Then the pairwise search of :mod:`solvers.topk.search` solves a relaxation
 tight pair becomes a strict domination), and :class:`_TieSearch` follows the
 exact chain condition of :mod:`solvers.topk.reachability` with a state
 machine, stopping once it reaches the relaxation's value. The state and why
-it is exact: ``docs/exact-oracle.md`` ("Ties").
+it is exact: ``docs/theory/exact-oracle.md`` ("Ties").
 """
 
 from __future__ import annotations
