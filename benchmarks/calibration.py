@@ -26,7 +26,7 @@ needed to write one with ``--cache``).
 Examples::
 
     python benchmarks/calibration.py --preset small --seeds 0 1 2
-    python benchmarks/calibration.py --preset paper-test --out /tmp/caches
+    python benchmarks/calibration.py --preset paper-test --out caches
     python benchmarks/calibration.py --cache my-cache.h5
 """
 

@@ -26,8 +26,8 @@ cache made by an earlier version) the Grams are bitwise equal to it and the
 largest change of the text dots is reported. A failed check prints one line
 and exits with status 1, writing no results.
 
-    python -m benchmarks.floor --cache /work/data/paper-test.h5 --out-dir /work/data/floor \\
-        --reference /work/data/paper-test.stats.h5
+    python -m benchmarks.floor --cache paper-test.h5 --out-dir floor \\
+        --reference paper-test.stats.h5
 
 Writes ``benchmarks/results/floor-<cache stem>.json`` and ``.md``.
 """
@@ -248,7 +248,7 @@ def check_targets(cache, out_dir, env) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cache", default="/work/data/paper-test.h5", help="v1 feature cache (default: %(default)s)")
+    p.add_argument("--cache", required=True, help="v1 feature cache (e.g. paper-test.h5, from `qmsr-oracle synth --preset paper-test`)")
     p.add_argument("--out-dir", default=None, help="where the statistics and targets go (default: beside the cache, "
                                                    "in a folder floor/)")
     p.add_argument("--slab", type=int, default=4096, help="rows per read in (a) and (b) (default: %(default)s)")

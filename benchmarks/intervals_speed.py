@@ -21,7 +21,7 @@ changes. Fresh-process costs are measured in subprocesses: importing numba
 and the first call with the on-disk cache, and the compile time with an
 empty cache (``NUMBA_CACHE_DIR`` set to a new folder).
 
-    python -m benchmarks.intervals_speed [--stats /work/data/floor/paper-test.stats.h5] [--split test] [--repeats 3]
+    python -m benchmarks.intervals_speed --stats paper-test.stats.h5 [--split test] [--repeats 3]
 
 Prints a Markdown table and writes ``benchmarks/results/intervals_speed.{json,md}``.
 """
@@ -126,7 +126,7 @@ def _delta(new, old) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--stats", default="/work/data/floor/paper-test.stats.h5", help="statistics file (or cache)")
+    p.add_argument("--stats", required=True, help="statistics file (or cache), e.g. paper-test.stats.h5")
     p.add_argument("--split", default="test")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--name", default="intervals_speed", help="results file stem under benchmarks/results/")

@@ -24,8 +24,8 @@ grows linearly with the samples: the report gives the peak RSS's range
 with its largest relative residual. A warm-up process (``qmsr-oracle --help``)
 runs first so that the first timed run does not pay for a cold interpreter.
 
-    python -m benchmarks.memory --cache /work/data/paper-test.h5 --cache /work/data/paper.h5 \\
-        --splits test,val,train,all --cold /work/data/paper.h5 [--solve-args "--jobs 2"] [--name memory]
+    python -m benchmarks.memory --cache paper-test.h5 --cache paper.h5 \\
+        --splits test,val,train,all --cold paper.h5 [--solve-args "--jobs 2"] [--name memory]
 
 Writes ``benchmarks/results/NAME.json``, ``NAME.md`` (the printed report) and
 ``NAME.png`` (the curves: peak RSS and time against samples).

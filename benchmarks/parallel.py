@@ -16,7 +16,7 @@ The answer is checked: the statistics files and the targets files of the two
 job counts are compared dataset by dataset, bit for bit (the run fails
 otherwise).
 
-    python -m benchmarks.parallel [--cache /work/data/paper-test.h5] [--repeats 2] [--surrogate]
+    python -m benchmarks.parallel --cache paper-test.h5 [--repeats 2] [--surrogate]
 
 Writes ``benchmarks/results/parallel.json`` and ``benchmarks/results/parallel.md``.
 """
@@ -80,7 +80,7 @@ def _same_h5(a, b) -> bool:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cache", default="/work/data/paper-test.h5")
+    p.add_argument("--cache", required=True, help="v1 feature cache, e.g. paper-test.h5")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--chunk-size", type=int, default=None)
     p.add_argument("--surrogate", action="store_true", help="also time the surrogate (long)")

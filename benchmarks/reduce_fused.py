@@ -10,7 +10,7 @@ the file and a warm-up reduction of its first images (numba's cached code
 loaded); the best of ``--repeats`` runs is kept. The answer is checked:
 the two statistics are bitwise equal.
 
-    python -m benchmarks.reduce_fused --cache /work/data/paper-test.h5
+    python -m benchmarks.reduce_fused --cache paper-test.h5
 
 Writes ``benchmarks/results/reduce_fused.json`` and ``.md``.
 """

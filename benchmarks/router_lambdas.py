@@ -22,9 +22,9 @@ deviations (so a difference is claimed only where it exceeds the spread).
 Checked inside: each trained router, re-scored on val by ``evaluate``'s hard
 actions, reproduces the val NDCG@10 recorded at its ``tau_rho`` exactly.
 
-    python -m benchmarks.router_lambdas --cache /work/data/medium-seed0.h5 \
-        --targets /work/data/teachers/targets-single-exact-train.h5 [--n-train 2000] [--n-val 500] [--epochs 1] \
-        [--jobs 2] [--runs-dir /work/data/teachers/runs]
+    python -m benchmarks.router_lambdas --cache medium-seed0.h5 \
+        --targets targets-single-exact-train.h5 [--n-train 2000] [--n-val 500] [--epochs 1] \
+        [--jobs 2] [--runs-dir runs]
 """
 
 from __future__ import annotations

@@ -9,8 +9,8 @@ Checked inside the benchmark: the reloaded router reproduces the trained
 one's test metrics exactly, its ``tau_rho`` came from the val grid, and the
 router row is recomputed from the saved weights.
 
-    python -m benchmarks.router_medium --cache /work/data/medium-seed0.h5 \
-        --targets /work/data/medium-seed0.targets-single-train.h5 [--threads 1] [--epochs N]
+    python -m benchmarks.router_medium --cache medium-seed0.h5 \
+        --targets medium-seed0.targets-single-train.h5 [--threads 1] [--epochs N]
 
 Prerequisites (once): ``qmsr-oracle synth --preset medium --seed 0 --out medium-seed0.h5``,
 ``qmsr-oracle reduce --cache medium-seed0.h5 --out medium-seed0.stats.h5``,
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     ap.add_argument("--stats", help="its statistics file (default: CACHE with .stats.h5)")
     ap.add_argument("--targets", required=True)
     ap.add_argument("--out", default=str(RESULTS / "router_medium"), help="stem of the .json/.md results")
-    ap.add_argument("--router-out", default="/tmp/router-medium", help="router folder to write")
+    ap.add_argument("--router-out", default="router-medium", help="router folder to write (default: %(default)s)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the machine is shared)")
     ap.add_argument("--epochs", type=int, default=None, help="default: the CLI's default")
     args = ap.parse_args(argv)

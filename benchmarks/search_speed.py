@@ -20,7 +20,7 @@ compares the targets files bit for bit
 (:func:`benchmarks.solve_identity.compare_files`) and reports their
 ``timings.search``.
 
-    python -m benchmarks.search_speed --stats /work/data/floor/paper-test.stats.h5 --before main
+    python -m benchmarks.search_speed --stats paper-test.stats.h5 --before main
 
 Writes ``benchmarks/results/search_speed.json`` and ``search_speed.md``.
 """
@@ -122,7 +122,7 @@ def cli_check(before, stats, split):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--stats", default="/work/data/floor/paper-test.stats.h5", help="statistics file (from `reduce`)")
+    p.add_argument("--stats", required=True, help="statistics file (from `reduce`), e.g. paper-test.stats.h5")
     p.add_argument("--split", default="test")
     p.add_argument("--repeat", type=int, default=3, help="interleaved repetitions (the fastest of each is reported)")
     p.add_argument("--before", default=None, help="also run the command line of this git revision and of this code")

@@ -8,9 +8,9 @@ compares (``compare``) another version against the record, array by array
 with ``numpy.array_equal`` (NaN equal to NaN, nothing else tolerated).
 
     # with the old code on PYTHONPATH
-    python -m benchmarks.solve_identity record --out /work/data/solvespeed/ref
+    python -m benchmarks.solve_identity record --out ref
     # with the new code
-    python -m benchmarks.solve_identity compare --ref /work/data/solvespeed/ref
+    python -m benchmarks.solve_identity compare --ref ref
     # two targets files (`solve --out`), every dataset and attribute
     python -m benchmarks.solve_identity files OLD.h5 NEW.h5 [OLD2.h5 NEW2.h5 ...]
 

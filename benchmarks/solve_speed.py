@@ -11,7 +11,7 @@ fastest of each is reported, with the stage times of that run from
 equal the old one's bit for bit (``benchmarks.solve_identity.compare_files``);
 a difference prints one line and exits with status 1, writing no results.
 
-    python -m benchmarks.solve_speed --stats /work/data/paper-test.stats.h5 --before cb0f11f
+    python -m benchmarks.solve_speed --stats paper-test.stats.h5 --before cb0f11f
 
 Writes ``benchmarks/results/solve_speed.json`` and ``solve_speed.md``.
 """

@@ -8,7 +8,7 @@ paper's method written plainly (per sample, Adam with torch autograd on the
 D-dimensional features, ``benchmarks/_common.plain_paper_baseline``) timed in
 the same process on a few of those samples. Seeded, with a warm-up.
 
-    python -m benchmarks.surrogate_speed --cache /work/data/paper-test.h5 [--samples 512] [--baseline-samples 8]
+    python -m benchmarks.surrogate_speed --cache paper-test.h5 [--samples 512] [--baseline-samples 8]
         [--stress-cache stress.stats.h5 --stress-samples 150]
 
 ``--samples 0`` runs the whole split. ``--against REV`` (a git revision, e.g.

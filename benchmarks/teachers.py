@@ -24,8 +24,8 @@ counts (so the students see the same data), each student's recorded val
 NDCG@10 is reproduced by re-scoring it, and the teachers' own train NDCG@10
 is re-computed from their stored scores.
 
-    python -m benchmarks.teachers --cache /work/data/medium-seed0.h5 --targets-dir /work/data/teachers \
-        [--n-train 2000] [--n-val 500] [--epochs 1] [--jobs 2] [--runs-dir /work/data/teachers/runs]
+    python -m benchmarks.teachers --cache medium-seed0.h5 --targets-dir teachers \
+        [--n-train 2000] [--n-val 500] [--epochs 1] [--jobs 2] [--runs-dir runs]
 
 ``--targets-dir`` holds ``targets-{single,unrestricted}-{surrogate,exact}-train.h5`` (``solve --split
 train --out``); with ``--solve-missing`` a missing one is solved on the first ``--n-train`` train samples
