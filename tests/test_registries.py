@@ -55,7 +55,7 @@ def test_variant_flags_and_the_report_options():
     assert [v.name for v in VARIANTS.values() if v.per_sample] == ["shared"]
     assert [v.name for v in VARIANTS.values() if v.soft] == ["analysis"]
     assert variant_of_option("--shared").name == "shared" and variant_of_option("--analysis").name == "analysis"
-    report = _subparsers(build_parser()).choices["report"]
+    report = _subparsers(_subparsers(build_parser()).choices["report"]).choices["router"]
     for v in VARIANTS.values():
         if v.report_option is not None:
             assert f"`train --variant {v.name}`" in _option(report, v.report_option).help

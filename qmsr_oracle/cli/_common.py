@@ -11,8 +11,10 @@ from __future__ import annotations
 import argparse
 import math
 import pathlib
+import re
 import shlex
 import sys
+import textwrap
 
 from qmsr_oracle._util.atomic import check_out_file
 from qmsr_oracle.execution import DEFAULT_CHUNK_SIZE, backend_names
@@ -38,26 +40,77 @@ class UserError(ValueError):
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with one-line errors that name the subcommand (exit 2)."""
+    """argparse with one-line errors that name the subcommand and its ``--help`` (exit 2)."""
 
     def error(self, message):
         message = " ".join(str(message).split())
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but an unknown argument is reported by the subcommand it was given to."""
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            self.chosen(ns).error("unrecognized arguments: " + " ".join(extras))
+        return ns
 
-class HelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """Every option's help ends with its default (or says it is required)."""
+    def chosen(self, ns) -> argparse.ArgumentParser:
+        """The innermost (sub)command parser that ``ns`` selects."""
+        parser = self
+        while True:
+            sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+            name = None if sub is None else getattr(ns, sub.dest, None)
+            if name not in getattr(sub, "choices", {}):
+                return parser
+            parser = sub.choices[name]
+
+    def format_help(self):
+        for group in self._mutually_exclusive_groups:  # a required choice between options: say so in each
+            if group.required:
+                names = [a.option_strings[0] for a in group._group_actions]
+                for action in group._group_actions:
+                    action.one_of = names
+        return super().format_help()
+
+
+def _hang(line: str, width: int) -> str:
+    """An indented line (a table row ``  name   text``) wrapped under its text column; a command is kept whole."""
+    if len(line) <= width or line.lstrip().startswith("qmsr-oracle "):
+        return line
+    m = re.match(r"^(\s*\S+(?:\s\S+)*?\s{2,})", line) or re.match(r"^(\s*)", line)
+    hang = " " * len(m.group(1))
+    return "\n".join(textwrap.wrap(line, width, subsequent_indent=hang, break_on_hyphens=False))
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default (or says it is required); descriptions are wrapped.
+
+    A paragraph of a description or epilog whose lines are indented (examples, tables) is kept as
+    written; the others are wrapped to the terminal's width.
+    """
+
+    def _fill_text(self, text, width, indent):
+        paragraphs = text.split("\n\n")
+        out = []
+        for para in paragraphs:
+            lines = para.splitlines()
+            if any(line.startswith(" ") for line in lines):
+                out.append("\n".join(_hang(indent + line, width) for line in lines))
+            else:
+                out.append(super()._fill_text(para, width, indent))
+        return "\n\n".join(out)
 
     def _get_help_string(self, action):
         text = action.help or ""
         if not action.option_strings or "default" in text or action.default is argparse.SUPPRESS:
             return text
+        if getattr(action, "one_of", None):
+            return text + f" (one of {', '.join(action.one_of)} is required)"
         if action.required:
             return text + " (required)"
         if isinstance(action, argparse._StoreTrueAction):
             return text + " (default: off)"
         if action.default is None:
-            return text
+            return text + " (default: none)"
         return text + " (default: %(default)s)"
 
 

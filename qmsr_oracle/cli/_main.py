@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
+from qmsr_oracle import __version__
 from qmsr_oracle._util.atomic import OutputError
 from qmsr_oracle.execution import Execution, get_backend, using
 from qmsr_oracle.cli import analyze, reduce, report, router, solve, synth, verify
+from qmsr_oracle.cli._examples import epilog
 from qmsr_oracle.cli._common import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_USAGE, HelpFormatter, Parser,
                                      UserError)
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "parsers"]
 
 #: The command modules, in ``qmsr-oracle --help``'s order; each adds its parsers with ``add_parsers(parser)``.
 COMMANDS = (solve, reduce, synth, report, verify, analyze, router)
@@ -20,6 +23,7 @@ COMMANDS = (solve, reduce, synth, report, verify, analyze, router)
 def build_parser() -> Parser:
     p = Parser(prog="qmsr-oracle", description="Privileged ranking oracle for QMSR expert routing.",
                formatter_class=HelpFormatter)
+    p.add_argument("--version", action="version", version=f"qmsr-oracle {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def parser(name, text, description=None):
@@ -27,7 +31,18 @@ def build_parser() -> Parser:
 
     for command in COMMANDS:
         command.add_parsers(parser)
+    for words, q in parsers(p):
+        q.epilog = epilog(" ".join(words))
     return p
+
+
+def parsers(p, words=()):
+    """Every (sub)command parser under ``p`` with its words (``()`` for ``p``), depth first."""
+    yield words, p
+    for action in p._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, q in action.choices.items():
+                yield from parsers(q, words + (name,))
 
 
 def execution_of(args) -> Execution:
@@ -52,7 +67,11 @@ def _stdout_gone() -> int:
 
 def main(argv=None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 verify failed, 2 bad input)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
+        if not argv:  # bare `qmsr-oracle`: the command list, not an error
+            build_parser().print_help()
+            return 0
         args = build_parser().parse_args(argv)
     except BrokenPipeError:  # `--help | head -1`
         return _stdout_gone()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import pathlib
 import sys
 
@@ -91,13 +92,64 @@ def _cmd_report_all(args, src, out_dir) -> int:
     return 0
 
 
+#: Each report's one-line help and its description (``report NAME --help``).
+_HELP = {
+    "baselines": ("Table 1 rows: Raw, each fixed expert, Uniform",
+                  "Table 1's baseline rows (Raw, each fixed expert, Uniform) on a cache: report.md-style "
+                  "Markdown on stdout, baselines.md and baselines.json in --out."),
+    "coverage": ("Table 4: gain coverage of the single-expert and unrestricted spaces",
+                 "Table 4: the NDCG@10 of Raw, the single-expert and the unrestricted oracle and the share of "
+                 "the unrestricted gain each keeps, for the exact oracle and optionally the surrogate; "
+                 "coverage.md, coverage.json and coverage.png in --out."),
+    "all": ("one self-contained HTML page with every table and analysis",
+            "One HTML page with its figures embedded (no network needed): Table 1 baselines, Table 4 (exact "
+            "and surrogate), the removal curves, Shapley values, complementary rescue, expert use and rho, "
+            "and the Fig. 7 view; also report.md, report.json and the PNGs. Prints a short summary and the "
+            "page's path."),
+    "router": ("a trained router's Tables 1-3, expert use and rho distribution",
+               "A trained router's Table 1 (with the image-query shared row from --shared), Table 2 (seen and "
+               "unseen categories, on a category-disjoint cache), Table 3 (routing transfer, from --analysis), "
+               "its expert use and the distribution of its rho: router.md, router.json, router.png in --out. "
+               "What cannot be made is listed as missing, never filled in."),
+}
+
+#: The reports each option applies to; given to another report it is accepted and refused with one line.
+_ONLY = {"--solvers": ("coverage",), "--router": ("router",), "--shared": ("router",), "--analysis": ("router",),
+         "--bootstrap": ("router",), "--seed": ("router",), "--shapley-budget": ("all",),
+         "--shapley-permutations": ("all",), "--removal": ("all",), "--coverage": ("all",)}
+
+
 def add_parsers(parser) -> None:
-    """Add ``report`` with the command line's ``parser(name, help, description)`` factory."""
-    q = parser("report", "write a report (Markdown, JSON, PNG)")
-    q.add_argument("which", choices=list(REPORTS),
-                   help="baselines: Table 1 rows (Raw, fixed experts, Uniform); coverage: Table 4 gain coverage; "
-                   "all: one self-contained HTML page with every table and the analyses; router: a trained "
-                   "router's Tables 1-3, expert use and rho distribution (router.md, router.json, router.png)")
+    """Add ``report`` and its four reports with the command line's ``parser(name, help, description)`` factory."""
+    top = parser("report", "write a report (Markdown, JSON, PNG)",
+                 "Write one report as Markdown, JSON and PNG files in --out (`all`: one self-contained HTML "
+                 "page); `qmsr-oracle report REPORT --help` gives its options.")
+    which = top.add_subparsers(dest="which", required=True, metavar="REPORT")
+    for name in REPORTS:
+        q = which.add_parser(name, help=_HELP[name][0], description=_HELP[name][1],
+                             formatter_class=top.formatter_class)
+        _add_options(_Only(q, name))
+        q.set_defaults(func=cmd_report)
+
+
+class _Only:
+    """``add_argument`` of one report: an option of another report is accepted but hidden from its help."""
+
+    def __init__(self, q, name):
+        self.q, self.name = q, name
+
+    def add_argument(self, *names, **kw):
+        only = _ONLY.get(names[0])
+        if only is not None and self.name not in only:
+            kw["help"] = argparse.SUPPRESS
+        return self.q.add_argument(*names, **kw)
+
+    def __getattr__(self, attr):
+        return getattr(self.q, attr)
+
+
+def _add_options(q) -> None:
+    """The options of a report (``q``: its parser, through :class:`_Only`)."""
     q.add_argument("--cache", help=CACHE_HELP)
     q.add_argument("--out", help="output folder, created when the report is written (default: reports/)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to report on")
@@ -127,4 +179,3 @@ def add_parsers(parser) -> None:
                    help="all only: coverage.json of an earlier `report coverage --solvers exact,surrogate --out` "
                    "on this cache and split (checked; coverage.png beside it) (default: solve it)")
     q.add_argument("--quiet", action="store_true", help=QUIET_HELP)
-    q.set_defaults(func=cmd_report)
