@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from qmsr_oracle import load_stats
-from qmsr_oracle.reports._render import fmt as _f
+from qmsr_oracle.reports._render import fmt as _f, pct as _pct
 from qmsr_oracle.reports.full import full_report
 from qmsr_oracle.cli import main
 from tests.cachegen import build_arrays, write_h5_cache
@@ -49,6 +49,7 @@ class _Cells(html.parser.HTMLParser):
         attrs = dict(attrs)
         if tag == "td" and "data-key" in attrs:
             self._key, self._text = attrs["data-key"], []
+            self._fmt = attrs.get("data-fmt")
         if tag == "img":
             self.images.append(attrs.get("src", ""))
 
@@ -58,7 +59,7 @@ class _Cells(html.parser.HTMLParser):
 
     def handle_endtag(self, tag):
         if tag == "td" and self._key is not None:
-            self.cells.append((self._key, "".join(self._text)))
+            self.cells.append((self._key, "".join(self._text), self._fmt))
             self._key = None
 
 
@@ -73,12 +74,17 @@ def test_html_numbers_equal_the_json(report):
     parser = _Cells()
     parser.feed(report["html"].read_text())
     assert len(parser.cells) > 60
-    sections = {key.split(".")[0] for key, _ in parser.cells}
+    sections = {key.split(".")[0] for key, _, _ in parser.cells}
     assert sections == {"baselines", "coverage", "removal", "shapley", "complementarity", "expert_use"}
-    for key, text in parser.cells:
+    for key, text, unit in parser.cells:
         value = _at(data, key)
-        shown = str(value) if isinstance(value, int) and not isinstance(value, bool) else _f(value)
+        if unit == "pct":
+            shown = _pct(value)
+        else:
+            shown = str(value) if isinstance(value, int) and not isinstance(value, bool) else _f(value)
         assert text == shown, key
+    # one unit per column: the gain coverage column is in percent only
+    assert [u for k, _, u in parser.cells if k.endswith(".coverage")] == ["pct"] * len(data["coverage"]["solvers"])
     # and the JSON's numbers are the analyses' own (spot checks against the parts written alongside)
     assert data["baselines"] == json.loads((report["json"].parent / "baselines.json").read_text())
     assert data["shapley"]["method"] == "exact"
@@ -148,9 +154,11 @@ def test_report_all_cli_writes_the_page(capsys, tmp_path):
     path = write_h5_cache(tmp_path / "c.h5", arrays)
     assert main(["report", "all", "--cache", str(path), "--out", str(tmp_path / "r"), "--quiet"]) == 0
     out = capsys.readouterr()
-    assert out.out.startswith("# qmsr-oracle: the action space, analysed")
-    assert (tmp_path / "r" / "report.html").read_text().startswith("<!DOCTYPE html>")
     data = json.loads((tmp_path / "r" / "report.json").read_text())
+    # a short summary and the page's path, not the whole Markdown
+    assert out.out.splitlines() == data["summary"]["text"] + [f"report: {tmp_path / 'r' / 'report.html'}"]
+    assert len(out.out.splitlines()) <= 5 and "|" not in out.out
+    assert (tmp_path / "r" / "report.html").read_text().startswith("<!DOCTYPE html>")
     assert set(data["complementarity"]) == {"exact", "surrogate"}
 
 

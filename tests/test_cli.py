@@ -204,7 +204,7 @@ def test_synth_help_lists_the_registrys_presets(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["synth", "--help"])
     assert exc.value.code == 0
-    out = capsys.readouterr().out
+    out = re.sub(r"\n {3,}(?=\S)", " ", capsys.readouterr().out)  # a long row wraps under its text column
     for name, preset in synth.PRESETS.items():
         assert re.search(rf"^  {re.escape(name)}\s+{re.escape(preset.description)}$", out, re.M), name
 

@@ -84,7 +84,7 @@ CASES = [
     ("split-empty-solve", "solve --cache {nosplit} --space single --split train", "split 'train' has no samples in {nosplit}"),
     ("split-empty-coverage", "report coverage --cache {nosplit} --split val --out {work}/rr", "split 'val' has no samples in {nosplit}"),
     ("jobs-zero-solve", "solve --cache {cache} --space single --jobs 0", "qmsr-oracle solve: error: argument --jobs"),
-    ("jobs-zero-report", "report coverage --cache {cache} --jobs 0", "qmsr-oracle report: error: argument --jobs"),
+    ("jobs-zero-report", "report coverage --cache {cache} --jobs 0", "qmsr-oracle report coverage: error: argument --jobs"),
     ("seed-negative-solve", "solve --cache {cache} --space single --seed -1", "qmsr-oracle solve: error: argument --seed: the seed must be an integer >= 0"),
     ("seed-negative-synth", "synth --preset tiny --seed -5 --out {work}/c.h5", "qmsr-oracle synth: error: argument --seed: the seed must be an integer >= 0"),
     ("preset-unknown", "synth --preset huge --out {work}/c.h5", "argument --preset: invalid choice: 'huge'"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
 
@@ -87,7 +88,8 @@ def _cmd_report_all(args, src, out_dir) -> int:
                         shapley_budget=900.0 if budget is None else budget, shapley_permutations=orders,
                         removal_from=getattr(args, "removal", None), coverage_from=getattr(args, "coverage", None),
                         command=command_line(), log=lambda line: print(line, file=sys.stderr))
-    print(pathlib.Path(paths["markdown"]).read_text())
+    summary = json.loads(pathlib.Path(paths["json"]).read_text())["summary"]["text"]
+    print("\n".join(summary + [f"report: {paths['html']}"]))
     print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
     return 0
 

@@ -33,13 +33,13 @@ import numpy as np
 from qmsr_oracle._util.jsonutil import clean_json
 from qmsr_oracle.analyses import SubsetGame, complementarity, expert_removal, expert_shapley
 from qmsr_oracle.oracle import solve_space
-from qmsr_oracle.reports._render import fmt, html_table, md_table, png_bytes, pyplot, write_bytes, write_text
+from qmsr_oracle.reports._render import fmt, html_table, md_table, pct, png_bytes, pyplot, write_bytes, write_text
 from qmsr_oracle.reports.tables import baselines_report, coverage_report
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.targets import targets_of_run
 from solvers.intervals import score_of
 
-__all__ = ["full_report", "FIG7_SAMPLES"]
+__all__ = ["full_report", "summary", "GLOSSARY", "FIG7_SAMPLES"]
 
 #: Samples shown in the Fig. 7 view, and candidates per sample (the best by IoU).
 FIG7_SAMPLES = 3
@@ -64,23 +64,28 @@ window.addEventListener("load", function () {
 
 def _plot_removal(data):
     plt = pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), squeeze=False)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), squeeze=False)
     for ax, space in zip(axes[0], ("unrestricted", "single")):
         d = data["removal"][space]
         K = len(d["backward"])
         back = [d["full"]] + [s["ndcg@10"] for s in d["backward"]]
         fwd = [d["raw"]] + [s["ndcg@10"] for s in d["forward"]]
-        ax.plot(range(K, -1, -1), back, "o-", label="backward elimination (remove the least costly)")
-        ax.plot(range(0, K + 1), fwd, "s--", label="forward selection (add the most useful)")
+        # where the curves coincide both stay visible: large open circles under small filled squares
+        ax.plot(range(K, -1, -1), back, "o-", color="#1f77b4", lw=2.4, ms=9, mfc="none", mew=1.6, zorder=3,
+                label="backward elimination (remove the least costly)")
+        ax.plot(range(0, K + 1), fwd, "s--", color="#d62728", lw=1.4, ms=4, zorder=4,
+                label="forward selection (add the most useful)")
         for i, s in enumerate(d["backward"]):
             ax.annotate(s["removed"], (K - 1 - i, s["ndcg@10"]), fontsize=7, rotation=30,
                         textcoords="offset points", xytext=(3, 4))
         ax.set_xlabel("experts available")
         ax.set_ylabel("mean NDCG@10 (oracle)")
         ax.set_title(f"Expert removal: {space}", pad=14)
+        ax.set_xticks(range(0, K + 1))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     out = png_bytes(fig)
     plt.close(fig)
     return out
@@ -122,9 +127,10 @@ def _plot_complementarity(data):
         ax.set_xticks(x, experts, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel("events")
         ax.set_title(f"Complementary rescue, {s} targets")
-        ax.legend(fontsize=8)
         ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     out = png_bytes(fig)
     plt.close(fig)
     return out
@@ -135,7 +141,7 @@ def _plot_use(data):
     use = data["expert_use"]
     solvers = list(use)
     experts = list(data["experts"])
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.0))
     for s in solvers:
         h = use[s]["rho_hist"]
         centers = 0.5 * (np.array(h["edges"][:-1]) + np.array(h["edges"][1:]))
@@ -144,7 +150,7 @@ def _plot_use(data):
     axes[0].set_ylabel("candidates")
     axes[0].set_yscale("symlog")
     axes[0].set_title("Distribution of rho* in the unrestricted targets")
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
     x = np.arange(len(experts))
     width = 0.8 / max(len(solvers), 1)
     for i, s in enumerate(solvers):
@@ -152,7 +158,7 @@ def _plot_use(data):
     axes[1].set_xticks(x, experts, rotation=30, ha="right", fontsize=8)
     axes[1].set_ylabel(f"share of candidates with W >= {data['min_weight']:g}")
     axes[1].set_title("Expert use in the targets")
-    axes[1].legend(fontsize=8)
+    axes[1].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.34), ncol=len(solvers), frameon=False)
     fig.tight_layout()
     out = png_bytes(fig)
     plt.close(fig)
@@ -160,20 +166,24 @@ def _plot_use(data):
 
 
 def _plot_fig7(data):
+    """Small multiples: one heat map per sample, experts by candidates (best IoU first), diverging at 0."""
     plt = pyplot()
     views = data["fig7"]
-    fig, axes = plt.subplots(len(views), 1, figsize=(10, 3.2 * len(views)), squeeze=False)
+    experts = list(data["experts"])
+    fig, axes = plt.subplots(len(views), 1, figsize=(11, 1.2 + (0.32 * len(experts) + 1.3) * len(views)),
+                             squeeze=False)
     for ax, v in zip(axes[:, 0], views):
-        delta = np.array(v["delta"])  # [candidates, K], ordered by IoU
-        for e, name in enumerate(data["experts"]):
-            ax.plot(range(delta.shape[0]), delta[:, e], marker=".", lw=1, label=name)
-        ax.axhline(0, color="k", lw=0.8)
-        ax.set_xticks(range(delta.shape[0]), [f"{u:.2f}" for u in v["iou"]], rotation=90, fontsize=6)
-        ax.set_xlabel("candidates, by IoU with the referred object (descending)")
-        ax.set_ylabel("cos(expert) - cos(Raw)")
-        ax.set_title(f"sample {v['sample']}: change in text-image cosine under each expert (Fig. 7 view)")
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7, ncol=3)
+        delta = np.array(v["delta"], dtype=float).reshape(-1, len(experts))  # [candidates, K], ordered by IoU
+        lim = float(np.nanmax(np.abs(delta))) if delta.size else 1.0
+        im = ax.imshow(delta.T, aspect="auto", cmap="RdBu_r", vmin=-lim or -1, vmax=lim or 1,
+                       interpolation="nearest")
+        ax.set_yticks(range(len(experts)), experts, fontsize=8)
+        ax.set_xticks(range(delta.shape[0]), [f"{u:.2f}" for u in v["iou"]], rotation=90, fontsize=8)
+        ax.set_xlabel("candidates by IoU with the referred object (IoU shown, best first)", fontsize=8)
+        who = f"sample {v['sample']}" + (f", query \"{v['query']}\"" if v.get("query") else "")
+        ax.set_title(f"{who}: cos(expert alone, text) - cos(Raw, text)", fontsize=10)
+        bar = fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01)
+        bar.ax.tick_params(labelsize=7)
     fig.tight_layout()
     out = png_bytes(fig)
     plt.close(fig)
@@ -207,7 +217,9 @@ def _fig7(stats, run, n):
         order = np.lexsort((np.arange(r1 - r0), -iou))[:FIG7_CANDIDATES]
         cos = np.stack([score_of(G[r0:r1], a[r0:r1], np.eye(K + 1)[e]) for e in range(K + 1)], axis=1)
         delta = cos[order, 1:] - cos[order, :1]
-        out.append({"sample": int(run.samples[s]), "iou": iou[order].tolist(), "delta": delta.tolist()})
+        query = stats.query_labels[stats.sample_query[run.samples[s]]] if stats.query_labels is not None else None
+        out.append({"sample": int(run.samples[s]), "iou": iou[order].tolist(), "delta": delta.tolist(),
+                    "query": None if query is None else str(query)})
     return out
 
 
@@ -341,14 +353,66 @@ def _collect(stats, cache, out_dir, *, split, execution, progress, shapley_budge
 # rendering
 
 
-def _cell(data, path):
-    """An HTML cell showing the number at JSON ``path`` (tuple of keys), tagged with it."""
+def _cell(data, path, *, percent=False):
+    """An HTML cell showing the number at JSON ``path`` (tuple of keys), tagged with it (``data-fmt``: its unit)."""
     x = data
     for k in path:
         x = x[k]
     key = ".".join(str(k) for k in path)
+    if percent:
+        return f'<td data-key="{html.escape(key)}" data-fmt="pct">{pct(x)}</td>'
     text = str(x) if isinstance(x, int) and not isinstance(x, bool) else fmt(x)
     return f'<td data-key="{html.escape(key)}">{text}</td>'
+
+
+#: The page's glossary: (term, meaning).
+GLOSSARY = (
+    ("N@5, N@10", "NDCG@k: the discounted gain of the top k candidates with the IoUs as gains, divided by the "
+     "best possible (1 = the ideal order)."),
+    ("Top1", "IoU of the candidate ranked first."),
+    ("R@1, R@3", "recall@k: share of the samples whose highest-IoU candidate is among the top k."),
+    ("Raw", "the candidate's feature from the unenhanced image; fixed expert: that expert's feature alone; "
+     "Uniform: the mean of the experts."),
+    ("single, unrestricted", "action spaces: Raw plus one expert with a strength rho (single), or plus all "
+     "experts with weights W in the capped simplex (unrestricted)."),
+    ("exact, surrogate", "oracles: exact is the proven best NDCG@10 of the space with weights reaching it; "
+     "surrogate is the paper's LambdaNDCG@10 method, a lower bound of it."),
+    ("certified, bounded", "a sample is certified when its weights, re-scored from the features, reach the "
+     "proven optimum; otherwise it is bounded (upper and lower bound, with the gap)."),
+    ("gain coverage", "(single - Raw) / (unrestricted - Raw) of the mean NDCG@10: the share of the unrestricted "
+     "gain the single-expert space keeps."),
+    ("rho*, W", "the targets' weights: W per expert, rho* = their sum (how far from Raw)."),
+    ("rescue", "an expert event (candidate, expert with W >= the threshold) whose expert alone ranks worse than "
+     "Raw, but whose removal from the combination ranks worse still."),
+)
+
+
+def _name(x):
+    return "—" if x is None else str(x)
+
+
+def summary(data) -> dict:
+    """The page's headline numbers (from the report's JSON) and the two or three sentences stating them."""
+    cov = data["coverage"]["solvers"]
+    solver = "exact" if "exact" in cov else next(iter(cov))
+    keep = cov[solver].get("coverage")
+    values = data["shapley"]["values"]
+    order = sorted(values, key=lambda e: (-values[e], e))
+    comp = data["complementarity"].get(solver) or next(iter(data["complementarity"].values()))
+    out = {"solver": solver, "coverage_single": keep, "most_valuable": order[0] if order else None,
+           "least_valuable": order[-1] if order else None, "rescue_rate": comp["rate"],
+           "rescued": comp["rescued"], "harmful_alone": comp["harmful_alone"]}
+    text = [f"The single-expert space keeps {pct(keep)} of the unrestricted oracle's NDCG@10 gain over Raw "
+            f"({solver} oracle: {fmt(cov[solver]['single']['ndcg@10'])} against "
+            f"{fmt(cov[solver]['unrestricted']['ndcg@10'])}, Raw {fmt(data['coverage']['raw']['ndcg@10'])})."]
+    if order:
+        text.append(f"By Shapley value the most valuable expert is {_name(order[0])} "
+                    f"({fmt(values[order[0]])} NDCG@10) and the least valuable {_name(order[-1])} "
+                    f"({fmt(values[order[-1]])}).")
+    text.append(f"Of the {comp['harmful_alone']} expert events harmful alone, {comp['rescued']} "
+                f"({pct(comp['rate'])}) are rescued in combination ({solver} targets).")
+    out["text"] = text
+    return out
 
 
 def _sections(data):
@@ -366,32 +430,37 @@ def _sections(data):
     rows = [("Raw", [_cell(data, ("coverage", "raw", "ndcg@10")) for _ in solvers] + ["<td>—</td>" for _ in solvers])]
     for space, label in (("single", "Raw + Single Expert"), ("unrestricted", f"Raw + {len(E)} Experts")):
         cells = [_cell(data, ("coverage", "solvers", s, space, "ndcg@10")) for s in solvers]
-        cells += [_cell(data, ("coverage", "solvers", s, "coverage")) if space == "single" else "<td>100%</td>"
-                  for s in solvers]
+        cells += [_cell(data, ("coverage", "solvers", s, "coverage"), percent=True) if space == "single"
+                  else f"<td>{pct(1.0)}</td>" for s in solvers]
         rows.append((label, cells))
     out.append(("Table 4: gain coverage", "Oracle NDCG@10 of each action space and the share of the unrestricted "
                 "gain over Raw that the single-expert space keeps (paper Eq. 17).",
-                ["Action space"] + [f"NDCG@10 ({s})" for s in solvers] + [f"coverage ({s})" for s in solvers],
+                ["Action space"] + [f"NDCG@10 ({s})" for s in solvers] + [f"gain coverage, % ({s})" for s in solvers],
                 rows, "coverage"))
+    r = data["removal"]
+    rows = [(e, [_cell(data, ("removal", space, "leave_one_out", e)) for space in ("unrestricted", "single")])
+            for e in E]
+    rows.append(("(none removed)", [_cell(data, ("removal", space, "full")) for space in ("unrestricted", "single")]))
+    intro = (f"Exact oracle's mean NDCG@10 with every expert but one. All experts: unrestricted "
+             f"{fmt(r['unrestricted']['full'])}, single {fmt(r['single']['full'])}; Raw alone "
+             f"{fmt(r['unrestricted']['raw'])}" + (f" (from the earlier run {pathlib.Path(r['from']).name})."
+                                                 if r.get("from") else "."))
+    out.append(("Expert removal: leave one out", intro, ["Expert removed", "NDCG@10 (unrestricted)",
+                                                         "NDCG@10 (single)"], rows, None))
     rows = []
-    for i, e in enumerate(E):
+    for i in range(len(E)):
         cells = []
         for space in ("unrestricted", "single"):
-            cells += [_cell(data, ("removal", space, "leave_one_out", e)),
-                      f"<td>{html.escape(data['removal'][space]['backward'][i]['removed'])}</td>",
+            cells += [f"<td>{html.escape(r[space]['backward'][i]['removed'])}</td>",
                       _cell(data, ("removal", space, "backward", i, "ndcg@10")),
-                      f"<td>{html.escape(data['removal'][space]['forward'][i]['added'])}</td>",
+                      f"<td>{html.escape(r[space]['forward'][i]['added'])}</td>",
                       _cell(data, ("removal", space, "forward", i, "ndcg@10"))]
-        rows.append((e, cells))
-    r = data["removal"]
-    intro = (f"Exact oracle. All experts: unrestricted {fmt(r['unrestricted']['full'])}, single "
-             f"{fmt(r['single']['full'])}; Raw alone {fmt(r['unrestricted']['raw'])}. Row i of the curves is step i. "
-             f"Work: {r['unrestricted']['interval_solves'] + r['single']['interval_solves']} interval solves, "
-             f"{r['unrestricted']['search_solves'] + r['single']['search_solves']} search solves"
-             + (f" (in the earlier run {r['from']})." if r.get("from") else "."))
-    out.append(("Expert removal", intro,
-                ["Expert"] + [f"{h} ({sp})" for sp in ("unrestricted", "single")
-                              for h in ("without it", "backward: removed", "after", "forward: added", "after")],
+        rows.append((str(i + 1), cells))
+    out.append(("Expert removal: greedy curves", "Step i of backward elimination removes the expert whose removal "
+                "costs least (NDCG@10 after the step); step i of forward selection adds the most useful one, from "
+                "Raw alone.",
+                ["Step"] + [f"{h} ({sp})" for sp in ("unrestricted", "single")
+                            for h in ("backward: removed", "NDCG@10 after", "forward: added", "NDCG@10 after")],
                 rows, "removal"))
     sh = data["shapley"]
     rows = []
@@ -401,11 +470,9 @@ def _sections(data):
             cells += [_cell(data, ("shapley", "ci", e, 0)), _cell(data, ("shapley", "ci", e, 1))]
         rows.append((e, cells))
     intro = (f"Game v(S) = oracle NDCG@10 (unrestricted) with the experts S; v(all) {fmt(sh['v_all'])}, v(Raw) "
-             f"{fmt(sh['v_raw'])}. Method: {sh['method']} ({sh.get('choice', '')})"
-             + (f", {sh['n_permutations']} orders" if sh.get("n_permutations") else "")
-             + f"; {sh['subsets_solved']} subsets"
-             + (f" ({sh['subsets_shared']} known from the removal curves)" if sh.get("subsets_shared") else "")
-             + f", {sh['seconds']:.1f} s.")
+             f"{fmt(sh['v_raw'])}; the values sum to v(all) - v(Raw). Method: {sh['method']}"
+             + (f", {sh['n_permutations']} sampled orders with 95% intervals" if sh.get("n_permutations") else "")
+             + ".")
     out.append(("Shapley values of the experts", intro,
                 ["Expert", "Shapley value"] + (["95% low", "95% high"] if sh.get("ci") else []), rows, "shapley"))
     comp = data["complementarity"]
@@ -430,35 +497,74 @@ def _sections(data):
     out.append(("Expert use and rho* in the targets", "Share of the candidates whose unrestricted target gives the "
                 f"expert a weight of at least {data['min_weight']:g}.", ["Expert"] + [f"share used ({s})" for s in use],
                 rows, "use"))
-    out.append(("Fig. 7 view", "Change in text-image cosine relative to Raw under each expert alone, for the "
-                f"{FIG7_CANDIDATES} best candidates (by IoU) of a few samples.", None, None, "fig7"))
+    out.append(("Fig. 7 view", "Change in text-image cosine relative to Raw under each expert alone (red: the "
+                "expert raises the candidate's score, blue: lowers it), for the "
+                f"{FIG7_CANDIDATES} best candidates (by IoU) of the first {len(data['fig7'])} scored samples.",
+                None, None, "fig7"))
     return out
 
 
 _CSS = """body{font-family:system-ui,sans-serif;max-width:1250px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:0.6em 0;font-size:0.85em}th,td{border:1px solid #ccc;padding:3px 7px}
 td{text-align:right;font-variant-numeric:tabular-nums}th{background:#f3f3f3;text-align:left}
-img{max-width:100%;border:1px solid #eee}code{background:#f6f6f6;padding:1px 4px}"""
+img{max-width:100%;border:1px solid #eee}code{background:#f6f6f6;padding:1px 4px}
+.summary{font-size:1.05em;background:#f5f8fc;border-left:4px solid #4c72b0;padding:0.6em 0.9em}
+.meta{color:#555}dt{font-weight:600;margin-top:0.4em}dd{margin-left:1.5em}td.text{text-align:left}
+details{margin:1.5em 0}summary{cursor:pointer;font-weight:600}"""
 
 
-def _page(data, images, command):
+def _details(data):
+    """The run's counters and timings (label, value), for the page's details section."""
+    r, sh = data["removal"], data["shapley"]
+    rows = [("cache", data["cache"]), ("split", data["split"])]
+    for space in ("unrestricted", "single"):
+        rows += [(f"removal ({space}): subsets solved", r[space].get("subsets_solved")),
+                 (f"removal ({space}): interval solves", r[space].get("interval_solves")),
+                 (f"removal ({space}): search solves", r[space].get("search_solves"))]
+    if r.get("from"):
+        rows.append(("removal taken from", r["from"]))
+    rows += [("Shapley: method chosen", f"{sh['method']} ({sh.get('choice', '')})"),
+             ("Shapley: subsets solved", sh.get("subsets_solved"))]
+    if sh.get("subsets_shared"):
+        rows.append(("Shapley: subsets known from the removal curves", sh["subsets_shared"]))
+    rows.append(("Shapley: seconds", f"{sh['seconds']:.1f}"))
+    rows += [(f"seconds: {k}", f"{v:.1f}") for k, v in data.get("timings", {}).items()]
+    return [(k, "—" if v is None else str(v)) for k, v in rows]
+
+
+def _page(data, images, command, *, when=None):
+    """The HTML page and its Markdown twin: header, summary, glossary, the sections, the run's details."""
+    from qmsr_oracle import __version__
+
+    when = when or time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    cache = pathlib.Path(data["cache"]).name
+    head = (f"qmsr-oracle {__version__}, {when}. Cache {cache}, split {data['split']}.")
+    lines = summary(data)["text"]
     parts = [f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>qmsr-oracle report</title>"
              f"<style>{_CSS}</style></head><body>",
              "<h1>qmsr-oracle: the action space, analysed</h1>",
-             f"<p>Cache <code>{html.escape(data['cache'])}</code>, split <code>{html.escape(data['split'])}</code>. "
-             f"Made by <code>{html.escape(command)}</code>.</p>"]
-    md = ["# qmsr-oracle: the action space, analysed", "", f"Cache `{data['cache']}`, split `{data['split']}`. "
-          f"Made by `{command}`."]
-    for title, intro, head, rows, img in _sections(data):
+             f"<p class=\"meta\">{html.escape(head)} Made by <code>{html.escape(command)}</code>.</p>",
+             "<h2>Summary</h2>", '<p class="summary">' + " ".join(html.escape(s) for s in lines) + "</p>"]
+    md = ["# qmsr-oracle: the action space, analysed", "", f"{head} Made by `{command}`.", "", "## Summary", "",
+          " ".join(lines)]
+    for title, intro, table_head, rows, img in _sections(data):
         parts += [f"<h2>{html.escape(title)}</h2>", f"<p>{html.escape(intro)}</p>"]
         md += ["", f"## {title}", "", intro]
-        if head is not None:
-            parts.append(html_table(head, rows))
-            md += ["", md_table(head, rows)]
+        if table_head is not None:
+            parts.append(html_table(table_head, rows))
+            md += ["", md_table(table_head, rows)]
         if img is not None:
             b64 = base64.b64encode(images[img]).decode()
             parts.append(f'<p><img alt="{html.escape(title)}" src="data:image/png;base64,{b64}"></p>')
             md += ["", f"![{title}]({img}.png)"]
+    parts += ["<h2>Glossary</h2>", "<dl>"] + [f"<dt>{html.escape(k)}</dt><dd>{html.escape(v)}</dd>"
+                                              for k, v in GLOSSARY] + ["</dl>"]
+    md += ["", "## Glossary", ""] + [f"- **{k}**: {v}" for k, v in GLOSSARY]
+    details = _details(data)
+    parts += ["<details><summary>Run details (counters and timings)</summary>", "<table>"]
+    parts += [f"<tr><th>{html.escape(k)}</th><td class=\"text\">{html.escape(v)}</td></tr>" for k, v in details]
+    parts += ["</table></details>"]
+    md += ["", "## Run details", "", "| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in details]
     parts.append(_CHECK_IMAGES + "</body></html>")
     return "\n".join(parts) + "\n", "\n".join(md) + "\n"
 
@@ -491,6 +597,7 @@ def full_report(stats, cache, out_dir, *, split="test", execution=None, progress
                                shapley_budget=shapley_budget, shapley_permutations=shapley_permutations,
                                solvers=tuple(solvers), min_weight=min_weight, log=log, removal_from=removal_from,
                                coverage_from=coverage_from))
+    data["summary"] = clean_json(summary(data))
     images = {"coverage": (out_dir / "coverage.png").read_bytes(), "removal": _plot_removal(data),
               "shapley": _plot_shapley(data), "complementarity": _plot_complementarity(data), "use": _plot_use(data),
               "fig7": _plot_fig7(data)}
