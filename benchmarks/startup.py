@@ -16,6 +16,7 @@ Baselines in the same run: ``python -c "import torch"`` and ``python -c
 pass`` (the interpreter alone).
 
     python -m benchmarks.startup [--runs 5] [--before REV]
+    python -m benchmarks.startup first-run      # the first solve on an install with nothing compiled
 
 Prints the Markdown table and writes ``benchmarks/results/startup.md``.
 """
@@ -102,7 +103,84 @@ def _stats(xs) -> str:
     return f"{statistics.median(xs):.3f} (min {min(xs):.3f})"
 
 
+def _timed(cmd, env) -> tuple[float, str, str]:
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, env=env, cwd=ROOT, check=True, capture_output=True, text=True)
+    return time.perf_counter() - t0, out.stdout, out.stderr
+
+
+def first_run(argv) -> int:
+    """The first solve of the default data on an install whose kernels are not compiled (``first-run``).
+
+    Each flow runs in fresh processes against an empty numba cache (``NUMBA_CACHE_DIR`` in a temporary
+    folder), the default data already present (``$QMSR_ORACLE_HOME``, generated first if missing):
+
+    * ``compile first``: every kernel compiled in the foreground before it is used (what a cold install
+      did before: ``QMSR_ORACLE_ASSUME_COMPILED=1``);
+    * ``twins first`` (the choice): the exact twins run while the kernels are not compiled; the command
+      line starts the compilation in the background (here run in the foreground afterwards, timed
+      alone: ``python -m qmsr_oracle.warmup``);
+    * ``compiled``: the same solve once the warm-up is done (every later run).
+
+    The answer is checked: the three solves print the same metrics, bit for bit.
+    """
+    p = argparse.ArgumentParser(prog="python -m benchmarks.startup first-run")
+    p.add_argument("--space", default="single", help="space of the solve (default: %(default)s)")
+    p.add_argument("--out", default=str(RESULTS / "first-run.json"), help="JSON file to write (and .md beside it)")
+    args = p.parse_args(argv)
+    solve = [sys.executable, "-m", "qmsr_oracle.cli", "solve", "--space", args.space, "--json", "--quiet"]
+    load0 = os.getloadavg()
+    rows, answers = {}, {}
+    with tempfile.TemporaryDirectory(prefix="qmsr-firstrun-") as tmp:
+        base = dict(os.environ, PYTHONPATH=str(ROOT), QMSR_ORACLE_NO_WARMUP="1")
+        base.pop("QMSR_ORACLE_ASSUME_COMPILED", None)
+        subprocess.run(solve, env=dict(base, NUMBA_CACHE_DIR=str(pathlib.Path(tmp) / "data")), cwd=ROOT,
+                       check=True, capture_output=True)  # the default data present (generated if missing)
+        old = dict(base, NUMBA_CACHE_DIR=str(pathlib.Path(tmp) / "old"), QMSR_ORACLE_ASSUME_COMPILED="1")
+        new = dict(base, NUMBA_CACHE_DIR=str(pathlib.Path(tmp) / "new"))
+        for label, cmd, env in (("compile first: first solve", solve, old),
+                                ("twins first: first solve", solve, new),
+                                ("twins first: the one-time warm-up", [sys.executable, "-m", "qmsr_oracle.warmup",
+                                                                       "--quiet"], new),
+                                ("compiled: a later solve", solve, new)):
+            wall, out, _ = _timed(cmd, env)
+            rows[label] = {"wall_s": wall}
+            if cmd is solve:
+                d = json.loads(out)
+                rows[label]["solve_s"] = d["seconds"]
+                answers[label] = d["metrics"]
+    first = next(iter(answers.values()))
+    if any(v != first for v in answers.values()):
+        raise SystemExit(f"the flows disagree: {answers}")
+    load1 = os.getloadavg()
+    result = {"command": "python -m benchmarks.startup first-run" + (f" --space {args.space}" if args.space != "single" else ""),
+              "machine": _machine(), "load_start": load0[0], "load_end": load1[0], "space": args.space,
+              "ndcg@10": first["ndcg@10"], "flows": rows}
+    out = pathlib.Path(args.out)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    md = first_run_table(result)
+    out.with_suffix(".md").write_text(md)
+    print(md)
+    return 0
+
+
+def first_run_table(result) -> str:
+    """The Markdown table of a ``first-run`` results object."""
+    lines = [f"{result['machine']}; load average {result['load_start']:.1f} at the start, "
+             f"{result['load_end']:.1f} at the end. Seconds, one fresh process each, empty numba cache.", "",
+             "| flow | whole process | the solve (`seconds`) |", "|---|---|---|"]
+    for label, r in result["flows"].items():
+        lines.append(f"| {label} | {r['wall_s']:.1f} | {r['solve_s']:.2f} |" if "solve_s" in r
+                     else f"| {label} | {r['wall_s']:.1f} | — |")
+    lines += ["", f"Answer checked: the three solves give the same metrics, bit for bit (NDCG@10 "
+              f"{result['ndcg@10']!r}).", "", f"Command: `{result['command']}`", ""]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["first-run"]:
+        return first_run(argv[1:])
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=5, help="timed runs of each command (default 5)")
     p.add_argument("--before", help="git revision to time as the 'before' tree (default: none)")

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 from tests.cachegen import build_arrays, write_h5_cache
+
+# the command line starts the kernels' one-time compilation in the background on an install that lacks
+# it (qmsr_oracle/warmup.py); the tests run the command line in-process and in subprocesses, and check
+# stderr line by line: none of them starts one (tests/test_first_run.py checks the start itself)
+os.environ.setdefault("QMSR_ORACLE_NO_WARMUP", "1")
 
 
 @pytest.fixture

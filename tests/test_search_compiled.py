@@ -20,6 +20,8 @@ No tolerance anywhere: equality of bytes.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -301,5 +303,6 @@ def test_small_batches_do_not_load_numba(n_samples, loads_numba):
             f"n = {n_samples}\nrng = np.random.default_rng(0)\nlo = rng.random(5 * n)\n"
             "r = solve_top_k_batch(lo, lo + 0.1, rng.random(5 * n), np.arange(0, 5 * n + 1, 5), k=3)\n"
             "assert r.order.size == 3 * n\nprint('numba' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=dict(os.environ, QMSR_ORACLE_ASSUME_COMPILED="1"))  # an install whose kernels are compiled
     assert out.stdout.strip() == str(loads_numba)

@@ -54,6 +54,62 @@ def execution_of(args) -> Execution:
     return Execution(**{k: v for k, v in given.items() if v is not None})
 
 
+#: The commands that run the solver's kernels (the others never compile anything).
+SOLVING = ("solve", "reduce", "report", "verify", "analyze", "train", "evaluate")
+
+
+def compiling(args) -> None:
+    """Before a solving command: on an install whose kernels are not compiled yet, start their one-time
+    compilation in the background (this run uses their exact twins, the same bits) and say so once; a
+    kernel compiled in the foreground (a batch that pays for it) is announced with a moving bar."""
+    if getattr(args, "command", None) not in SOLVING:
+        return
+    import solvers._jit as jit
+    from qmsr_oracle.warmup import estimate_seconds, pending, start_background
+
+    jit.ON_COMPILE = _announce_compile
+    todo = pending()
+    if todo and start_background():
+        print(f"qmsr-oracle: compiling the solver's kernels in the background, once per install (about "
+              f"{estimate_seconds(todo):.0f} s); until then this and other runs use their exact Python twins "
+              f"(the same numbers, slower on large caches)", file=sys.stderr)
+
+
+def _announce_compile(kernel, seconds) -> None:
+    """One line, then (on a terminal) a bar that moves while numba compiles ``kernel``."""
+    from qmsr_oracle._util.progress import interactive  # start-up cost: tqdm
+
+    print(f"qmsr-oracle: compiling the solver's {kernel} kernel, once per install (about {seconds:.0f} s)",
+          file=sys.stderr)
+    if interactive():
+        import threading
+        import time
+
+        from qmsr_oracle._util.progress import progress_bar
+
+        def tick():
+            with progress_bar(total=round(seconds), desc=f"compiling {kernel}", unit="s") as bar:
+                for _ in range(round(seconds)):
+                    time.sleep(1.0)
+                    bar.update()
+
+        threading.Thread(target=tick, daemon=True).start()
+
+
+def compiled_now() -> None:
+    """Record the kernels this run compiled (their modules are loaded: numba has cached them)."""
+    jit = sys.modules.get("solvers._jit")
+    if jit is None:
+        return
+    for kernel, t in jit.COMPILED_MIN_SIZE.items():
+        if t.module and t.module in sys.modules:
+            try:
+                if not jit.is_cached(kernel):
+                    jit.mark_compiled(kernel)
+            except OSError:
+                pass
+
+
 def _stdout_gone() -> int:
     """stdout was closed by the reader (`| head`): silence further writes, exit like SIGPIPE."""
     try:
@@ -84,9 +140,11 @@ def main(argv=None) -> int:
     from qmsr_oracle.cache import CacheError  # start-up cost: h5py, not needed for `--help` or an argument error
 
     try:
+        compiling(args)
         # one execution for the whole command; its backend's session (Dask: one LocalCluster) spans it too
         with using(execution_of(args)) as ex, get_backend(ex.backend).session(jobs=ex.jobs, scheduler=ex.scheduler):
             code = args.func(args)
+        compiled_now()
         sys.stdout.flush()
         return code
     except BrokenPipeError:

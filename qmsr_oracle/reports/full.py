@@ -141,7 +141,7 @@ def _plot_use(data):
     use = data["expert_use"]
     solvers = list(use)
     experts = list(data["experts"])
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.0))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
     for s in solvers:
         h = use[s]["rho_hist"]
         centers = 0.5 * (np.array(h["edges"][:-1]) + np.array(h["edges"][1:]))
@@ -150,7 +150,7 @@ def _plot_use(data):
     axes[0].set_ylabel("candidates")
     axes[0].set_yscale("symlog")
     axes[0].set_title("Distribution of rho* in the unrestricted targets")
-    axes[0].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
+
     x = np.arange(len(experts))
     width = 0.8 / max(len(solvers), 1)
     for i, s in enumerate(solvers):
@@ -158,8 +158,9 @@ def _plot_use(data):
     axes[1].set_xticks(x, experts, rotation=30, ha="right", fontsize=8)
     axes[1].set_ylabel(f"share of candidates with W >= {data['min_weight']:g}")
     axes[1].set_title("Expert use in the targets")
-    axes[1].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.34), ncol=len(solvers), frameon=False)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()  # one legend, below both panels (same colours)
+    fig.legend(handles, labels, loc="lower center", ncol=len(solvers), fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     out = png_bytes(fig)
     plt.close(fig)
     return out
@@ -491,12 +492,13 @@ def _sections(data):
                 ["Expert"] + [f"{h} ({s})" for s in comp for h in ("events", "harmful alone", "rescued")],
                 rows, "complementarity"))
     use = data["expert_use"]
-    rows = [(e, [_cell(data, ("expert_use", s, "share_used", e)) for s in use]) for e in E]
-    rows.append(("mean rho*", [_cell(data, ("expert_use", s, "rho_mean")) for s in use]))
-    rows.append(("share rho* = 0", [_cell(data, ("expert_use", s, "rho_zero_share")) for s in use]))
+    rows = [(e, [_cell(data, ("expert_use", s, "share_used", e), percent=True) for s in use]) for e in E]
+    rows.append(("none (rho* = 0, Raw kept)", [_cell(data, ("expert_use", s, "rho_zero_share"), percent=True)
+                                               for s in use]))
+    means = ", ".join(f"{fmt(use[s]['rho_mean'], 3)} ({s})" for s in use)
     out.append(("Expert use and rho* in the targets", "Share of the candidates whose unrestricted target gives the "
-                f"expert a weight of at least {data['min_weight']:g}.", ["Expert"] + [f"share used ({s})" for s in use],
-                rows, "use"))
+                f"expert a weight of at least {data['min_weight']:g}; mean rho* {means}.",
+                ["Expert"] + [f"candidates using it, % ({s})" for s in use], rows, "use"))
     out.append(("Fig. 7 view", "Change in text-image cosine relative to Raw under each expert alone (red: the "
                 "expert raises the candidate's score, blue: lowers it), for the "
                 f"{FIG7_CANDIDATES} best candidates (by IoU) of the first {len(data['fig7'])} scored samples.",

@@ -215,7 +215,7 @@ def _figure(per_sample: dict):
     gaps = {k: v for k, v in per_sample.items() if k.startswith("gap")}
     dists = {k: v for k, v in per_sample.items() if not k.startswith("gap")}
     n = 2 if gaps else 1
-    fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 4.2), squeeze=False)
+    fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 5.0), squeeze=False)
     ax = axes[0, 0]
     for name, v in dists.items():
         v = np.sort(v[np.isfinite(v)])
@@ -227,7 +227,7 @@ def _figure(per_sample: dict):
     ax.set_ylabel("share of scored samples ≤ x")
     ax.set_title("Distribution of NDCG@10 per action space")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(0, -0.16), ncol=2, frameon=False)  # clear of the curves
     if gaps:
         ax = axes[0, 1]
         for name, v in gaps.items():
@@ -237,6 +237,6 @@ def _figure(per_sample: dict):
         ax.set_xlabel("exact bound − surrogate NDCG@10")
         ax.set_ylabel("samples (log scale)")
         ax.set_title("Surrogate optimality gap")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(0, -0.16), ncol=2, frameon=False)
     fig.tight_layout()
     return fig
