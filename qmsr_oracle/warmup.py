@@ -23,6 +23,11 @@ import sys
 import tempfile
 import time
 
+from qmsr_oracle import synth
+from qmsr_oracle._util.progress import progress_bar
+from qmsr_oracle.oracle import solve_spaces
+from qmsr_oracle.spaces import parse_space
+from qmsr_oracle.stats import reduce_cache
 from solvers._jit import COMPILED_MIN_SIZE, compiled_marker, is_compiled, mark_compiled
 
 __all__ = ["warm", "pending", "start_background", "estimate_seconds"]
@@ -43,12 +48,6 @@ def estimate_seconds(kernels=None) -> float:
 
 def warm(*, progress: bool = False) -> dict:
     """Compile every kernel (a tiny synthetic cache reduced and solved on the compiled paths); seconds per step."""
-    from qmsr_oracle import synth  # start-up cost: the generator, only for the warm-up
-    from qmsr_oracle._util.progress import progress_bar
-    from qmsr_oracle.oracle import solve_spaces
-    from qmsr_oracle.spaces import parse_space
-    from qmsr_oracle.stats import reduce_cache
-
     saved = dict(COMPILED_MIN_SIZE)
     times = {}
     try:

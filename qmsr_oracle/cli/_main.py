@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
+import time
 
+import solvers._jit as jit
 from qmsr_oracle import __version__
 from qmsr_oracle._util.atomic import OutputError
 from qmsr_oracle.execution import Execution, get_backend, using
@@ -64,8 +67,8 @@ def compiling(args) -> None:
     kernel compiled in the foreground (a batch that pays for it) is announced with a moving bar."""
     if getattr(args, "command", None) not in SOLVING:
         return
-    import solvers._jit as jit
-    from qmsr_oracle.warmup import estimate_seconds, pending, start_background
+    from qmsr_oracle.warmup import estimate_seconds, pending, start_background  # start-up cost: h5py, tqdm
+
 
     jit.ON_COMPILE = _announce_compile
     todo = pending()
@@ -82,10 +85,7 @@ def _announce_compile(kernel, seconds) -> None:
     print(f"qmsr-oracle: compiling the solver's {kernel} kernel, once per install (about {seconds:.0f} s)",
           file=sys.stderr)
     if interactive():
-        import threading
-        import time
-
-        from qmsr_oracle._util.progress import progress_bar
+        from qmsr_oracle._util.progress import progress_bar  # start-up cost: tqdm
 
         def tick():
             with progress_bar(total=round(seconds), desc=f"compiling {kernel}", unit="s") as bar:
@@ -98,9 +98,6 @@ def _announce_compile(kernel, seconds) -> None:
 
 def compiled_now() -> None:
     """Record the kernels this run compiled (their modules are loaded: numba has cached them)."""
-    jit = sys.modules.get("solvers._jit")
-    if jit is None:
-        return
     for kernel, t in jit.COMPILED_MIN_SIZE.items():
         if t.module and t.module in sys.modules:
             try:
