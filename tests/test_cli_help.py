@@ -124,3 +124,20 @@ def test_bare_command_prints_the_command_list():
     for name in ("solve", "reduce", "synth", "report", "verify", "analyze", "train", "evaluate"):
         assert re.search(rf"^    {name}\b", out.stdout, flags=re.M), name
     assert "Examples:" in out.stdout
+
+
+def test_docs_cli_reference_is_the_parsers():
+    """docs/cli.md's reference lists every option of every command with its help, as the parser has it."""
+    from pathlib import Path
+
+    from qmsr_oracle.cli._main import reference
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "cli.md").read_text(encoding="utf-8")
+    doc = text[text.index("<!-- reference:start -->\n") + 25:text.index("<!-- reference:end -->")]
+    assert doc.strip() == reference().strip(), ("docs/cli.md's reference is stale: regenerate it "
+                                                "(the command is in the section's introduction)")
+    for words, parser in PARSERS:
+        for action in parser._actions:
+            if action.option_strings and action.help is not argparse.SUPPRESS and words:
+                if not isinstance(action, argparse._HelpAction):
+                    assert f"`{', '.join(action.option_strings)}`" in doc, (words, action.option_strings)

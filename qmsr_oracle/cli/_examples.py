@@ -112,3 +112,4 @@ def epilog(command: str) -> str | None:
         out.append(f"  {cmd}")
         out.append(f"      {what}")
     return "\n".join(out)
+

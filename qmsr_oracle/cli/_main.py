@@ -17,7 +17,7 @@ from qmsr_oracle.cli._examples import epilog
 from qmsr_oracle.cli._common import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_USAGE, HelpFormatter, Parser,
                                      UserError)
 
-__all__ = ["main", "build_parser", "parsers"]
+__all__ = ["main", "build_parser", "parsers", "reference"]
 
 #: The command modules, in ``qmsr-oracle --help``'s order; each adds its parsers with ``add_parsers(parser)``.
 COMMANDS = (solve, reduce, synth, report, verify, analyze, router)
@@ -156,3 +156,26 @@ def main(argv=None) -> int:
         # a bar may have left the cursor mid-line on a terminal
         print(("\n" if interactive() else "") + "qmsr-oracle: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+
+
+def reference() -> str:
+    """Every command's options as Markdown, ``docs/cli.md``'s reference (``tests/test_cli_help.py`` compares them)."""
+    out = []
+    for words, p in parsers(build_parser()):
+        if not words:
+            continue
+        formatter = p._get_formatter()
+        rows = []
+        for action in p._actions:
+            if not action.option_strings or action.help is argparse.SUPPRESS:
+                continue
+            if isinstance(action, (argparse._HelpAction, argparse._VersionAction)):
+                continue
+            text = " ".join(formatter._expand_help(action).split()) if action.help else ""
+            text = text.replace("|", "\\|")
+            rows.append(f"| `{', '.join(action.option_strings)}` | {text} |")
+        if not rows:
+            continue
+        out += [f"### `qmsr-oracle {' '.join(words)}`", "", " ".join((p.description or "").split()), "",
+                "| option | meaning |", "|---|---|", *rows, ""]
+    return "\n".join(out)
