@@ -267,8 +267,12 @@ def format_table(ev: RouterEvaluation) -> str:
     lines.append(f"oracle gain share (router - Raw) / (oracle - Raw): {ev.oracle_gain_share:.1%}")
     total = sum(ev.expert_use.values())
     use = ", ".join(f"{e} {c} ({c / total:.1%})" if total else f"{e} 0" for e, c in ev.expert_use.items())
-    lines.append(f"kept at Raw (rho < tau_rho = {ev.tau_rho:g}): {ev.raw_share:.1%}; expert use of the others: {use}"
-                 + _variant_note(ev.variant))
+    if ev.tau_rho > 1.0:
+        lines.append(f"kept at Raw: {ev.raw_share:.1%} (tau_rho = {ev.tau_rho:g}: Raw everywhere won on validation)"
+                     + _variant_note(ev.variant))
+    else:
+        lines.append(f"kept at Raw (rho < tau_rho = {ev.tau_rho:g}): {ev.raw_share:.1%}; expert use of the others: "
+                     f"{use}" + _variant_note(ev.variant))
     if ev.by_category is not None:
         lines.append("")
         lines.append(f"Table 2, unseen categories (best fixed chosen on the seen val split: "

@@ -14,7 +14,8 @@ Both are ranked by LambdaNDCG@10 (Eq. 15) and combined with the distillation,
 strength, prior and centring terms (Eq. 14, 16; :mod:`qmsr_oracle.router.losses`).
 AdamW, 5 % linear warm-up then cosine decay, early stopping on the validation
 NDCG@10 of the hard router; the Raw-fallback threshold :math:`\\tau_\\rho` is
-then chosen on the validation split only, from a grid.
+then chosen on the validation split only, from a grid over [0, 1] that ends with
+"Raw everywhere" (:data:`RAW_EVERYWHERE`), so the router is never below Raw there.
 """
 
 from __future__ import annotations
@@ -42,9 +43,15 @@ from qmsr_oracle.targets import Targets, read_targets
 from solvers.intervals import score_of
 
 __all__ = ["TrainConfig", "LossWeights", "TrainResult", "train_router", "DEFAULT_EPOCHS", "DEFAULT_PATIENCE",
-           "TAU_GRID", "route_split", "route_pairs", "action_scores"]
+           "TAU_GRID", "RAW_EVERYWHERE", "calibrate_tau_rho", "route_split", "route_pairs", "action_scores"]
 
-TAU_GRID = tuple(round(0.05 * i, 2) for i in range(0, 13))   # 0, 0.05, ..., 0.6
+#: The ``tau_rho`` of "Raw everywhere": above every strength (rho <= 1), so every candidate is kept at Raw.
+RAW_EVERYWHERE = 2.0
+#: The Raw-fallback grid, chosen on validation: [0, 1] in steps of 0.05, finer near 1 (where a
+#: saturated sigmoid puts most strengths), then "Raw everywhere". Its last entry scores exactly Raw,
+#: so the chosen router is never below Raw on the validation split.
+TAU_GRID = (tuple(round(0.05 * i, 2) for i in range(0, 20))
+            + (0.97, 0.98, 0.99, 0.995, 0.999, 0.9999, 1.0, RAW_EVERYWHERE))
 
 
 @dataclass(frozen=True)
@@ -277,6 +284,19 @@ def _val_ndcg(data, q, rho, tau_rho):
     return metrics.evaluate(s, iou, data.pair_offsets).metrics["ndcg@10"]
 
 
+def calibrate_tau_rho(router, val, *, device="cpu", grid=TAU_GRID):
+    """The Raw-fallback threshold chosen on ``val``: ``(tau_rho, {tau: val NDCG@10})``.
+
+    Every ``tau`` of ``grid`` is scored on ``val`` (rho below it set to 0,
+    Raw); the best wins, the smallest of equal bests. With
+    :data:`RAW_EVERYWHERE` in the grid the winner is never below Raw on
+    ``val`` (that entry's scores are Raw's, bit for bit).
+    """
+    _, _, q, rho = routed_scores(router, val, 0.0, device=device)
+    scores = {t: _val_ndcg(val, q, rho, t) for t in grid}
+    return max(grid, key=lambda t: (scores[t], -t)), scores
+
+
 def _train_iv(stats, targets, val_split, cfg):
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"`config` must be a TrainConfig; found {type(cfg).__name__}")
@@ -389,18 +409,23 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
             break
     router.load_state_dict(best_state)
     router.eval()
-    # tau_rho on the validation split only (Sec. IV-A), smallest of equal bests
-    _, _, q, rho = routed_scores(router, val, 0.0, device=device)
-    grid = {t: _val_ndcg(val, q, rho, t) for t in TAU_GRID}
-    tau_rho = max(TAU_GRID, key=lambda t: (grid[t], -t))
+    # tau_rho on the validation split only (Sec. IV-A), smallest of equal bests; "Raw everywhere" included
+    tau_rho, grid = calibrate_tau_rho(router, val, device=device)
+    raw_wins = tau_rho == RAW_EVERYWHERE
     best_epoch = max(history, key=lambda r: (r["val_ndcg@10"], -r["epoch"]))["epoch"]
     log(f"best epoch {best_epoch} (val NDCG@10 {best:.4f}); tau_rho {tau_rho} (val NDCG@10 {grid[tau_rho]:.4f})")
+    if raw_wins:
+        routed = max((t for t in TAU_GRID if t != RAW_EVERYWHERE), key=lambda t: (grid[t], -t))
+        print(f"Raw wins on {val_split}: the router keeps every candidate at Raw (tau_rho {RAW_EVERYWHERE:g}; "
+              f"val NDCG@10 {grid[tau_rho]:.4f}, its best routing {grid[routed]:.4f} at tau_rho {routed})",
+              file=sys.stderr, flush=True)
     meta = {
         "format": "qmsr-router", "version": 1,
         "architecture": rcfg.as_dict(),
         "experts": list(rcfg.experts),
         "cache_experts": list(stats.experts),
         "tau_rho": tau_rho,
+        "raw_fallback": raw_wins,
         "tau_grid": {str(t): v for t, v in grid.items()},
         "lambdas": asdict(cfg.lambdas),
         "training": {k: v for k, v in cfg.as_dict().items() if k != "lambdas"},
