@@ -50,11 +50,13 @@ def cmd_train(args) -> int:
 def cmd_evaluate(args) -> int:
     # start-up cost: torch
     from qmsr_oracle.router import evaluate_router, load_router
-    from qmsr_oracle.router.evaluate import format_table
+    from qmsr_oracle.router.evaluate import format_table, restriction_line
 
     router = load_router(args.router)
     ev = evaluate_router(args.cache, router, split=args.split, progress=progress(args),
                          by_category=args.by_category_split)
+    if args.json and ev.restricted:
+        print(restriction_line(ev), file=sys.stderr)
     print(json.dumps(clean_json(ev.as_json())) if args.json else format_table(ev))
     return 0
 

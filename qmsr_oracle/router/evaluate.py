@@ -44,9 +44,30 @@ from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.synth.labels import HELD_OUT
 
-__all__ = ["RouterEvaluation", "evaluate_router", "oracle_gain_share", "category_parts", "router_split"]
+__all__ = ["RouterEvaluation", "evaluate_router", "oracle_gain_share", "category_parts", "router_split",
+           "paired_difference", "PAIRED_KEYS"]
+
+#: The paired differences ``evaluate`` reports (router minus each baseline, NDCG@10 per sample).
+PAIRED_KEYS = ("router-raw", "router-uniform", "router-best_fixed")
 
 METRIC_KEYS = ("ndcg@5", "ndcg@10", "top1_iou", "recall@1", "recall@3")
+
+
+def paired_difference(a, b) -> dict:
+    """Mean and paired standard error of ``a - b`` over the samples both score (NaN: unscored).
+
+    ``se`` is ``std(a - b, ddof=1) / sqrt(n)`` (NaN for fewer than two samples).
+
+    >>> d = paired_difference(np.array([0.5, 0.7, np.nan]), np.array([0.4, 0.4, 0.1]))
+    >>> d["n"], round(d["mean"], 3), round(d["se"], 3)
+    (2, 0.2, 0.1)
+    """
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    d = (a - b)[np.isfinite(a) & np.isfinite(b)]
+    n = int(d.size)
+    mean = float(d.mean()) if n else math.nan
+    se = float(d.std(ddof=1) / math.sqrt(n)) if n >= 2 else math.nan
+    return {"mean": mean, "se": se, "n": n}
 
 
 def oracle_gain_share(router: float, raw: float, oracle: float) -> float:
@@ -76,6 +97,15 @@ class RouterEvaluation:
     raw_share : float
         Share of candidates kept at Raw (rho below tau_rho).
     tau_rho : float
+    paired : dict
+        ``router-raw``, ``router-uniform``, ``router-best_fixed``: the mean
+        NDCG@10 difference over the scored samples, its paired standard error
+        and ``n`` (:func:`paired_difference`).
+    baseline_experts : tuple of str
+        The experts of Uniform, best fixed and the oracle: the router's.
+    restricted : bool
+        True when the cache has experts the router does not route (left out
+        of every row).
     """
 
     split: str
@@ -88,6 +118,9 @@ class RouterEvaluation:
     tau_rho: float
     variant: str = DEFAULT_VARIANT
     by_category: dict | None = None
+    paired: dict | None = None
+    baseline_experts: tuple = ()
+    restricted: bool = False
 
     @classmethod
     def from_json(cls, obj: dict) -> "RouterEvaluation":
@@ -99,7 +132,8 @@ class RouterEvaluation:
                    rows={k: obj[k] for k in ("router", "raw", "best_fixed", "uniform", "oracle")},
                    oracle_gain_share=obj["oracle_gain_share"], expert_use=obj["expert_use"],
                    raw_share=obj["raw_share"], tau_rho=obj["tau_rho"], variant=obj.get("variant", DEFAULT_VARIANT),
-                   by_category=parts)
+                   by_category=parts, paired=obj.get("paired"), baseline_experts=tuple(obj.get("baseline_experts", ())),
+                   restricted=bool(obj.get("restricted", False)))
 
     def as_json(self) -> dict:
         """The ``--json`` object of ``qmsr-oracle evaluate`` (contract keys first)."""
@@ -109,6 +143,9 @@ class RouterEvaluation:
         out.update(split=self.split, n_samples=self.n_samples, n_scored=self.n_scored,
                    expert_use=dict(self.expert_use), raw_share=self.raw_share, tau_rho=self.tau_rho,
                    variant=self.variant)
+        if self.paired is not None:
+            out["paired"] = {k: dict(v) for k, v in self.paired.items()}
+        out.update(baseline_experts=list(self.baseline_experts), restricted=self.restricted)
         if self.by_category is not None:
             for part in ("seen", "unseen"):
                 out[part] = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.by_category[part].items()}
@@ -148,14 +185,14 @@ def _part_metrics(per_sample: dict, part: np.ndarray) -> tuple[dict, int]:
     return {k: (float(per_sample[k][keep].mean()) if n else math.nan) for k in METRIC_KEYS}, n
 
 
-def _by_category(stats, router, samples, split, per_sample_rows):
+def _by_category(stats, router, samples, split, per_sample_rows, experts):
     seen, unseen = category_parts(stats, router, samples, split)
     val = stats.select("val")
     val = val[~held_out_samples(stats, val)]
     if val.size == 0:
         raise ValueError("`--by-category-split`: the cache has no seen val samples to choose the best fixed expert on")
     on_val = {e: solve_space(stats, parse_space(f"fixed:{e}", stats.experts), samples=val).summary.metrics["ndcg@10"]
-              for e in stats.experts}
+              for e in experts}
     best = max(on_val, key=lambda e: (on_val[e], e))
     out = {"best_fixed_chosen_on": {"split": "val", "labels": "seen", "n_samples": int(val.size),
                                     "ndcg@10": {e: float(v) for e, v in on_val.items()}}}
@@ -224,14 +261,17 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     expert = q.argmax(axis=1) if q.size else np.zeros(0, dtype=np.int64)
     summary = metrics.evaluate(scores, iou, data.pair_offsets)
     rows = {"router": dict(summary.metrics)}
-    runs = {name: solve_space(stats, parse_space(name, stats.experts), split=split).summary
-            for name in ["raw", "uniform"] + [f"fixed:{e}" for e in stats.experts]}
+    # every row of the same samples, and the baselines and the oracle over the router's experts only
+    restricted = set(experts) != set(stats.experts)
+    sub = experts if restricted else None
+    runs = {name: solve_space(stats, parse_space(name, stats.experts, experts=sub), samples=samples).summary
+            for name in ["raw", "uniform"] + [f"fixed:{e}" for e in stats.experts if e in experts]}
     rows["raw"] = dict(runs["raw"].metrics)
     rows["uniform"] = dict(runs["uniform"].metrics)
     best = max((n for n in runs if n.startswith("fixed:")), key=lambda n: (runs[n].metrics["ndcg@10"], n))
     rows["best_fixed"] = dict(runs[best].metrics, name=best.removeprefix("fixed:"))
-    oracle = solve_space(stats, parse_space("unrestricted", stats.experts), solver="exact", split=split,
-                         progress=progress)
+    oracle = solve_space(stats, parse_space("unrestricted", stats.experts, experts=sub), solver="exact",
+                         samples=samples, progress=progress)
     rows["oracle"] = dict(oracle.summary.metrics)
     kept = rho >= tau if tau > 0 else rho > 0
     use = np.bincount(expert[kept], minlength=len(experts))
@@ -240,11 +280,16 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     if by_category:
         per_sample = {"router": summary.per_sample, "oracle": oracle.summary.per_sample,
                       **{n: r.per_sample for n, r in runs.items()}}
-        parts = _by_category(stats, router, samples, split, per_sample)
+        parts = _by_category(stats, router, samples, split, per_sample, experts)
+    mine = summary.per_sample["ndcg@10"]
+    paired = {"router-raw": paired_difference(mine, runs["raw"].per_sample["ndcg@10"]),
+              "router-uniform": paired_difference(mine, runs["uniform"].per_sample["ndcg@10"]),
+              "router-best_fixed": paired_difference(mine, runs[best].per_sample["ndcg@10"])}
     return RouterEvaluation(split=split, n_samples=summary.n_samples, n_scored=summary.n_scored, rows=rows,
                             oracle_gain_share=share, expert_use={e: int(c) for e, c in zip(experts, use)},
                             raw_share=float(1.0 - kept.mean()) if kept.size else math.nan, tau_rho=tau,
-                            variant=router.config.variant, by_category=parts)
+                            variant=router.config.variant, by_category=parts, paired=paired,
+                            baseline_experts=tuple(e for e in stats.experts if e in experts), restricted=restricted)
 
 
 def _variant_note(name: str) -> str:
@@ -255,16 +300,30 @@ def _variant_note(name: str) -> str:
     return f" (variant {name}" + (": argmax of its soft preference)" if soft else ")")
 
 
+def restriction_line(ev: RouterEvaluation) -> str:
+    """The one line saying the baselines and the oracle use the router's experts only."""
+    return (f"Uniform, best fixed and the oracle use the router's {len(ev.baseline_experts)} experts only "
+            f"({', '.join(ev.baseline_experts)}), not every expert of the cache")
+
+
 def format_table(ev: RouterEvaluation) -> str:
     """Table 1 as text (N@5, N@10, Top1, R@1, R@3), the gain share and the expert use."""
     head = f"{'Method':<28}" + "".join(f"{h:>8}" for h in ("N@5", "N@10", "Top1", "R@1", "R@3"))
-    lines = [f"split {ev.split}: {ev.n_samples} samples ({ev.n_scored} scored)", head]
+    lines = [f"split {ev.split}: {ev.n_samples} samples ({ev.n_scored} scored)"]
+    if ev.restricted:
+        lines.append(restriction_line(ev))
+    lines.append(head)
     labels = [("raw", "Raw"), ("best_fixed", f"{ev.rows['best_fixed']['name']} (best fixed)"),
               ("uniform", "Uniform"), ("router", "Router (ours)"), ("oracle", "Oracle (exact unrestricted)")]
     for key, label in labels:
         m = ev.rows[key]
         lines.append(f"{label:<28}" + "".join(f"{m[k]:>8.4f}" for k in METRIC_KEYS))
     lines.append(f"oracle gain share (router - Raw) / (oracle - Raw): {ev.oracle_gain_share:.1%}")
+    if ev.paired:
+        names = {"router-raw": "Raw", "router-uniform": "Uniform",
+                 "router-best_fixed": f"{ev.rows['best_fixed']['name']} (best fixed)"}
+        lines.append("router - baseline, NDCG@10 (mean +- paired SE over the scored samples): " + "; ".join(
+            f"{names[k]} {ev.paired[k]['mean']:+.4f} +- {ev.paired[k]['se']:.4f}" for k in PAIRED_KEYS if k in ev.paired))
     total = sum(ev.expert_use.values())
     use = ", ".join(f"{e} {c} ({c / total:.1%})" if total else f"{e} 0" for e, c in ev.expert_use.items())
     if ev.tau_rho > 1.0:

@@ -11,8 +11,9 @@ from __future__ import annotations
 import json
 import pathlib
 
+import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from qmsr_oracle._util.atomic import atomic_output
 from qmsr_oracle._util.jsonutil import clean_json
@@ -39,7 +40,9 @@ def save_router(router: Router, meta: dict, out) -> pathlib.Path:
     out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in router.state_dict().items()}
     meta = dict(meta, format=ROUTER_FORMAT, version=1, architecture=router.config.as_dict())
-    _atomic_write(out / WEIGHTS_NAME, lambda p: save_file(tensors, p, metadata={"format": ROUTER_FORMAT}))
+    # the bytes written into the file atomic_output created (the user's umask; save_file would make it 0600)
+    blob = save(tensors, metadata={"format": ROUTER_FORMAT})
+    _atomic_write(out / WEIGHTS_NAME, lambda p: pathlib.Path(p).write_bytes(blob))
     _atomic_write(out / CONFIG_NAME, lambda p: pathlib.Path(p).write_text(json.dumps(clean_json(meta), indent=2) + "\n"))
     return out
 
@@ -73,6 +76,10 @@ def load_router(path) -> Router:
         tensors = load_file(str(w_path))
     except (SafetensorError, OSError, ValueError) as exc:
         raise ValueError(f"`{w_path}`: not a readable safetensors file ({exc})") from None
+    bad = [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"`{w_path}`: the weights are not finite (tensor `{bad[0]}`"
+                         + (f" and {len(bad) - 1} more" if len(bad) > 1 else "") + "); retrain the router")
     router = Router(cfg)
     try:
         router.load_state_dict(tensors, strict=True)
