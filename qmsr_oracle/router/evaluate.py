@@ -39,6 +39,7 @@ from qmsr_oracle.stats import STATS_FORMAT, Stats, file_format, load_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.router.data import held_out_samples, load_split, sample_labels
 from qmsr_oracle.router.io import load_router
+from qmsr_oracle.router.model import one_thread
 from qmsr_oracle.router.train import routed_scores
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
 from qmsr_oracle.spaces import parse_space
@@ -257,7 +258,8 @@ def evaluate_router(cache, router, *, split="test", progress=False, cache_path=N
     if by_category:
         category_parts(stats, router, samples, split)          # refuse early, before any solve
     tau = float(router.meta["tau_rho"])
-    scores, iou, q, rho = routed_scores(router, data, tau)
+    with one_thread():                                           # the same numbers whatever the cores
+        scores, iou, q, rho = routed_scores(router, data, tau)
     expert = q.argmax(axis=1) if q.size else np.zeros(0, dtype=np.int64)
     summary = metrics.evaluate(scores, iou, data.pair_offsets)
     rows = {"router": dict(summary.metrics)}

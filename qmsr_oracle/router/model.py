@@ -50,6 +50,8 @@ computes the scores.
 
 from __future__ import annotations
 
+import contextlib
+
 import math
 from dataclasses import asdict, dataclass
 from typing import NamedTuple
@@ -60,7 +62,7 @@ from torch import nn
 from qmsr_oracle.router.scoring import ste_onehot
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS, get_variant
 
-__all__ = ["Router", "RouterConfig", "RouterOutput"]
+__all__ = ["Router", "RouterConfig", "RouterOutput", "one_thread"]
 
 
 @dataclass(frozen=True)
@@ -272,6 +274,25 @@ class Router(nn.Module):
             q = torch.where(mask[..., None], q, torch.zeros_like(q))
         rho = torch.where(out.rho < tau_rho, torch.zeros_like(out.rho), out.rho)
         return q, rho
+
+
+
+@contextlib.contextmanager
+def one_thread():
+    """Run torch's CPU kernels on one thread inside the block (the previous count restored after).
+
+    Torch splits a reduction (a matmul, a sum) across its intra-op threads,
+    and the split changes the rounding: with its default thread count,
+    training with one seed gave other weights on another run (issue 19 §3).
+    ``train`` and ``evaluate`` run inside this block, so their numbers do not
+    depend on the machine's cores or on ``OMP_NUM_THREADS``.
+    """
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
 
 
 def _pad(v, b_of, c_of, B, C):

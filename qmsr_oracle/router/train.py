@@ -35,7 +35,7 @@ from qmsr_oracle._util.progress import progress_bar
 from qmsr_oracle.stats import STATS_FORMAT, Stats, file_format, load_stats
 from qmsr_oracle.router import losses as L
 from qmsr_oracle.router.data import batch, check_no_held_out, check_targets, fingerprint, held_out_samples, load_split
-from qmsr_oracle.router.model import Router, RouterConfig
+from qmsr_oracle.router.model import Router, RouterConfig, one_thread
 from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE
 from qmsr_oracle.router.scoring import fused_scores
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, get_variant
@@ -346,7 +346,18 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
     Returns
     -------
     TrainResult
+
+    Notes
+    -----
+    Torch runs on one thread throughout (:func:`~qmsr_oracle.router.model.one_thread`):
+    the same seed gives the same weights bit for bit whatever the machine's cores.
     """
+    with one_thread():
+        return _train_router(cache, targets, config=config, val_split=val_split, progress=progress, log=log,
+                             cache_path=cache_path)
+
+
+def _train_router(cache, targets, *, config, val_split, progress, log, cache_path):
     cfg = config or TrainConfig()
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
     if cache_path is None and not isinstance(cache, Stats):
