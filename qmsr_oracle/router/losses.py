@@ -31,9 +31,10 @@ from __future__ import annotations
 
 import torch
 
+from qmsr_oracle.router._defaults import DEFAULT_RANK_LOSS, RANK_LOSSES
 from solvers.surrogate.loss import lambda_ndcg_loss
 
-__all__ = ["distill_loss", "rho_loss", "prior_loss", "center_loss", "rank_loss"]
+__all__ = ["distill_loss", "rho_loss", "prior_loss", "center_loss", "rank_loss", "RANK_LOSSES", "DEFAULT_RANK_LOSS"]
 
 
 def _zero(x):
@@ -84,6 +85,21 @@ def center_loss(dz, iou, mask):
     return mean.square().sum(dim=-1)[keep].mean()
 
 
-def rank_loss(scores, iou, mask, *, gamma):
-    """:math:`\\mathcal L_{rank}` of Eq. 15, the surrogate's LambdaNDCG@10 kernel, averaged over the batch."""
-    return lambda_ndcg_loss(scores, iou, mask, gamma=gamma, k=10).mean()
+def rank_loss(scores, iou, mask, *, gamma, form="paper", raw_scores=None):
+    """:math:`\\mathcal L_{rank}` of Eq. 15, the surrogate's LambdaNDCG@10 kernel, averaged over the batch.
+
+    ``form="raw-normalised"`` divides each sample's term by its value at
+    ``raw_scores`` (the Raw scores [B, C], no gradient); a sample whose
+    term at Raw is 0 (no pair) contributes 0, as in the paper's form.
+    """
+    per = lambda_ndcg_loss(scores, iou, mask, gamma=gamma, k=10)
+    if form == "paper":
+        return per.mean()
+    if form != "raw-normalised":
+        raise ValueError(f"`--loss` must be one of {', '.join(RANK_LOSSES)}; found `{form}`")
+    if raw_scores is None:
+        raise ValueError("the raw-normalised rank loss needs `raw_scores`")
+    with torch.no_grad():
+        at_raw = lambda_ndcg_loss(raw_scores.detach().to(scores.dtype), iou, mask, gamma=gamma, k=10)
+    keep = at_raw > 0
+    return torch.where(keep, per / torch.where(keep, at_raw, torch.ones_like(at_raw)), torch.zeros_like(per)).mean()

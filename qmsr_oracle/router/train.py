@@ -36,7 +36,7 @@ from qmsr_oracle.stats import STATS_FORMAT, Stats, file_format, load_stats
 from qmsr_oracle.router import losses as L
 from qmsr_oracle.router.data import batch, check_no_held_out, check_targets, fingerprint, held_out_samples, load_split
 from qmsr_oracle.router.model import Router, RouterConfig, one_thread
-from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE
+from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE, DEFAULT_RANK_LOSS, RANK_LOSSES
 from qmsr_oracle.router.scoring import fused_scores
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, get_variant
 from qmsr_oracle.targets import Targets, read_targets
@@ -79,6 +79,8 @@ class TrainConfig:
     a ``soft`` variant's main branch (``analysis``) ranks its soft scores (no Top-1).
     ``category_disjoint`` refuses targets containing a held-out label
     (:data:`qmsr_oracle.synth.HELD_OUT`; ``train --category-disjoint``).
+    ``loss`` is the rank term's form (:data:`~qmsr_oracle.router._defaults.RANK_LOSSES`;
+    ``paper``: Eq. 15 as written; ``train --loss``).
     """
 
     epochs: int = DEFAULT_EPOCHS
@@ -99,6 +101,7 @@ class TrainConfig:
     soft_rank: bool = True
     variant: str = DEFAULT_VARIANT
     category_disjoint: bool = False
+    loss: str = DEFAULT_RANK_LOSS
 
     def __post_init__(self):
         for name in ("epochs", "patience", "batch_size", "hidden", "perspectives"):
@@ -113,6 +116,8 @@ class TrainConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be True or False; found {getattr(self, name)!r}")
         get_variant(self.variant)  # ValueError naming the choices
+        if self.loss not in RANK_LOSSES:
+            raise ValueError(f"`--loss` must be one of {', '.join(RANK_LOSSES)}; found `{self.loss}`")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise ValueError(f"`--seed` must be an integer; found {self.seed!r}")
         if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
@@ -169,12 +174,17 @@ def step_losses(router, b, cfg, soft_weight, tau):
     lam = cfg.lambdas
     terms = {}
     s_hard = fused_scores(b["G"], b["a"], out.rho, router.mixing(out))         # Eq. 12, 7-8 (analysis: p)
-    terms["rank_hard"] = L.rank_loss(s_hard, iou, mask, gamma=cfg.gamma)
+    s_raw = None
+    if cfg.loss != "paper":
+        with torch.no_grad():
+            s_raw = fused_scores(b["G"], b["a"], torch.zeros_like(out.rho), router.mixing(out))
+    rank = dict(gamma=cfg.gamma, form=cfg.loss, raw_scores=s_raw)
+    terms["rank_hard"] = L.rank_loss(s_hard, iou, mask, **rank)
     total = lam.hard * terms["rank_hard"]
     if soft_weight > 0:
         p_tau = torch.softmax(out.z / tau, dim=-1)                            # Eq. 13
         s_soft = fused_scores(b["G"], b["a"], out.rho, p_tau)
-        terms["rank_soft"] = L.rank_loss(s_soft, iou, mask, gamma=cfg.gamma)
+        terms["rank_soft"] = L.rank_loss(s_soft, iou, mask, **rank)
         total = total + lam.soft * soft_weight * terms["rank_soft"]
     terms["distill"] = L.distill_loss(out.z, b["q_star"], b["rho_star"], mask)
     terms["rho"] = L.rho_loss(out.rho, b["rho_star"], mask)

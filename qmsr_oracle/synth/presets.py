@@ -15,7 +15,18 @@ preset            D     samples (train / val / test)     size (float16)
 ``paper-test``    1024  0 / 0 / 6,377                    3.4 GiB
 ``paper``         1024  39,390 / 6,835 / 6,377          about 30 GB
 ``stress``        256   0 / 0 / 600 (float32)            about 0.2 GB
+``misrank``       256   1,200 / 300 / 300 (float32)      about 0.6 GB
 ================  ====  ===============================  ======================
+
+``misrank`` (issue 19) is a world where Raw misranks most of the weighted
+pairs: many look-alike masks (``distractor_mean`` 12 instead of 4, of the
+query's own label with probability ``p_same_label`` 0.9 instead of 0.35,
+``distractor_content`` 0.9-1.0 instead of 0.4-1.0) and a noisier raw
+concept evidence (``zeta_sd`` 0.35 instead of 0.172); :data:`MISRANK_MODEL`.
+On 180 test samples at D = 128 (seed 0) Raw's NDCG@10 is about 0.22 and its
+top-1 IoU about 0.11, against 0.50 and 0.34 for the calibrated model, while
+the exact single-expert oracle reaches about 0.49. It is the world on which
+the router's rank loss and Raw fallback are tested (``docs/router.md``).
 
 ``stress`` is not calibrated to the paper: it is a harder world for the
 oracles (``Preset.model`` overrides of the latent model, :data:`STRESS_MODEL`).
@@ -47,7 +58,7 @@ import numpy as np
 
 from qmsr_oracle.synth.labels import HELD_OUT, SOURCE_LABELS, SOURCES, SPLITS
 
-__all__ = ["SPLIT_MODES", "Cell", "Preset", "PRESETS", "STRESS_MODEL"]
+__all__ = ["SPLIT_MODES", "Cell", "Preset", "PRESETS", "STRESS_MODEL", "MISRANK_MODEL"]
 
 SPLIT_MODES = ("random", "category-disjoint")
 
@@ -185,6 +196,10 @@ _PAPER = {
 STRESS_MODEL = (("shift", 1.5), ("shift_common", 0.2), ("gap_cos", 0.0), ("b_text", 0.3),
                 ("consensus_gain", -0.05))
 
+#: The latent-model overrides of the ``misrank`` preset (module docstring: Raw misranks most weighted pairs).
+MISRANK_MODEL = (("distractor_mean", 12.0), ("p_same_label", 0.9), ("distractor_content", (0.9, 1.0)),
+                 ("zeta_sd", 0.35))
+
 PRESETS: dict[str, Preset] = {p.name: p for p in [
     Preset("tiny", 32, "float32", _cells({
         "train": {"COU": (4, 1), "TrashCan": (4, 0), "UIIS10K": (4, 1), "USIS10K": (4, 0)},
@@ -211,6 +226,12 @@ PRESETS: dict[str, Preset] = {p.name: p for p in [
         "test": {"COU": (150, 30), "UIIS10K": (300, 30), "USIS10K": (150, 15)},
     }), "a hard world, not calibrated: experts far from Raw, wide score intervals, negative cosines; "
         "600 test samples, D = 256", model=STRESS_MODEL),
+    Preset("misrank", 256, "float32", _cells({
+        "train": {"COU": (300, 0), "TrashCan": (300, 0), "UIIS10K": (300, 0), "USIS10K": (300, 0)},
+        "val": {"COU": (75, 0), "TrashCan": (75, 0), "UIIS10K": (75, 0), "USIS10K": (75, 0)},
+        "test": {"COU": (100, 0), "UIIS10K": (100, 0), "USIS10K": (100, 0)},
+    }), "Raw misranks most weighted pairs (many look-alike masks, noisy raw evidence); not calibrated; "
+        "1,200 train, 300 val, 300 test samples, D = 256", model=MISRANK_MODEL),
 ]}
 
 
