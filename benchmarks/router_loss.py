@@ -13,7 +13,8 @@ test: NDCG@10 of the router and of Raw, the paired difference router - Raw on te
 the oracle gain share, the chosen ``tau_rho``. The default form is the one with the higher mean
 val NDCG@10 over seeds and worlds (val only: test never picks).
 
-    python -m benchmarks.router_loss --out benchmarks/results/router_loss.json --md docs/results/router_loss_table.md
+    python -m benchmarks.router_loss --out benchmarks/results/router_loss.json --md benchmarks/results/router_loss.md \
+        --seeds 2 --n-train 160 --n-val 60 --n-test 120
 """
 
 from __future__ import annotations
@@ -46,7 +47,10 @@ def main(argv=None) -> int:
     ap.add_argument("--n-val", type=int, default=120)
     ap.add_argument("--n-test", type=int, default=180)
     ap.add_argument("--dim", type=int, default=128)
-    ap.add_argument("--losses", default="paper,raw-normalised")
+    ap.add_argument("--worlds", default="medium-standin,misrank-standin")
+    ap.add_argument("--losses", default="paper,raw-normalised",
+                    help="comma-separated forms; FORM:gG trains FORM at gamma G (default gamma 100)")
+    ap.add_argument("--merge", default=None, help="a JSON of an earlier run whose runs are kept (other forms)")
     args = ap.parse_args(argv)
     import torch
     from qmsr_oracle import synth
@@ -57,7 +61,7 @@ def main(argv=None) -> int:
     work = pathlib.Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     runs = []
-    for wname in ("medium-standin", "misrank-standin"):
+    for wname in args.worlds.split(","):
         preset = _world(wname, args.n_train, args.n_val, args.n_test, args.dim)
         for old in (work / f"{wname}.h5", work / f"{wname}-t.h5"):
             old.unlink(missing_ok=True)
@@ -66,7 +70,9 @@ def main(argv=None) -> int:
         for loss in args.losses.split(","):
             for seed in range(args.seeds):
                 t0 = time.perf_counter()
-                res = train_router(cache, tg, config=TrainConfig(loss=loss, seed=seed), log=None)
+                form, _, g = loss.partition(":g")         # "paper:g10": the paper's form at gamma 10
+                kw = {"gamma": float(g)} if g else {}
+                res = train_router(cache, tg, config=TrainConfig(loss=form, seed=seed, **kw), log=None)
                 secs = time.perf_counter() - t0
                 val = evaluate_router(cache, res.router, split="val")
                 test = evaluate_router(cache, res.router, split="test")
@@ -80,8 +86,10 @@ def main(argv=None) -> int:
                        "epochs_run": res.meta["epochs_run"]}
                 runs.append(rec)
                 print(json.dumps(rec), file=sys.stderr, flush=True)
+    if args.merge:
+        runs = json.loads(pathlib.Path(args.merge).read_text())["runs"] + runs
     summary = {}
-    for loss in args.losses.split(","):
+    for loss in sorted({r["loss"] for r in runs}, key=lambda k: (k != "paper", k)):
         mine = [r for r in runs if r["loss"] == loss]
         summary[loss] = {"mean_val_ndcg@10": statistics.fmean(r["val_router"] for r in mine)}
     default = max(summary, key=lambda k: (summary[k]["mean_val_ndcg@10"], k == "paper"))

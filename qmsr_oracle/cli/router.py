@@ -97,8 +97,9 @@ def add_parsers(parser) -> None:
     q = parser("evaluate", "Table 1 of a trained router against Raw, best fixed and Uniform",
                "Score a trained router on a split (Raw fallback below its tau_rho) and print Table 1 "
                "(N@5, N@10, Top1, R@1, R@3) for Raw, the best fixed expert, Uniform, the router and the "
-               "exact unrestricted oracle, the share of the oracle's gain the router captures, and its "
-               "expert-use histogram.")
+               "exact unrestricted oracle (all over the router's experts, on the samples of --split), the share "
+               "of the oracle's gain the router captures, the paired standard errors of router - Raw, "
+               "router - Uniform and router - best fixed, and its expert-use histogram.")
     q.add_argument("--cache", required=True, help="v1 feature cache (or its statistics file) with the router's experts")
     q.add_argument("--router", required=True, help="router folder written by `train`")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to evaluate on")
