@@ -180,8 +180,10 @@ def router_markdown(data: dict, *, command: str | None = None) -> str:
     use = data["expert_use"]
     total = sum(use.values())
     lines += ["", "## Expert use and rho", "",
-              f"Kept at Raw (rho < tau_rho = {data['tau_rho']:g}): {_pct(data['raw_share'])} of the candidates; "
-              "the others per expert:", "", "| Expert | candidates | share |", "|---|---|---|"]
+              (f"Kept at Raw (rho < tau_rho = {data['tau_rho']:g}): {_pct(data['raw_share'])} of the candidates; "
+               if data["tau_rho"] <= 1 else
+               f"Kept at Raw: {_pct(data['raw_share'])} of the candidates (tau_rho = {data['tau_rho']:g}: Raw "
+               "everywhere won on validation); ") + "the others per expert:", "", "| Expert | candidates | share |", "|---|---|---|"]
     for e, c in use.items():
         lines.append(f"| {e} | {c} | {_pct(c / total) if total else '—'} |")
     r = data["rho"]
@@ -207,7 +209,7 @@ def _figure(data: dict, rho: np.ndarray):
     ax0.set_title(f"expert use ({data['variant']} router, {data['split']})")
     edges = np.asarray(data["rho"]["edges"])
     ax1.bar(edges[:-1], data["rho"]["counts"], width=np.diff(edges), align="edge", color="#3b75af", edgecolor="white")
-    if data["tau_rho"] > 0:
+    if 0 < data["tau_rho"] <= 1:                       # above 1: Raw everywhere, no threshold on the axis
         ax1.axvline(data["tau_rho"], color="#c44e52", ls="--", label=f"tau_rho = {data['tau_rho']:g}")
         ax1.legend()
     ax1.set_xlabel("rho (before the Raw fall-back)")
