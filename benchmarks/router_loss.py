@@ -2,8 +2,8 @@
 
 Worlds (generated here, seeded; small stand-ins, sized for a 2-core machine):
 
-* ``medium-standin``: the calibrated latent model of ``medium`` (its source mix), D = 128,
-  N_TRAIN train / N_VAL val / N_TEST test samples;
+* ``medium-standin``: the calibrated latent model of ``medium`` (sources in equal shares), D = 128,
+  --n-train / --n-val / --n-test samples (test: COU, UIIS10K, USIS10K);
 * ``misrank-standin``: the ``misrank`` preset's model (:data:`qmsr_oracle.synth.MISRANK_MODEL`:
   Raw misranks most weighted pairs), the same sizes.
 
