@@ -13,6 +13,7 @@ import math
 import pathlib
 import shlex
 import sys
+import textwrap
 
 from qmsr_oracle._util.atomic import check_out_file
 from qmsr_oracle.execution import DEFAULT_CHUNK_SIZE, backend_names
@@ -59,6 +60,10 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         if action.default is None:
             return text
         return text + " (default: %(default)s)"
+
+    def _split_lines(self, text, width):
+        # never break inside a hyphenated name (`paper-test`, `raw-normalised`): it is one word
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
 
 
 def int_at_least(low: int, what: str):
