@@ -29,9 +29,10 @@ def worlds():
 def test_calibrated_presets_use_the_calibrated_model_unchanged():
     # their output must not change: the generator gets the very same parameters object
     for name, preset in PRESETS.items():
-        if name != "stress":
+        if name not in ("stress", "misrank"):          # the two worlds not calibrated to the paper
             assert preset.model == () and preset.latent_model() is _MODEL
     assert PRESETS["stress"].latent_model() != _MODEL
+    assert PRESETS["misrank"].latent_model() != _MODEL
 
 
 def test_stress_world_has_far_experts_and_negative_cosines(worlds):
