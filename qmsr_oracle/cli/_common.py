@@ -113,6 +113,10 @@ class HelpFormatter(argparse.HelpFormatter):
             return text + " (default: none)"
         return text + " (default: %(default)s)"
 
+    def _split_lines(self, text, width):
+        # never break inside a hyphenated name (`paper-test`, `raw-normalised`): it is one word
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
 
 def int_at_least(low: int, what: str):
     """The ``type=`` of an integer option >= ``low`` (``what`` names it in the error)."""

@@ -17,7 +17,8 @@ import time
 from qmsr_oracle._util.atomic import check_out_dir
 from qmsr_oracle._util.jsonutil import clean_json
 from qmsr_oracle.cli._common import SEED, SPLITS, UserError, check_device, int_at_least, progress
-from qmsr_oracle.router import DEFAULT_EPOCHS, DEFAULT_PATIENCE  # torch-free (qmsr_oracle.router._defaults)
+from qmsr_oracle.router import (DEFAULT_EPOCHS, DEFAULT_PATIENCE,  # torch-free (qmsr_oracle.router._defaults)
+                                DEFAULT_RANK_LOSS, RANK_LOSSES)
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
 
 __all__ = ["add_parsers", "cmd_train", "cmd_evaluate"]
@@ -36,7 +37,7 @@ def cmd_train(args) -> int:
     check_device(args.device)
     cfg = TrainConfig(epochs=args.epochs, patience=args.patience, seed=args.seed, device=args.device,
                       soft_rank=not args.no_soft_rank, variant=args.variant,
-                      category_disjoint=args.category_disjoint)
+                      category_disjoint=args.category_disjoint, loss=args.loss)
     t0 = time.perf_counter()
     res = train_router(args.cache, args.targets, config=cfg, val_split=args.val_split, progress=progress(args),
                        log=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
@@ -50,11 +51,13 @@ def cmd_train(args) -> int:
 def cmd_evaluate(args) -> int:
     # start-up cost: torch
     from qmsr_oracle.router import evaluate_router, load_router
-    from qmsr_oracle.router.evaluate import format_table
+    from qmsr_oracle.router.evaluate import format_table, restriction_line
 
     router = load_router(args.router)
     ev = evaluate_router(args.cache, router, split=args.split, progress=progress(args),
                          by_category=args.by_category_split)
+    if args.json and ev.restricted:
+        print(restriction_line(ev), file=sys.stderr)
     print(json.dumps(clean_json(ev.as_json())) if args.json else format_table(ev))
     return 0
 
@@ -85,14 +88,18 @@ def add_parsers(parser) -> None:
     q.add_argument("--no-soft-rank", action="store_true",
                    help="train the hard (straight-through Top-1) branch alone: no soft-rank branch at any "
                         "step (paper Table 5, \"Soft Rank: No\")")
+    q.add_argument("--loss", default=DEFAULT_RANK_LOSS, choices=list(RANK_LOSSES),
+                   help="form of the rank term: paper (Eq. 15 as written, the mean LambdaNDCG@10) or "
+                        "raw-normalised (each sample's term divided by its value at Raw); see docs/router.md")
     q.add_argument("--quiet", action="store_true", help="no progress bars and no per-epoch lines")
     q.set_defaults(func=cmd_train)
 
     q = parser("evaluate", "Table 1 of a trained router against Raw, best fixed and Uniform",
                "Score a trained router on a split (Raw fallback below its tau_rho) and print Table 1 "
                "(N@5, N@10, Top1, R@1, R@3) for Raw, the best fixed expert, Uniform, the router and the "
-               "exact unrestricted oracle, the share of the oracle's gain the router captures, and its "
-               "expert-use histogram.")
+               "exact unrestricted oracle (all over the router's experts, on the samples of --split), the share "
+               "of the oracle's gain the router captures, the paired standard errors of router - Raw, "
+               "router - Uniform and router - best fixed, and its expert-use histogram.")
     q.add_argument("--cache", required=True, help="v1 feature cache (or its statistics file) with the router's experts")
     q.add_argument("--router", required=True, help="router folder written by `train`")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to evaluate on")

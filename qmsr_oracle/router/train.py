@@ -14,7 +14,8 @@ Both are ranked by LambdaNDCG@10 (Eq. 15) and combined with the distillation,
 strength, prior and centring terms (Eq. 14, 16; :mod:`qmsr_oracle.router.losses`).
 AdamW, 5 % linear warm-up then cosine decay, early stopping on the validation
 NDCG@10 of the hard router; the Raw-fallback threshold :math:`\\tau_\\rho` is
-then chosen on the validation split only, from a grid.
+then chosen on the validation split only, from a grid over [0, 1] that ends with
+"Raw everywhere" (:data:`RAW_EVERYWHERE`), so the router is never below Raw there.
 """
 
 from __future__ import annotations
@@ -34,17 +35,23 @@ from qmsr_oracle._util.progress import progress_bar
 from qmsr_oracle.stats import STATS_FORMAT, Stats, file_format, load_stats
 from qmsr_oracle.router import losses as L
 from qmsr_oracle.router.data import batch, check_no_held_out, check_targets, fingerprint, held_out_samples, load_split
-from qmsr_oracle.router.model import Router, RouterConfig
-from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE
+from qmsr_oracle.router.model import Router, RouterConfig, one_thread
+from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE, DEFAULT_RANK_LOSS, RANK_LOSSES
 from qmsr_oracle.router.scoring import fused_scores
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, get_variant
 from qmsr_oracle.targets import Targets, read_targets
 from solvers.intervals import score_of
 
 __all__ = ["TrainConfig", "LossWeights", "TrainResult", "train_router", "DEFAULT_EPOCHS", "DEFAULT_PATIENCE",
-           "TAU_GRID", "route_split", "route_pairs", "action_scores"]
+           "TAU_GRID", "RAW_EVERYWHERE", "calibrate_tau_rho", "route_split", "route_pairs", "action_scores"]
 
-TAU_GRID = tuple(round(0.05 * i, 2) for i in range(0, 13))   # 0, 0.05, ..., 0.6
+#: The ``tau_rho`` of "Raw everywhere": above every strength (rho <= 1), so every candidate is kept at Raw.
+RAW_EVERYWHERE = 2.0
+#: The Raw-fallback grid, chosen on validation: [0, 1] in steps of 0.05, finer near 1 (where a
+#: saturated sigmoid puts most strengths), then "Raw everywhere". Its last entry scores exactly Raw,
+#: so the chosen router is never below Raw on the validation split.
+TAU_GRID = (tuple(round(0.05 * i, 2) for i in range(0, 20))
+            + (0.97, 0.98, 0.99, 0.995, 0.999, 0.9999, 1.0, RAW_EVERYWHERE))
 
 
 @dataclass(frozen=True)
@@ -72,6 +79,8 @@ class TrainConfig:
     a ``soft`` variant's main branch (``analysis``) ranks its soft scores (no Top-1).
     ``category_disjoint`` refuses targets containing a held-out label
     (:data:`qmsr_oracle.synth.HELD_OUT`; ``train --category-disjoint``).
+    ``loss`` is the rank term's form (:data:`~qmsr_oracle.router._defaults.RANK_LOSSES`;
+    ``paper``: Eq. 15 as written; ``train --loss``).
     """
 
     epochs: int = DEFAULT_EPOCHS
@@ -92,6 +101,7 @@ class TrainConfig:
     soft_rank: bool = True
     variant: str = DEFAULT_VARIANT
     category_disjoint: bool = False
+    loss: str = DEFAULT_RANK_LOSS
 
     def __post_init__(self):
         for name in ("epochs", "patience", "batch_size", "hidden", "perspectives"):
@@ -106,6 +116,8 @@ class TrainConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be True or False; found {getattr(self, name)!r}")
         get_variant(self.variant)  # ValueError naming the choices
+        if self.loss not in RANK_LOSSES:
+            raise ValueError(f"`--loss` must be one of {', '.join(RANK_LOSSES)}; found `{self.loss}`")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise ValueError(f"`--seed` must be an integer; found {self.seed!r}")
         if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
@@ -162,12 +174,17 @@ def step_losses(router, b, cfg, soft_weight, tau):
     lam = cfg.lambdas
     terms = {}
     s_hard = fused_scores(b["G"], b["a"], out.rho, router.mixing(out))         # Eq. 12, 7-8 (analysis: p)
-    terms["rank_hard"] = L.rank_loss(s_hard, iou, mask, gamma=cfg.gamma)
+    s_raw = None
+    if cfg.loss != "paper":
+        with torch.no_grad():
+            s_raw = fused_scores(b["G"], b["a"], torch.zeros_like(out.rho), router.mixing(out))
+    rank = dict(gamma=cfg.gamma, form=cfg.loss, raw_scores=s_raw)
+    terms["rank_hard"] = L.rank_loss(s_hard, iou, mask, **rank)
     total = lam.hard * terms["rank_hard"]
     if soft_weight > 0:
         p_tau = torch.softmax(out.z / tau, dim=-1)                            # Eq. 13
         s_soft = fused_scores(b["G"], b["a"], out.rho, p_tau)
-        terms["rank_soft"] = L.rank_loss(s_soft, iou, mask, gamma=cfg.gamma)
+        terms["rank_soft"] = L.rank_loss(s_soft, iou, mask, **rank)
         total = total + lam.soft * soft_weight * terms["rank_soft"]
     terms["distill"] = L.distill_loss(out.z, b["q_star"], b["rho_star"], mask)
     terms["rho"] = L.rho_loss(out.rho, b["rho_star"], mask)
@@ -277,6 +294,19 @@ def _val_ndcg(data, q, rho, tau_rho):
     return metrics.evaluate(s, iou, data.pair_offsets).metrics["ndcg@10"]
 
 
+def calibrate_tau_rho(router, val, *, device="cpu", grid=TAU_GRID):
+    """The Raw-fallback threshold chosen on ``val``: ``(tau_rho, {tau: val NDCG@10})``.
+
+    Every ``tau`` of ``grid`` is scored on ``val`` (rho below it set to 0,
+    Raw); the best wins, the smallest of equal bests. With
+    :data:`RAW_EVERYWHERE` in the grid the winner is never below Raw on
+    ``val`` (that entry's scores are Raw's, bit for bit).
+    """
+    _, _, q, rho = routed_scores(router, val, 0.0, device=device)
+    scores = {t: _val_ndcg(val, q, rho, t) for t in grid}
+    return max(grid, key=lambda t: (scores[t], -t)), scores
+
+
 def _train_iv(stats, targets, val_split, cfg):
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"`config` must be a TrainConfig; found {type(cfg).__name__}")
@@ -326,7 +356,18 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
     Returns
     -------
     TrainResult
+
+    Notes
+    -----
+    Torch runs on one thread throughout (:func:`~qmsr_oracle.router.model.one_thread`):
+    the same seed gives the same weights bit for bit whatever the machine's cores.
     """
+    with one_thread():
+        return _train_router(cache, targets, config=config, val_split=val_split, progress=progress, log=log,
+                             cache_path=cache_path)
+
+
+def _train_router(cache, targets, *, config, val_split, progress, log, cache_path):
     cfg = config or TrainConfig()
     stats = cache if isinstance(cache, Stats) else load_stats(cache, progress=progress)
     if cache_path is None and not isinstance(cache, Stats):
@@ -389,18 +430,23 @@ def train_router(cache, targets, *, config: TrainConfig | None = None, val_split
             break
     router.load_state_dict(best_state)
     router.eval()
-    # tau_rho on the validation split only (Sec. IV-A), smallest of equal bests
-    _, _, q, rho = routed_scores(router, val, 0.0, device=device)
-    grid = {t: _val_ndcg(val, q, rho, t) for t in TAU_GRID}
-    tau_rho = max(TAU_GRID, key=lambda t: (grid[t], -t))
+    # tau_rho on the validation split only (Sec. IV-A), smallest of equal bests; "Raw everywhere" included
+    tau_rho, grid = calibrate_tau_rho(router, val, device=device)
+    raw_wins = tau_rho == RAW_EVERYWHERE
     best_epoch = max(history, key=lambda r: (r["val_ndcg@10"], -r["epoch"]))["epoch"]
     log(f"best epoch {best_epoch} (val NDCG@10 {best:.4f}); tau_rho {tau_rho} (val NDCG@10 {grid[tau_rho]:.4f})")
+    if raw_wins:
+        routed = max((t for t in TAU_GRID if t != RAW_EVERYWHERE), key=lambda t: (grid[t], -t))
+        print(f"Raw wins on {val_split}: the router keeps every candidate at Raw (tau_rho {RAW_EVERYWHERE:g}; "
+              f"val NDCG@10 {grid[tau_rho]:.4f}, its best routing {grid[routed]:.4f} at tau_rho {routed})",
+              file=sys.stderr, flush=True)
     meta = {
         "format": "qmsr-router", "version": 1,
         "architecture": rcfg.as_dict(),
         "experts": list(rcfg.experts),
         "cache_experts": list(stats.experts),
         "tau_rho": tau_rho,
+        "raw_fallback": raw_wins,
         "tau_grid": {str(t): v for t, v in grid.items()},
         "lambdas": asdict(cfg.lambdas),
         "training": {k: v for k, v in cfg.as_dict().items() if k != "lambdas"},
