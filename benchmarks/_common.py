@@ -15,7 +15,7 @@ import torch
 from solvers.dcg import discount_torch
 from solvers.projections import project_capped_simplex_torch
 import solvers.surrogate.iterate as _adam
-from solvers.surrogate import SurrogateOptions, lambda_ndcg_loss
+from solvers.surrogate import SURROGATE_PRESETS, lambda_ndcg_loss
 
 
 def machine() -> str:
@@ -86,12 +86,13 @@ def reset_peak_rss() -> bool:
 
 
 def surrogate_defaults() -> dict:
-    """The surrogate's default hyper-parameters: :class:`solvers.surrogate.SurrogateOptions` and its Adam's constants.
+    """The paper method's hyper-parameters (the ``paper`` preset of :data:`solvers.surrogate.SURROGATE_PRESETS`) and Adam's constants.
 
     The plain baseline takes its settings from here, so it can never drift
-    from the implementation it is compared with.
+    from the implementation it is compared with (one run from Raw: the
+    paper's method, the surrogate's defaults before issue 20).
     """
-    d = SurrogateOptions()
+    d = SURROGATE_PRESETS["paper"]
     out = {name: getattr(d, name) for name in ("gamma", "lr", "max_iter", "k", "truncate")}
     out.update(betas=(_adam._BETA1, _adam._BETA2_BOUNDED_STEP), eps=_adam._ADAM_EPS)
     return out

@@ -50,17 +50,21 @@ def _gap(exact, sur):
 
 
 def ablation_settings() -> list[tuple[str, dict]]:
-    """(label, options of ``solve_surrogate``) of the ablation table; labels from the surrogate's defaults."""
+    """(label, options of ``solve_surrogate``) of the ablation table: the paper's method (``paper`` preset) with one change each, and the defaults."""
+    from solvers.surrogate import SURROGATE_PRESETS
+
+    paper = {k: v for k, v in SURROGATE_PRESETS["paper"].as_dict().items() if k != "track_loss"}
     d = surrogate_defaults()
     g, it = d["gamma"], d["max_iter"]
     return [
-        ("gamma 10", dict(gamma=10.0)),
-        ("gamma 50", dict(gamma=50.0)),
-        (f"gamma {g:g} (default, {it} iterations)", dict()),
-        ("gamma 2000", dict(gamma=2000.0)),
-        ("annealed gamma 50 → 2000", dict(gamma=50.0, gamma_final=2000.0)),
-        (f"gamma {g:g}, 50 iterations", dict(max_iter=50)),
-        (f"gamma {g:g}, 2 restarts", dict(restarts=2)),
+        ("gamma 10", dict(paper, gamma=10.0)),
+        ("gamma 50", dict(paper, gamma=50.0)),
+        (f"gamma {g:g} (paper preset, {it} iterations)", dict(paper)),
+        ("gamma 2000", dict(paper, gamma=2000.0)),
+        ("annealed gamma 50 → 2000", dict(paper, gamma=50.0, gamma_final=2000.0)),
+        (f"gamma {g:g}, 50 iterations", dict(paper, max_iter=50)),
+        (f"gamma {g:g}, 2 restarts", dict(paper, restarts=2)),
+        ("defaults (2 restarts, 40 iterations)", dict()),
     ]
 
 

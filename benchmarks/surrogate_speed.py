@@ -2,7 +2,9 @@
 
 On a cache's statistics (``paper-test`` for the README): the batched
 surrogate (``solve_space(..., solver="surrogate")``, defaults) for both
-spaces on a seeded subsample of a split, its mean NDCG@10 checked against
+spaces on a seeded subsample of a split, timed against the paper's plain
+method (the ``paper`` preset, the defaults before issue 20) on the same
+samples in the same process (alternated, ``--repeats`` each, medians), its mean NDCG@10 checked against
 the exact oracle's bound on the same samples (never above it), and the
 paper's method written plainly (per sample, Adam with torch autograd on the
 D-dimensional features, ``benchmarks/_common.plain_paper_baseline``) timed in
@@ -49,7 +51,7 @@ from benchmarks.oracle_speed import baseline_runs
 from qmsr_oracle.stats import load_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
-from solvers.surrogate import SurrogateOptions
+from solvers.surrogate import SURROGATE_PRESETS, SurrogateOptions
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -67,6 +69,8 @@ def main(argv=None):
     p.add_argument("--baseline-samples", type=int, default=8)
     p.add_argument("--baseline-steps", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=2,
+                   help="timed runs of the defaults and of the paper preset, alternated (the median is reported)")
     p.add_argument("--stress-cache", default=None,
                    help="statistics of a `synth --preset stress` cache: default against vertex starts")
     p.add_argument("--stress-samples", type=int, default=150, help="seeded subsample of the stress test split")
@@ -115,19 +119,31 @@ def main(argv=None):
     for sp in names:
         space = parse_space(sp, stats.experts)
         ex = solve_space(stats, space, samples=rows)
-        t0 = time.perf_counter()
-        su = solve_space(stats, space, solver="surrogate", samples=rows, rng=args.seed)
-        secs = time.perf_counter() - t0
+        # today's defaults and the paper's plain method (the defaults before issue 20), alternated
+        paper = {k: v for k, v in SURROGATE_PRESETS["paper"].as_dict().items() if k != "track_loss"}
+        t_new, t_paper = [], []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            su_p = solve_space(stats, space, solver="surrogate", samples=rows, rng=args.seed, **paper)
+            t_paper.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            su = solve_space(stats, space, solver="surrogate", samples=rows, rng=args.seed)
+            t_new.append(time.perf_counter() - t0)
+        secs, secs_paper = float(np.median(t_new)), float(np.median(t_paper))
         ok = np.isfinite(ex.bound)
         excess = float(np.max(su.ndcg[ok] - ex.bound[ok], initial=0.0))
         if excess > BOUND_SLACK:
             raise SystemExit(f"surrogate above the exact bound in `{sp}` by {excess:.3g}")
-        steps = opts.max_iter + 1   # evaluations per sample (a batch may stop earlier: an upper bound)
+        steps = (opts.max_iter + 1) * (opts.restarts + 1)  # evaluations per sample (an upper bound: early stops)
         spaces[sp] = {"seconds": secs, "seconds_per_sample": secs / rows.size,
                       "seconds_per_sample_step": secs / (rows.size * steps),
                       "ndcg@10": su.summary.metrics["ndcg@10"], "exact_ndcg@10": ex.mean_bound,
                       "ratio_to_exact": su.summary.metrics["ndcg@10"] / ex.mean_bound,
-                      "max_excess_over_bound": excess}
+                      "max_excess_over_bound": excess,
+                      "paper_seconds": secs_paper, "time_ratio_to_paper": secs / secs_paper,
+                      "paper_ndcg@10": su_p.summary.metrics["ndcg@10"],
+                      "paper_ratio_to_exact": su_p.summary.metrics["ndcg@10"] / ex.mean_bound,
+                      "seconds_all": t_new, "paper_seconds_all": t_paper}
 
     scored = [s for s in rows if stats.iou[stats.iou_offsets[s]:stats.iou_offsets[s + 1]].max() > 0]
     bsub = np.sort(rng.choice(scored, size=min(args.baseline_samples, len(scored)), replace=False))
@@ -155,11 +171,16 @@ def main(argv=None):
              f"cache `{args.cache}`, split `{args.split}`, {rows.size} seeded samples (seed {args.seed}); "
              f"load average before {load_before[0]:.1f} / after {report['loadavg_after'][0]:.1f} "
              f"on {os.cpu_count()} cores (other work shares this machine); peak RSS {report['peak_rss_gb']:.2f} GB", "",
-             "| space | surrogate s | ms/sample | µs/sample-step | NDCG@10 | exact | ratio |", "|---|---|---|---|---|---|---|"]
+             f"Defaults against the paper's plain method (`--surrogate paper`, the defaults before issue 20) on "
+             f"the same samples, alternated, median of {args.repeats} runs each:", "",
+             "| space | surrogate s | paper s | time ratio | ms/sample | µs/sample-step | NDCG@10 | paper NDCG@10 "
+             "| exact | ratio | paper ratio |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for sp, r in spaces.items():
-        lines.append(f"| {sp} | {r['seconds']:.1f} | {r['seconds_per_sample'] * 1e3:.1f} | "
-                     f"{r['seconds_per_sample_step'] * 1e6:.0f} | {r['ndcg@10']:.4f} | {r['exact_ndcg@10']:.4f} | "
-                     f"{r['ratio_to_exact'] * 100:.1f}% |")
+        lines.append(f"| {sp} | {r['seconds']:.1f} | {r['paper_seconds']:.1f} | {r['time_ratio_to_paper']:.2f} | "
+                     f"{r['seconds_per_sample'] * 1e3:.1f} | "
+                     f"{r['seconds_per_sample_step'] * 1e6:.0f} | {r['ndcg@10']:.4f} | {r['paper_ndcg@10']:.4f} | "
+                     f"{r['exact_ndcg@10']:.4f} | {r['ratio_to_exact'] * 100:.1f}% | "
+                     f"{r['paper_ratio_to_exact'] * 100:.1f}% |")
     b = baseline
     lines += ["", f"plain per-sample Adam loop ({b['n']} samples, {b['steps']} steps, autograd on D-dim features): "
               f"{b['seconds_per_sample']:.3f} s/sample, {b['seconds_per_sample_step'] * 1e6:.0f} µs/sample-step, "

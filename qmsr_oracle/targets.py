@@ -8,6 +8,13 @@ File layout (HDF5), a contract users' scripts rely on:
   ``split``, ``cache``, ``separation_tol``, ``n_tight``, ``certify_tol``,
   ``n_certified``, ``n_bounded`` and ``k`` (the cut-off of ``samples/ndcg@10``
   and ``samples/bound@10``: 10 unless a library call chose another);
+* surrogate solver only (optional, absent in files written before issue 20):
+  ``surrogate`` (the options preset the options equal, ``default`` or
+  ``paper``, else ``custom``) and one attribute per field of
+  :class:`solvers.surrogate.SurrogateOptions`, named as there: ``gamma``,
+  ``gamma_final`` (NaN: constant gamma), ``max_iter``, ``lr``, ``restarts``,
+  ``tol``, ``k``, ``truncate``, ``batch_size``, ``switch_every``,
+  ``max_rounds``, ``vertex_starts``, ``track_loss``;
 * ``samples/index`` int64 [n]: rows of the cache's samples;
 * ``samples/ndcg@10`` float64 [n]: realised NDCG@10 (NaN where unscored);
 * ``samples/bound@10`` float64 [n]: exact solver only: a proven upper bound
@@ -34,8 +41,8 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
-__all__ = ["Targets", "targets_of_run", "targets_attrs", "write_targets", "TargetsStream", "read_targets",
-           "TARGETS_FORMAT"]
+__all__ = ["Targets", "targets_of_run", "targets_attrs", "surrogate_attrs", "write_targets", "TargetsStream",
+           "read_targets", "TARGETS_FORMAT"]
 
 TARGETS_FORMAT = "qmsr-targets"
 
@@ -73,6 +80,28 @@ def _cache_rows(run) -> np.ndarray:
     return run.samples if index is None else index
 
 
+def surrogate_attrs(options: dict, *, json: bool = False) -> dict:
+    """The surrogate's options of a run (its ``options``) as the targets file records them.
+
+    ``surrogate``: the preset they equal (``default``, ``paper``) or
+    ``custom``; then every :class:`~solvers.surrogate.SurrogateOptions`
+    field, the run's value or the default it used. ``gamma_final`` None is
+    NaN in the file (``json``: null, for ``--json``).
+    """
+    from solvers.surrogate.options import SURROGATE_PRESETS, SurrogateOptions
+
+    fields = SurrogateOptions.__dataclass_fields__
+    # the oracle does not record the loss history (`oracle._surrogate.solve_group`)
+    opts = SurrogateOptions(**{"track_loss": False, **{f: v for f, v in options.items() if f in fields}})
+    out = opts.as_dict()
+    names = [name for name, p in SURROGATE_PRESETS.items()
+             if {**p.as_dict(), "track_loss": False} == out]
+    out = {"surrogate": names[0] if names else "custom", **out}
+    if out["gamma_final"] is None and not json:
+        out["gamma_final"] = float("nan")
+    return out
+
+
 def targets_attrs(run, *, cache_path=None) -> dict:
     """The optional root attributes of the targets file of ``run`` (split, counts, tolerances, cache, k)."""
     from qmsr_oracle.oracle import CERTIFY_TOL, SEPARATION_TOL
@@ -82,6 +111,8 @@ def targets_attrs(run, *, cache_path=None) -> dict:
              "cache": str(cache_path or ""), "k": int(run.options.get("k", 10))}
     if run.certified is not None:
         attrs.update(certify_tol=CERTIFY_TOL, n_certified=run.n_certified, n_bounded=run.n_bounded)
+    if run.solver == "surrogate":
+        attrs.update(surrogate_attrs(run.options))
     return attrs
 
 

@@ -163,10 +163,19 @@ def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyRepo
         bad(~(err <= tol), "`pairs/score` differs from the score re-computed from the cache's features")
         iou_rows, _ = ragged_rows(cache.iou_offsets, t.index)
         k = int(t.attrs.get("k", 10))
-        ndcg = metrics.ndcg_at_k(scores, cache.iou[iou_rows], t.offsets, k=k)
+        iou = cache.iou[iou_rows]
+        ndcg = metrics.ndcg_at_k(scores, iou, t.offsets, k=k)
         same_nan = np.isnan(ndcg) == np.isnan(t.ndcg)
         nerr = np.where(np.isnan(ndcg) & np.isnan(t.ndcg), 0.0, np.abs(ndcg - t.ndcg))
-        bad(~same_nan | ~(nerr <= tol), "`samples/ndcg@10` differs from the NDCG@10 of the re-scored pairs")
+        # the file's NDCG is that of its own scores; re-scoring may reorder only pairs whose scores lie within
+        # 2 * tol of each other (each moved by at most tol), so a sample with such a near-tie between candidates
+        # of different IoU may re-score to another NDCG without anything being wrong
+        own = metrics.ndcg_at_k(t.score, iou, t.offsets, k=k)
+        own_err = np.where(np.isnan(own) & np.isnan(t.ndcg), 0.0, np.abs(own - t.ndcg))
+        bad((np.isnan(own) != np.isnan(t.ndcg)) | ~(own_err <= tol),
+            "`samples/ndcg@10` differs from the NDCG@10 of `pairs/score`")
+        bad((~same_nan | ~(nerr <= tol)) & ~_near_ties(t.score, iou, t.offsets, 2 * tol),
+            "`samples/ndcg@10` differs from the NDCG@10 of the re-scored pairs")
         n_below = 0
         if t.bound is not None:
             if t.bound.shape != (n,):
@@ -187,6 +196,29 @@ def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyRepo
                         n_below = int(np.sum(fin & ~c & (ndcg < t.bound - tol)))
         return _report(problems, n, n_pairs, float(np.nanmax(err)) if err.size else 0.0,
                        float(np.nanmax(nerr)) if nerr.size else 0.0, n_below, tol)
+
+
+def _near_ties(score, iou, offsets, gap) -> np.ndarray:
+    """bool [n_samples]: whether two candidates of a sample with different IoU have scores within ``gap``.
+
+    >>> _near_ties(np.array([0.5, 0.5 + 1e-12, 0.1]), np.array([0.2, 0.9, 0.0]), np.array([0, 3]), 1e-9).tolist()
+    [True]
+    >>> _near_ties(np.array([0.5, 0.5, 0.1]), np.array([0.3, 0.3, 0.0]), np.array([0, 3]), 1e-9).tolist()
+    [False]
+    """
+    n = offsets.size - 1
+    sample = np.repeat(np.arange(n), np.diff(offsets))
+    order = np.lexsort((score, sample))
+    s, y, g = score[order], iou[order], sample[order]
+    close = (g[1:] == g[:-1]) & (np.abs(s[1:] - s[:-1]) <= gap)
+    # a run of close scores is ambiguous when its IoUs are not all equal: compare each with its run's first
+    starts = np.concatenate([[True], ~close]) if s.size else np.zeros(0, bool)
+    run_start = np.flatnonzero(starts)
+    run_id = np.cumsum(starts) - 1
+    differs = y != y[run_start[run_id]]
+    out = np.zeros(n, dtype=bool)
+    np.logical_or.at(out, g[differs], True)
+    return out
 
 
 def _report(problems, n, n_pairs, max_err=float("nan"), max_nerr=float("nan"), n_below=0, tol=1e-9) -> VerifyReport:

@@ -148,14 +148,14 @@ def test_generation_check(world, tmp_path):
 
 
 def test_plain_baseline_uses_the_surrogate_defaults_and_stays_below_the_bound(world):
-    """The plain baseline: the surrogate's own settings, never above the exact optimum, above Raw at worst."""
-    import inspect
+    """The plain baseline: the paper preset's settings, never above the exact optimum, above Raw at worst."""
 
-    from solvers.surrogate import solve_surrogate
+    from solvers.surrogate import SURROGATE_PRESETS
 
     d = surrogate_defaults()
-    sig = inspect.signature(solve_surrogate).parameters
-    assert (d["gamma"], d["lr"], d["max_iter"]) == (sig["gamma"].default, sig["lr"].default, sig["max_iter"].default)
+    paper = SURROGATE_PRESETS["paper"]   # the paper's method: one run from Raw
+    assert (d["gamma"], d["lr"], d["max_iter"]) == (paper.gamma, paper.lr, paper.max_iter)
+    assert paper.restarts == 0 and not paper.vertex_starts
     path, stats, runs = world
     run, _ = runs["unrestricted"]
     raw_run = solve_space(stats, parse_space("raw", stats.experts))

@@ -392,7 +392,8 @@ def test_loss_input_validation():
 # the solver
 # --------------------------------------------------------------------------
 
-SOLVE = dict(max_iter=40, lr=0.05)   # short, gentle runs keep the tests fast (defaults: 150 steps, lr 0.2)
+# one short, gentle run from Raw keeps the tests fast and their histories one row (defaults: restarts 2, lr 0.2)
+SOLVE = dict(max_iter=40, lr=0.05, restarts=0)
 
 
 @pytest.fixture(scope="module")
@@ -468,7 +469,7 @@ def test_allowed_subset_is_respected(instance, space):
 
 @pytest.mark.parametrize("space", sorted(RUNNERS))
 def test_restarts_are_deterministic_and_never_worse(instance, solved, space):
-    kw = dict(space=space, restarts=1, **SOLVE)
+    kw = dict(SOLVE, space=space, restarts=1)
     r1 = solve_surrogate(*instance, rng=123, **kw)
     r2 = solve_surrogate(*instance, rng=np.random.default_rng(123), **kw)
     np.testing.assert_array_equal(r1.solution, r2.solution)

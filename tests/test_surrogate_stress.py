@@ -70,7 +70,7 @@ def test_unknown_model_override_is_refused():
 def test_vertex_starts_evaluate_every_vertex(space):
     # with no step, the result is the best of Raw and the K vertices, NDCG by the loop reference
     G, a, y, mask = realistic(5, c_lo=10, c_hi=14, k=4, seed=31)
-    res = solve_surrogate(G, a, y, mask, space=space, max_iter=0, vertex_starts=True)
+    res = solve_surrogate(G, a, y, mask, space=space, max_iter=0, vertex_starts=True, restarts=0)
     Gn, an = G.numpy(), a.numpy()
     for b in range(5):
         m = mask[b].numpy()
@@ -88,7 +88,7 @@ def test_vertex_starts_evaluate_every_vertex(space):
 @pytest.mark.parametrize("space", ["single", "unrestricted"])
 def test_vertex_starts_never_worse_than_the_run_from_raw(space):
     G, a, y, mask = realistic(8, seed=32)
-    opts = dict(space=space, max_iter=30, lr=0.05)
+    opts = dict(space=space, max_iter=30, lr=0.05, restarts=0)
     base = solve_surrogate(G, a, y, mask, **opts)
     multi = solve_surrogate(G, a, y, mask, vertex_starts=True, **opts)
     ok = np.isfinite(base.value)

@@ -200,3 +200,56 @@ def test_verify_cli_exit_codes(tmp_path, capsys, pair):
     assert main(["verify", "--cache", str(cache), "--targets", str(cache)]) == 2  # not a targets file
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "qmsr-targets" in err
+
+
+def test_a_near_tie_may_re_score_to_another_order_but_not_a_wrong_ndcg(tmp_path):
+    """Two candidates with identical features and different IoU: a file whose scores put the second first
+    (each within ``tol`` of its re-scored value) and whose NDCG is that of its own scores verifies, although
+    re-scoring ties them and ranks the first first; an NDCG that is not its own scores' still fails."""
+    from qmsr_oracle import metrics
+    from qmsr_oracle.cache import write_cache
+
+    rng = np.random.default_rng(3)
+    raw = rng.standard_normal((4, 8))
+    raw[1] = raw[0]
+    ex = rng.standard_normal((4, 2, 8))
+    ex[1] = ex[0]
+    cache = write_cache(tmp_path / "tie.h5", experts=["A", "B"], candidate_offsets=[0, 4], raw=raw,
+                        expert_features=ex, text=rng.standard_normal((1, 8)), labels=["fish"],
+                        sample_image=[0], sample_query=[0], iou=[0.2, 0.9, 0.0, 0.1], split=["test"])
+    stats = reduce_cache(cache)
+    run = solve_space(stats, parse_space("raw", stats.experts), split="all")
+    src = write_targets(targets_of_run(run, cache_path=cache), tmp_path / "t.h5")
+    with h5py.File(src, "r") as f:
+        s = f["pairs/score"][()]
+    assert s[0] == s[1]  # the exact tie the cache holds
+
+    def nudge(step, ndcg_shift=0.0):
+        def edit(f):
+            t = f["pairs/score"][()]
+            t[0] -= step
+            t[1] += step
+            f["pairs/score"][...] = t
+            own = metrics.ndcg_at_k(t, np.array([0.2, 0.9, 0.0, 0.1], np.float32), np.array([0, 4]), k=10)
+            f["samples/ndcg@10"][...] = own + ndcg_shift
+        return edit
+
+    tol = 1e-9
+    near = _tampered(tmp_path, src, nudge(0.4 * tol))
+    with h5py.File(near, "r") as f:
+        assert f["samples/ndcg@10"][0] != run.ndcg[0]  # the file's own order differs from the tie-break's
+    r = verify_targets(cache, near, tol=tol)
+    assert r.ok, r.verdict
+    wrong = tmp_path / "wrong.h5"
+    shutil.copy(src, wrong)
+    with h5py.File(wrong, "r+") as f:
+        nudge(0.4 * tol, ndcg_shift=-1e-6)(f)
+    r = verify_targets(cache, wrong, tol=tol)
+    assert not r.ok and any(p.startswith("`samples/ndcg@10` differs from the NDCG@10 of `pairs/score`")
+                            for p in r.problems), r.problems
+    far = tmp_path / "far.h5"
+    shutil.copy(src, far)
+    with h5py.File(far, "r+") as f:
+        nudge(3 * tol)(f)
+    r = verify_targets(cache, far, tol=tol)
+    assert not r.ok and any(p.startswith("`pairs/score` differs") for p in r.problems), r.problems

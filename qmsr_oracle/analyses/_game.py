@@ -130,6 +130,9 @@ class SubsetGame:
     execution, rng
         Passed to :func:`~qmsr_oracle.oracle.solve_space` (``rng``: the
         surrogate's seed, the same for every subset).
+    options : dict, optional
+        The surrogate's options (``SurrogateOptions`` fields), passed to
+        every subset's solve (surrogate solver only).
 
     Attributes
     ----------
@@ -148,8 +151,9 @@ class SubsetGame:
     """
 
     def __init__(self, stats, *, space="unrestricted", solver="exact", split="test", players=None,
-                 reuse=True, execution=None, rng=0):
+                 reuse=True, execution=None, rng=0, options=None):
         self.rows = _game_iv(stats, space, solver, split)
+        self.options = dict(options or {}) if solver == "surrogate" else {}
         self.stats, self.space, self.solver, self.split = stats, space, solver, split
         self.execution, self.rng = execution, rng
         if players is None:
@@ -221,7 +225,7 @@ class SubsetGame:
         """Fresh run of subset ``mask`` on ``samples`` (indices into ``rows``; None: all)."""
         rows = self.rows if samples is None else self.rows[samples]
         run = solve_space(self.stats, self._space(mask), solver=self.solver, split=self.split, execution=self.execution,
-                          rng=self.rng, samples=None if samples is None else rows)
+                          rng=self.rng, samples=None if samples is None else rows, **self.options)
         if self.solver == "exact":  # the surrogate computes no intervals; its "search" is the optimisation
             self.interval_solves += int(run.pair_offsets[-1])
         self.search_solves += int(rows.size)

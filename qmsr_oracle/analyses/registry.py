@@ -95,6 +95,13 @@ class Session(Protocol):
     def input(self) -> pathlib.Path:
         """The input path (``--cache``, or the built-in data)."""
 
+    def surrogate(self, runs: bool) -> dict:
+        """The surrogate's options of the command line (``SurrogateOptions`` fields for ``solve_space``).
+
+        ``{}`` when ``runs`` is False (the analysis does not run the surrogate);
+        a surrogate option given then is a one-line error.
+        """
+
     def log(self, line: str) -> None:
         """One line for the user (stderr)."""
 
@@ -127,6 +134,18 @@ class Analysis:
     description: str | None = None
 
 
+def _journal_options(sur: dict) -> dict:
+    """What a journal records of the surrogate's options (none for the exact solver: its journals unchanged)."""
+    return {"surrogate_options": sur} if sur else {}
+
+
+def _surrogate_json(sur: dict) -> dict:
+    """The surrogate's options in an analysis' JSON (``surrogate_options``; none for the exact solver)."""
+    from qmsr_oracle.targets import surrogate_attrs  # start-up cost: h5py, not for --help
+
+    return {"surrogate_options": surrogate_attrs(sur, json=True)} if sur else {}
+
+
 # ----------------------------------------------------------------------------
 # removal
 
@@ -138,16 +157,18 @@ def _removal_options(q, kit: OptionKit) -> None:
 
 
 def _run_removal(args, session: Session) -> dict:
+    sur = session.surrogate(args.solver == "surrogate")
     session.journal("removal")
-    src, stats = session.load(name="removal", solver=args.solver, experts=args.experts, reuse=not args.no_reuse)
+    src, stats = session.load(name="removal", solver=args.solver, experts=args.experts, reuse=not args.no_reuse,
+                              **_journal_options(sur))
     t0 = time.perf_counter()
     with session.journalled():
         curves = expert_removal(stats, solver=args.solver, split=args.split, experts=args.experts,
-                                reuse=not args.no_reuse, rng=args.seed, progress=session.progress)
+                                reuse=not args.no_reuse, rng=args.seed, progress=session.progress, options=sur)
     data = curves["unrestricted"].as_dict()
     data["single"] = curves["single"].as_dict()
     data.update(solver=args.solver, split=args.split, experts=list(curves["unrestricted"].players),
-                seconds_total=time.perf_counter() - t0, cache=str(src))
+                seconds_total=time.perf_counter() - t0, cache=str(src), **_surrogate_json(sur))
     return data
 
 
@@ -175,16 +196,19 @@ def _run_shapley(args, session: Session) -> dict:
     if args.resume and args.method != "exact" and args.permutations is None:
         raise ValueError("`--resume`: a Shapley run bounded by --budget is not reproducible (how far it gets depends "
                          "on time); give --permutations N or --method exact to journal it")
+    sur = session.surrogate(args.solver == "surrogate")
     if args.method == "exact" or args.permutations is not None:
         session.journal("shapley")
     src, stats = session.load(name="shapley", solver=args.solver, experts=args.experts, space=args.space,
-                              method=args.method, permutations=args.permutations, reuse=not args.no_reuse)
+                              method=args.method, permutations=args.permutations, reuse=not args.no_reuse,
+                              **_journal_options(sur))
     with session.journalled():
         res = expert_shapley(stats, space=args.space, solver=args.solver, split=args.split, experts=args.experts,
                              method=args.method, budget=args.budget, n_permutations=args.permutations, seed=args.seed,
-                             reuse=not args.no_reuse, progress=session.progress, log=session.log)
+                             reuse=not args.no_reuse, progress=session.progress, log=session.log, options=sur)
     data = res.as_dict()
-    data.update(space=args.space, solver=args.solver, split=args.split, budget=args.budget, cache=str(src))
+    data.update(space=args.space, solver=args.solver, split=args.split, budget=args.budget, cache=str(src),
+                **_surrogate_json(sur))
     return data
 
 
@@ -203,6 +227,7 @@ def _complementarity_options(q, kit: OptionKit) -> None:
 def _run_complementarity(args, session: Session) -> dict:
     from qmsr_oracle.targets import read_targets, targets_of_run  # start-up cost: h5py, not for --help
 
+    sur = session.surrogate(args.solver == "surrogate")
     session.out_dir()
     if args.targets is None:
         session.journal("complementarity")
@@ -213,14 +238,14 @@ def _run_complementarity(args, session: Session) -> dict:
     # a targets file's samples are those of its split (every sample where it names none of them)
     split = args.split if targets is None else targets.attrs.get("split")
     src, stats = session.load(split=split if split in ("test", "train", "val") else "all", name="complementarity",
-                              solver=args.solver)
+                              solver=args.solver, **_journal_options(sur))
     if targets is None:
         with session.journalled():
             run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=args.solver,
-                              split=args.split, rng=args.seed, progress=session.progress)
+                              split=args.split, rng=args.seed, progress=session.progress, **sur)
         targets = targets_of_run(run)
     data = complementarity(stats, targets, min_weight=args.min_weight)
-    data.update(targets=args.targets, cache=str(src))
+    data.update(targets=args.targets, cache=str(src), **_surrogate_json(sur))
     return data
 
 

@@ -99,7 +99,7 @@ def removal_curves(game: SubsetGame, *, progress=None) -> RemovalCurves:
 
 
 def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=GAME_SPACES, reuse=True,
-                   execution=None, rng=0, progress=False, games=None) -> dict:
+                   execution=None, rng=0, progress=False, games=None, options=None) -> dict:
     """Removal curves of each space in ``spaces`` (``analyze removal``).
 
     Parameters
@@ -108,6 +108,8 @@ def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=
         Receives the :class:`SubsetGame` of each space (keyed by space), to
         play on (``report all`` computes the Shapley values on the
         ``unrestricted`` one, its memoised subsets included).
+    options : dict, optional
+        The surrogate's options (:class:`SubsetGame`'s ``options``).
 
     Returns
     -------
@@ -120,7 +122,7 @@ def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=
     for space in spaces:
         t0 = time.perf_counter()
         game = SubsetGame(stats, space=space, solver=solver, split=split, players=experts, reuse=reuse,
-                          execution=execution, rng=rng)
+                          execution=execution, rng=rng, options=options)
         K = game.K
         with progress_bar(total=K + K * (K + 1), desc=f"removal {space}", unit="subset",
                           enable=progress) as bar:

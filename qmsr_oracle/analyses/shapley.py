@@ -201,7 +201,7 @@ class ShapleyResult:
 
 def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test", experts=None, method="auto",
                    budget=900.0, n_permutations=None, seed=0, reuse=True, execution=None, progress=False,
-                   log=None, game=None) -> ShapleyResult:
+                   log=None, game=None, options=None) -> ShapleyResult:
     """Shapley values of the experts for the oracle's mean NDCG@10.
 
     Parameters
@@ -227,6 +227,8 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
         ``split``, ``experts``, ``reuse`` and ``execution`` are then its own.
         ``seconds`` counts this call only; ``counts`` holds the game's work
         during it and ``subsets_shared`` the subsets it already knew.
+    options : dict, optional
+        The surrogate's options (:class:`SubsetGame`'s ``options``; not with ``game``).
     """
     from qmsr_oracle._util.progress import progress_bar  # start-up cost: tqdm, not for --help
 
@@ -237,7 +239,7 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
     t0 = time.perf_counter()
     if game is None:
         game = SubsetGame(stats, space=space, solver=solver, split=split, players=experts, reuse=reuse,
-                          execution=execution, rng=seed)
+                          execution=execution, rng=seed, options=options)
         before = {"subsets_solved": 0, "interval_solves": 0, "search_solves": 0}
     else:
         before = game.counts()

@@ -23,7 +23,8 @@ from qmsr_oracle.execution.journal import Journal
 
 __all__ = ["EXIT_USAGE", "EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "SPLITS", "UserError", "Parser", "HelpFormatter",
            "int_at_least", "tolerance", "JOBS", "CHUNK", "SEED", "progress", "resolve_input", "check_out",
-           "check_device", "fmt", "journal", "add_chunk_options", "command_line", "CACHE_HELP", "QUIET_HELP"]
+           "check_device", "fmt", "journal", "add_chunk_options", "add_surrogate_options", "surrogate_options",
+           "positive", "command_line", "CACHE_HELP", "QUIET_HELP"]
 
 EXIT_USAGE = 2
 EXIT_BROKEN_PIPE = 128 + 13  # SIGPIPE, as the shell reports for `yes | head -1`
@@ -142,6 +143,19 @@ def tolerance(text: str) -> float:
     return value
 
 
+def positive(what: str):
+    """The ``type=`` of a finite number > 0 (``what`` names it in the error)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a finite number > 0; found `{text}`") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{what} must be a finite number > 0; found `{text}`")
+        return value
+    return parse
+
+
 JOBS = int_at_least(1, "the number of workers")
 CHUNK = int_at_least(1, "the chunk size")
 SEED = int_at_least(0, "the seed")  # one rule for `solve` and `synth` (numpy seeds are >= 0)
@@ -237,3 +251,66 @@ def add_chunk_options(q, *, resume: bool = True) -> None:
 def command_line(default: str = "qmsr-oracle analyze") -> str:
     """This process' command line as a report states it (``default`` when it has no arguments)."""
     return "qmsr-oracle " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else default
+
+
+#: ``--FLAG``s of the surrogate's tunable options (:data:`solvers.surrogate.TUNABLE`), by field.
+_SURROGATE_FLAGS = {"restarts": "--restarts", "max_iter": "--max-iter", "gamma": "--gamma",
+                    "gamma_final": "--gamma-final", "lr": "--lr", "vertex_starts": "--vertex-starts"}
+
+
+def add_surrogate_options(q, *, where: str = "with --solver surrogate") -> None:
+    """``--surrogate PRESET`` and the surrogate's tunable options (each overrides the preset's field).
+
+    ``where`` says in the help which runs use them. Their defaults are
+    None (not given): :func:`surrogate_options` fills in the preset's.
+    """
+    from solvers.surrogate.options import SURROGATE_PRESETS  # numpy only: the options load no torch
+
+    d = SURROGATE_PRESETS["default"]
+    p = SURROGATE_PRESETS["paper"]
+    g = q.add_argument_group("surrogate options", f"the surrogate's optimisation ({where}); each option overrides "
+                             "the field of --surrogate's preset; the targets file records every field")
+    g.add_argument("--surrogate", choices=list(SURROGATE_PRESETS), default="default",
+                   help=f"options preset: default (restarts {d.restarts}, max-iter {d.max_iter}, gamma {d.gamma:g}"
+                   + (f" -> {d.gamma_final:g}" if d.gamma_final is not None else "")
+                   + f", lr {d.lr:g}) or paper (the paper's plain method: one run from Raw, max-iter {p.max_iter}, "
+                   f"gamma {p.gamma:g}, lr {p.lr:g})")
+    g.add_argument("--restarts", type=int_at_least(0, "the number of restarts"), metavar="N",
+                   help="extra runs from seeded random starts (default: the preset's)")
+    g.add_argument("--max-iter", type=int_at_least(0, "the number of steps"), metavar="N",
+                   help="gradient steps per run (default: the preset's)")
+    g.add_argument("--gamma", type=positive("gamma"), metavar="G",
+                   help="pairwise score scale of the loss (default: the preset's)")
+    g.add_argument("--gamma-final", type=positive("the final gamma"), metavar="G",
+                   help="anneal gamma geometrically to G over the steps (default: the preset's)")
+    g.add_argument("--lr", type=positive("the step size"), metavar="X", help="Adam step size (default: the preset's)")
+    g.add_argument("--vertex-starts", action="store_true", default=None,
+                   help="also run from every allowed expert vertex (about K+1 times the time) "
+                   "(default: the preset's)")
+
+
+def surrogate_options(args, *, runs: bool, why: str = "--solver surrogate") -> dict:
+    """The surrogate's options of this command: every :class:`~solvers.surrogate.SurrogateOptions` field.
+
+    ``runs``: whether the command runs the surrogate; if not, giving any
+    surrogate option is an error naming it (``why``: what would run it).
+    Returns the keyword arguments of ``solve_space`` (all the fields but
+    ``track_loss``, which the oracle sets), ``{}`` when ``runs`` is False.
+    """
+    from solvers.surrogate.options import surrogate_preset  # numpy only: the options load no torch
+
+    given = {field: getattr(args, field) for field in _SURROGATE_FLAGS if getattr(args, field, None) is not None}
+    preset = getattr(args, "surrogate", "default")
+    if not runs:
+        if given:
+            raise UserError(f"`{_SURROGATE_FLAGS[next(iter(given))]}` applies to the surrogate only ({why})")
+        if preset != "default":
+            raise UserError(f"`--surrogate {preset}` applies to the surrogate only ({why})")
+        return {}
+    try:
+        opts = surrogate_preset(preset, **given)
+    except (TypeError, ValueError) as err:
+        raise UserError(str(err)) from None
+    out = opts.as_dict()
+    out.pop("track_loss")
+    return out

@@ -22,8 +22,9 @@ from qmsr_oracle.execution import current, using
 from qmsr_oracle.execution.journal import Journal
 from qmsr_oracle._util.jsonutil import clean_json
 from qmsr_oracle.analyses.registry import ANALYSES, OptionKit
-from qmsr_oracle.cli._common import (SEED, SPLITS, HelpFormatter, UserError, add_chunk_options, command_line,
-                                     int_at_least, progress, resolve_input)
+from qmsr_oracle.cli._common import (SEED, SPLITS, HelpFormatter, UserError, add_chunk_options,
+                                     add_surrogate_options, command_line, int_at_least, progress, resolve_input,
+                                     surrogate_options)
 from qmsr_oracle.oracle import SOLVERS
 from qmsr_oracle.reports.analyses import write_analysis
 from qmsr_oracle.router.studies import ROUTER_ANALYSES
@@ -85,6 +86,10 @@ class Session:
     def input(self) -> pathlib.Path:
         return resolve_input(self.args)
 
+    def surrogate(self, runs: bool) -> dict:
+        """The surrogate's options (``--surrogate``, ``--restarts``, ...): ``{}`` unless ``runs``."""
+        return surrogate_options(self.args, runs=runs)
+
     def log(self, line: str) -> None:
         print(line, file=sys.stderr)
 
@@ -122,6 +127,7 @@ def _common_options(q, *, solver=True):
     add_chunk_options(q)
     q.add_argument("--seed", type=SEED, default=0, help="seed of the surrogate (and of Shapley's sampling)")
     q.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_surrogate_options(q)
 
 
 def add_parsers(parser) -> None:

@@ -9,7 +9,8 @@ import sys
 
 from qmsr_oracle._util.atomic import check_out_dir
 from qmsr_oracle.cli._common import (CACHE_HELP, QUIET_HELP, SEED, SPLITS, UserError, add_chunk_options,
-                                     command_line, int_at_least, progress, resolve_input)
+                                     add_surrogate_options, command_line, int_at_least, progress, resolve_input,
+                                     surrogate_options)
 from qmsr_oracle.oracle import SOLVERS
 from qmsr_oracle.router.variants import variant_of_option
 
@@ -28,12 +29,15 @@ def cmd_report(args) -> int:
                                    ("shapley_budget", "shapley_permutations", "removal", "coverage")):
         raise UserError("`--shapley-budget`, `--shapley-permutations`, `--removal` and `--coverage` apply to "
                         "`report all` only")
+    runs = args.which == "all" or (args.which == "coverage" and args.solvers is not None
+                                   and "surrogate" in [s.strip() for s in args.solvers.split(",")])
+    sur = surrogate_options(args, runs=runs, why="report all, or report coverage --solvers with surrogate")
     if args.which == "router":
         return _cmd_report_router(args, out_dir)
     if router_only:
         raise UserError(f"`{router_only[0]}` applies to `report router` only")
     if args.which == "all":
-        return _cmd_report_all(args, resolve_input(args), out_dir)
+        return _cmd_report_all(args, resolve_input(args), out_dir, sur)
     # start-up cost: h5py (statistics), matplotlib (the coverage figure), not for --help
     from qmsr_oracle.reports.tables import baselines_report, coverage_report, solvers_iv
 
@@ -45,7 +49,7 @@ def cmd_report(args) -> int:
     else:
         solvers = solvers_iv("exact" if args.solvers is None else args.solvers)
         src = resolve_input(args)
-        paths = coverage_report(src, out_dir, solvers=solvers, **kw)
+        paths = coverage_report(src, out_dir, solvers=solvers, surrogate=sur or None, **kw)
     md = paths["markdown"]
     print(pathlib.Path(md).read_text(), end="")
     print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
@@ -70,7 +74,7 @@ def _cmd_report_router(args, out_dir) -> int:
     return 0
 
 
-def _cmd_report_all(args, src, out_dir) -> int:
+def _cmd_report_all(args, src, out_dir, surrogate) -> int:
     """``report all``: the self-contained HTML page (:mod:`qmsr_oracle.reports.full`)."""
     # start-up cost: h5py (statistics), matplotlib (the page's figures), not for --help
     from qmsr_oracle.stats import load_stats
@@ -87,7 +91,7 @@ def _cmd_report_all(args, src, out_dir) -> int:
     paths = full_report(stats, src, out_dir, split=args.split, progress=progress(args),
                         shapley_budget=900.0 if budget is None else budget, shapley_permutations=orders,
                         removal_from=getattr(args, "removal", None), coverage_from=getattr(args, "coverage", None),
-                        command=command_line(), log=lambda line: print(line, file=sys.stderr))
+                        command=command_line(), log=lambda line: print(line, file=sys.stderr), surrogate=surrogate)
     summary = json.loads(pathlib.Path(paths["json"]).read_text())["summary"]["text"]
     print("\n".join(summary + [f"report: {paths['html']}"]))
     print("written: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
@@ -181,3 +185,4 @@ def _add_options(q) -> None:
                    help="all only: coverage.json of an earlier `report coverage --solvers exact,surrogate --out` "
                    "on this cache and split (checked; coverage.png beside it) (default: solve it)")
     q.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    add_surrogate_options(q, where="report all, and report coverage --solvers with surrogate")

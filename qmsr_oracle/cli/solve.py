@@ -9,11 +9,12 @@ import time
 
 from qmsr_oracle._util.atomic import check_out_dir
 from qmsr_oracle._util.jsonutil import clean_json
-from qmsr_oracle.cli._common import (CACHE_HELP, QUIET_HELP, SEED, SPLITS, UserError, add_chunk_options, check_device,
-                                     check_out, fmt, journal, progress, resolve_input)
+from qmsr_oracle.cli._common import (CACHE_HELP, QUIET_HELP, SEED, SPLITS, UserError, add_chunk_options,
+                                     add_surrogate_options, check_device, check_out, fmt, journal, progress,
+                                     resolve_input, surrogate_options)
 from qmsr_oracle.execution import current
 from qmsr_oracle.oracle import SEPARATION_TOL, SOLVERS
-from qmsr_oracle.spaces import SPACES, parse_space, space_names
+from qmsr_oracle.spaces import SPACE_KIND, SPACES, parse_space, space_names
 
 __all__ = ["add_parsers", "cmd_solve", "run_json", "space_file_name"]
 
@@ -55,10 +56,19 @@ def run_json(run, *, seconds, cache) -> dict:
         out["n_bounded"] = run.n_bounded
         out["mean_gap"] = run.mean_gap
     out["n_degenerate"] = run.n_degenerate
+    if run.solver == "surrogate":
+        out["surrogate_options"] = surrogate_record(run.options)
     out["status"] = run.status
     out["timings"] = {k: round(v, 6) for k, v in run.timings.items()}
     out["cache"] = str(cache)
     return clean_json(out)
+
+
+def surrogate_record(options: dict) -> dict:
+    """The surrogate's options a run used, as its ``--json`` prints them: the preset and every field."""
+    from qmsr_oracle.targets import surrogate_attrs  # start-up cost: h5py, not for --help
+
+    return surrogate_attrs(options, json=True)
 
 
 def _solve_spaces_arg(text: str) -> list[str]:
@@ -120,6 +130,9 @@ def cmd_solve(args) -> int:
     for name in names:
         _check_space_args(argparse.Namespace(space=name, experts=args.experts))
     check_device(args.device)
+    sur = surrogate_options(args, runs=args.solver == "surrogate"
+                            and any(SPACE_KIND[n.partition(":")[0]] != "fixed" for n in names),
+                            why="--solver surrogate with a searched space")
     _solve_outs(args.out, names, args.cache)
     src = resolve_input(args)
     outs = _solve_outs(args.out, names, src)
@@ -132,7 +145,7 @@ def cmd_solve(args) -> int:
     spaces = [parse_space(name, source.experts, experts=args.experts) for name in names]
     options = {}
     if args.solver == "surrogate":
-        options.update(device=args.device)
+        options.update(device=args.device, **sur)
     manifest = dict(source.manifest(), command="solve", split=args.split, experts=args.experts, options=options,
                     outputs=[str(o) for o in outs])
     # streamed: each chunk's pairs go into the targets files as the chunk finishes (peak memory: one chunk)
@@ -207,4 +220,5 @@ def add_parsers(parser) -> None:
     q.add_argument("--seed", type=SEED, default=0, help="seed (integer >= 0) of the surrogate's restarts")
     q.add_argument("--device", default="cpu", help="torch device of the surrogate (cpu, cuda, cuda:1)")
     q.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    add_surrogate_options(q)
     q.set_defaults(func=cmd_solve)

@@ -258,12 +258,24 @@ def earlier_removal(path, stats, cache, split):
             "from": str(path), "seconds_total": d.get("seconds_total")}
 
 
-def earlier_coverage(path, cache, split, solvers):
-    """``report coverage --out`` JSON (with ``coverage.png`` beside it) as the report's Table 4."""
+def earlier_coverage(path, cache, split, solvers, surrogate=None):
+    """``report coverage --out`` JSON (with ``coverage.png`` beside it) as the report's Table 4.
+
+    With the surrogate among ``solvers``, its recorded options must be ``surrogate``'s.
+    """
+    from qmsr_oracle.targets import surrogate_attrs  # start-up cost: h5py, not for --help
+
     def check(d):
         """qmsr-oracle report coverage --out DIR"""
         if list(d.get("solvers", {})) != list(solvers):
             return f"its solvers are {', '.join(d.get('solvers', {})) or 'none'}; the report needs {', '.join(solvers)}"
+        want = surrogate_attrs(surrogate or {}, json=True)
+        if "surrogate" in solvers and d.get("surrogate_options") != want:
+            if not isinstance(d.get("surrogate_options"), dict):
+                return "it records no surrogate options (written before issue 20); write it again"
+            have = d["surrogate_options"]
+            diff = ", ".join(f"{k} {have.get(k)!r} (this report: {want[k]!r})" for k in want if have.get(k) != want[k])
+            return f"its surrogate options differ: {diff}"
         if not (pathlib.Path(path).parent / "coverage.png").is_file():
             return "no coverage.png beside it"
         return None
@@ -290,11 +302,11 @@ def _seed_game(game, removal):
 
 
 def _collect(stats, cache, out_dir, *, split, execution, progress, shapley_budget, shapley_permutations, solvers,
-             min_weight, log, removal_from=None, coverage_from=None):
+             min_weight, log, removal_from=None, coverage_from=None, surrogate=None):
     timings = {}
     t0 = time.perf_counter()
     # earlier results first: a wrong file stops the report before any work
-    cov_earlier = None if coverage_from is None else earlier_coverage(coverage_from, cache, split, solvers)
+    cov_earlier = None if coverage_from is None else earlier_coverage(coverage_from, cache, split, solvers, surrogate)
     games = {}
     if removal_from is not None:
         removal = earlier_removal(removal_from, stats, cache, split)
@@ -315,7 +327,8 @@ def _collect(stats, cache, out_dir, *, split, execution, progress, shapley_budge
     else:
         log(f"report: Table 4 gain coverage ({', '.join(solvers)})")
         cov = json.loads(pathlib.Path(coverage_report(cache, out_dir, solvers=",".join(solvers), split=split,
-                                                      execution=execution, progress=progress)["json"]).read_text())
+                                                      execution=execution, progress=progress,
+                                                      surrogate=surrogate)["json"]).read_text())
     timings["coverage"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if removal_from is not None:
@@ -339,7 +352,8 @@ def _collect(stats, cache, out_dir, *, split, execution, progress, shapley_budge
     for solver in solvers:
         log(f"report: complementarity and expert use ({solver} targets)")
         run = solve_space(stats, parse_space("unrestricted", stats.experts), solver=solver, split=split,
-                          execution=execution, progress=progress)
+                          execution=execution, progress=progress,
+                          **((surrogate or {}) if solver == "surrogate" else {}))
         runs[solver] = run
         comp[solver] = complementarity(stats, targets_of_run(run), min_weight=min_weight)
         use[solver] = _expert_use(run, stats.experts, min_weight)
@@ -573,7 +587,8 @@ def _page(data, images, command, *, when=None):
 
 def full_report(stats, cache, out_dir, *, split="test", execution=None, progress=False, shapley_budget=900.0,
                 shapley_permutations=None, solvers=("exact", "surrogate"), min_weight=0.05,
-                command="qmsr-oracle report all", log=None, removal_from=None, coverage_from=None) -> dict:
+                command="qmsr-oracle report all", log=None, removal_from=None, coverage_from=None,
+                surrogate=None) -> dict:
     """Write ``report.html`` (self-contained), ``report.md``, ``report.json`` and the PNGs to ``out_dir``.
 
     The Shapley values play the removal analysis' ``unrestricted`` game (its
@@ -598,7 +613,7 @@ def full_report(stats, cache, out_dir, *, split="test", execution=None, progress
     data = clean_json(_collect(stats, cache, out_dir, split=split, execution=execution, progress=progress,
                                shapley_budget=shapley_budget, shapley_permutations=shapley_permutations,
                                solvers=tuple(solvers), min_weight=min_weight, log=log, removal_from=removal_from,
-                               coverage_from=coverage_from))
+                               coverage_from=coverage_from, surrogate=surrogate))
     data["summary"] = clean_json(summary(data))
     images = {"coverage": (out_dir / "coverage.png").read_bytes(), "removal": _plot_removal(data),
               "shapley": _plot_shapley(data), "complementarity": _plot_complementarity(data), "use": _plot_use(data),

@@ -101,8 +101,13 @@ def _by_source(values: np.ndarray, sources: np.ndarray) -> dict:
     return out
 
 
-def coverage_report(cache, out_dir, *, solvers="exact", split="test", execution=None, progress=False) -> dict:
-    """Write ``coverage.md`` / ``coverage.json`` / ``coverage.png`` (Table 4)."""
+def coverage_report(cache, out_dir, *, solvers="exact", split="test", execution=None, progress=False,
+                    surrogate=None) -> dict:
+    """Write ``coverage.md`` / ``coverage.json`` / ``coverage.png`` (Table 4).
+
+    ``surrogate``: the surrogate's options (``SurrogateOptions`` fields; None:
+    its defaults), recorded in the JSON as ``surrogate_options``.
+    """
     solvers = solvers_iv(solvers)
     stats = _stats_iv(cache, split, progress)
     out_dir = pathlib.Path(out_dir)
@@ -114,7 +119,8 @@ def coverage_report(cache, out_dir, *, solvers="exact", split="test", execution=
         for space in ("single", "unrestricted"):
             t0 = time.perf_counter()
             run = solve_space(stats, parse_space(space, stats.experts), solver=solver, split=split,
-                              execution=execution, progress=progress)
+                              execution=execution, progress=progress,
+                              **((surrogate or {}) if solver == "surrogate" else {}))
             runs[(solver, space)] = run
             col[space] = {"ndcg@10": run.summary.metrics["ndcg@10"], "bound@10": run.mean_bound,
                           "n_tight": run.n_tight, "n_degenerate": run.n_degenerate,
@@ -166,6 +172,10 @@ def coverage_report(cache, out_dir, *, solvers="exact", split="test", execution=
     data = {"split": split, "cache": str(cache), "raw": {"ndcg@10": raw10, "by_source": raw_src},
             "solvers": columns, "n_samples": raw.summary.n_samples, "n_scored": raw.summary.n_scored,
             "coverage_definition": COVERAGE_DEFINITION}
+    if "surrogate" in solvers:
+        from qmsr_oracle.targets import surrogate_attrs  # h5py: a targets module import, loaded here already
+
+        data["surrogate_options"] = surrogate_attrs(surrogate or {}, json=True)
     fig = _figure(per_sample)
     try:
         return write_report(out_dir, "coverage", "\n".join(lines) + "\n", data, png=fig)

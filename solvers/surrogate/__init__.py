@@ -67,8 +67,22 @@ References
    Optimization", ICLR 2015.
 """
 
-from solvers.surrogate.driver import RUNNERS, SurrogateResult, solve_surrogate
-from solvers.surrogate.loss import lambda_ndcg_loss
-from solvers.surrogate.options import SurrogateOptions
+from solvers.surrogate.options import SURROGATE_PRESETS, TUNABLE, SurrogateOptions, surrogate_preset
 
-__all__ = ["RUNNERS", "SurrogateOptions", "SurrogateResult", "lambda_ndcg_loss", "solve_surrogate"]
+__all__ = ["RUNNERS", "SURROGATE_PRESETS", "SurrogateOptions", "SurrogateResult", "TUNABLE", "lambda_ndcg_loss",
+           "solve_surrogate", "surrogate_preset"]
+
+#: Loaded on first use (PEP 562): they import torch, the options do not (the
+#: command line builds its surrogate options from them without loading torch).
+_LAZY = {"RUNNERS": "driver", "SurrogateResult": "driver", "solve_surrogate": "driver",
+         "lambda_ndcg_loss": "loss"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f"solvers.surrogate.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'solvers.surrogate' has no attribute {name!r}")

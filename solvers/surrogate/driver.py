@@ -150,7 +150,7 @@ def _take_init(init, rows, col):
 
 
 def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamma=500.0, gamma_final=None,
-                    max_iter=150, lr=0.2, restarts=0, tol=1e-9, rng=None, device="cpu", k=10, truncate=True,
+                    max_iter=40, lr=0.2, restarts=2, tol=1e-9, rng=None, device="cpu", k=10, truncate=True,
                     batch_size=256, switch_every=5, max_rounds=3, vertex_starts=False, track_loss=True):
     """Surrogate oracle: minimise LambdaNDCG@10 over the routing weights (paper Eq. 9-11, 15).
 
@@ -195,7 +195,7 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
         to ``gamma_final`` at step ``max_iter`` = T (and the ``tol`` stop is
         disabled).
     max_iter : int
-        Gradient steps per restart.
+        Gradient steps per run (40; the paper's method: 150).
     lr : float
         Adam step size. ``unrestricted``: Adam with one second moment per
         candidate (shared by its K weights, so a step keeps the direction of
@@ -204,7 +204,10 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     restarts : int
         Extra runs from random starts drawn from ``rng`` (uniform on the
         capped simplex for ``unrestricted``; uniform strengths and choices for
-        ``single``). Run 0 always starts from Raw.
+        ``single``). Run 0 always starts from Raw. Default 2: from Raw alone
+        the gradient stalls on worlds whose experts sit far from Raw
+        (``docs/results/surrogate.md``); the paper's method is 0
+        (``SURROGATE_PRESETS["paper"]``).
     tol : float
         A batch stops when no weight moved by more than ``tol`` in a step (and,
         for ``single``, no choice changed).
@@ -250,7 +253,7 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     and the best one visited is returned. Its NDCG@10 is a lower bound of the
     exact optimum (:mod:`solvers.topk` over :mod:`solvers.intervals`).
     On 256 synthetic samples shaped like the paper's cache (~84 candidates,
-    K = 9), from Raw 0.323 the defaults reach 0.893 (``unrestricted``) and
+    K = 9), from Raw 0.323 the paper's settings (one run, 150 steps) reach 0.893 (``unrestricted``) and
     0.888 (``single``) against exact optima 0.919 and 0.915; four restarts
     reach 0.907 and 0.904.
 
@@ -259,7 +262,7 @@ def solve_surrogate(G, a, iou, mask, *, space="unrestricted", allowed=None, gamm
     estimate of the derivative at the alternative's score); each block update
     then re-chooses experts with their current strengths, exactly evaluated.
 
-    Speed (CPU, one torch thread, ~84 candidates, K = 9, defaults; all
+    Speed (CPU, one torch thread, ~84 candidates, K = 9, the paper's settings; all
     6,377 ``paper-test`` samples, ``benchmarks/surrogate_speed.py --against``,
     a load average of 3.5-5.3 on 2 cores): 55.5 CPU s (``unrestricted``)
     and 94.7 CPU s (``single``), about 9 and 15 ms per sample, with the

@@ -15,7 +15,7 @@ import numpy as np
 
 from solvers._validate import check_int, check_real
 
-__all__ = ["SurrogateOptions"]
+__all__ = ["SurrogateOptions", "SURROGATE_PRESETS", "TUNABLE", "surrogate_preset"]
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,14 @@ class SurrogateOptions:
 
     Every field is the keyword argument of the same name there (meaning and
     default); construction checks them with the same messages.
+
+    The defaults (issue 20): the run from Raw and two seeded random
+    restarts, 40 steps each. One run from Raw (the paper's method, the
+    ``paper`` preset of :data:`SURROGATE_PRESETS`) stalls on worlds whose
+    experts sit far from Raw (0.89 / 0.92 of the exact optimum in
+    ``docs/results/surrogate.md``); the restarts reach at least 0.95 of it
+    there and on the paper's regime, in fewer gradient steps than the
+    paper's 150 (``docs/results/surrogate.md`` has the study).
 
     Attributes
     ----------
@@ -60,9 +68,9 @@ class SurrogateOptions:
 
     gamma: float = 500.0
     gamma_final: float | None = None
-    max_iter: int = 150
+    max_iter: int = 40
     lr: float = 0.2
-    restarts: int = 0
+    restarts: int = 2
     tol: float = 1e-9
     k: int = 10
     truncate: bool = True
@@ -103,3 +111,33 @@ class SurrogateOptions:
             return np.full(max_iter + 1, gamma)
         t = np.arange(max_iter + 1) / max_iter
         return gamma * (gamma_final / gamma) ** t
+
+    def as_dict(self) -> dict:
+        """Every field by name (the keyword arguments that rebuild this value)."""
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
+
+#: The fields a user tunes from the command line (``--restarts``, ``--max-iter``,
+#: ``--gamma``, ``--gamma-final``, ``--lr``, ``--vertex-starts``), in that order.
+TUNABLE = ("restarts", "max_iter", "gamma", "gamma_final", "lr", "vertex_starts")
+
+#: Named option sets (``--surrogate NAME``). ``default``: :class:`SurrogateOptions`'
+#: defaults. ``paper``: the paper's plain method (one run from Raw, constant
+#: :math:`\gamma` = 500, 150 Adam steps of size 0.2), the defaults before
+#: issue 20, for comparisons with the paper's numbers.
+SURROGATE_PRESETS: dict[str, SurrogateOptions] = {
+    "default": SurrogateOptions(),
+    "paper": SurrogateOptions(gamma=500.0, gamma_final=None, max_iter=150, lr=0.2, restarts=0,
+                              vertex_starts=False),
+}
+
+
+def surrogate_preset(name: str, **overrides) -> SurrogateOptions:
+    """The options of preset ``name`` (:data:`SURROGATE_PRESETS`) with ``overrides`` (fields) applied."""
+    if name not in SURROGATE_PRESETS:
+        raise ValueError(f"`--surrogate`: unknown preset `{name}`; choose one of {', '.join(SURROGATE_PRESETS)}")
+    base = SURROGATE_PRESETS[name].as_dict()
+    unknown = sorted(set(overrides) - set(base))
+    if unknown:
+        raise ValueError(f"`{unknown[0]}` is not an option of the surrogate")
+    return SurrogateOptions(**{**base, **overrides})
