@@ -207,7 +207,8 @@ def test_existing_journal_refused_without_resume(cache, tmp_path, capsys):
     assert chunk_files(tmp_path / "s.h5.journal") == before and not out.exists()
 
 
-@pytest.mark.parametrize("change,word", [(["--chunk-size", "5"], "chunk_size"), (["--split", "test"], "split")])
+@pytest.mark.parametrize("change,word", [(["--chunk-size", "5"], "--chunk-size 2, this run has --chunk-size 5"),
+                                         (["--split", "test"], "--split all, this run has --split test")])
 def test_resume_with_other_options_refused(cache, tmp_path, capsys, change, word):
     out = tmp_path / "s.h5"
     argv = ["reduce", "--cache", cache, "--out", out]

@@ -17,6 +17,7 @@ import sys
 from qmsr_oracle._util.atomic import check_out_file
 from qmsr_oracle.execution import DEFAULT_CHUNK_SIZE, backend_names
 from qmsr_oracle.datasets import default_cache
+from qmsr_oracle import __version__
 from qmsr_oracle.execution.journal import Journal
 
 __all__ = ["EXIT_USAGE", "EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "SPLITS", "UserError", "Parser", "HelpFormatter",
@@ -152,7 +153,7 @@ def journal(args, out):
         if resume:
             raise UserError("`--resume` needs `--out`: the journal of a run is kept beside its output")
         return None
-    return Journal(out, resume=resume, command="qmsr-oracle")
+    return Journal(out, resume=resume, command="qmsr-oracle", version=__version__)
 
 
 def add_chunk_options(q, *, resume: bool = True) -> None:

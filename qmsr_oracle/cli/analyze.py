@@ -19,6 +19,7 @@ import sys
 
 from qmsr_oracle._util.atomic import check_out_dir
 from qmsr_oracle.execution import current, using
+from qmsr_oracle import __version__
 from qmsr_oracle.execution.journal import Journal
 from qmsr_oracle._util.jsonutil import clean_json
 from qmsr_oracle.analyses.registry import ANALYSES, OptionKit
@@ -56,7 +57,7 @@ class Session:
             if resume:
                 raise UserError("`--resume` needs `--out`: the journal of a run is kept beside its output")
             return None
-        self.run_journal = Journal(out / name, resume=resume, command="qmsr-oracle")
+        self.run_journal = Journal(out / name, resume=resume, command="qmsr-oracle", version=__version__)
         return self.run_journal
 
     def load(self, split=None, *, name, **options):

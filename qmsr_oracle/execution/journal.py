@@ -104,6 +104,50 @@ def decode_result(data) -> dict:
     return out
 
 
+#: The manifest's keys as the user knows them (the option that sets each); others are named as they are.
+OPTION_NAMES = {
+    "input": "--cache", "cache": "--cache", "input_identity": "the input's identity", "cache_identity":
+    "the cache's identity", "input_kind": "the input's kind", "spaces": "--space", "solver": "--solver",
+    "experts": "--experts", "split": "--split", "k": "k", "rng": "--seed", "seed": "--seed",
+    "chunk_size": "--chunk-size", "options": "the surrogate's options", "max_candidates": "--max-candidates",
+    "statistics": "the statistics reduction", "version": "qmsr-oracle version", "command": "the command",
+    "outputs": "--out", "journal_version": "the journal format", "n_tasks": "the chunk count", "plan": "the chunk plan",
+}
+
+#: Manifest keys that say who writes, not what is written: never compared on ``--resume``.
+UNCOMPARED = ("writer_pid",)
+
+
+def option_name(key: str) -> str:
+    """The option (or input) a manifest key records, as an error names it."""
+    return OPTION_NAMES.get(key, f"`{key}`")
+
+
+def _show(value) -> str:
+    """A recorded value in one short line."""
+    if value is None:
+        return "(none)"
+    if isinstance(value, str):
+        return value
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+        return ",".join(value)
+    text = json.dumps(value, sort_keys=True, default=_default)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+#: The order a difference is reported in: what the user typed first, derived values (the plan) last.
+_ORDER = ("command", "input", "cache", "input_kind", "input_identity", "cache_identity", "experts", "spaces", "solver",
+          "split", "k", "rng", "seed", "options", "max_candidates", "chunk_size", "statistics", "version",
+          "outputs", "journal_version", "n_tasks", "plan")
+
+
+def differing(recorded: dict, manifest: dict) -> list:
+    """The keys whose values differ between two manifests (the user's options first)."""
+    keys = [k for k in set(recorded) | set(manifest) if k not in UNCOMPARED and recorded.get(k) != manifest.get(k)]
+    rank = {k: i for i, k in enumerate(_ORDER)}
+    return sorted(keys, key=lambda k: (rank.get(k, len(_ORDER)), k))
+
+
 class Journal:
     """The journal of the run writing ``out``; ``get``/``put`` per task index (the hook of ``map_chunks``).
 
@@ -112,8 +156,9 @@ class Journal:
     then records or compares the manifest.
     """
 
-    def __init__(self, out, *, resume: bool, command: str = "qmsr-oracle"):
+    def __init__(self, out, *, resume: bool, command: str = "qmsr-oracle", version: str | None = None):
         self.out = pathlib.Path(out)
+        self.version = version
         self.path = journal_path(self.out)
         self.resume = bool(resume)
         self.command = command
@@ -128,7 +173,10 @@ class Journal:
 
     def open(self, manifest: dict) -> "Journal":
         """Start the journal with ``manifest``, or check that the existing one records the same (``--resume``)."""
-        manifest = _canonical(dict(manifest, journal_version=JOURNAL_VERSION))
+        extra = {"journal_version": JOURNAL_VERSION}
+        if self.version is not None:  # the tool's version: a resumed run is computed by the same code
+            extra["version"] = self.version
+        manifest = _canonical(dict(manifest, **extra))
         self.manifest = manifest
         mfile = self.path / "manifest.json"
         if self.path.exists():
@@ -139,11 +187,13 @@ class Journal:
             if recorded is None:
                 raise JournalError(f"`--resume`: {self.path} has no readable manifest.json; remove {self.path} "
                                    "to start over")
-            if recorded != manifest:
-                keys = sorted(k for k in set(recorded) | set(manifest) if recorded.get(k) != manifest.get(k))
-                raise JournalError(f"`--resume`: the journal {self.path} belongs to another run (it differs in "
-                                   f"{', '.join(keys)}); rerun with the same inputs and options, or remove "
-                                   f"{self.path} to start over")
+            differs = differing(recorded, manifest)
+            if differs:
+                key = differs[0]
+                raise JournalError(f"`--resume`: the journal {self.path} belongs to another run: it was written with "
+                                   f"{option_name(key)} {_show(recorded.get(key))}, this run has "
+                                   f"{option_name(key)} {_show(manifest.get(key))}; rerun with the same inputs and "
+                                   f"options, or remove {self.path} to start over")
             self._done = {p.name for p in self.path.iterdir() if p.name.endswith((".npz", ".json")) and not p.name.startswith(".")}
             total = manifest.get("n_tasks")
             n_chunks = sum(name.startswith("chunk-") for name in self._done)
