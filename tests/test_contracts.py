@@ -74,9 +74,75 @@ def test_manifest_records_every_input_and_the_version(cache, tmp_path, capsys, m
     assert killed_run(*solve_argv(cache, out, "--space", "single")).returncode == -9
     manifest = json.loads((tmp_path / "t.h5.journal" / "manifest.json").read_text())
     for key in ("input", "input_identity", "spaces", "solver", "experts", "split", "k", "rng", "options",
-                "chunk_size", "version"):
+                "chunk_size", "version", "writer_pid"):
         assert key in manifest, key
     assert isinstance(manifest["options"], dict) and manifest["spaces"] == ["single"]
     monkeypatch.setattr(cli_common, "__version__", "999.0")
     code, _, err = run(capsys, *solve_argv(cache, out, "--space", "single", "--resume"))
     assert code == 2 and f"qmsr-oracle version {manifest['version']}, this run has qmsr-oracle version 999.0" in err
+
+
+# -- 2. one writer per output
+
+HOLD_AFTER_FIRST_CHUNK = """
+import os, sys, time
+from qmsr_oracle.execution import journal as _journal
+_put = _journal.Journal._put
+def put(self, name, result, what):
+    _put(self, name, result, what)
+    if name.startswith("chunk-"):
+        time.sleep(120)
+_journal.Journal._put = put
+from qmsr_oracle.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def held_run(*argv):
+    """A writer that stops (alive, lock held) right after its first journalled chunk."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.Popen([sys.executable, "-c", HOLD_AFTER_FIRST_CHUNK, *map(str, argv)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for(cond, timeout=120.0):
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("timed out waiting")
+        time.sleep(0.05)
+
+
+def test_second_writer_is_refused_and_a_dead_writers_lock_taken_over(cache, tmp_path, capsys):
+    out = tmp_path / "t.h5"
+    argv = solve_argv(cache, out, "--space", "unrestricted")
+    proc = held_run(*argv)
+    try:
+        wait_for(lambda: chunk_files(tmp_path / "t.h5.journal"))
+        manifest = json.loads((tmp_path / "t.h5.journal" / "manifest.json").read_text())
+        assert manifest["writer_pid"] == proc.pid
+        for extra in ([], ["--resume"]):
+            code, _, err = run(capsys, *argv, *extra)
+            assert code == 2 and len(err.strip().splitlines()) == 1, err
+            assert f"another qmsr-oracle (pid {proc.pid}) is writing {out}" in err, err
+        assert chunk_files(tmp_path / "t.h5.journal") and not out.exists()
+    finally:
+        proc.kill()
+        proc.wait()
+    code, _, err = run(capsys, *argv, "--resume")
+    assert code == 0, err
+    assert f"took over the lock of {out} from pid {proc.pid} (no longer running)" in err
+    assert out.exists() and not (tmp_path / "t.h5.journal").exists()
+    assert not list(tmp_path.glob(".*.lock"))  # released and removed at the end
+
+
+def test_library_journal_is_one_writer(tmp_path):
+    from qmsr_oracle._util.lock import LockHeld
+    from qmsr_oracle.execution.journal import Journal
+
+    j = Journal(tmp_path / "x.h5", resume=False).open({"n_tasks": 2})
+    with pytest.raises(LockHeld, match=f"pid {os.getpid()}"):
+        Journal(tmp_path / "x.h5", resume=True)
+    j.release()
+    Journal(tmp_path / "x.h5", resume=True).open({"n_tasks": 2}).remove()
+    assert not list(tmp_path.iterdir())

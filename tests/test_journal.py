@@ -273,6 +273,7 @@ def test_unreadable_chunk_is_recomputed(tmp_path):
     j = Journal(tmp_path / "x.h5", resume=False).open({"n_tasks": 2})
     j.put(0, {"a": np.arange(3.0)})
     (j.path / "chunk-000000.npz").write_bytes(b"garbage")
+    j.release()  # one writer per output: the first lets go
     j2 = Journal(tmp_path / "x.h5", resume=True).open({"n_tasks": 2})
     assert j2.get(0) is None and j2.get(1) is None
 
@@ -290,9 +291,9 @@ def test_encoding_round_trips_bits():
 
 
 def test_journal_refusals_are_journal_errors(tmp_path):
-    Journal(tmp_path / "y.h5", resume=False).open({"n_tasks": 1, "k": 1})
+    Journal(tmp_path / "y.h5", resume=False).open({"n_tasks": 1, "k": 1}).release()
     with pytest.raises(JournalError):
         Journal(tmp_path / "y.h5", resume=False)
-    with pytest.raises(JournalError, match="differs in k"):
+    with pytest.raises(JournalError, match="written with k 1, this run has k 2"):
         Journal(tmp_path / "y.h5", resume=True).open({"n_tasks": 1, "k": 2})
     assert _journal.journal_path(tmp_path / "y.h5").name == "y.h5.journal"

@@ -6,6 +6,7 @@ import os
 import sys
 
 from qmsr_oracle._util.atomic import OutputError
+from qmsr_oracle._util.lock import release_all
 from qmsr_oracle.execution import Execution, get_backend, using
 from qmsr_oracle.cli import analyze, reduce, report, router, solve, synth, verify
 from qmsr_oracle.cli._common import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_USAGE, HelpFormatter, Parser,
@@ -64,6 +65,13 @@ def main(argv=None) -> int:
         raise
     from qmsr_oracle.cache import CacheError  # start-up cost: h5py, not needed for `--help` or an argument error
 
+    try:
+        return _run(args, CacheError)
+    finally:
+        release_all()  # the outputs' locks (one writer per output): the next command may write them
+
+
+def _run(args, CacheError) -> int:
     try:
         # one execution for the whole command; its backend's session (Dask: one LocalCluster) spans it too
         with using(execution_of(args)) as ex, get_backend(ex.backend).session(jobs=ex.jobs, scheduler=ex.scheduler):

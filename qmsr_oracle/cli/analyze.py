@@ -57,6 +57,7 @@ class Session:
             if resume:
                 raise UserError("`--resume` needs `--out`: the journal of a run is kept beside its output")
             return None
+        out.mkdir(exist_ok=True)  # the lock and the journal live in it (its parent exists: check_out_dir)
         self.run_journal = Journal(out / name, resume=resume, command="qmsr-oracle", version=__version__)
         return self.run_journal
 

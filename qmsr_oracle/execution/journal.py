@@ -40,6 +40,7 @@ import sys
 import numpy as np
 
 from qmsr_oracle._util.atomic import OutputError, os_error_reason
+from qmsr_oracle._util.lock import lock_output
 
 __all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result"]
 
@@ -165,7 +166,10 @@ class Journal:
         self.manifest = None
         self._done: set[str] = set()
         self._parts = 0
+        # one writer per output: taken before the journal is looked at, released by remove() (or at exit)
+        self.lock = lock_output(self.out, command=command, notice=False)
         if self.path.exists() and not self.resume:
+            self.lock.release()
             raise JournalError(f"{self.path} holds the journal of an unfinished run writing {self.out}: pass "
                                f"--resume to continue it, or remove {self.path} to start over")
 
@@ -179,6 +183,7 @@ class Journal:
         manifest = _canonical(dict(manifest, **extra))
         self.manifest = manifest
         mfile = self.path / "manifest.json"
+        written = dict(manifest, writer_pid=os.getpid())  # who writes now (never compared on --resume)
         if self.path.exists():
             try:
                 recorded = json.loads(mfile.read_text())
@@ -194,17 +199,23 @@ class Journal:
                                    f"{option_name(key)} {_show(recorded.get(key))}, this run has "
                                    f"{option_name(key)} {_show(manifest.get(key))}; rerun with the same inputs and "
                                    f"options, or remove {self.path} to start over")
+            self.lock.say_takeover()  # a killed writer's lock, taken now that the run may go on
+            try:  # the resumed run is the writer now
+                self._write_atomic(mfile, (json.dumps(written, indent=1, sort_keys=True) + "\n").encode())
+            except OSError as exc:
+                raise OutputError(f"journal {self.path}: cannot update its manifest ({os_error_reason(exc)})") from None
             self._done = {p.name for p in self.path.iterdir() if p.name.endswith((".npz", ".json")) and not p.name.startswith(".")}
             total = manifest.get("n_tasks")
             n_chunks = sum(name.startswith("chunk-") for name in self._done)
             print(f"{self.command}: resuming from {self.path} ({n_chunks}"
                   + (f" of {total}" if total is not None else "") + " chunks done)", file=sys.stderr)
             return self
+        self.lock.say_takeover()
         if self.resume:
             print(f"{self.command}: no journal at {self.path}; starting afresh", file=sys.stderr)
         try:
             self.path.mkdir()
-            self._write_atomic(mfile, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+            self._write_atomic(mfile, (json.dumps(written, indent=1, sort_keys=True) + "\n").encode())
         except OSError as exc:
             raise OutputError(f"journal {self.path}: cannot create it ({os_error_reason(exc)})") from None
         return self
@@ -257,6 +268,12 @@ class Journal:
     def remove(self) -> None:
         """Delete the journal (after the output is complete)."""
         shutil.rmtree(self.path, ignore_errors=True)
+        self.release()
+
+    def release(self) -> None:
+        """Let another writer have the output (the journal, if any, stays)."""
+        if self.lock is not None:
+            self.lock.release()
 
     @staticmethod
     def _write_atomic(path: pathlib.Path, data: bytes) -> None:
