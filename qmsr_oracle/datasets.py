@@ -10,6 +10,8 @@ import os
 import pathlib
 import sys
 
+from qmsr_oracle._util.lock import wait_lock
+
 __all__ = ["data_home", "default_cache"]
 
 DEFAULT_PRESET = "small"
@@ -51,9 +53,31 @@ def default_cache(*, progress: bool = True, statistics: bool = True) -> pathlib.
     version = getattr(synth, "GENERATOR_VERSION", 1)
     path = home / f"{DEFAULT_PRESET}-seed{DEFAULT_SEED}-v{version}.h5"
     stats_path = path.with_name(path.stem + ".stats.h5")
+    if path.exists() and (not statistics or _stats_ready(stats_path, path)):
+        return stats_path if statistics else path
+    _check_home(home, path)
+    home.mkdir(parents=True, exist_ok=True)
+    # one generator at a time: a second first run waits for the first, then uses the file it made
+    lock = wait_lock(home / ".default-data.lock", on_wait=lambda pid: print(
+        f"qmsr-oracle: waiting for another qmsr-oracle{'' if pid is None else f' (pid {pid})'} generating the "
+        f"built-in default data in {home}", file=sys.stderr))
+    try:
+        return _generate(home, path, stats_path, progress=progress, statistics=statistics)
+    finally:
+        lock.release()
+
+
+def _stats_ready(stats_path: pathlib.Path, path: pathlib.Path) -> bool:
+    from qmsr_oracle.stats import stale_reason
+
+    return stats_path.exists() and stale_reason(stats_path, path) is None
+
+
+def _generate(home, path, stats_path, *, progress, statistics) -> pathlib.Path:
+    """The default data's cache (and statistics) made if missing; the caller holds the generation lock."""
+    from qmsr_oracle import synth
+
     if not path.exists():
-        _check_home(home, path)
-        home.mkdir(parents=True, exist_ok=True)
         print(f"qmsr-oracle: generating the built-in default data (`{DEFAULT_PRESET}` preset, seed {DEFAULT_SEED}) "
               f"into {path} (once)", file=sys.stderr)
         synth.generate(DEFAULT_PRESET, seed=DEFAULT_SEED, out=path, progress=progress)

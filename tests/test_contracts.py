@@ -146,3 +146,50 @@ def test_library_journal_is_one_writer(tmp_path):
     j.release()
     Journal(tmp_path / "x.h5", resume=True).open({"n_tasks": 2}).remove()
     assert not list(tmp_path.iterdir())
+
+
+# -- 3. one generator of the default data
+
+FIRST_RUN = """
+import os, sys, time
+import numpy as np
+from qmsr_oracle import synth
+from tests.cachegen import build_arrays, write_h5_cache
+def generate(preset, *, seed, out, progress):
+    with open(os.environ["TEST_MARKS"], "a") as fh:
+        fh.write(f"{os.getpid()}\\n")
+    arrays = build_arrays(np.random.default_rng(5), n_images=8, K=3, dim=8, samples_per_image=2, n_queries=4)
+    tmp = str(out) + ".part.h5"
+    write_h5_cache(tmp, arrays)
+    time.sleep(float(os.environ.get("TEST_SLEEP", "0")))
+    os.replace(tmp, out)
+synth.generate = generate
+from qmsr_oracle.datasets import default_cache
+print(default_cache(progress=False))
+"""
+
+
+def test_two_first_runs_generate_the_default_data_once(tmp_path):
+    home, marks = tmp_path / "home", tmp_path / "marks"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), QMSR_ORACLE_HOME=str(home), TEST_MARKS=str(marks))
+    first = subprocess.Popen([sys.executable, "-c", FIRST_RUN], env=dict(env, TEST_SLEEP="4"),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: marks.exists())
+    second = subprocess.run([sys.executable, "-c", FIRST_RUN], env=env, capture_output=True, text=True, timeout=300)
+    out1, err1 = first.communicate(timeout=300)
+    assert first.returncode == 0 and second.returncode == 0, (err1, second.stderr)
+    assert marks.read_text().split() == [str(first.pid)]  # generated once, by the first
+    assert out1 == second.stdout and pathlib.Path(out1.strip()).is_file()
+    waits = [line for line in second.stderr.splitlines() if "waiting" in line]
+    assert waits == [f"qmsr-oracle: waiting for another qmsr-oracle (pid {first.pid}) generating the built-in "
+                     f"default data in {home}"], second.stderr
+    assert "(once)" not in second.stderr and "stale" not in second.stderr
+
+
+def test_an_error_never_names_an_option_not_given(tmp_path, capsys, monkeypatch):
+    import qmsr_oracle.cli._common as common
+
+    monkeypatch.setattr(common, "default_cache", lambda **kw: (_ for _ in ()).throw(
+        ValueError("`--cache` /x/y.stats.h5 is stale: it changed")))
+    code, _, err = run(capsys, "solve", "--space", "single", "--quiet")
+    assert code == 2 and "--cache" not in err and "the built-in default data /x/y.stats.h5 is stale" in err

@@ -82,6 +82,8 @@ def _run(args, CacheError) -> int:
         return _stdout_gone()
     except (CacheError, UserError, OutputError, ValueError, TypeError, FileNotFoundError) as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
+        if "cache" in vars(args) and args.cache is None:  # no error names an option the user did not give
+            msg = msg.replace("`--cache`", "the built-in default data")
         print(f"qmsr-oracle: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
