@@ -193,3 +193,36 @@ def test_an_error_never_names_an_option_not_given(tmp_path, capsys, monkeypatch)
         ValueError("`--cache` /x/y.stats.h5 is stale: it changed")))
     code, _, err = run(capsys, "solve", "--space", "single", "--quiet")
     assert code == 2 and "--cache" not in err and "the built-in default data /x/y.stats.h5 is stale" in err
+
+
+# -- 4. interruption says what it kept
+
+def test_interruption_says_what_it_kept_and_drops_an_empty_journal(cache, tmp_path, capsys, monkeypatch):
+    from qmsr_oracle.cli._common import EXIT_INTERRUPTED
+    from qmsr_oracle.execution.journal import Journal
+
+    out = tmp_path / "t.h5"
+    argv = solve_argv(cache, out, "--space", "unrestricted")
+    real = Journal._put
+
+    def before_any(self, name, result, what):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Journal, "_put", before_any)
+    code, _, err = run(capsys, *argv)
+    assert code == EXIT_INTERRUPTED and err.strip() == "qmsr-oracle: interrupted", err
+    assert not (tmp_path / "t.h5.journal").exists()  # no chunk: nothing to resume, the journal is gone
+
+    def after_first(self, name, result, what):
+        real(self, name, result, what)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Journal, "_put", after_first)
+    code, _, err = run(capsys, *argv)  # not refused: the empty journal was removed
+    total = json.loads((tmp_path / "t.h5.journal" / "manifest.json").read_text())["n_tasks"]
+    assert total > 1
+    assert code == EXIT_INTERRUPTED and err.strip() == (
+        f"qmsr-oracle: interrupted; 1 of {total} chunks kept in {out}.journal: rerun the same command with --resume")
+    monkeypatch.setattr(Journal, "_put", real)
+    code, _, err = run(capsys, *argv, "--resume")
+    assert code == 0 and f"(1 of {total} chunks done)" in err and out.exists()

@@ -89,6 +89,11 @@ def _run(args, CacheError) -> int:
     except KeyboardInterrupt:
         from qmsr_oracle._util.progress import interactive  # start-up cost: tqdm
 
+        from qmsr_oracle.execution.journal import kept_on_exit
+
+        # what the interruption kept: each journal with its chunks (one without any is removed)
+        kept = [f"{n}{'' if total is None else f' of {total}'} chunks kept in {path}" for path, n, total in kept_on_exit()]
+        line = "qmsr-oracle: interrupted" + (f"; {'; '.join(kept)}: rerun the same command with --resume" if kept else "")
         # a bar may have left the cursor mid-line on a terminal
-        print(("\n" if interactive() else "") + "qmsr-oracle: interrupted", file=sys.stderr)
+        print(("\n" if interactive() else "") + line, file=sys.stderr)
         return EXIT_INTERRUPTED

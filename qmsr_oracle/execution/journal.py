@@ -42,7 +42,10 @@ import numpy as np
 from qmsr_oracle._util.atomic import OutputError, os_error_reason
 from qmsr_oracle._util.lock import lock_output
 
-__all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result"]
+__all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result", "kept_on_exit"]
+
+#: The journals this process opened and has not removed (what an interrupted command says it kept).
+_OPEN: list = []
 
 JOURNAL_VERSION = 1
 
@@ -183,6 +186,8 @@ class Journal:
         manifest = _canonical(dict(manifest, **extra))
         self.manifest = manifest
         mfile = self.path / "manifest.json"
+        if self not in _OPEN:
+            _OPEN.append(self)
         written = dict(manifest, writer_pid=os.getpid())  # who writes now (never compared on --resume)
         if self.path.exists():
             try:
@@ -261,6 +266,13 @@ class Journal:
         """Where the run's ``n``-th streamed output is written until it is complete (inside the journal)."""
         return self.path / f".partial-{int(n)}.h5"
 
+    def n_chunks(self) -> int:
+        """How many chunk files the journal holds now."""
+        try:
+            return sum(1 for p in self.path.iterdir() if p.name.startswith("chunk-") and p.name.endswith(".npz"))
+        except OSError:
+            return 0
+
     @property
     def n_done(self) -> int:
         return len(self._done)
@@ -268,6 +280,8 @@ class Journal:
     def remove(self) -> None:
         """Delete the journal (after the output is complete)."""
         shutil.rmtree(self.path, ignore_errors=True)
+        if self in _OPEN:
+            _OPEN.remove(self)
         self.release()
 
     def release(self) -> None:
@@ -333,3 +347,21 @@ class JournalPart:
 
     def put(self, i: int, result) -> None:
         self.journal._put(self._name(i), result, f"chunk {i} of step {self.n}")
+
+
+def kept_on_exit() -> list:
+    """The journals an interrupted command leaves, as ``(path, chunks, total or None)``; those without a chunk removed.
+
+    Called once the command stops (Ctrl-C): a journal holding no chunk
+    could only make ``--resume`` necessary for nothing, so it goes.
+    """
+    kept = []
+    for j in list(_OPEN):
+        n = j.n_chunks()
+        if n == 0:
+            j.remove()
+            continue
+        # an analysis (many chunked steps) does not know its total number of chunks in advance
+        total = j.manifest.get("n_tasks") if j.manifest is not None and not j._parts else None
+        kept.append((j.path, n, total))
+    return kept
