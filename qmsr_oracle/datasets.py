@@ -28,7 +28,7 @@ def _check_home(home: pathlib.Path, path: pathlib.Path) -> None:
     from qmsr_oracle._util.atomic import OutputError, check_out_dir, check_out_file
 
     try:
-        check_out_dir(home, what="`QMSR_ORACLE_HOME`")
+        check_out_dir(home, what="`QMSR_ORACLE_HOME`", parents=True)  # a data home, not an output
         if home.exists():
             check_out_file(path, what="`QMSR_ORACLE_HOME`: the default data")
     except OutputError as exc:

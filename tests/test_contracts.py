@@ -226,3 +226,24 @@ def test_interruption_says_what_it_kept_and_drops_an_empty_journal(cache, tmp_pa
     monkeypatch.setattr(Journal, "_put", real)
     code, _, err = run(capsys, *argv, "--resume")
     assert code == 0 and f"(1 of {total} chunks done)" in err and out.exists()
+
+
+# -- 5. one folder rule
+
+def test_outputs_create_at_most_their_last_folder(cache, tmp_path, capsys):
+    deep = tmp_path / "nope" / "dir"
+    for argv in (["report", "baselines", "--cache", cache, "--out", deep, "--quiet"],
+                 ["analyze", "removal", "--cache", cache, "--split", "all", "--out", deep, "--quiet"],
+                 ["solve", "--cache", cache, "--space", "single,unrestricted", "--out", f"{deep}/", "--quiet"],
+                 ["solve", "--cache", cache, "--space", "single", "--out", deep / "t.h5", "--quiet"]):
+        code, _, err = run(capsys, *argv)
+        assert code == 2 and len(err.strip().splitlines()) == 1, (argv, err)
+        assert "does not exist" in err, err
+        assert not (tmp_path / "nope").exists(), argv  # a typo builds no tree
+    # the last missing component is created: `solve --space A,B --out DIR/`, like `report --out DIR`
+    code, _, err = run(capsys, "solve", "--cache", cache, "--space", "single,unrestricted", "--split", "all",
+                       "--out", f"{tmp_path / 'targets'}/", "--quiet")
+    assert code == 0, err
+    assert sorted(p.name for p in (tmp_path / "targets").iterdir()) == ["targets-single.h5", "targets-unrestricted.h5"]
+    code, _, err = run(capsys, "report", "baselines", "--cache", cache, "--out", tmp_path / "rep", "--quiet")
+    assert code == 0 and (tmp_path / "rep").is_dir(), err

@@ -95,17 +95,22 @@ def check_out_file(out, *, what: str = "`--out`") -> pathlib.Path:
     return out
 
 
-def check_out_dir(out, *, what: str = "`--out`") -> pathlib.Path:
+def check_out_dir(out, *, what: str = "`--out`", parents: bool = False) -> pathlib.Path:
     """Check that files can be written into the folder ``out``; create nothing.
 
-    ``out`` may not exist yet: its nearest existing ancestor must then be a
-    folder that accepts new files (the folders are created only when the
-    results are written).
+    The folder rule: ``out`` may not exist yet, but its parent must (an
+    output creates at most its last missing path component, so a typo does
+    not build a tree); a missing parent is refused in one line. ``parents``
+    (the data home only, not a user's output) allows any number of missing
+    folders: the nearest existing ancestor must then accept new files.
     """
     out = pathlib.Path(out)
     if out.exists() and not out.is_dir():
         raise OutputError(f"{what} {out} is a file, not a folder")
     probe = out
+    if not parents and not out.exists() and not out.parent.exists():
+        raise OutputError(f"{what} {out}: folder {out.parent} does not exist (an output creates only its own "
+                          "folder, not its parents)")
     while not probe.exists():
         if probe.parent == probe:
             break

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import time
 
@@ -90,7 +91,7 @@ def _solve_outs(out, names, *inputs) -> list:
 
     * one space: ``--out FILE`` as always (``{space}`` in it, if any, is
       replaced by the space's file name);
-    * several spaces: ``--out`` is an existing folder (``DIR/targets-{space}.h5``)
+    * several spaces: ``--out`` is a folder, existing or ``DIR/`` (created; its parent must exist) (``DIR/targets-{space}.h5``)
       or a template containing ``{space}``; the files must differ.
     """
     if out is None:
@@ -100,12 +101,13 @@ def _solve_outs(out, names, *inputs) -> list:
         paths = [text.replace("{space}", space_file_name(n)) for n in names]
     elif len(names) == 1:
         paths = [text]
-    elif pathlib.Path(text).is_dir():
+    elif pathlib.Path(text).is_dir() or text.endswith(os.sep):
         folder = check_out_dir(text)
+        folder.mkdir(exist_ok=True)  # `--out DIR/`: created like a report folder (its parent exists)
         paths = [str(folder / f"targets-{space_file_name(n)}.h5") for n in names]
     else:
-        raise UserError(f"`--out` {text}: several spaces ({', '.join(names)}) need an existing folder "
-                        "(files targets-SPACE.h5 in it) or a file name containing {space}")
+        raise UserError(f"`--out` {text}: several spaces ({', '.join(names)}) need an existing folder or "
+                        "DIR/ (created; files targets-SPACE.h5 in it) or a file name containing {space}")
     if len({str(pathlib.Path(p_).resolve()) for p_ in paths}) != len(paths):
         raise UserError(f"`--out` {text}: the spaces {', '.join(names)} would write the same file")
     return [check_out(p_, *inputs) for p_ in paths]
@@ -199,8 +201,8 @@ def add_parsers(parser) -> None:
                    "may use; not allowed with raw or fixed:NAME (default: all experts)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to solve (`all`: every sample)")
     q.add_argument("--out", help="targets file to write (HDF5), replaced atomically (default: none written); "
-                   "with several spaces an existing folder (DIR/targets-SPACE.h5) or a name containing "
-                   "{space} (replaced by the space, fixed:NAME as fixed-NAME)")
+                   "with several spaces an existing folder or DIR/ (created) holding DIR/targets-SPACE.h5, or a name "
+                   "containing {space} (replaced by the space, fixed:NAME as fixed-NAME)")
     q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table "
                    "(several spaces: {\"runs\": [one object per space], \"seconds\", \"timings\", \"cache\"})")
     add_chunk_options(q)
