@@ -247,3 +247,20 @@ def test_outputs_create_at_most_their_last_folder(cache, tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "targets").iterdir()) == ["targets-single.h5", "targets-unrestricted.h5"]
     code, _, err = run(capsys, "report", "baselines", "--cache", cache, "--out", tmp_path / "rep", "--quiet")
     assert code == 0 and (tmp_path / "rep").is_dir(), err
+
+
+# -- 6. replacing says so
+
+def test_replacing_an_output_says_so(cache, tmp_path, capsys):
+    out = tmp_path / "s.h5"
+    argv = ["reduce", "--cache", cache, "--out", out, "--quiet"]
+    code, _, err = run(capsys, *argv)
+    assert code == 0 and "replaced" not in err
+    before = out.read_bytes()
+    code, _, err = run(capsys, *argv)
+    assert code == 0 and [l for l in err.splitlines() if "replaced" in l] == [f"qmsr-oracle: replaced {out}"], err
+    assert out.read_bytes() == before  # same inputs, the same bytes
+    code, _, err = run(capsys, "solve", "--cache", cache, "--space", "single", "--out", tmp_path / "t.h5", "--quiet")
+    assert code == 0 and "replaced" not in err
+    code, _, err = run(capsys, "solve", "--cache", cache, "--space", "single", "--out", tmp_path / "t.h5", "--quiet")
+    assert code == 0 and f"qmsr-oracle: replaced {tmp_path / 't.h5'}" in err.splitlines(), err

@@ -28,9 +28,10 @@ import os
 import pathlib
 import re
 import secrets
+import sys
 
 __all__ = ["OutputError", "os_error_reason", "check_out_file", "check_out_dir", "atomic_output", "temp_name", "create_h5",
-           "commit"]
+           "commit", "announce_replacements"]
 
 
 class OutputError(OSError):
@@ -138,14 +139,30 @@ def create_h5(tmp: pathlib.Path, out: pathlib.Path):
         raise _output_error(exc, out) from None
 
 
+#: Where "replaced OUT" goes when an output replaces an existing file (None: silent; the command line sets it).
+_REPLACE_NOTICE = {"prefix": None}
+
+
+def announce_replacements(prefix: str | None = "qmsr-oracle") -> None:
+    """Say ``PREFIX: replaced OUT`` on stderr whenever :func:`commit` replaces an existing file (None: stop)."""
+    _REPLACE_NOTICE["prefix"] = prefix
+
+
 def commit(tmp: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
-    """Rename the finished ``tmp`` over ``out`` (atomic); a failure names ``out``, not ``tmp``."""
+    """Rename the finished ``tmp`` over ``out`` (atomic); a failure names ``out``, not ``tmp``.
+
+    Replacing an existing file says so (one line on stderr) once the command
+    line asked for it (:func:`announce_replacements`).
+    """
     if out.is_dir():
         raise OutputError(f"{out} is a folder; give a file name")
+    existed = out.exists()
     try:
         os.replace(tmp, out)
     except OSError as exc:
         raise _output_error(exc, out) from None
+    if existed and _REPLACE_NOTICE["prefix"] is not None:
+        print(f"{_REPLACE_NOTICE['prefix']}: replaced {out}", file=sys.stderr)
     return out
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import sys
 
-from qmsr_oracle._util.atomic import OutputError
+from qmsr_oracle._util.atomic import OutputError, announce_replacements
 from qmsr_oracle._util.lock import release_all
 from qmsr_oracle.execution import Execution, get_backend, using
 from qmsr_oracle.cli import analyze, reduce, report, router, solve, synth, verify
@@ -65,9 +65,11 @@ def main(argv=None) -> int:
         raise
     from qmsr_oracle.cache import CacheError  # start-up cost: h5py, not needed for `--help` or an argument error
 
+    announce_replacements("qmsr-oracle")  # an output replacing a file says so on stderr
     try:
         return _run(args, CacheError)
     finally:
+        announce_replacements(None)
         release_all()  # the outputs' locks (one writer per output): the next command may write them
 
 
