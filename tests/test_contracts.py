@@ -264,3 +264,59 @@ def test_replacing_an_output_says_so(cache, tmp_path, capsys):
     assert code == 0 and "replaced" not in err
     code, _, err = run(capsys, "solve", "--cache", cache, "--space", "single", "--out", tmp_path / "t.h5", "--quiet")
     assert code == 0 and f"qmsr-oracle: replaced {tmp_path / 't.h5'}" in err.splitlines(), err
+
+
+# -- 7. workers die with their parent
+
+def _proc_status(pid):
+    try:
+        text = pathlib.Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    return dict(line.split(":\t", 1) for line in text.splitlines() if ":\t" in line)
+
+
+def descendants(pid):
+    """The live processes below ``pid`` (from /proc)."""
+    children = {}
+    for entry in pathlib.Path("/proc").iterdir():
+        if entry.name.isdigit():
+            st = _proc_status(entry.name)
+            if st is not None:
+                children.setdefault(int(st["PPid"].strip()), []).append(int(entry.name))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def alive(pid) -> bool:
+    st = _proc_status(pid)
+    return st is not None and not st["State"].startswith(("Z", "X"))  # a zombie is gone (only its entry stays)
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self/status").exists(), reason="needs /proc (Linux)")
+@pytest.mark.parametrize("backend", ["loky", "dask"])
+def test_sigkill_of_a_two_job_run_leaves_no_worker(cache, tmp_path, backend):
+    if backend == "dask":
+        pytest.importorskip("distributed")
+    out = tmp_path / "t.h5"
+    proc = held_run(*solve_argv(cache, out, "--space", "unrestricted", "--jobs", "2", "--chunk-size", "1",
+                                "--backend", backend))
+    try:
+        wait_for(lambda: chunk_files(tmp_path / "t.h5.journal"))
+        workers = [p for p in descendants(proc.pid) if alive(p)]
+        assert len(workers) >= 2, workers  # the pool's processes (and helpers) are there
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    # a liveness bound, not a timing: the workers poll their parent every half second
+    t0 = time.monotonic()
+    while any(alive(p) for p in workers) and time.monotonic() - t0 < 30:
+        time.sleep(0.1)
+    left = [p for p in workers if alive(p)]
+    for p in left:  # never leave them behind, even when the test fails
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"{len(left)} of {len(workers)} worker processes outlived their killed parent"

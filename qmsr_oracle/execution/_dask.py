@@ -37,6 +37,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 
 __all__ = ["DaskBackendError", "dask_map", "keep_cluster", "describe_task", "DEFAULT_WORKERS", "CONNECT_TIMEOUT", "DASK"]
 
@@ -275,6 +276,15 @@ def _raise_failed(fut, where: str):
     raise DaskBackendError(f"{where} failed on a Dask worker: {type(exc).__name__}: {msg}{_hint(exc)}") from None
 
 
+def _watched(parent, fn, task):
+    """``run_pinned(fn, task)`` in a LocalCluster worker that exits once ``parent`` (the command) is gone."""
+    from qmsr_oracle.execution._loky import watch_parent
+    from qmsr_oracle.execution._pinned import run_pinned
+
+    watch_parent(parent)
+    return run_pinned(fn, task)
+
+
 class _Dask:
     """The ``dask`` backend (registered lazily: :data:`~qmsr_oracle.execution.EXTERNAL_BACKENDS`)."""
 
@@ -287,7 +297,9 @@ class _Dask:
 
         from qmsr_oracle.execution._pinned import run_pinned
 
-        pinned = functools.partial(run_pinned, fn)
+        # a LocalCluster's workers are this process' children: they exit once it is gone (SIGKILL, OOM
+        # killer); an external scheduler's workers outlive any one client
+        pinned = functools.partial(_watched, os.getpid(), fn) if scheduler is None else functools.partial(run_pinned, fn)
         index = [i for i, _ in tasks]
         dask_map(pinned, [t for _, t in tasks], scheduler=scheduler, n_workers=jobs if scheduler is None else None,
                  on_result=lambda j, r: on_result(index[j], r), keep=keep)
