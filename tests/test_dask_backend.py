@@ -95,10 +95,16 @@ def test_local_cluster_results_in_task_order_with_on_result_in_the_parent():
     assert [i for i, _, _ in calls] != list(range(n))
 
 
-def test_empty_tasks_start_no_cluster():
-    t0 = time.perf_counter()
+def test_empty_tasks_start_no_cluster(monkeypatch):
+    # the behaviour itself, not a duration: no LocalCluster and no Client is ever made
+    import qmsr_oracle.execution._dask as _dask
+
+    def never(*args, **kwargs):
+        raise AssertionError("a cluster or client was started for no task")
+
+    monkeypatch.setattr(_dask, "_local_cluster", never)
+    monkeypatch.setattr(distributed, "Client", never)
     assert dask_map(_dask_tasks.square_late, []) == []
-    assert time.perf_counter() - t0 < 1.0
 
 
 def test_failing_task_is_one_line_naming_its_chunk_and_the_cluster_is_closed():
@@ -163,14 +169,21 @@ def test_dead_worker_names_the_chunk():
 @pytest.mark.parametrize("address", ["tcp://127.0.0.1:{port}", "127.0.0.1:{port}", "no-port-here", "  "])
 def test_unreachable_scheduler_is_one_line_naming_the_option_and_address(address):
     address = address.format(port=_free_port())
-    t0 = time.perf_counter()
-    with pytest.raises(DaskBackendError) as err:
-        dask_map(_dask_tasks.square_late, [{"x": 1, "delay": 0.0}], scheduler=address, connect_timeout=2.0)
+    import qmsr_oracle.execution._dask as _dask
+
+    def never(*args, **kwargs):
+        raise AssertionError("a Client or a LocalCluster was made for an unreachable scheduler")
+
+    # the probe answers: no Client (whose own retries would wait for its timeout) and no local cluster
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(distributed, "Client", never)
+        mp.setattr(_dask, "_local_cluster", never)
+        with pytest.raises(DaskBackendError) as err:
+            dask_map(_dask_tasks.square_late, [{"x": 1, "delay": 0.0}], scheduler=address, connect_timeout=2.0)
     msg = str(err.value)
     assert "\n" not in msg
     assert msg.startswith("`--scheduler`: ")
     assert address.strip() in msg
-    assert time.perf_counter() - t0 < 15.0
 
 
 def test_unreachable_scheduler_prints_nothing_else(capfd):
