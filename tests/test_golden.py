@@ -73,7 +73,8 @@ def recomputed_ndcg(cache_path, targets_path):
     """NDCG@10 of each sample's realised weights, fused and scored from the cache's features here."""
     with h5py.File(cache_path, "r") as c, h5py.File(targets_path, "r") as t:
         cand = c["images/candidate_offsets"][()]
-        raw, experts, text = _unit(c["candidates/raw"][()]), _unit(c["candidates/experts"][()]), _unit(c["queries/text"][()])
+        raw, experts = _unit(c["candidates/raw"][()]), _unit(c["candidates/experts"][()])
+        text = _unit(c["queries/text"][()])
         s_img, s_q = c["samples/image"][()], c["samples/query"][()]
         iou, iou_off = c["samples/iou"][()].astype(np.float64), c["samples/iou_offsets"][()]
         index, off, w = t["samples/index"][()], t["pairs/offsets"][()], t["pairs/weights"][()]

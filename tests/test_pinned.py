@@ -180,4 +180,6 @@ def test_every_loss_term_is_in_the_total_with_its_lambda(tmp_path):
         assert lam > 0 and terms[term] != 0.0, (field_name, terms[term])
         dropped, _ = total(dataclasses.replace(cfg.lambdas, **{field_name: 0.0}))
         factor = w if field_name == "soft" else 1.0
-        assert base - dropped == pytest.approx(lam * factor * terms[term], rel=1e-3, abs=1e-5 * max(1.0, abs(base))), field_name  # float32 total
+        # the total is float32: a few units of its last place
+        assert base - dropped == pytest.approx(lam * factor * terms[term], rel=1e-3, abs=1e-5 * max(1.0, abs(base))), \
+            field_name

@@ -30,8 +30,8 @@ import re
 import secrets
 import sys
 
-__all__ = ["OutputError", "os_error_reason", "check_out_file", "check_out_dir", "atomic_output", "temp_name", "create_h5",
-           "commit", "announce_replacements"]
+__all__ = ["OutputError", "os_error_reason", "check_out_file", "check_out_dir", "atomic_output", "temp_name",
+           "create_h5", "commit", "announce_replacements"]
 
 
 class OutputError(OSError):

@@ -8,6 +8,7 @@ import sys
 from qmsr_oracle._util.atomic import OutputError, announce_replacements
 from qmsr_oracle._util.lock import release_all
 from qmsr_oracle.execution import Execution, get_backend, using
+from qmsr_oracle.execution.journal import forget_open, kept_on_exit
 from qmsr_oracle.cli import analyze, reduce, report, router, solve, synth, verify
 from qmsr_oracle.cli._common import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_USAGE, HelpFormatter, Parser,
                                      UserError)
@@ -70,7 +71,8 @@ def main(argv=None) -> int:
         return _run(args, CacheError)
     finally:
         announce_replacements(None)
-        release_all()  # the outputs' locks (one writer per output): the next command may write them
+        release_all()
+        forget_open()  # the outputs' locks (one writer per output): the next command may write them
 
 
 def _run(args, CacheError) -> int:
@@ -91,11 +93,11 @@ def _run(args, CacheError) -> int:
     except KeyboardInterrupt:
         from qmsr_oracle._util.progress import interactive  # start-up cost: tqdm
 
-        from qmsr_oracle.execution.journal import kept_on_exit
-
         # what the interruption kept: each journal with its chunks (one without any is removed)
-        kept = [f"{n}{'' if total is None else f' of {total}'} chunks kept in {path}" for path, n, total in kept_on_exit()]
-        line = "qmsr-oracle: interrupted" + (f"; {'; '.join(kept)}: rerun the same command with --resume" if kept else "")
+        kept = [f"{n}{'' if total is None else f' of {total}'} chunks kept in {path}"
+                for path, n, total in kept_on_exit()]
+        line = "qmsr-oracle: interrupted" + (f"; {'; '.join(kept)}: rerun the same command with --resume"
+                                             if kept else "")
         # a bar may have left the cursor mid-line on a terminal
         print(("\n" if interactive() else "") + line, file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -91,7 +91,8 @@ def _solve_outs(out, names, *inputs) -> list:
 
     * one space: ``--out FILE`` as always (``{space}`` in it, if any, is
       replaced by the space's file name);
-    * several spaces: ``--out`` is a folder, existing or ``DIR/`` (created; its parent must exist) (``DIR/targets-{space}.h5``)
+    * several spaces: ``--out`` is a folder, existing or ``DIR/`` (created; its parent must exist),
+      holding ``DIR/targets-{space}.h5``
       or a template containing ``{space}``; the files must differ.
     """
     if out is None:

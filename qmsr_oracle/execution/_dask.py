@@ -299,7 +299,10 @@ class _Dask:
 
         # a LocalCluster's workers are this process' children: they exit once it is gone (SIGKILL, OOM
         # killer); an external scheduler's workers outlive any one client
-        pinned = functools.partial(_watched, os.getpid(), fn) if scheduler is None else functools.partial(run_pinned, fn)
+        if scheduler is None:
+            pinned = functools.partial(_watched, os.getpid(), fn)
+        else:
+            pinned = functools.partial(run_pinned, fn)
         index = [i for i, _ in tasks]
         dask_map(pinned, [t for _, t in tasks], scheduler=scheduler, n_workers=jobs if scheduler is None else None,
                  on_result=lambda j, r: on_result(index[j], r), keep=keep)

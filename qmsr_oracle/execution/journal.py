@@ -42,7 +42,8 @@ import numpy as np
 from qmsr_oracle._util.atomic import OutputError, os_error_reason
 from qmsr_oracle._util.lock import lock_output
 
-__all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result", "kept_on_exit"]
+__all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result", "kept_on_exit",
+           "forget_open"]
 
 #: The journals this process opened and has not removed (what an interrupted command says it kept).
 _OPEN: list = []
@@ -365,3 +366,8 @@ def kept_on_exit() -> list:
         total = j.manifest.get("n_tasks") if j.manifest is not None and not j._parts else None
         kept.append((j.path, n, total))
     return kept
+
+
+def forget_open() -> None:
+    """Forget the journals opened so far (the command is over: the next one in this process starts clean)."""
+    _OPEN.clear()
