@@ -70,7 +70,8 @@ MUTANTS = [
      "at_from = np.abs(s_from - target) <= tol", "at_from = np.abs(s_from - target) < 0.0", ""),
     ("real-closer", "realise", "solvers/realise.py", "closer = err < cur_err", "closer = err > cur_err", ""),
     ("real-sign", "realise", "solvers/realise.py",
-     "sign = np.where(s_to[rows] >= s_from[rows], 1.0, -1.0)", "sign = np.where(s_to[rows] >= s_from[rows], 1.0, 1.0)", ""),
+     "sign = np.where(s_to[rows] >= s_from[rows], 1.0, -1.0)",
+     "sign = np.where(s_to[rows] >= s_from[rows], 1.0, 1.0)", ""),
     ("real-max-iter", "realise", "solvers/realise.py",
      "def hit_points(G, a, lam_from, lam_to, target, *, max_iter=200,",
      "def hit_points(G, a, lam_from, lam_to, target, *, max_iter=20,", ""),
@@ -111,7 +112,8 @@ MUTANTS = [
     ("ana-t-1.96", "analyses", "qmsr_oracle/analyses/shapley.py",
      "q = float(student_t.ppf(0.5 + _LEVEL / 2, len(rows) - 1))", "q = 1.96", ""),
     ("ana-ddof0", "analyses", "qmsr_oracle/analyses/shapley.py", "c.std(axis=0, ddof=1)", "c.std(axis=0, ddof=0)", ""),
-    ("ana-dof", "analyses", "qmsr_oracle/analyses/shapley.py", "_LEVEL / 2, len(rows) - 1))", "_LEVEL / 2, len(rows)))", ""),
+    ("ana-dof", "analyses", "qmsr_oracle/analyses/shapley.py", "_LEVEL / 2, len(rows) - 1))",
+     "_LEVEL / 2, len(rows)))", ""),
     ("ana-tie-later", "analyses", "qmsr_oracle/analyses/removal.py",
      "key=lambda i: (v(cur & ~(1 << i)), -i))", "key=lambda i: (v(cur & ~(1 << i)), i))", ""),
     ("ana-tie-later-forward", "analyses", "qmsr_oracle/analyses/removal.py",
@@ -136,9 +138,11 @@ MUTANTS = [
     ("rout-best-fixed", "router", "qmsr_oracle/router/evaluate.py",
      "key=lambda n: (runs[n].metrics[\"ndcg@10\"], n))", "key=lambda n: (-runs[n].metrics[\"ndcg@10\"], n))", ""),
     # -- boundary constants
-    ("num-granule-floor", "numerics", "solvers/exact_dots.py", "_MIN_GRANULE_EXP = -537", "_MIN_GRANULE_EXP = -540", ""),
+    ("num-granule-floor", "numerics", "solvers/exact_dots.py", "_MIN_GRANULE_EXP = -537",
+     "_MIN_GRANULE_EXP = -540", ""),
     ("num-bound-exp", "numerics", "solvers/exact_dots.py", "_BOUND_EXP = 52", "_BOUND_EXP = 53", ""),
-    ("num-sym-tol", "numerics", "solvers/intervals/_api.py", "bad = asym > 1e-6 * scale", "bad = asym > 1e-5 * scale", ""),
+    ("num-sym-tol", "numerics", "solvers/intervals/_api.py", "bad = asym > 1e-6 * scale",
+     "bad = asym > 1e-5 * scale", ""),
 ]
 
 
@@ -153,7 +157,8 @@ def run_mutant(tree: pathlib.Path, mutant, *, timeout: float, env) -> dict:
     path = tree / rel
     text = path.read_text()
     if text.count(old) != 1:
-        return {"id": mid, "area": area, "file": rel, "result": "invalid", "note": f"snippet found {text.count(old)} times"}
+        return {"id": mid, "area": area, "file": rel, "result": "invalid",
+                "note": f"snippet found {text.count(old)} times"}
     path.write_text(text.replace(old, new))
     t0 = time.perf_counter()
     try:
@@ -169,13 +174,36 @@ def run_mutant(tree: pathlib.Path, mutant, *, timeout: float, env) -> dict:
             "equivalent": note.startswith("equivalent"), "note": note, "killed_by": tail[0][7:] if tail else None}
 
 
+def markdown(report: dict) -> str:
+    """The report as docs/testing.md shows it: the score, then one row per area, then the survivors."""
+    lines = [f"Killed {report['killed']} of {report['n_scored']} non-equivalent mutants "
+             f"(**{report['score']:.1%}**; {report['timeout']} timeouts counted as not killed; "
+             f"equivalent: {', '.join(report['equivalent']) or 'none'}; "
+             f"invalid: {', '.join(report['invalid']) or 'none'}).",
+             "", "| area | mutants | killed | survived |", "|---|---|---|---|"]
+    areas = {}
+    for r in report["results"]:
+        a = areas.setdefault(r["area"], [0, 0, []])
+        a[0] += 1
+        a[1] += r["result"] == "killed"
+        if r["result"] != "killed":
+            a[2].append(f"{r['id']} ({r['result']})")
+    for area, (n, k, left) in areas.items():
+        lines.append(f"| {area} | {n} | {k} | {', '.join(left) or '-'} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--only", help="comma-separated areas (" + ", ".join(TESTS) + ") or mutant ids")
     p.add_argument("--out", help="JSON report to write")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant")
     p.add_argument("--list", action="store_true")
+    p.add_argument("--markdown", metavar="JSON", help="print the Markdown table of a report written by --out")
     args = p.parse_args(argv)
+    if args.markdown:
+        print(markdown(json.loads(pathlib.Path(args.markdown).read_text())))
+        return 0
     chosen = MUTANTS
     if args.only:
         want = set(args.only.split(","))
@@ -203,7 +231,8 @@ def main(argv=None) -> int:
               "equivalent": [r["id"] for r in results if r.get("equivalent")],
               "invalid": [r["id"] for r in results if r["result"] == "invalid"],
               "score": round(killed / len(scored), 4) if scored else None, "results": results}
-    print(f"killed {killed} of {len(scored)} non-equivalent mutants ({report['score']:.1%})" if scored else "none run")
+    if scored:
+        print(f"killed {killed} of {len(scored)} non-equivalent mutants ({report['score']:.1%})")
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
     return 0
