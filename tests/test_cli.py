@@ -165,12 +165,15 @@ def test_atomic_output_names_the_users_path_and_leaves_nothing(tmp_path):
         check_out_file(tmp_path / "x" / "y")
     with pytest.raises(OutputError, match=re.escape(f"`--out` {target} is a file, not a folder")):
         check_out_dir(target)
-    check_out_dir(tmp_path / "new" / "deeper")
+    check_out_dir(tmp_path / "new")  # the last missing component may be created (later, with the results)
+    with pytest.raises(OutputError, match=re.escape(f"folder {tmp_path / 'new'} does not exist")):
+        check_out_dir(tmp_path / "new" / "deeper")  # one folder rule: never a missing parent (issue 23)
     assert not (tmp_path / "new").exists()  # checking creates nothing
 
 
 def test_report_folder_is_created_only_with_the_results(capsys, tmp_path, small_cache):
     path, _ = small_cache
+    (tmp_path / "a").mkdir()  # one folder rule: the report creates its own folder, not its parents
     code, out, err = _run(capsys, "report", "coverage", "--cache", str(path), "--out", str(tmp_path / "a" / "rr"),
                           "--split", "all", "--quiet")
     assert code == 0 and out.startswith("# Gain coverage")

@@ -202,7 +202,7 @@ def add_parsers(parser) -> None:
                    "may use; not allowed with raw or fixed:NAME (default: all experts)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to solve (`all`: every sample)")
     q.add_argument("--out", help="targets file to write (HDF5), replaced atomically (default: none written); "
-                   "with several spaces an existing folder or DIR/ (created) holding DIR/targets-SPACE.h5, or a name "
+                   "with several spaces an existing folder (DIR/targets-SPACE.h5; DIR/ creates it) or a name "
                    "containing {space} (replaced by the space, fixed:NAME as fixed-NAME)")
     q.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of the table "
                    "(several spaces: {\"runs\": [one object per space], \"seconds\", \"timings\", \"cache\"})")
