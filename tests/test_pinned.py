@@ -146,10 +146,8 @@ def test_complementarity_values_recomputed_from_the_features():
     assert np.array_equal(ev.rescued, (want[:, 2] < want[:, 1] - 1e-9) & (want[:, 3] < want[:, 0] - 1e-9))
 
 
-torch = pytest.importorskip("torch")
-
-
 def test_every_loss_term_is_in_the_total_with_its_lambda(tmp_path):
+    torch = pytest.importorskip("torch")
     from qmsr_oracle import synth
     from qmsr_oracle.router import Router, RouterConfig
     from qmsr_oracle.router.train import _soft_state, step_losses
@@ -183,3 +181,11 @@ def test_every_loss_term_is_in_the_total_with_its_lambda(tmp_path):
         # the total is float32: a few units of its last place
         assert base - dropped == pytest.approx(lam * factor * terms[term], rel=1e-3, abs=1e-5 * max(1.0, abs(base))), \
             field_name
+
+
+def test_oracle_gain_share_by_hand():
+    from qmsr_oracle.router.evaluate import oracle_gain_share
+
+    assert oracle_gain_share(0.6, 0.4, 0.8) == pytest.approx(0.5, abs=1e-15)  # (0.6 - 0.4) / (0.8 - 0.4)
+    assert oracle_gain_share(0.3, 0.4, 0.6) == pytest.approx(-0.5, abs=1e-15)  # worse than Raw: negative
+    assert math.isnan(oracle_gain_share(0.5, 0.4, 0.4))  # the oracle gains nothing: no share
