@@ -121,7 +121,8 @@ def test_reduce_killed_then_resumed_is_bitwise_and_leaves_nothing_beside_the_out
     assert len(chunk_files(jdir)) == 1
     # the partial output lies in the journal, not beside the output
     assert (jdir / ".partial-0.h5").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.h5.journal", "ref.h5"]
+    # besides the journal, only the killed writer's lock (its pid, taken over by --resume: issue 23)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".out.h5.lock", "out.h5.journal", "ref.h5"]
     code, _, err = run(capsys, *argv, "--resume")
     assert code == 0, err
     assert_same_h5(ref, out)
@@ -267,7 +268,8 @@ def test_solve_killed_then_resumed_is_bitwise(cache, tmp_path, capsys):
     assert proc.returncode == -9, proc.stderr
     jdir = tmp_path / "out.h5.journal"
     assert len(chunk_files(jdir)) == 1 and (jdir / ".partial-0.h5").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.h5.journal", "ref.h5"]
+    # besides the journal, only the killed writer's lock (its pid, taken over by --resume: issue 23)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".out.h5.lock", "out.h5.journal", "ref.h5"]
     code, _, err = run(capsys, *argv, "--resume")
     assert code == 0, err
     assert_same_h5(ref, out)
