@@ -207,7 +207,8 @@ def test_existing_journal_refused_without_resume(cache, tmp_path, capsys):
     assert chunk_files(tmp_path / "s.h5.journal") == before and not out.exists()
 
 
-@pytest.mark.parametrize("change,word", [(["--chunk-size", "5"], "chunk_size"), (["--split", "test"], "split")])
+@pytest.mark.parametrize("change,word", [(["--chunk-size", "5"], "--chunk-size 2, this run has --chunk-size 5"),
+                                         (["--split", "test"], "--split all, this run has --split test")])
 def test_resume_with_other_options_refused(cache, tmp_path, capsys, change, word):
     out = tmp_path / "s.h5"
     argv = ["reduce", "--cache", cache, "--out", out]
@@ -272,6 +273,7 @@ def test_unreadable_chunk_is_recomputed(tmp_path):
     j = Journal(tmp_path / "x.h5", resume=False).open({"n_tasks": 2})
     j.put(0, {"a": np.arange(3.0)})
     (j.path / "chunk-000000.npz").write_bytes(b"garbage")
+    j.release()  # one writer per output: the first lets go
     j2 = Journal(tmp_path / "x.h5", resume=True).open({"n_tasks": 2})
     assert j2.get(0) is None and j2.get(1) is None
 
@@ -289,9 +291,9 @@ def test_encoding_round_trips_bits():
 
 
 def test_journal_refusals_are_journal_errors(tmp_path):
-    Journal(tmp_path / "y.h5", resume=False).open({"n_tasks": 1, "k": 1})
+    Journal(tmp_path / "y.h5", resume=False).open({"n_tasks": 1, "k": 1}).release()
     with pytest.raises(JournalError):
         Journal(tmp_path / "y.h5", resume=False)
-    with pytest.raises(JournalError, match="differs in k"):
+    with pytest.raises(JournalError, match="written with k 1, this run has k 2"):
         Journal(tmp_path / "y.h5", resume=True).open({"n_tasks": 1, "k": 2})
     assert _journal.journal_path(tmp_path / "y.h5").name == "y.h5.journal"

@@ -28,9 +28,10 @@ import os
 import pathlib
 import re
 import secrets
+import sys
 
-__all__ = ["OutputError", "os_error_reason", "check_out_file", "check_out_dir", "atomic_output", "temp_name", "create_h5",
-           "commit"]
+__all__ = ["OutputError", "os_error_reason", "check_out_file", "check_out_dir", "atomic_output", "temp_name",
+           "create_h5", "commit", "announce_replacements"]
 
 
 class OutputError(OSError):
@@ -95,17 +96,22 @@ def check_out_file(out, *, what: str = "`--out`") -> pathlib.Path:
     return out
 
 
-def check_out_dir(out, *, what: str = "`--out`") -> pathlib.Path:
+def check_out_dir(out, *, what: str = "`--out`", parents: bool = False) -> pathlib.Path:
     """Check that files can be written into the folder ``out``; create nothing.
 
-    ``out`` may not exist yet: its nearest existing ancestor must then be a
-    folder that accepts new files (the folders are created only when the
-    results are written).
+    The folder rule: ``out`` may not exist yet, but its parent must (an
+    output creates at most its last missing path component, so a typo does
+    not build a tree); a missing parent is refused in one line. ``parents``
+    (the data home only, not a user's output) allows any number of missing
+    folders: the nearest existing ancestor must then accept new files.
     """
     out = pathlib.Path(out)
     if out.exists() and not out.is_dir():
         raise OutputError(f"{what} {out} is a file, not a folder")
     probe = out
+    if not parents and not out.exists() and not out.parent.exists():
+        raise OutputError(f"{what} {out}: folder {out.parent} does not exist (an output creates only its own "
+                          "folder, not its parents)")
     while not probe.exists():
         if probe.parent == probe:
             break
@@ -133,14 +139,30 @@ def create_h5(tmp: pathlib.Path, out: pathlib.Path):
         raise _output_error(exc, out) from None
 
 
+#: Where "replaced OUT" goes when an output replaces an existing file (None: silent; the command line sets it).
+_REPLACE_NOTICE = {"prefix": None}
+
+
+def announce_replacements(prefix: str | None = "qmsr-oracle") -> None:
+    """Say ``PREFIX: replaced OUT`` on stderr whenever :func:`commit` replaces an existing file (None: stop)."""
+    _REPLACE_NOTICE["prefix"] = prefix
+
+
 def commit(tmp: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
-    """Rename the finished ``tmp`` over ``out`` (atomic); a failure names ``out``, not ``tmp``."""
+    """Rename the finished ``tmp`` over ``out`` (atomic); a failure names ``out``, not ``tmp``.
+
+    Replacing an existing file says so (one line on stderr) once the command
+    line asked for it (:func:`announce_replacements`).
+    """
     if out.is_dir():
         raise OutputError(f"{out} is a folder; give a file name")
+    existed = out.exists()
     try:
         os.replace(tmp, out)
     except OSError as exc:
         raise _output_error(exc, out) from None
+    if existed and _REPLACE_NOTICE["prefix"] is not None:
+        print(f"{_REPLACE_NOTICE['prefix']}: replaced {out}", file=sys.stderr)
     return out
 
 

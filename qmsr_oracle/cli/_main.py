@@ -10,8 +10,10 @@ import time
 
 import solvers._jit as jit
 from qmsr_oracle import __version__
-from qmsr_oracle._util.atomic import OutputError
+from qmsr_oracle._util.atomic import OutputError, announce_replacements
+from qmsr_oracle._util.lock import release_all
 from qmsr_oracle.execution import Execution, get_backend, using
+from qmsr_oracle.execution.journal import forget_open, kept_on_exit
 from qmsr_oracle.cli import analyze, reduce, report, router, solve, synth, verify
 from qmsr_oracle.cli._examples import epilog
 from qmsr_oracle.cli._common import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_USAGE, HelpFormatter, Parser,
@@ -136,6 +138,16 @@ def main(argv=None) -> int:
         raise
     from qmsr_oracle.cache import CacheError  # start-up cost: h5py, not needed for `--help` or an argument error
 
+    announce_replacements("qmsr-oracle")  # an output replacing a file says so on stderr
+    try:
+        return _run(args, CacheError)
+    finally:
+        announce_replacements(None)
+        release_all()
+        forget_open()  # the outputs' locks (one writer per output): the next command may write them
+
+
+def _run(args, CacheError) -> int:
     try:
         compiling(args)
         # one execution for the whole command; its backend's session (Dask: one LocalCluster) spans it too
@@ -148,13 +160,20 @@ def main(argv=None) -> int:
         return _stdout_gone()
     except (CacheError, UserError, OutputError, ValueError, TypeError, FileNotFoundError) as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
+        if "cache" in vars(args) and args.cache is None:  # no error names an option the user did not give
+            msg = msg.replace("`--cache`", "the built-in default data")
         print(f"qmsr-oracle: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         from qmsr_oracle._util.progress import interactive  # start-up cost: tqdm
 
+        # what the interruption kept: each journal with its chunks (one without any is removed)
+        kept = [f"{n}{'' if total is None else f' of {total}'} chunks kept in {path}"
+                for path, n, total in kept_on_exit()]
+        line = "qmsr-oracle: interrupted" + (f"; {'; '.join(kept)}: rerun the same command with --resume"
+                                             if kept else "")
         # a bar may have left the cursor mid-line on a terminal
-        print(("\n" if interactive() else "") + "qmsr-oracle: interrupted", file=sys.stderr)
+        print(("\n" if interactive() else "") + line, file=sys.stderr)
         return EXIT_INTERRUPTED
 
 

@@ -40,8 +40,13 @@ import sys
 import numpy as np
 
 from qmsr_oracle._util.atomic import OutputError, os_error_reason
+from qmsr_oracle._util.lock import lock_output
 
-__all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result"]
+__all__ = ["Journal", "JournalError", "journal_path", "partial_path", "encode_result", "decode_result", "kept_on_exit",
+           "forget_open"]
+
+#: The journals this process opened and has not removed (what an interrupted command says it kept).
+_OPEN: list = []
 
 JOURNAL_VERSION = 1
 
@@ -104,6 +109,50 @@ def decode_result(data) -> dict:
     return out
 
 
+#: The manifest's keys as the user knows them (the option that sets each); others are named as they are.
+OPTION_NAMES = {
+    "input": "--cache", "cache": "--cache", "input_identity": "the input's identity", "cache_identity":
+    "the cache's identity", "input_kind": "the input's kind", "spaces": "--space", "solver": "--solver",
+    "experts": "--experts", "split": "--split", "k": "k", "rng": "--seed", "seed": "--seed",
+    "chunk_size": "--chunk-size", "options": "the surrogate's options", "max_candidates": "--max-candidates",
+    "statistics": "the statistics reduction", "version": "qmsr-oracle version", "command": "the command",
+    "outputs": "--out", "journal_version": "the journal format", "n_tasks": "the chunk count", "plan": "the chunk plan",
+}
+
+#: Manifest keys that say who writes, not what is written: never compared on ``--resume``.
+UNCOMPARED = ("writer_pid",)
+
+
+def option_name(key: str) -> str:
+    """The option (or input) a manifest key records, as an error names it."""
+    return OPTION_NAMES.get(key, f"`{key}`")
+
+
+def _show(value) -> str:
+    """A recorded value in one short line."""
+    if value is None:
+        return "(none)"
+    if isinstance(value, str):
+        return value
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+        return ",".join(value)
+    text = json.dumps(value, sort_keys=True, default=_default)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+#: The order a difference is reported in: what the user typed first, derived values (the plan) last.
+_ORDER = ("command", "input", "cache", "input_kind", "input_identity", "cache_identity", "experts", "spaces", "solver",
+          "split", "k", "rng", "seed", "options", "max_candidates", "chunk_size", "statistics", "version",
+          "outputs", "journal_version", "n_tasks", "plan")
+
+
+def differing(recorded: dict, manifest: dict) -> list:
+    """The keys whose values differ between two manifests (the user's options first)."""
+    keys = [k for k in set(recorded) | set(manifest) if k not in UNCOMPARED and recorded.get(k) != manifest.get(k)]
+    rank = {k: i for i, k in enumerate(_ORDER)}
+    return sorted(keys, key=lambda k: (rank.get(k, len(_ORDER)), k))
+
+
 class Journal:
     """The journal of the run writing ``out``; ``get``/``put`` per task index (the hook of ``map_chunks``).
 
@@ -112,15 +161,19 @@ class Journal:
     then records or compares the manifest.
     """
 
-    def __init__(self, out, *, resume: bool, command: str = "qmsr-oracle"):
+    def __init__(self, out, *, resume: bool, command: str = "qmsr-oracle", version: str | None = None):
         self.out = pathlib.Path(out)
+        self.version = version
         self.path = journal_path(self.out)
         self.resume = bool(resume)
         self.command = command
         self.manifest = None
         self._done: set[str] = set()
         self._parts = 0
+        # one writer per output: taken before the journal is looked at, released by remove() (or at exit)
+        self.lock = lock_output(self.out, command=command, notice=False)
         if self.path.exists() and not self.resume:
+            self.lock.release()
             raise JournalError(f"{self.path} holds the journal of an unfinished run writing {self.out}: pass "
                                f"--resume to continue it, or remove {self.path} to start over")
 
@@ -128,9 +181,15 @@ class Journal:
 
     def open(self, manifest: dict) -> "Journal":
         """Start the journal with ``manifest``, or check that the existing one records the same (``--resume``)."""
-        manifest = _canonical(dict(manifest, journal_version=JOURNAL_VERSION))
+        extra = {"journal_version": JOURNAL_VERSION}
+        if self.version is not None:  # the tool's version: a resumed run is computed by the same code
+            extra["version"] = self.version
+        manifest = _canonical(dict(manifest, **extra))
         self.manifest = manifest
         mfile = self.path / "manifest.json"
+        if self not in _OPEN:
+            _OPEN.append(self)
+        written = dict(manifest, writer_pid=os.getpid())  # who writes now (never compared on --resume)
         if self.path.exists():
             try:
                 recorded = json.loads(mfile.read_text())
@@ -139,22 +198,30 @@ class Journal:
             if recorded is None:
                 raise JournalError(f"`--resume`: {self.path} has no readable manifest.json; remove {self.path} "
                                    "to start over")
-            if recorded != manifest:
-                keys = sorted(k for k in set(recorded) | set(manifest) if recorded.get(k) != manifest.get(k))
-                raise JournalError(f"`--resume`: the journal {self.path} belongs to another run (it differs in "
-                                   f"{', '.join(keys)}); rerun with the same inputs and options, or remove "
-                                   f"{self.path} to start over")
+            differs = differing(recorded, manifest)
+            if differs:
+                key = differs[0]
+                raise JournalError(f"`--resume`: the journal {self.path} belongs to another run: it was written with "
+                                   f"{option_name(key)} {_show(recorded.get(key))}, this run has "
+                                   f"{option_name(key)} {_show(manifest.get(key))}; rerun with the same inputs and "
+                                   f"options, or remove {self.path} to start over")
+            self.lock.say_takeover()  # a killed writer's lock, taken now that the run may go on
+            try:  # the resumed run is the writer now
+                self._write_atomic(mfile, (json.dumps(written, indent=1, sort_keys=True) + "\n").encode())
+            except OSError as exc:
+                raise OutputError(f"journal {self.path}: cannot update its manifest ({os_error_reason(exc)})") from None
             self._done = {p.name for p in self.path.iterdir() if p.name.endswith((".npz", ".json")) and not p.name.startswith(".")}
             total = manifest.get("n_tasks")
             n_chunks = sum(name.startswith("chunk-") for name in self._done)
             print(f"{self.command}: resuming from {self.path} ({n_chunks}"
                   + (f" of {total}" if total is not None else "") + " chunks done)", file=sys.stderr)
             return self
+        self.lock.say_takeover()
         if self.resume:
             print(f"{self.command}: no journal at {self.path}; starting afresh", file=sys.stderr)
         try:
             self.path.mkdir()
-            self._write_atomic(mfile, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+            self._write_atomic(mfile, (json.dumps(written, indent=1, sort_keys=True) + "\n").encode())
         except OSError as exc:
             raise OutputError(f"journal {self.path}: cannot create it ({os_error_reason(exc)})") from None
         return self
@@ -200,6 +267,13 @@ class Journal:
         """Where the run's ``n``-th streamed output is written until it is complete (inside the journal)."""
         return self.path / f".partial-{int(n)}.h5"
 
+    def n_chunks(self) -> int:
+        """How many chunk files the journal holds now."""
+        try:
+            return sum(1 for p in self.path.iterdir() if p.name.startswith("chunk-") and p.name.endswith(".npz"))
+        except OSError:
+            return 0
+
     @property
     def n_done(self) -> int:
         return len(self._done)
@@ -207,6 +281,14 @@ class Journal:
     def remove(self) -> None:
         """Delete the journal (after the output is complete)."""
         shutil.rmtree(self.path, ignore_errors=True)
+        if self in _OPEN:
+            _OPEN.remove(self)
+        self.release()
+
+    def release(self) -> None:
+        """Let another writer have the output (the journal, if any, stays)."""
+        if self.lock is not None:
+            self.lock.release()
 
     @staticmethod
     def _write_atomic(path: pathlib.Path, data: bytes) -> None:
@@ -266,3 +348,26 @@ class JournalPart:
 
     def put(self, i: int, result) -> None:
         self.journal._put(self._name(i), result, f"chunk {i} of step {self.n}")
+
+
+def kept_on_exit() -> list:
+    """The journals an interrupted command leaves, as ``(path, chunks, total or None)``; those without a chunk removed.
+
+    Called once the command stops (Ctrl-C): a journal holding no chunk
+    could only make ``--resume`` necessary for nothing, so it goes.
+    """
+    kept = []
+    for j in list(_OPEN):
+        n = j.n_chunks()
+        if n == 0:
+            j.remove()
+            continue
+        # an analysis (many chunked steps) does not know its total number of chunks in advance
+        total = j.manifest.get("n_tasks") if j.manifest is not None and not j._parts else None
+        kept.append((j.path, n, total))
+    return kept
+
+
+def forget_open() -> None:
+    """Forget the journals opened so far (the command is over: the next one in this process starts clean)."""
+    _OPEN.clear()
