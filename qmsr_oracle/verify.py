@@ -108,6 +108,13 @@ def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyRepo
     tol : float
         Absolute tolerance for weights, sums, scores and NDCG@10 (``q`` is
         float32 and is checked to ``max(tol, 1e-6)``).
+
+    A sample marked in ``samples/certified`` must reach its bound at the
+    solver's own certification tolerance, the file's ``certify_tol``
+    attribute (the oracle's ``CERTIFY_TOL``, 1e-12), not at ``tol``: a
+    certificate promises the re-scored NDCG reaches the bound up to
+    rounding. A file without the attribute (an older one) is checked at
+    ``tol``.
     """
     t = read_targets(targets_path)
     problems: list[str] = []
@@ -182,11 +189,22 @@ def verify_targets(cache_path, targets_path, *, tol: float = 1e-9) -> VerifyRepo
                                         f"expected {(n,)} bool")
                     else:
                         bad(c & ~fin, "`samples/certified` marks a sample without a finite bound and NDCG")
-                        bad(c & fin & ~(ndcg >= t.bound - tol),
+                        cert_tol = _certify_tol(t.attrs, tol)
+                        bad(c & fin & ~(ndcg >= t.bound - cert_tol),
                             "`samples/certified` marks a sample whose re-scored NDCG is below its bound")
                         n_below = int(np.sum(fin & ~c & (ndcg < t.bound - tol)))
         return _report(problems, n, n_pairs, float(np.nanmax(err)) if err.size else 0.0,
                        float(np.nanmax(nerr)) if nerr.size else 0.0, n_below, tol)
+
+
+def _certify_tol(attrs, tol) -> float:
+    """The certification tolerance a targets file records (``certify_tol``), else ``tol`` (an older file)."""
+    value = attrs.get("certify_tol")
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return float(tol)
+    return value if np.isfinite(value) and value >= 0 else float(tol)
 
 
 def _report(problems, n, n_pairs, max_err=float("nan"), max_nerr=float("nan"), n_below=0, tol=1e-9) -> VerifyReport:

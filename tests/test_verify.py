@@ -200,3 +200,38 @@ def test_verify_cli_exit_codes(tmp_path, capsys, pair):
     assert main(["verify", "--cache", str(cache), "--targets", str(cache)]) == 2  # not a targets file
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "qmsr-targets" in err
+
+
+def _raise_certified_bound(by, *, drop_tol=False):
+    """An edit raising the bound of one certified sample (below 1) by ``by``; optionally dropping `certify_tol`."""
+
+    def edit(f):
+        c = f["samples/certified"][()]
+        b = f["samples/bound@10"][()]
+        i = int(np.flatnonzero(c & (b < 0.999))[0])
+        b[i] = f["samples/ndcg@10"][i] + by  # the re-scored NDCG equals the stored one (see max_ndcg_error)
+        f["samples/bound@10"][...] = b
+        if drop_tol:
+            del f.attrs["certify_tol"]
+    return edit
+
+
+@pytest.mark.parametrize("space", ["single", "unrestricted"])
+def test_certified_samples_are_checked_at_the_certification_tolerance(tmp_path, pair, space):
+    """A certified bound raised by 5e-10 fails (certify_tol 1e-12), one raised by 5e-13 passes; an older file
+    without `certify_tol` falls back to `tol` (1e-9), where 5e-10 passes and 2e-9 fails."""
+    cache, targets = pair
+    with h5py.File(targets[space], "r") as f:
+        assert f.attrs["certify_tol"] == 1e-12
+    r = verify_targets(cache, targets[space])
+    assert r.ok and r.max_ndcg_error == 0.0, r.verdict
+    r = verify_targets(cache, _tampered(tmp_path, targets[space], _raise_certified_bound(5e-10)))
+    assert not r.ok
+    assert any(p.startswith("`samples/certified` marks a sample whose re-scored NDCG is below its bound")
+               for p in r.problems), r.problems
+    r = verify_targets(cache, _tampered(tmp_path, targets[space], _raise_certified_bound(5e-13)))
+    assert r.ok, r.verdict
+    r = verify_targets(cache, _tampered(tmp_path, targets[space], _raise_certified_bound(5e-10, drop_tol=True)))
+    assert r.ok, r.verdict
+    r = verify_targets(cache, _tampered(tmp_path, targets[space], _raise_certified_bound(2e-9, drop_tol=True)))
+    assert not r.ok
