@@ -23,7 +23,7 @@ import pytest
 import qmsr_oracle.stats as stats_mod
 import qmsr_oracle.stats._load as stats_load
 from qmsr_oracle.stats import (
-    cache_identity, load_stats, read_stats, reduce_cache, sibling_stats, stale_reason, write_stats,
+    cache_identity, features_digest, load_stats, read_stats, reduce_cache, sibling_stats, stale_reason, write_stats,
 )
 from qmsr_oracle.cache.reader import CacheReader
 from qmsr_oracle.cli import main
@@ -298,7 +298,7 @@ def test_stale_sibling_beside_a_modified_cache_is_rebuilt(cache, capsys):
     want = solve_space(reduce_cache(path), parse_space("single", read_stats(sib).experts), split="test")
     assert json.loads(out)["metrics"] == dict(want.summary.metrics)  # the modified cache's numbers
     rebuilt = read_stats(sib)
-    assert rebuilt.scope == "all" and rebuilt.cache_identity == cache_identity(path)
+    assert rebuilt.scope == "all" and rebuilt.cache_identity == dict(cache_identity(path), features=features_digest(path))
     assert np.array_equal(rebuilt.iou, changed["iou"])
     # rebuilt once: the next run reads it silently
     code, _, err = _run(capsys, "solve", "--cache", path, "--space", "single", "--json", "--quiet")
@@ -439,3 +439,67 @@ def test_sibling_from_an_earlier_reduction_is_rebuilt_to_fresh_bits(cache, capsy
     assert stale_reason(sib, path) is None
     again = read_stats(sib)
     assert np.array_equal(again.a, fresh.a) and np.array_equal(again.gram, fresh.gram)
+
+
+def _reextract_features(path, arrays, rows):
+    """The same cache with the raw features of candidate ``rows`` changed (a re-extraction), copied over it
+    as ``cp -p`` would: same size, same index, the modification time set back."""
+    st = os.stat(path)
+    changed = dict(arrays, raw=np.array(arrays["raw"], copy=True))
+    changed["raw"][rows] = changed["raw"][rows][::-1] * 1.5 + 0.25  # other values, the same dtype and shape
+    write_h5_cache(path, changed)
+    assert os.stat(path).st_size == st.st_size
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    return changed
+
+
+def test_sibling_reduced_from_other_feature_values_is_rebuilt(cache, tmp_path, capsys):
+    """Issue 20 §5: a cache whose features changed while size, time and index stayed (``cp -p`` of a
+    re-extracted cache) does not reuse its sibling statistics; a statistics file given directly is refused."""
+    path, arrays = cache
+    sib = sibling_stats(path)
+    assert main(["reduce", "--cache", str(path), "--out", str(sib), "--quiet"]) == 0
+    other = tmp_path / "elsewhere.stats.h5"
+    assert main(["reduce", "--cache", str(path), "--out", str(other), "--quiet"]) == 0
+    capsys.readouterr()
+    with h5py.File(sib, "r") as f:
+        assert f.attrs["cache_features_digest"] == features_digest(path) != ""
+    before = json.loads(_run(capsys, "solve", "--cache", path, "--space", "single", "--json", "--quiet")[1])
+    n = len(arrays["raw"])
+    _reextract_features(path, arrays, np.arange(n))
+    assert cache_identity(path)["fingerprint"] == read_stats(sib).cache_identity["fingerprint"]  # the index is the same
+    reason = f"the features of {path} changed since it was reduced (its features digest differs)"
+    assert stale_reason(sib, path) == reason
+    code, out, err = _run(capsys, "solve", "--cache", path, "--space", "single", "--json", "--quiet")
+    assert code == 0 and err == f"qmsr-oracle: {sib} is stale: {reason}; rebuilding it\n"
+    want = solve_space(reduce_cache(path), parse_space("single", read_stats(sib).experts), split="test")
+    assert json.loads(out)["metrics"] == dict(want.summary.metrics) != before["metrics"]
+    assert stale_reason(sib, path) is None
+    code, stdout, err = _run(capsys, "solve", "--cache", other, "--space", "single", "--quiet")
+    assert code == 2 and stdout == "" and err.startswith(f"qmsr-oracle: error: `--cache` {other} is stale: {reason}")
+
+
+def test_features_digest_reads_sampled_rows_and_layout(cache, tmp_path):
+    """The digest changes with a sampled row (the first, the last) and with the storage layout (chunks), not with
+    the file's place; an older sibling without it is rebuilt, an older statistics file given directly is read."""
+    path, arrays = cache
+    d0 = features_digest(path)
+    copy = tmp_path / "copy.h5"
+    shutil.copy2(path, copy)
+    assert features_digest(copy) == d0
+    n = len(arrays["raw"])
+    for row in (0, n - 1):
+        _reextract_features(copy, arrays, np.array([row]))
+        assert features_digest(copy) != d0
+        shutil.copy2(path, copy)
+    with h5py.File(path, "r") as src, h5py.File(copy, "a") as dst:  # the same values, stored in other chunks
+        del dst["candidates/raw"]
+        dst.create_dataset("candidates/raw", data=src["candidates/raw"][()], chunks=(2, src["candidates/raw"].shape[1]))
+    assert features_digest(copy) != d0
+    sib = sibling_stats(path)
+    write_stats(reduce_cache(path), sib)
+    with h5py.File(sib, "a") as f:
+        del f.attrs["cache_features_digest"]  # as written before the digest
+    assert stale_reason(sib, path) == f"it records no digest of the features of {path} (an older version wrote it)"
+    assert read_stats(sib).cache_identity.get("features") is None
+    assert load_stats(sib).n_samples == len(arrays["sample_image"])  # given directly: not refused

@@ -71,7 +71,7 @@ from qmsr_oracle.stats._file import (
     stale_reason,
     write_stats,
 )
-from qmsr_oracle.stats._identity import cache_identity, sibling_stats
+from qmsr_oracle.stats._identity import cache_identity, features_digest, sibling_stats
 from qmsr_oracle.stats._load import Source, load_stats, read_source, resolve_source
 from qmsr_oracle.stats._model import SPLITS, Stats, held_rows
 from qmsr_oracle.stats._reduce import (
@@ -83,7 +83,7 @@ from qmsr_oracle.stats._reduce import (
 )
 
 __all__ = ["STATS_FORMAT", "STATS_VERSION", "REDUCTION", "reduce_to_file", "stale_reason", "write_stats", "read_rows",
-           "read_stats", "file_format", "cache_identity", "sibling_stats", "load_stats", "Source", "resolve_source",
+           "read_stats", "file_format", "cache_identity", "features_digest", "sibling_stats", "load_stats", "Source", "resolve_source",
            "read_source", "SPLITS", "held_rows", "Stats",
            "read_slab", "reduce_slab", "reduce_images", "SLAB_CANDIDATES",
            "reduce_cache"]

@@ -13,7 +13,7 @@ from qmsr_oracle._util.h5rows import write_rows
 from qmsr_oracle.cache import CacheError, open_cache
 from qmsr_oracle.execution import Execution, current
 from qmsr_oracle.execution.journal import partial_path
-from qmsr_oracle.stats._identity import _IDENTITY_ATTRS, _identity_diff
+from qmsr_oracle.stats._identity import _IDENTITY_ATTRS, FEATURES_ATTR, _identity_diff
 from qmsr_oracle.stats._model import (
     SPLITS,
     Stats,
@@ -97,7 +97,7 @@ def _header(path) -> dict:
 
 
 def _header_of(f) -> dict:
-    attrs = {k: f.attrs[k] for k in ("format", "split", "cache", "reduction", *_IDENTITY_ATTRS.values())
+    attrs = {k: f.attrs[k] for k in ("format", "split", "cache", "reduction", *_IDENTITY_ATTRS.values(), FEATURES_ATTR)
              if k in f.attrs}
     out = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in attrs.items()}
     out["split"] = str(out.get("split", "all"))
@@ -105,6 +105,8 @@ def _header_of(f) -> dict:
     if all(a in out for a in _IDENTITY_ATTRS.values()):
         out["identity"] = {"size": int(out["cache_size"]), "mtime_ns": int(out["cache_mtime_ns"]),
                            "fingerprint": str(out["cache_fingerprint"])}
+        if FEATURES_ATTR in out:
+            out["identity"]["features"] = str(out[FEATURES_ATTR])
     else:
         out["identity"] = None
     return out
@@ -121,7 +123,7 @@ def stale_reason(stats_path, cache) -> str | None:
     if head.get("reduction") != REDUCTION:
         return (f"it was made by an earlier reduction ({head.get('reduction') or 'fixed-order text cosines'}; "
                 f"now {REDUCTION})")
-    return _identity_diff(head["identity"], cache)
+    return _identity_diff(head["identity"], cache, require_features=True)
 
 
 _INDEX = {
@@ -168,6 +170,8 @@ def _write_stats_attrs(f, stats: Stats) -> None:
     if stats.cache_identity is not None:
         for key, attr in _IDENTITY_ATTRS.items():
             f.attrs[attr] = stats.cache_identity[key]
+        if stats.cache_identity.get("features") is not None:
+            f.attrs[FEATURES_ATTR] = stats.cache_identity["features"]
 
 
 def _write_stats_index(f, stats: Stats) -> None:

@@ -9,7 +9,7 @@ import pathlib
 import h5py
 import numpy as np
 
-__all__ = ["cache_identity", "sibling_stats"]
+__all__ = ["cache_identity", "features_digest", "FEATURES_DIGEST", "sibling_stats"]
 
 
 #: Datasets whose contents enter the fingerprint (the index, labels and splits the statistics copy).
@@ -77,19 +77,92 @@ def cache_identity(path) -> dict:
     return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "fingerprint": fingerprint}
 
 
+#: The feature datasets the features digest samples (:func:`features_digest`).
+_FEATURE_DATA = ("candidates/raw", "candidates/experts", "queries/text")
+
+
+#: Rows of each feature dataset the features digest reads: this many, evenly spaced, first and last included.
+_FEATURE_ROWS = 32
+
+
+#: What the features digest is (recorded beside it: a file with another scheme is not compared bit for bit).
+FEATURES_DIGEST = f"sha256-rows{_FEATURE_ROWS}-layout-1"
+
+
+def _layout(ds) -> bytes:
+    """A dataset's storage layout: shape, dtype, chunks, filters, fill value and the bytes it occupies in the file.
+
+    The storage size of a compressed dataset changes with almost any change
+    of its values; that of an uncompressed one only with its shape.
+    """
+    fill = ds.fillvalue
+    fields = (ds.shape, ds.dtype.str, ds.chunks, ds.compression, ds.compression_opts, ds.shuffle, ds.fletcher32,
+              ds.scaleoffset, None if fill is None else np.asarray(fill).tobytes().hex(), ds.id.get_storage_size())
+    return repr(fields).encode()
+
+
+def features_digest(path) -> str:
+    """A SHA-256 of a fixed sample of the feature rows and of the feature datasets' storage layouts.
+
+    For each of ``candidates/raw``, ``candidates/experts`` and
+    ``queries/text``: its layout (:func:`_layout`) and the bytes of
+    ``_FEATURE_ROWS`` rows, evenly spaced over the dataset (first and last
+    included), as stored. Cheap (a few hundred rows read, whatever the size
+    of the cache), and it tells a re-extracted cache copied with ``cp -p``
+    or ``rsync -t`` (same size, modification time and index) from the one
+    reduced, unless the features changed only in rows it does not read and
+    the datasets are stored uncompressed (``docs/formats/statistics.md``).
+    ``""`` when the file cannot be read as HDF5.
+    """
+    h = hashlib.sha256(FEATURES_DIGEST.encode())
+    try:
+        with h5py.File(path, "r") as f:
+            for name in _FEATURE_DATA:
+                ds = f.get(name)
+                if not isinstance(ds, h5py.Dataset) or ds.ndim == 0:
+                    h.update(f"{name}: none\n".encode())
+                    continue
+                h.update(name.encode() + b": " + _layout(ds) + b"\n")
+                n = ds.shape[0]
+                rows = np.unique(np.linspace(0, n - 1, min(n, _FEATURE_ROWS)).round().astype(np.int64)) if n else []
+                for r in rows:
+                    h.update(np.ascontiguousarray(ds[int(r)]).data)
+                h.update(b"\n")
+        return h.hexdigest()
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError):
+        return ""
+
+
 _IDENTITY_ATTRS = {"size": "cache_size", "mtime_ns": "cache_mtime_ns", "fingerprint": "cache_fingerprint"}
+
+
+#: The optional attribute holding the features digest (files written before it lack it).
+FEATURES_ATTR = "cache_features_digest"
 
 
 _IDENTITY_WORDS = {"fingerprint": "content", "size": "size", "mtime_ns": "modification time"}
 
 
-def _identity_diff(recorded: dict | None, cache) -> str | None:
-    """What differs between a recorded identity and the cache's now, as a phrase (None: nothing)."""
+def _identity_diff(recorded: dict | None, cache, *, require_features: bool = False) -> str | None:
+    """What differs between a recorded identity and the cache's now, as a phrase (None: nothing).
+
+    The features digest (:func:`features_digest`) is compared when the
+    identity records one; ``require_features``: an identity without one is
+    not enough (a statistics file beside its cache, rebuilt then).
+    """
     if recorded is None:
         return f"it records no identity of its cache {cache} (an older version wrote it)"
     now = cache_identity(cache)
     diffs = [word for key, word in _IDENTITY_WORDS.items() if recorded.get(key) != now[key]]
-    return f"{cache} changed since it was reduced ({', '.join(diffs)})" if diffs else None
+    if diffs:
+        return f"{cache} changed since it was reduced ({', '.join(diffs)})"
+    if recorded.get("features") is None:
+        if require_features:
+            return f"it records no digest of the features of {cache} (an older version wrote it)"
+        return None
+    if recorded["features"] != features_digest(cache):
+        return f"the features of {cache} changed since it was reduced (its features digest differs)"
+    return None
 
 
 def sibling_stats(cache) -> pathlib.Path:

@@ -11,7 +11,7 @@ from threadpoolctl import threadpool_limits
 
 from qmsr_oracle.cache import open_cache
 from qmsr_oracle.execution import Execution, current, map_chunks
-from qmsr_oracle.stats._identity import cache_identity
+from qmsr_oracle.stats._identity import cache_identity, features_digest
 from qmsr_oracle.stats._model import Stats, _split_iv, _Subset, _subset, _subset_index
 from solvers._jit import use_compiled
 from solvers.reduction import BLOCK, slab_statistics
@@ -227,7 +227,9 @@ def _plan_reduction(cache, path: pathlib.Path, split: str, chunk_size: int, max_
     """The chunks of a reduction of ``cache`` for ``split``; ``journal`` (if any) is opened with its manifest."""
     from qmsr_oracle.execution import plan_chunks
 
-    identity = cache_identity(path)
+    # the features digest (sampled rows and storage layouts) is recorded beside the identity: a statistics
+    # file is reused only for the feature values it was reduced from (``docs/formats/statistics.md``)
+    identity = dict(cache_identity(path), features=features_digest(path))
     if split == "all":
         # every row, in the cache's order: the subset's index is the cache's own (no row maps are built:
         # they would be as long as the candidates and the pairs, and the file records none for "all")
