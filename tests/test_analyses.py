@@ -104,8 +104,14 @@ def test_removal_json_keys_are_the_contract(capsys, game_cache):
         assert set(data) >= {"full", "leave_one_out", "backward", "forward"}
         assert data["full"] == curves.full
         assert data["leave_one_out"] == curves.leave_one_out
-        assert data["backward"] == [{"removed": e, "ndcg@10": v} for e, v in curves.backward]
-        assert data["forward"] == [{"added": e, "ndcg@10": v} for e, v in curves.forward]
+        assert [{k: b[k] for k in ("removed", "ndcg@10")} for b in data["backward"]] == [
+            {"removed": e, "ndcg@10": v} for e, v in curves.backward]
+        assert [{k: f[k] for k in ("added", "ndcg@10")} for f in data["forward"]] == [
+            {"added": e, "ndcg@10": v} for e, v in curves.forward]
+        # each subset says how many of its samples are lower bounds (issue 20 §4)
+        assert all(isinstance(b["n_bounded"], int) for b in data["backward"] + data["forward"])
+        assert data["n_bounded"] == curves.n_bounded["full"] and data["backward"][-1]["n_bounded"] == 0
+        assert set(data["leave_one_out_n_bounded"]) == set(data["leave_one_out"])
         assert data["interval_solves"] > 0 and data["search_solves"] > 0
 
 

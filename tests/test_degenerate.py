@@ -453,10 +453,10 @@ def _solve_and_check(path, stats, space, tmp_path):
     fin = scored & np.isfinite(run.bound)
     assert np.all(run.bound[fin] >= ref[fin] - NDCG_TOL)
     assert np.all(run.ndcg[scored] <= ref[scored] + NDCG_TOL)
-    # a degenerate sample left out keeps Raw, and the brute force is never below Raw
+    # a bounded sample is never below Raw (issue 20 §4: a degenerate one gets the best weights known, not Raw),
+    # and the brute force is never below Raw
     out = scored & ~cert
-    if run.n_bounded == run.n_degenerate:
-        np.testing.assert_array_equal(run.ndcg[out], raw.ndcg[out])
+    assert np.all(run.ndcg[out] >= raw.ndcg[out] - NDCG_TOL)
     assert np.all(ref[scored] >= raw.ndcg[scored] - NDCG_TOL)
     # Raw's NDCG from the definition, ties by candidate order
     for s, (V, t, y) in enumerate(_features(path)):
@@ -732,17 +732,23 @@ def test_many_anti_raw_candidates_beyond_the_combination_cap(built):
     combinations (2^6 + ...) than `_MAX_COMBOS`, so the points are not searched;
     the sample is certified only if [-1, 1] confirms, else left out and counted.
     Here [-1, 1] does not confirm (its bound is 1.0, the optimum is below for
-    ``single``): left out, kept at Raw, bounded."""
+    ``single``): left out and bounded, with the best weights known (here the
+    optimum itself, above Raw). ``unrestricted``: the best weights known (the
+    surrogate's, issue 20 §4) reach the [-1, 1] bound 1.0, so the sample is
+    proven optimal after all and certified."""
     from qmsr_oracle.oracle._degenerate import MAX_COMBOS
 
     path, stats = built["many_anti_raw"]
     assert 2 ** 7 > MAX_COMBOS
     r = _runs(built, "many_anti_raw")
-    for sp in SPACES:
-        ref = _reference(path, sp)
-        run = r[sp]
-        assert run.status == "degenerate" and run.n_degenerate == 1 and not run.certified[0]
-        assert run.ndcg[0] == r["raw"].ndcg[0] < ref[0] <= run.bound[0] == 1.0
+    ref = _reference(path, "single")
+    run = r["single"]
+    assert run.status == "degenerate" and run.n_degenerate == 1 and not run.certified[0]
+    assert r["raw"].ndcg[0] < run.ndcg[0] <= ref[0] + NDCG_TOL and ref[0] < run.bound[0] == 1.0
+    ref = _reference(path, "unrestricted")
+    run = r["unrestricted"]
+    assert run.status == "optimal" and run.n_degenerate == 0 and run.certified[0]
+    assert run.ndcg[0] >= run.bound[0] - CERTIFY_TOL and run.bound[0] == 1.0 == pytest.approx(ref[0], abs=NDCG_TOL)
 
 
 def test_origin_in_the_hull(built, tmp_path, capsys):
@@ -750,7 +756,7 @@ def test_origin_in_the_hull(built, tmp_path, capsys):
     exact), its hull holds the origin (degenerate for unrestricted). Sample 0:
     candidate 2 (IoU 0) sinks along a segment: certified. Sample 1: candidate 2
     (IoU 0.9) might do better inside the hull than on its segments and [-1, 1]
-    cannot rule it out: kept at Raw, bounded (the [-1, 1] search's bound),
+    cannot rule it out: bounded (the best weights known) (the [-1, 1] search's bound),
     counted; the JSON says so."""
     path, stats = built["origin_in_hull"]
     from solvers.intervals import hull_intervals, segment_intervals
@@ -766,10 +772,12 @@ def test_origin_in_the_hull(built, tmp_path, capsys):
     assert hull.status == "degenerate" and hull.n_degenerate == 1 and hull.n_uncertified == 0
     assert hull.n_certified == 1 and hull.n_bounded == 1
     assert hull.mean_gap == hull.bound[1] - hull.ndcg[1] > 0
-    assert hull.ndcg[1] == r["raw"].ndcg[1] and np.all(hull.weights[hull.pair_offsets[1]:] == 0)
+    assert hull.ndcg[1] >= r["raw"].ndcg[1]  # the best weights known, not Raw
     assert hull.mean_bound == hull.bound[0]  # the mean runs over certified samples
     ref = _reference(path, "unrestricted")
-    assert hull.bound[1] >= ref[1] > hull.ndcg[1]  # a better ranking exists: bounded, never misreported
+    # not proven, so bounded, never misreported; its best weights known reach the optimum here (Raw does not)
+    assert hull.bound[1] > ref[1] + NDCG_TOL and ref[1] == pytest.approx(hull.ndcg[1], abs=NDCG_TOL)
+    assert hull.ndcg[1] > r["raw"].ndcg[1]
     out = tmp_path / "t.h5"
     code = main(["solve", "--cache", str(path), "--space", "unrestricted", "--split", "all", "--json", "--quiet",
                  "--out", str(out)])
@@ -785,7 +793,7 @@ def test_origin_in_the_hull(built, tmp_path, capsys):
     assert "verify: OK" in capsys.readouterr().out
     code = main(["solve", "--cache", str(path), "--space", "unrestricted", "--split", "all", "--quiet"])
     text = capsys.readouterr().out
-    assert code == 0 and "warning: 1 degenerate samples kept Raw" in text
+    assert code == 0 and "warning: 1 degenerate samples not proven optimal (bounded" in text
 
 
 def test_d1_features_are_signs(built):
@@ -841,9 +849,9 @@ def test_near_anti_raw_expert_scores_reproduce_in_verify(tmp_path, delta):
     if delta / 2 > DEGENERATE_TOL:
         assert run.status == "optimal" and run.bound[0] == 1.0 == ref[0]
     else:
-        # left out (kept at Raw) and bounded: the [-1, 1] search's bound, above the optimum
+        # left out and bounded: the [-1, 1] search's bound, above the optimum
         assert run.status == "degenerate" and run.n_degenerate == 1 and not run.certified[0]
-        assert run.bound[0] >= ref[0] - NDCG_TOL and run.ndcg[0] == raw_run.ndcg[0]
+        assert run.bound[0] >= ref[0] - NDCG_TOL and raw_run.ndcg[0] <= run.ndcg[0] <= ref[0] + NDCG_TOL
 
 
 def test_sample_on_an_image_without_candidates(built, tmp_path, capsys):
@@ -976,10 +984,9 @@ def test_positive_gain_vertex_below_its_clear_interval_is_a_point(tmp_path):
     for sp in SPACES:
         run, raw_run, ref = _solve_and_check(path, stats, sp, tmp_path)
         # the point list (0.970) is reachable, but [-1, 1] for x reaches 1.0 and
-        # cannot confirm it: left out (kept at Raw), bounded by 1.0, never certified
+        # cannot confirm it: left out, bounded by 1.0, never certified
         assert run.status == "degenerate" and run.n_degenerate == 1 and not run.certified[0]
-        assert run.bound[0] == 1.0 > ref[0] and run.ndcg[0] == raw_run.ndcg[0]
-        assert np.all(run.weights == 0)
+        assert run.bound[0] == 1.0 > ref[0] and raw_run.ndcg[0] <= run.ndcg[0] <= ref[0] + NDCG_TOL
 
 
 def _random_anti_raw_world(seed, D):

@@ -90,10 +90,10 @@ class _Source:
     and its NNLS finished: only such rows are reused.
     """
 
-    __slots__ = ("mask", "lo", "hi", "lam_lo", "lam_hi", "sup", "ok", "ndcg", "need")
+    __slots__ = ("mask", "lo", "hi", "lam_lo", "lam_hi", "sup", "ok", "ndcg", "need", "cert")
 
-    def __init__(self, mask, n_pairs, n_vertices, ndcg, need):
-        self.mask, self.ndcg, self.need = mask, ndcg, need
+    def __init__(self, mask, n_pairs, n_vertices, ndcg, need, cert):
+        self.mask, self.ndcg, self.need, self.cert = mask, ndcg, need, cert
         self.lo = np.zeros(n_pairs)
         self.hi = np.zeros(n_pairs)
         self.lam_lo = np.zeros((n_pairs, n_vertices))
@@ -143,6 +143,9 @@ class SubsetGame:
         0 for the surrogate).
     search_solves : int
         Samples searched, or optimised by the surrogate (all subsets together).
+    closure_solves : int
+        Bounded samples solved over subsets of a subset to close the game
+        under subsets (:meth:`_closed_value`; exact solver only).
     subsets_solved : int
         Distinct subsets evaluated (the empty set and the full set included).
     """
@@ -163,13 +166,18 @@ class SubsetGame:
         self._candidates = reuse is True  # the candidate rule (interval sources)
         self.interval_solves = 0
         self.search_solves = 0
+        self.closure_solves = 0
         self.seconds = 0.0
         self._memo: dict[int, float] = {}
+        self._n_bounded: dict[int, int] = {}  # per subset: scored samples whose value is a lower bound
+        self._own: dict[int, np.ndarray] = {}  # per subset: the oracle's own value per sample (NaN: not solved)
         self._full = (1 << len(self.players)) - 1
         t0 = time.perf_counter()
         raw = solve_space(stats, parse_space("raw", stats.experts), split=split)
         self.scored = np.isfinite(raw.ndcg)
+        self._raw_ndcg = raw.ndcg
         self._memo[0] = float(raw.summary.metrics["ndcg@10"])
+        self._n_bounded[0] = 0  # Raw is what it is: nothing to bound
         self._solved: list = []  # (mask, ndcg [n], players used [n]) of the solved subsets, in order
         self._sources: list = []  # interval sources, most recent first (the full set apart)
         if self.reuse:
@@ -179,10 +187,11 @@ class SubsetGame:
             self._bits = np.int64(1) << np.arange(self.K, dtype=np.int64)
             ndcg = np.full(self.rows.size, np.nan)
             need = np.full(self.rows.size, -1, dtype=np.int64)
-            self._full_source = self._solve_reusing(self._full, np.arange(self.rows.size), [], ndcg, need)
-            v = float(ndcg[self.scored].mean()) if self.scored.any() else float("nan")
+            cert = np.zeros(self.rows.size, dtype=bool)
+            self._full_source = self._solve_reusing(self._full, np.arange(self.rows.size), [], ndcg, need, cert)
         else:
-            v = float(self._solve(self._full, None).summary.metrics["ndcg@10"])
+            ndcg, cert = self._fresh(self._full)
+        v = self._closed_value(self._full, ndcg, cert)
         self._memo[self._full] = v
         self.seconds += time.perf_counter() - t0
 
@@ -227,7 +236,75 @@ class SubsetGame:
         self.search_solves += int(rows.size)
         return run
 
-    def _solve_reusing(self, mask, again, sources, ndcg, need):
+    def _fresh(self, mask):
+        """(ndcg, certified) per sample of a fresh run of subset ``mask`` (the surrogate certifies nothing)."""
+        run = self._solve(mask, None)
+        cert = run.certified if run.certified is not None else np.zeros(self.rows.size, dtype=bool)
+        return run.ndcg, cert
+
+    def known_masks(self):
+        """The subsets whose value is known (solved or seeded)."""
+        return tuple(self._memo)
+
+    def n_bounded(self, mask: int):
+        """Scored samples whose value over ``mask`` is a lower bound, not a certified optimum (None: seeded)."""
+        return self._n_bounded.get(int(mask))
+
+    def _own_values(self, mask, samples):
+        """The oracle's own realised NDCG@10 over ``mask`` of the samples ``samples`` (positions in ``rows``)."""
+        if mask == 0:
+            return self._raw_ndcg[samples]
+        known = self._own.get(mask)
+        if known is None:
+            known = self._own[mask] = np.full(self.rows.size, np.nan)
+        missing = samples[np.isnan(known[samples])]  # ``samples`` are scored: their values are finite
+        if missing.size:  # counted apart: the reuse rules' counts stay theirs
+            rows = self.rows[missing]
+            known[missing] = solve_space(self.stats, self._space(mask), solver="exact", split=self.split,
+                                         execution=self.execution, samples=rows).ndcg
+            self.closure_solves += int(missing.size)
+        return known[samples]
+
+    def _closed_value(self, mask, ndcg, cert):
+        """:math:`v(S)` from the per-sample values over ``mask``, closed under subsets (monotone by construction).
+
+        Weights realised with the experts of a subset :math:`T \\subseteq S`
+        are feasible over :math:`S` (the other experts at weight 0). A
+        certified sample's value is its optimum over :math:`S`, at least any
+        value realised over a subset. A bounded one (not certified: a
+        degenerate sample, a search limit, a realisation short of its
+        bound) takes the best value the
+        oracle realises over any subset of :math:`S` (each subset's own run
+        on those samples: the same per-sample numbers whatever the order in
+        which subsets are asked). So :math:`v(S \\cup \\{e\\}) \\ge v(S)`
+        for every sample, and the value does not depend on the order of the
+        analysis. The count of bounded samples is kept (:meth:`n_bounded`).
+        The exact solver only: every value of the surrogate is a lower bound
+        (all counted bounded), and its per-sample results depend on the
+        samples solved with them, so its game is not closed.
+        """
+        ndcg = np.asarray(ndcg, dtype=np.float64)
+        bounded = self.scored & ~np.asarray(cert, dtype=bool)
+        self._n_bounded[mask] = int(bounded.sum())
+        out = ndcg
+        if self.solver != "exact":  # the surrogate's values depend on its groups: not closed (all bounded)
+            return float(out[self.scored].mean()) if self.scored.any() else float("nan")
+        self._own[mask] = ndcg.copy()
+        idx = np.flatnonzero(bounded)
+        if idx.size and mask:
+            best = ndcg[idx].copy()
+            sub = (mask - 1) & mask
+            while True:  # every proper subset, the empty one (Raw) last
+                best = np.maximum(best, self._own_values(sub, idx))
+                if sub == 0:
+                    break
+                sub = (sub - 1) & mask
+            out = ndcg.copy()
+            out[idx] = best
+        # the same reduction as metrics.evaluate: mean over the scored samples, in sample order
+        return float(out[self.scored].mean()) if self.scored.any() else float("nan")
+
+    def _solve_reusing(self, mask, again, sources, ndcg, need, cert):
         """Search the samples ``again`` over ``mask`` with the intervals of ``sources`` where they hold.
 
         Fills ``ndcg`` and ``need`` at ``again``; returns the new source of
@@ -236,7 +313,7 @@ class SubsetGame:
         space = self._space(mask)
         pairs, sub = ragged_rows(self._offsets, again)
         m = pairs.size
-        src = _Source(mask, self._pairs.size, len(self.stats.experts) + 1, ndcg, need)
+        src = _Source(mask, self._pairs.size, len(self.stats.experts) + 1, ndcg, need, cert)
         lo, hi = np.empty(m), np.empty(m)
         lam_lo, lam_hi = np.empty((m, src.lam_lo.shape[1])), np.empty((m, src.lam_hi.shape[1]))
         status = np.full(m, STATUS_OPTIMAL, dtype="<U8")
@@ -260,12 +337,13 @@ class SubsetGame:
             raise RuntimeError("the oracle's pairs differ from the game's")
         self.search_solves += int(again.size)
         ndcg[again] = run.ndcg
+        cert[again] = run.certified
         self._record(run, again, need)
         src.lo[pairs], src.hi[pairs], src.lam_lo[pairs], src.lam_hi[pairs] = lo, hi, lam_lo, lam_hi
         nz = (lam_lo[:, self._cols] != 0) | (lam_hi[:, self._cols] != 0)
         src.sup[pairs] = (nz * self._bits).sum(axis=1)
         src.ok[pairs] = (status == STATUS_OPTIMAL) & ~degenerate
-        self._solved.append((mask, ndcg, need))
+        self._solved.append((mask, ndcg, need, cert))
         return src
 
     def _record(self, run, samples, need):
@@ -275,7 +353,8 @@ class SubsetGame:
         sample_of = np.repeat(np.arange(samples.size), np.diff(run.pair_offsets))
         uses = np.zeros(samples.size, dtype=np.int64)
         np.bitwise_or.at(uses, sample_of, used)
-        ok = np.isfinite(run.bound) & (run.margin >= SEPARATION_TOL)
+        # certified only: a bounded sample's value (a degenerate one's best weights known) is not its optimum
+        ok = run.certified & np.isfinite(run.bound) & (run.margin >= SEPARATION_TOL)
         fresh = np.where(ok, uses, -1)
         need[samples] = np.where(self.scored[samples], fresh, 0)  # unscored samples: NaN whatever the subset
 
@@ -300,7 +379,7 @@ class SubsetGame:
             return self._memo[mask]
         t0 = time.perf_counter()
         if not self.reuse:
-            v = float(self._solve(mask, None).summary.metrics["ndcg@10"])
+            v = self._closed_value(mask, *self._fresh(mask))
         else:
             v = self._value_reusing(mask)
         self._memo[mask] = v
@@ -311,12 +390,13 @@ class SubsetGame:
         n = self.rows.size
         ndcg = np.full(n, np.nan)
         need = np.full(n, -1, dtype=np.int64)
+        cert = np.zeros(n, dtype=bool)
         todo = np.ones(n, dtype=bool)
-        for t_mask, t_ndcg, t_need in self._solved:  # sample rule: supersets, in the order they were solved
+        for t_mask, t_ndcg, t_need, t_cert in self._solved:  # sample rule: supersets, in the order they were solved
             if t_mask & mask != mask:
                 continue
             take = todo & (t_need >= 0) & (t_need & ~mask == 0)
-            ndcg[take], need[take] = t_ndcg[take], t_need[take]
+            ndcg[take], need[take], cert[take] = t_ndcg[take], t_need[take], t_cert[take]
             todo &= ~take
         sources = [t for t in self._sources + [self._full_source] if t.mask & mask == mask] if self._candidates else []
         kept = []  # (source, its samples whose every interval holds over mask)
@@ -326,21 +406,20 @@ class SubsetGame:
             changed = np.bincount(self._sample_of, weights=~t.reusable(mask), minlength=n) > 0
             whole = np.flatnonzero(todo & ~changed)
             if whole.size:
-                ndcg[whole], need[whole] = t.ndcg[whole], t.need[whole]
+                ndcg[whole], need[whole], cert[whole] = t.ndcg[whole], t.need[whole], t.cert[whole]
                 todo[whole] = False
                 kept.append((t, whole))
         again = np.flatnonzero(todo)
         if again.size:
-            src = self._solve_reusing(mask, again, sources, ndcg, need)
+            src = self._solve_reusing(mask, again, sources, ndcg, need, cert)
         else:
-            src = _Source(mask, self._pairs.size, len(self.stats.experts) + 1, ndcg, need)
-            self._solved.append((mask, ndcg, need))
+            src = _Source(mask, self._pairs.size, len(self.stats.experts) + 1, ndcg, need, cert)
+            self._solved.append((mask, ndcg, need, cert))
         for t, whole in kept:
             p, _ = ragged_rows(self._offsets, whole)
             src.take(p, t, p)
         self._touch(src)
-        # the same reduction as metrics.evaluate: mean over the scored samples, in sample order
-        return float(ndcg[self.scored].mean()) if self.scored.any() else float("nan")
+        return self._closed_value(mask, ndcg, cert)
 
     def seed(self, mask: int, value: float) -> None:
         """Record :math:`v(S)` computed elsewhere (an earlier run's result on the same cache): memo only.
@@ -363,4 +442,4 @@ class SubsetGame:
     def counts(self) -> dict:
         """Work done so far: subsets, interval and search solves, seconds."""
         return {"subsets_solved": self.subsets_solved, "interval_solves": self.interval_solves,
-                "search_solves": self.search_solves, "seconds": self.seconds}
+                "search_solves": self.search_solves, "closure_solves": self.closure_solves, "seconds": self.seconds}

@@ -45,7 +45,12 @@ class RemovalCurves:
     forward : list of (str, float)
         ``(added expert, v after the addition)``, K entries, the last one ``full``.
     counts : dict
-        ``subsets_solved``, ``interval_solves``, ``search_solves``, ``seconds``.
+        ``subsets_solved``, ``interval_solves``, ``search_solves``, ``closure_solves``, ``seconds``.
+    n_bounded : dict
+        Per subset, the scored samples whose value is a lower bound (not
+        certified; :meth:`SubsetGame.n_bounded`, None for a seeded value):
+        ``"full"``, ``"leave_one_out"`` (by expert), ``"backward"`` and
+        ``"forward"`` (lists beside the curves).
     """
 
     space: str
@@ -56,14 +61,22 @@ class RemovalCurves:
     backward: list
     forward: list
     counts: dict = field(default_factory=dict)
+    n_bounded: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        """The ``--json`` keys of ``analyze removal`` (contract), then the counts."""
+        """The ``--json`` keys of ``analyze removal`` (contract), then the counts.
+
+        Each subset's ``n_bounded`` (issue 20 §4): 0 when every scored sample
+        is certified, else how many are lower bounds.
+        """
+        nb = self.n_bounded
+        back, fwd = nb.get("backward", [None] * len(self.backward)), nb.get("forward", [None] * len(self.forward))
         return {"full": self.full,
                 "leave_one_out": dict(self.leave_one_out),
-                "backward": [{"removed": e, "ndcg@10": v} for e, v in self.backward],
-                "forward": [{"added": e, "ndcg@10": v} for e, v in self.forward],
-                "raw": self.raw, **self.counts}
+                "backward": [{"removed": e, "ndcg@10": v, "n_bounded": n} for (e, v), n in zip(self.backward, back)],
+                "forward": [{"added": e, "ndcg@10": v, "n_bounded": n} for (e, v), n in zip(self.forward, fwd)],
+                "raw": self.raw, "n_bounded": nb.get("full"),
+                "leave_one_out_n_bounded": dict(nb.get("leave_one_out", {})), **self.counts}
 
 
 def removal_curves(game: SubsetGame, *, progress=None) -> RemovalCurves:
@@ -84,18 +97,22 @@ def removal_curves(game: SubsetGame, *, progress=None) -> RemovalCurves:
         return out
 
     loo = {game.players[i]: v(full & ~(1 << i)) for i in range(K)}
+    nb = {"full": game.n_bounded(full), "backward": [], "forward": [],
+          "leave_one_out": {game.players[i]: game.n_bounded(full & ~(1 << i)) for i in range(K)}}
     backward, cur = [], full
     while cur:
         best = max((i for i in range(K) if cur >> i & 1), key=lambda i: (v(cur & ~(1 << i)), -i))
         cur &= ~(1 << best)
         backward.append((game.players[best], game.value(cur)))
+        nb["backward"].append(game.n_bounded(cur))
     forward, cur = [], 0
     while cur != full:
         best = max((i for i in range(K) if not cur >> i & 1), key=lambda i: (v(cur | 1 << i), -i))
         cur |= 1 << best
         forward.append((game.players[best], game.value(cur)))
+        nb["forward"].append(game.n_bounded(cur))
     return RemovalCurves(space=game.space, players=game.players, full=game.v_all, raw=game.v_raw,
-                         leave_one_out=loo, backward=backward, forward=forward, counts=game.counts())
+                         leave_one_out=loo, backward=backward, forward=forward, counts=game.counts(), n_bounded=nb)
 
 
 def expert_removal(stats, *, solver="exact", split="test", experts=None, spaces=GAME_SPACES, reuse=True,

@@ -173,6 +173,12 @@ class ShapleyResult:
         Why this method (the pilot's prediction against the budget, or "requested").
     counts : dict
         Interval and search solves.
+    bounded_subsets : dict
+        The subsets (experts joined by ``,``; ``""`` for Raw) whose value is a
+        lower bound, with their count of bounded samples
+        (:meth:`SubsetGame.n_bounded`); empty when every value is certified.
+    n_bounded : int or None
+        The full set's bounded samples.
     """
 
     method: str
@@ -186,6 +192,8 @@ class ShapleyResult:
     n_permutations: int | None = None
     choice: str = ""
     counts: dict = field(default_factory=dict)
+    bounded_subsets: dict = field(default_factory=dict)
+    n_bounded: int | None = None
 
     def as_dict(self) -> dict:
         out = {"method": self.method, "values": dict(self.values)}
@@ -196,6 +204,7 @@ class ShapleyResult:
                    interval_solves=self.counts.get("interval_solves"), search_solves=self.counts.get("search_solves"))
         if self.counts.get("subsets_shared"):
             out["subsets_shared"] = self.counts["subsets_shared"]
+        out.update(n_bounded=self.n_bounded, bounded_subsets=dict(self.bounded_subsets))
         return out
 
 
@@ -282,7 +291,8 @@ def expert_shapley(stats, *, space="unrestricted", solver="exact", split="test",
             est = shapley_permutation(K, v, n_permutations=n_permutations, time_budget=left, rng=seed)
             phi, n_perm = est.values, est.n_permutations
             ci = {p: [float(est.ci[i, 0]), float(est.ci[i, 1])] for i, p in enumerate(game.players)}
-    return ShapleyResult(method=method, players=game.players,
+    bounded = {",".join(game.names_of(m)): n for m in sorted(game.known_masks()) if (n := game.n_bounded(m))}
+    return ShapleyResult(bounded_subsets=bounded, n_bounded=game.n_bounded((1 << K) - 1),method=method, players=game.players,
                          values={p: float(phi[i]) for i, p in enumerate(game.players)}, ci=ci,
                          v_all=game.v_all, v_raw=game.v_raw, subsets_solved=game.subsets_solved,
                          seconds=time.perf_counter() - t0, n_permutations=n_perm, choice=choice,

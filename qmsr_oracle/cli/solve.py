@@ -179,7 +179,8 @@ def cmd_solve(args) -> int:
                   + (f"; uncertified (search limit): {run.n_uncertified}" if run.n_uncertified else ""))
             print(f"certified {run.n_certified}, bounded {run.n_bounded} (mean gap {fmt(run.mean_gap)})")
         if run.n_degenerate:
-            print(f"warning: {run.n_degenerate} degenerate samples kept Raw (origin in the hull)")
+            print(f"warning: {run.n_degenerate} degenerate samples not proven optimal (bounded: the best weights "
+                  f"found, the origin near their action set)")
         if out is not None:
             print(f"targets written to {out}")
     print(f"solved in {total:.2f} s")

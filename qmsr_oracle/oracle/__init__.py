@@ -24,8 +24,11 @@ reachable scores may be two pieces) get inner scores, reachable and safely
 realisable (the Raw-expert segments clear of the origin, and the other
 experts' vertices, searched exactly as isolated points,
 :mod:`._degenerate`), and the outer interval ``[-1, 1]``; their
-list is proven optimal when both searches agree, else the sample keeps Raw,
-is bounded by the outer search and is counted in ``n_degenerate``. The same
+list is proven optimal when both searches agree (or when the best weights
+known reach the outer bound), else the sample gets the best weights known
+(the inner list's realisation, the surrogate's on that sample alone, or Raw:
+the largest realised NDCG@10), is bounded by the outer search and is counted
+in ``n_degenerate``. The same
 check guards intervals whose NNLS hit its iteration limit, and a search
 stopped at its node limit proves nothing (``n_uncertified``).
 

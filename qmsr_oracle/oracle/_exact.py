@@ -13,7 +13,7 @@ from qmsr_oracle.spaces import KINDS
 from qmsr_oracle import metrics
 from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.oracle._result import CERTIFY_TOL, SEPARATION_TOL, _tick
-from solvers.intervals import STATUS_OPTIMAL, score_rows
+from solvers.intervals import STATUS_OPTIMAL, bilinear_rows, score_rows
 from solvers.ragged import ragged_rows
 from solvers.realise import hit_points
 from solvers.topk import separation_targets, solve_top_k_batch
@@ -68,6 +68,47 @@ def space_intervals(space, G, a, *, checked=False):
     """
     intervals = KINDS[space.kind].interval_kernel()
     return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL, _checked=checked)
+
+
+#: The seed of the surrogate run on each degenerate sample left unproven (:func:`_best_known`).
+_SURROGATE_SEED = 0
+
+
+def _best_known(space, G, a, iou, gain, offsets, idcg, samples, weights, scores, realised, k):
+    """The best weights known for the unproven degenerate ``samples``, in place: the inner list's, the surrogate's, or Raw.
+
+    Each sample gets the candidate of largest realised NDCG@k (re-scored
+    from the statistics; on a tie the earlier of: the inner list's
+    realisation, the surrogate's weights, Raw). The surrogate runs on the
+    sample alone, seeded ``_SURROGATE_SEED``: its result depends on the
+    sample's own rows, not on the chunk it came in (``--jobs`` and
+    ``--chunk-size`` change nothing). Its weights are taken only where every
+    fused feature stays farther than ``DEGENERATE_TOL`` from the origin
+    (``lam G lam > DEGENERATE_TOL**2``), where a score from the Gram is
+    exact to ~2.5e-11 and ``verify`` reproduces it; the inner list's
+    realisation is safe by construction.
+    """
+    from qmsr_oracle.oracle._surrogate import solve_group  # torch, only on these samples
+
+    K1 = a.shape[1]
+    for s in samples:
+        r0, r1 = int(offsets[s]), int(offsets[s + 1])
+        Gs, as_, sub = G[r0:r1], a[r0:r1], np.array([0, r1 - r0], dtype=np.int64)
+        options = [(weights[r0:r1], scores[r0:r1], realised[s])]
+        w = solve_group(space, Gs, as_, np.asarray(iou[r0:r1], dtype=np.float64), sub, np.array([0]),
+                        np.random.SeedSequence(_SURROGATE_SEED))
+        w = np.array(w, dtype=np.float64)
+        w[w < 0] = 0.0
+        lam = np.concatenate([(1.0 - w.sum(axis=1))[:, None], w], axis=1)
+        if np.all(bilinear_rows(Gs, lam, lam) > DEGENERATE_TOL**2):
+            sc = score_rows(Gs, as_, lam)
+            options.append((w, sc, metrics.dcg_at_k(sc, gain[r0:r1], sub, k=k)[0] / idcg[s]))
+        lam0 = np.zeros((r1 - r0, K1))
+        lam0[:, 0] = 1.0
+        sc0 = score_rows(Gs, as_, lam0)
+        options.append((np.zeros_like(w), sc0, metrics.dcg_at_k(sc0, gain[r0:r1], sub, k=k)[0] / idcg[s]))
+        best = max(range(len(options)), key=lambda j: (options[j][2], -j))
+        weights[r0:r1], scores[r0:r1], realised[s] = options[best]
 
 
 def _search_map(execution):
@@ -142,12 +183,13 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
     idcg = metrics.idcg_at_k(gain, offsets, k=k)
     scored = idcg > 0
     deg_sample = np.bincount(sample_of, weights=deg, minlength=n) > 0
-    left_out = scored & deg_sample & ~solved  # kept at Raw
+    left_out = scored & deg_sample & ~solved  # not proven: realised as well as the tool can, bounded
     with np.errstate(invalid="ignore", divide="ignore"):
         bound = np.where(scored, upper / np.where(scored, idcg, 1.0), np.nan)
     t0 = _tick(timings, "search", t0)
     margin = np.full(n, np.nan)
-    todo = np.flatnonzero(scored & ~left_out)
+    # a degenerate sample that is not proven gets its inner list realised too (reachable and safely realisable)
+    todo = np.flatnonzero(scored)
     # every list without a tight pair at once (`separation_batch`: the same
     # numbers as `separation_targets`); the others one by one below
     done, targets, margin_done = separation_batch(lo, hi, raw, offsets, order, top.order_offsets, todo, k=k)
@@ -171,12 +213,11 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
                     sep = alt
         targets[r0:r1] = sep.solution
         margin[s] = sep.max_margin
-    vertex[left_out[sample_of]] = 0  # a sample left out keeps Raw, even where a point was chosen
     if rows.size:
         # a target in the gap between the clear segments' interval and an
         # extending vertex is realised by the vertex (`inner_intervals`)
         t = targets[rows]
-        free = ~left_out[sample_of[rows]] & (vertex[rows] == 0)  # not already at a chosen point
+        free = vertex[rows] == 0  # not already at a chosen point
         vertex[rows] = np.where(free & (inner.vertex_lo > 0) & (t < inner.cut_lo), inner.vertex_lo, vertex[rows])
         vertex[rows] = np.where(free & (inner.vertex_hi > 0) & (t > inner.cut_hi), inner.vertex_hi, vertex[rows])
     up = targets >= raw
@@ -195,7 +236,14 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
     # certified: the bound is proven optimal AND the realised weights, re-scored, reach it
     realised = np.full(n, np.nan)  # NDCG@k of the realised scores (ndcg_at_k's numbers; its IDCG is idcg)
     realised[scored] = metrics.dcg_at_k(scores, gain, offsets, k=k)[scored] / idcg[scored]
+    if left_out.any():
+        _best_known(space, G, a, iou, gain, offsets, idcg, np.flatnonzero(left_out), weights, scores, realised, k)
     certified = scored & solved & (realised >= bound - CERTIFY_TOL)
+    # a degenerate sample whose best weights known reach its outer bound (a proven upper bound over every
+    # reachable list) is proven optimal after all: certified, no longer counted degenerate
+    reached = left_out & np.isfinite(bound) & (realised >= bound - CERTIFY_TOL)
+    certified |= reached
+    left_out = left_out & ~reached
     n_tight = int(np.sum(margin[np.isfinite(margin)] < SEPARATION_TOL))
     _tick(timings, "realise", t0)
     return dict(weights=weights, scores=scores, bound=bound, margin=margin, n_tight=n_tight, degenerate=left_out,

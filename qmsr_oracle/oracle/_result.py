@@ -71,8 +71,11 @@ class OracleRun:
     n_degenerate : int
         Scored samples with a degenerate candidate (the origin within
         ``DEGENERATE_TOL`` of its action set: the reachable scores may not be
-        an interval) whose list could not be proven optimal; they keep Raw
-        and are bounded (``bound`` from the ``[-1, 1]`` search). A degenerate sample is certified, and solved
+        an interval) whose list could not be proven optimal; they get the
+        best weights known (the inner list's realisation, the surrogate's run
+        on the sample alone, or Raw, whichever realises most) and are bounded
+        (``bound`` from the ``[-1, 1]`` search; one whose best weights reach
+        that bound is certified instead). A degenerate sample is certified, and solved
         like any other, when the search over safely realisable inner
         intervals matches the search with ``[-1, 1]`` for the degenerate
         candidates (``docs/edge-cases.md``).

@@ -27,6 +27,14 @@ PART_LABEL = {"rho": "ρ", "q": "q", "rho+q": "ρ+q"}
 SETTING_LABEL = {"cross_mask": "Cross-mask", "cross_query": "Cross-query"}
 
 
+#: The mark of a value that is a lower bound (its subset holds bounded samples).
+_BOUNDED = "†"
+
+
+def _mark(n_bounded) -> str:
+    return _BOUNDED if n_bounded else ""
+
+
 def removal_markdown(data: dict, *, command: str, experts=None) -> str:
     """Markdown tables of ``analyze removal``'s JSON object (``experts``: its rows, default ``data["experts"]``)."""
     experts = data["experts"] if experts is None else experts
@@ -37,10 +45,18 @@ def removal_markdown(data: dict, *, command: str, experts=None) -> str:
         lines += ["", f"## {space}", "", f"all experts: {fmt(d['full'])}; Raw alone: {fmt(d.get('raw'))}",
                   "", "| expert | without it | backward: removed | after | forward: added | after |",
                   "|---|---|---|---|---|---|"]
+        loo_nb = d.get("leave_one_out_n_bounded") or {}
         for i, e in enumerate(experts):
             b, f = d["backward"][i], d["forward"][i]
-            lines.append(f"| {e} | {fmt(d['leave_one_out'][e])} | {b['removed']} | {fmt(b['ndcg@10'])} | "
-                         f"{f['added']} | {fmt(f['ndcg@10'])} |")
+            lines.append(f"| {e} | {fmt(d['leave_one_out'][e])}{_mark(loo_nb.get(e))} | {b['removed']} | "
+                         f"{fmt(b['ndcg@10'])}{_mark(b.get('n_bounded'))} | "
+                         f"{f['added']} | {fmt(f['ndcg@10'])}{_mark(f.get('n_bounded'))} |")
+        marked = [n for n in [d.get("n_bounded"), *loo_nb.values(), *(b.get("n_bounded") for b in d["backward"]),
+                              *(f.get("n_bounded") for f in d["forward"])] if n]
+        if marked:
+            lines.append(f"\n{_BOUNDED}: a lower bound, its subset holds samples the oracle did not certify "
+                         f"(at most {max(marked)} here; the value takes the best weights realised over its subsets)"
+                         + (f"; all experts: {d['n_bounded']} bounded" if d.get("n_bounded") else ""))
         lines.append(f"\n{d.get('subsets_solved')} subsets, {d.get('interval_solves')} interval solves, "
                      f"{d.get('search_solves')} search solves, {d.get('seconds', 0):.1f} s")
     return "\n".join(lines) + "\n"
@@ -57,6 +73,10 @@ def shapley_markdown(data: dict, *, command: str) -> str:
              "|---|---|" + ("---|" if ci else "")]
     for e, v in sorted(data["values"].items(), key=lambda kv: -kv[1]):
         lines.append(f"| {e} | {fmt(v)} |" + (f" [{fmt(ci[e][0])}, {fmt(ci[e][1])}] |" if ci else ""))
+    if data.get("bounded_subsets"):
+        nb = data["bounded_subsets"]
+        lines.append(f"\n{_BOUNDED} {len(nb)} subsets' values are lower bounds (at most {max(nb.values())} samples "
+                     f"not certified); the values above are Shapley values of that lower-bound game")
     extra = f", {data['n_permutations']} permutations" if data.get("n_permutations") else ""
     lines.append(f"\n{data['subsets_solved']} subsets solved{extra}, {data['seconds']:.1f} s")
     return "\n".join(lines) + "\n"
