@@ -111,6 +111,75 @@ def _best_known(space, G, a, iou, gain, offsets, idcg, samples, weights, scores,
         weights[r0:r1], scores[r0:r1], realised[s] = options[best]
 
 
+def _tie_orders(listed, gain, lo, hi):
+    """Other orders of ``listed`` with the same DCG: each run of equal gains re-ordered by another key.
+
+    The search breaks ties between equal-gain candidates by its own rule; a
+    list that needs a forced tie (a target exactly on another candidate's
+    fixed score, which the realisation's bisection may miss by an ulp) often
+    has a twin, the same gains at the same places, that needs none: the
+    fixed candidates first (decreasing ``lo``), or by midpoints, or in
+    index order.
+    """
+    listed = np.asarray(listed, dtype=np.int64)
+    g = gain[listed]
+    keys = (lambda r: np.lexsort((r, -hi[r], -lo[r])), lambda r: np.lexsort((r, -(lo[r] + hi[r]))),
+            lambda r: np.lexsort((r, -lo[r] - (hi[r] == lo[r]))), lambda r: np.argsort(r, kind="stable"))
+    out = []
+    for key in keys:
+        alt = listed.copy()
+        start = 0
+        for p in range(1, listed.size + 1):
+            if p == listed.size or g[p] != g[start]:
+                alt[start:p] = listed[start:p][key(listed[start:p])]
+                start = p
+        if not any(np.array_equal(alt, o) for o in [listed, *out]):
+            out.append(alt)
+    return out
+
+
+def _retry_ties(short, G, a, lo, hi, lam_lo, lam_hi, raw, gain, offsets, order, order_offsets, vertex, idcg, bound,
+                weights, scores, realised, margin, k):
+    """Realise another order of equal gains for the proven samples whose realisation fell short (in place).
+
+    For each sample of ``short`` (its list proven optimal, its realised
+    NDCG@k below the bound: a forced tie missed in floating point), the
+    orders of :func:`_tie_orders` are tried in turn: separation targets,
+    the realisation of :func:`solvers.realise.hit_points`, and re-scoring;
+    the first whose realised NDCG@k reaches the bound replaces the sample's
+    weights and scores (only a re-scored list that reaches the bound can
+    certify it). Samples with a row at a vertex (degenerate) are left as
+    they are.
+    """
+    for s in short:
+        r0, r1 = int(offsets[s]), int(offsets[s + 1])
+        if np.any(vertex[r0:r1]):
+            continue
+        listed = order[order_offsets[s]:order_offsets[s + 1]]
+        sub = np.array([0, r1 - r0], dtype=np.int64)
+        for alt in _tie_orders(listed, gain[r0:r1], lo[r0:r1], hi[r0:r1]):
+            try:
+                sep = separation_targets(lo[r0:r1], hi[r0:r1], alt, preferred=raw[r0:r1], k=k)
+            except ValueError:  # not reachable
+                continue
+            if sep.status == "not_separated":
+                continue
+            t = sep.solution
+            lam_to = np.where((t >= raw[r0:r1])[:, None], lam_hi[r0:r1], lam_lo[r0:r1])
+            lam = np.zeros_like(lam_to)
+            lam[:, 0] = 1.0
+            moved = np.flatnonzero(t != raw[r0:r1])
+            if moved.size:
+                lam[moved] = hit_points(G[r0:r1][moved], a[r0:r1][moved], lam[moved], lam_to[moved], t[moved])
+            sc = score_rows(G[r0:r1], a[r0:r1], lam)
+            value = metrics.dcg_at_k(sc, gain[r0:r1], sub, k=k)[0] / idcg[s]
+            if value >= bound[s] - CERTIFY_TOL:
+                w = lam[:, 1:].copy()
+                w[w < 0] = 0.0
+                weights[r0:r1], scores[r0:r1], realised[s], margin[s] = w, sc, value, sep.max_margin
+                break
+
+
 def _search_map(execution):
     """The top-k search's ``map_chunks``: None (this process) for one in-process job, else the execution's workers.
 
@@ -238,6 +307,10 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
     realised[scored] = metrics.dcg_at_k(scores, gain, offsets, k=k)[scored] / idcg[scored]
     if left_out.any():
         _best_known(space, G, a, iou, gain, offsets, idcg, np.flatnonzero(left_out), weights, scores, realised, k)
+    short = np.flatnonzero(scored & solved & ~left_out & (realised < bound - CERTIFY_TOL))
+    if short.size:
+        _retry_ties(short, G, a, lo, hi, lam_lo, lam_hi, raw, gain, offsets, order, top.order_offsets, vertex,
+                    idcg, bound, weights, scores, realised, margin, k)
     certified = scored & solved & (realised >= bound - CERTIFY_TOL)
     # a degenerate sample whose best weights known reach its outer bound (a proven upper bound over every
     # reachable list) is proven optimal after all: certified, no longer counted degenerate
