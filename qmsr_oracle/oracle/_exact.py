@@ -13,7 +13,7 @@ from qmsr_oracle.spaces import KINDS
 from qmsr_oracle import metrics
 from qmsr_oracle.oracle._degenerate import DEGENERATE_TOL, SAME_VALUE, best_points, inner_intervals
 from qmsr_oracle.oracle._result import CERTIFY_TOL, SEPARATION_TOL, _tick
-from solvers.intervals import STATUS_OPTIMAL, score_rows
+from solvers.intervals import STATUS_OPTIMAL, bilinear_rows, score_rows
 from solvers.ragged import ragged_rows
 from solvers.realise import hit_points
 from solvers.topk import separation_targets, solve_top_k_batch
@@ -68,6 +68,116 @@ def space_intervals(space, G, a, *, checked=False):
     """
     intervals = KINDS[space.kind].interval_kernel()
     return intervals(G, a, allowed=space.vertex_mask, tol=DEGENERATE_TOL, _checked=checked)
+
+
+#: The seed of the surrogate run on each degenerate sample left unproven (:func:`_best_known`).
+_SURROGATE_SEED = 0
+
+
+def _best_known(space, G, a, iou, gain, offsets, idcg, samples, weights, scores, realised, k):
+    """The best weights known for the unproven degenerate ``samples``, in place: the inner list's, the surrogate's, or Raw.
+
+    Each sample gets the candidate of largest realised NDCG@k (re-scored
+    from the statistics; on a tie the earlier of: the inner list's
+    realisation, the surrogate's weights, Raw). The surrogate runs on the
+    sample alone, seeded ``_SURROGATE_SEED``: its result depends on the
+    sample's own rows, not on the chunk it came in (``--jobs`` and
+    ``--chunk-size`` change nothing). Its weights are taken only where every
+    fused feature stays farther than ``DEGENERATE_TOL`` from the origin
+    (``lam G lam > DEGENERATE_TOL**2``), where a score from the Gram is
+    exact to ~2.5e-11 and ``verify`` reproduces it; the inner list's
+    realisation is safe by construction.
+    """
+    from qmsr_oracle.oracle._surrogate import solve_group  # torch, only on these samples
+
+    K1 = a.shape[1]
+    for s in samples:
+        r0, r1 = int(offsets[s]), int(offsets[s + 1])
+        Gs, as_, sub = G[r0:r1], a[r0:r1], np.array([0, r1 - r0], dtype=np.int64)
+        options = [(weights[r0:r1], scores[r0:r1], realised[s])]
+        w = solve_group(space, Gs, as_, np.asarray(iou[r0:r1], dtype=np.float64), sub, np.array([0]),
+                        np.random.SeedSequence(_SURROGATE_SEED))
+        w = np.array(w, dtype=np.float64)
+        w[w < 0] = 0.0
+        lam = np.concatenate([(1.0 - w.sum(axis=1))[:, None], w], axis=1)
+        if np.all(bilinear_rows(Gs, lam, lam) > DEGENERATE_TOL**2):
+            sc = score_rows(Gs, as_, lam)
+            options.append((w, sc, metrics.dcg_at_k(sc, gain[r0:r1], sub, k=k)[0] / idcg[s]))
+        lam0 = np.zeros((r1 - r0, K1))
+        lam0[:, 0] = 1.0
+        sc0 = score_rows(Gs, as_, lam0)
+        options.append((np.zeros_like(w), sc0, metrics.dcg_at_k(sc0, gain[r0:r1], sub, k=k)[0] / idcg[s]))
+        best = max(range(len(options)), key=lambda j: (options[j][2], -j))
+        weights[r0:r1], scores[r0:r1], realised[s] = options[best]
+
+
+def _tie_orders(listed, gain, lo, hi):
+    """Other orders of ``listed`` with the same DCG: each run of equal gains re-ordered by another key.
+
+    The search breaks ties between equal-gain candidates by its own rule; a
+    list that needs a forced tie (a target exactly on another candidate's
+    fixed score, which the realisation's bisection may miss by an ulp) often
+    has a twin, the same gains at the same places, that needs none: the
+    fixed candidates first (decreasing ``lo``), or by midpoints, or in
+    index order.
+    """
+    listed = np.asarray(listed, dtype=np.int64)
+    g = gain[listed]
+    keys = (lambda r: np.lexsort((r, -hi[r], -lo[r])), lambda r: np.lexsort((r, -(lo[r] + hi[r]))),
+            lambda r: np.lexsort((r, -lo[r] - (hi[r] == lo[r]))), lambda r: np.argsort(r, kind="stable"))
+    out = []
+    for key in keys:
+        alt = listed.copy()
+        start = 0
+        for p in range(1, listed.size + 1):
+            if p == listed.size or g[p] != g[start]:
+                alt[start:p] = listed[start:p][key(listed[start:p])]
+                start = p
+        if not any(np.array_equal(alt, o) for o in [listed, *out]):
+            out.append(alt)
+    return out
+
+
+def _retry_ties(short, G, a, lo, hi, lam_lo, lam_hi, raw, gain, offsets, order, order_offsets, vertex, idcg, bound,
+                weights, scores, realised, margin, k):
+    """Realise another order of equal gains for the proven samples whose realisation fell short (in place).
+
+    For each sample of ``short`` (its list proven optimal, its realised
+    NDCG@k below the bound: a forced tie missed in floating point), the
+    orders of :func:`_tie_orders` are tried in turn: separation targets,
+    the realisation of :func:`solvers.realise.hit_points`, and re-scoring;
+    the first whose realised NDCG@k reaches the bound replaces the sample's
+    weights and scores (only a re-scored list that reaches the bound can
+    certify it). Samples with a row at a vertex (degenerate) are left as
+    they are.
+    """
+    for s in short:
+        r0, r1 = int(offsets[s]), int(offsets[s + 1])
+        if np.any(vertex[r0:r1]):
+            continue
+        listed = order[order_offsets[s]:order_offsets[s + 1]]
+        sub = np.array([0, r1 - r0], dtype=np.int64)
+        for alt in _tie_orders(listed, gain[r0:r1], lo[r0:r1], hi[r0:r1]):
+            try:
+                sep = separation_targets(lo[r0:r1], hi[r0:r1], alt, preferred=raw[r0:r1], k=k)
+            except ValueError:  # not reachable
+                continue
+            if sep.status == "not_separated":
+                continue
+            t = sep.solution
+            lam_to = np.where((t >= raw[r0:r1])[:, None], lam_hi[r0:r1], lam_lo[r0:r1])
+            lam = np.zeros_like(lam_to)
+            lam[:, 0] = 1.0
+            moved = np.flatnonzero(t != raw[r0:r1])
+            if moved.size:
+                lam[moved] = hit_points(G[r0:r1][moved], a[r0:r1][moved], lam[moved], lam_to[moved], t[moved])
+            sc = score_rows(G[r0:r1], a[r0:r1], lam)
+            value = metrics.dcg_at_k(sc, gain[r0:r1], sub, k=k)[0] / idcg[s]
+            if value >= bound[s] - CERTIFY_TOL:
+                w = lam[:, 1:].copy()
+                w[w < 0] = 0.0
+                weights[r0:r1], scores[r0:r1], realised[s], margin[s] = w, sc, value, sep.max_margin
+                break
 
 
 def _search_map(execution):
@@ -142,12 +252,13 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
     idcg = metrics.idcg_at_k(gain, offsets, k=k)
     scored = idcg > 0
     deg_sample = np.bincount(sample_of, weights=deg, minlength=n) > 0
-    left_out = scored & deg_sample & ~solved  # kept at Raw
+    left_out = scored & deg_sample & ~solved  # not proven: realised as well as the tool can, bounded
     with np.errstate(invalid="ignore", divide="ignore"):
         bound = np.where(scored, upper / np.where(scored, idcg, 1.0), np.nan)
     t0 = _tick(timings, "search", t0)
     margin = np.full(n, np.nan)
-    todo = np.flatnonzero(scored & ~left_out)
+    # a degenerate sample that is not proven gets its inner list realised too (reachable and safely realisable)
+    todo = np.flatnonzero(scored)
     # every list without a tight pair at once (`separation_batch`: the same
     # numbers as `separation_targets`); the others one by one below
     done, targets, margin_done = separation_batch(lo, hi, raw, offsets, order, top.order_offsets, todo, k=k)
@@ -171,12 +282,11 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
                     sep = alt
         targets[r0:r1] = sep.solution
         margin[s] = sep.max_margin
-    vertex[left_out[sample_of]] = 0  # a sample left out keeps Raw, even where a point was chosen
     if rows.size:
         # a target in the gap between the clear segments' interval and an
         # extending vertex is realised by the vertex (`inner_intervals`)
         t = targets[rows]
-        free = ~left_out[sample_of[rows]] & (vertex[rows] == 0)  # not already at a chosen point
+        free = vertex[rows] == 0  # not already at a chosen point
         vertex[rows] = np.where(free & (inner.vertex_lo > 0) & (t < inner.cut_lo), inner.vertex_lo, vertex[rows])
         vertex[rows] = np.where(free & (inner.vertex_hi > 0) & (t > inner.cut_hi), inner.vertex_hi, vertex[rows])
     up = targets >= raw
@@ -195,7 +305,18 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
     # certified: the bound is proven optimal AND the realised weights, re-scored, reach it
     realised = np.full(n, np.nan)  # NDCG@k of the realised scores (ndcg_at_k's numbers; its IDCG is idcg)
     realised[scored] = metrics.dcg_at_k(scores, gain, offsets, k=k)[scored] / idcg[scored]
+    if left_out.any():
+        _best_known(space, G, a, iou, gain, offsets, idcg, np.flatnonzero(left_out), weights, scores, realised, k)
+    short = np.flatnonzero(scored & solved & ~left_out & (realised < bound - CERTIFY_TOL))
+    if short.size:
+        _retry_ties(short, G, a, lo, hi, lam_lo, lam_hi, raw, gain, offsets, order, top.order_offsets, vertex,
+                    idcg, bound, weights, scores, realised, margin, k)
     certified = scored & solved & (realised >= bound - CERTIFY_TOL)
+    # a degenerate sample whose best weights known reach its outer bound (a proven upper bound over every
+    # reachable list) is proven optimal after all: certified, no longer counted degenerate
+    reached = left_out & np.isfinite(bound) & (realised >= bound - CERTIFY_TOL)
+    certified |= reached
+    left_out = left_out & ~reached
     n_tight = int(np.sum(margin[np.isfinite(margin)] < SEPARATION_TOL))
     _tick(timings, "realise", t0)
     return dict(weights=weights, scores=scores, bound=bound, margin=margin, n_tight=n_tight, degenerate=left_out,
