@@ -71,6 +71,9 @@ class _Game:
     def value(self, mask):
         return self._t[mask]
 
+    def n_bounded(self, mask):
+        return 0  # every value of the table is exact
+
     def counts(self):
         return {}
 

@@ -31,7 +31,7 @@ import secrets
 import sys
 
 __all__ = ["OutputError", "os_error_reason", "check_out_file", "check_out_dir", "atomic_output", "temp_name",
-           "create_h5", "commit", "announce_replacements"]
+           "create_h5", "commit", "announce_replacements", "replacing_silently"]
 
 
 class OutputError(OSError):
@@ -146,6 +146,17 @@ _REPLACE_NOTICE = {"prefix": None}
 def announce_replacements(prefix: str | None = "qmsr-oracle") -> None:
     """Say ``PREFIX: replaced OUT`` on stderr whenever :func:`commit` replaces an existing file (None: stop)."""
     _REPLACE_NOTICE["prefix"] = prefix
+
+
+@contextlib.contextmanager
+def replacing_silently():
+    """Within: :func:`commit` replaces files without its notice (a rewrite the caller has announced itself)."""
+    saved = _REPLACE_NOTICE["prefix"]
+    _REPLACE_NOTICE["prefix"] = None
+    try:
+        yield
+    finally:
+        _REPLACE_NOTICE["prefix"] = saved
 
 
 def commit(tmp: pathlib.Path, out: pathlib.Path) -> pathlib.Path:

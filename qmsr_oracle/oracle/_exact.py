@@ -79,7 +79,10 @@ def _best_known(space, G, a, iou, gain, offsets, idcg, samples, weights, scores,
 
     Each sample gets the candidate of largest realised NDCG@k (re-scored
     from the statistics; on a tie the earlier of: the inner list's
-    realisation, the surrogate's weights, Raw). The surrogate runs on the
+    realisation, the surrogate's weights with its default options, with the
+    paper's options (:data:`solvers.surrogate.SURROGATE_PRESETS`: the long
+    single run from Raw finds some optima the restarts miss, and the other way
+    round), Raw). The surrogate runs on the
     sample alone, seeded ``_SURROGATE_SEED``: its result depends on the
     sample's own rows, not on the chunk it came in (``--jobs`` and
     ``--chunk-size`` change nothing). Its weights are taken only where every
@@ -89,20 +92,22 @@ def _best_known(space, G, a, iou, gain, offsets, idcg, samples, weights, scores,
     realisation is safe by construction.
     """
     from qmsr_oracle.oracle._surrogate import solve_group  # torch, only on these samples
+    from solvers.surrogate.options import SURROGATE_PRESETS
 
     K1 = a.shape[1]
     for s in samples:
         r0, r1 = int(offsets[s]), int(offsets[s + 1])
         Gs, as_, sub = G[r0:r1], a[r0:r1], np.array([0, r1 - r0], dtype=np.int64)
         options = [(weights[r0:r1], scores[r0:r1], realised[s])]
-        w = solve_group(space, Gs, as_, np.asarray(iou[r0:r1], dtype=np.float64), sub, np.array([0]),
-                        np.random.SeedSequence(_SURROGATE_SEED))
-        w = np.array(w, dtype=np.float64)
-        w[w < 0] = 0.0
-        lam = np.concatenate([(1.0 - w.sum(axis=1))[:, None], w], axis=1)
-        if np.all(bilinear_rows(Gs, lam, lam) > DEGENERATE_TOL**2):
-            sc = score_rows(Gs, as_, lam)
-            options.append((w, sc, metrics.dcg_at_k(sc, gain[r0:r1], sub, k=k)[0] / idcg[s]))
+        for preset in ("default", "paper"):
+            w = solve_group(space, Gs, as_, np.asarray(iou[r0:r1], dtype=np.float64), sub, np.array([0]),
+                            np.random.SeedSequence(_SURROGATE_SEED), **SURROGATE_PRESETS[preset].as_dict())
+            w = np.array(w, dtype=np.float64)
+            w[w < 0] = 0.0
+            lam = np.concatenate([(1.0 - w.sum(axis=1))[:, None], w], axis=1)
+            if np.all(bilinear_rows(Gs, lam, lam) > DEGENERATE_TOL**2):
+                sc = score_rows(Gs, as_, lam)
+                options.append((w, sc, metrics.dcg_at_k(sc, gain[r0:r1], sub, k=k)[0] / idcg[s]))
         lam0 = np.zeros((r1 - r0, K1))
         lam0[:, 0] = 1.0
         sc0 = score_rows(Gs, as_, lam0)

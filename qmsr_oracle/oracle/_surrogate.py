@@ -56,13 +56,13 @@ def group_seed(seed, g: int) -> np.random.SeedSequence:
 
 
 def solve_group(space, G, a, iou, offsets, idx, seed_seq, *, device="cpu", **options) -> np.ndarray:
-    from solvers.surrogate import solve_surrogate  # torch: loaded by the first surrogate solve only
-
     """Surrogate weights [rows of ``idx``'s samples, K] of one group (sample positions ``idx``, in its order).
 
     Returns the weights of the pairs of ``idx``'s samples, concatenated in
     the order of ``idx`` (unclipped, as the kernel returns them).
     """
+    from solvers.surrogate import solve_surrogate  # torch: loaded by the first surrogate solve only
+
     K1 = a.shape[1]
     counts = np.diff(offsets)
     c = int(counts[idx].max()) if idx.size else 0

@@ -82,7 +82,7 @@ def _with_cache(stats: Stats, cache) -> Stats:
 
 def _rebuild(sib, cache, scope, reason, *, split, progress) -> Stats:
     """Reduce ``cache`` for ``scope`` again and rewrite its stale statistics file ``sib`` (notice on stderr)."""
-    from qmsr_oracle._util.atomic import OutputError, check_out_file
+    from qmsr_oracle._util.atomic import OutputError, check_out_file, replacing_silently
 
     try:
         check_out_file(sib, what="the statistics file")
@@ -94,7 +94,8 @@ def _rebuild(sib, cache, scope, reason, *, split, progress) -> Stats:
     stats = reduce_cache(cache, split=scope, progress=progress, execution=current().replace(journal=None))
     if writable is None:
         try:
-            write_stats(stats, sib)
+            with replacing_silently():  # the notice above says it is rebuilt
+                write_stats(stats, sib)
         except OutputError as exc:  # e.g. the disk filled up: the statistics in memory still answer
             _notice(f"could not rewrite {sib} ({exc}); continuing with the statistics reduced now")
     return stats.restrict(split) if split is not None else stats
