@@ -10,6 +10,7 @@ import os
 import pathlib
 import sys
 
+from qmsr_oracle._util.atomic import OutputError, check_out_dir, check_out_file, replacing_silently
 from qmsr_oracle._util.lock import wait_lock
 
 __all__ = ["data_home", "default_cache"]
@@ -25,8 +26,6 @@ def data_home() -> pathlib.Path:
 
 def _check_home(home: pathlib.Path, path: pathlib.Path) -> None:
     """Refuse, before generating anything, a home the default data cannot be written to."""
-    from qmsr_oracle._util.atomic import OutputError, check_out_dir, check_out_file
-
     try:
         check_out_dir(home, what="`QMSR_ORACLE_HOME`", parents=True)  # a data home, not an output
         if home.exists():
@@ -91,5 +90,6 @@ def _generate(home, path, stats_path, *, progress, statistics) -> pathlib.Path:
         _check_home(home, stats_path)
         if reason is not None:
             print(f"qmsr-oracle: {stats_path} is stale: {reason}; rebuilding it", file=sys.stderr)
-        reduce_to_file(path, stats_path, progress=progress)  # streamed: the same file as write_stats(reduce_cache())
+        with replacing_silently():  # a stale file's rebuild is announced above
+            reduce_to_file(path, stats_path, progress=progress)  # streamed: the same file as write_stats(reduce_cache())
     return stats_path
