@@ -89,6 +89,76 @@ def _prepare(source, rows, spaces, *, solver, iou_offsets, k, rng, chunk_size, j
     return rows, spaces, offsets, plan, tasks
 
 
+class _Ahead:
+    """The task function of an in-process run (one job): each chunk's samples read (and a cache's reduced) ahead.
+
+    While chunk i is solved (and streamed out) in this thread, one thread
+    reads chunk i + 1's samples: from a statistics file, its rows; from a
+    cache, its images reduced to their statistics
+    (:func:`qmsr_oracle.stats.read_source`, the same call a task makes
+    itself). Chunk i's solve then gets its arrays as a task with an
+    ``"arrays"`` source (:func:`solve_task`), so every chunk runs the same
+    code on the same arrays: the numbers are those of a run without it,
+    bit for bit. One chunk ahead at most (the memory of one more chunk's
+    arrays); a task the run skips (its result journalled) leaves its
+    read-ahead unused. The whole run holds one BLAS/OpenMP thread per
+    thread (:func:`_pinned`), as every task does.
+    """
+
+    def __init__(self, tasks):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.following = {id(t): u for t, u in zip(tasks, tasks[1:])}
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="qmsr-oracle-read-ahead")
+        self.ahead = None  # (task, future of its read)
+
+    def __call__(self, task):
+        ahead, self.ahead = self.ahead, None
+        if ahead is not None and ahead[0] is task:
+            arrays, timings = ahead[1].result()
+        else:
+            arrays, timings = _read_task(task)
+        following = self.following.get(id(task))
+        if following is not None:
+            self.ahead = (following, self.pool.submit(_read_task, following))
+        out = solve_task(dict(task, source=("arrays", arrays)))
+        out["timings"].update(timings)
+        out["seconds"] += sum(timings.values())
+        return out
+
+    def close(self) -> None:
+        """Wait for a read still running (its result is dropped) and end the thread."""
+        self.ahead = None
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _read_task(task):
+    from qmsr_oracle.stats import read_source  # h5py: loaded by the runs that read, not by `--help`
+
+    timings: dict = {}
+    G, a, iou, offsets = read_source(task["source"], task["rows"], timings)
+    return {"G": G, "a": a, "iou": iou, "offsets": offsets}, timings
+
+
+@contextlib.contextmanager
+def _task_function(tasks, ex: Execution):
+    """:func:`solve_task`, or :class:`_Ahead` where the chunks run in this process and each reads a file."""
+    # loky with one job runs the tasks one after the other in this process (execution/_loky.py)
+    if ex.backend != "loky" or ex.jobs != 1 or len(tasks) < 2 or any(t["source"][0] not in ("cache", "stats") for t in tasks):
+        yield solve_task
+        return
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS/OpenMP thread for the whole run (each task's own limits, entered and left in two threads,
+    # then never restore the process's setting while the other thread still computes)
+    with threadpool_limits(limits=1):
+        ahead = _Ahead(tasks)
+        try:
+            yield ahead
+        finally:
+            ahead.close()
+
+
 def _shared_timings(timings: dict, res: dict) -> None:
     for key, value in res["timings"].items():
         timings[key] = timings.get(key, 0.0) + value
@@ -111,7 +181,9 @@ def solve_chunked(source, rows, spaces, *, solver, split, iou, iou_offsets, cach
         journal=ex.journal, manifest=manifest, task_arrays=task_arrays, options=options)
     run_iou = np.asarray(iou)[ragged_rows(iou_offsets, rows)[0]]
     t0 = time.perf_counter()
-    results = map_chunks(solve_task, tasks, execution=ex, progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}")
+    with _task_function(tasks, ex) as fn:
+        results = map_chunks(fn, tasks, execution=ex, progress=progress,
+                             label=f"{solver} {','.join(sp.name for sp in spaces)}")
     wall = time.perf_counter() - t0
     shared: dict = {}
     for res in results:
@@ -263,7 +335,9 @@ def solve_streamed(source, rows, spaces, *, solver, split, iou, iou_offsets, cac
                 stream.add(res, pos, pairs, runs, chunk_iou, sub)
 
         t0 = time.perf_counter()
-        map_chunks(solve_task, tasks, execution=ex, progress=progress, label=f"{solver} {','.join(sp.name for sp in spaces)}", sink=sink)
+        with _task_function(tasks, ex) as fn:
+            map_chunks(fn, tasks, execution=ex, progress=progress,
+                       label=f"{solver} {','.join(sp.name for sp in spaces)}", sink=sink)
         wall = time.perf_counter() - t0
         runs = []
         for j, (space, stream) in enumerate(zip(spaces, streams)):
