@@ -5,7 +5,7 @@ Public API (everything else is private). The names are loaded on first use
 import neither h5py nor scipy nor torch.
 """
 
-import importlib
+from qmsr_oracle._util.lazy import lazy_exports
 
 _EXPORTS = {
     "qmsr_oracle.cache": ("CacheError", "CacheReader", "CacheWriter", "open_cache", "write_cache"),
@@ -15,20 +15,5 @@ _EXPORTS = {
     "qmsr_oracle.spaces": ("SPACES", "Space", "parse_space"),
     "qmsr_oracle.targets": ("Targets", "read_targets", "write_targets"),
 }
-_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-
-__all__ = [name for names in _EXPORTS.values() for name in names]
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
 __version__ = "0.1.0"
-
-
-def __getattr__(name):
-    module = _MODULE_OF.get(name)
-    if module is None:
-        raise AttributeError(f"module 'qmsr_oracle' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))

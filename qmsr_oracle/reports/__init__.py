@@ -14,7 +14,7 @@ the command line's analyses registry refers to, import neither h5py nor
 matplotlib nor torch.
 """
 
-import importlib
+from qmsr_oracle._util.lazy import lazy_exports
 
 _EXPORTS = {
     "qmsr_oracle.reports.tables": ("baselines_report", "coverage_report", "gain_coverage", "solvers_iv",
@@ -24,19 +24,4 @@ _EXPORTS = {
     "qmsr_oracle.reports.full": ("full_report",),
     "qmsr_oracle.reports.router": ("router_report", "router_report_data", "router_markdown"),
 }
-_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-
-__all__ = [name for names in _EXPORTS.values() for name in names]
-
-
-def __getattr__(name):
-    module = _MODULE_OF.get(name)
-    if module is None:
-        raise AttributeError(f"module 'qmsr_oracle.reports' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -14,7 +14,7 @@ The names are loaded on first use (PEP 562): importing a torch-free part
 command line's help) imports no torch.
 """
 
-import importlib
+from qmsr_oracle._util.lazy import lazy_exports
 
 _EXPORTS = {
     "qmsr_oracle.router.model": ("Router", "RouterConfig", "RouterOutput"),
@@ -25,19 +25,4 @@ _EXPORTS = {
     "qmsr_oracle.router._defaults": ("DEFAULT_EPOCHS", "DEFAULT_PATIENCE", "RANK_LOSSES", "DEFAULT_RANK_LOSS"),
     "qmsr_oracle.router.transfer": ("TransferResult", "routing_transfer", "transfer_of_router"),
 }
-_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-
-__all__ = [name for names in _EXPORTS.values() for name in names]
-
-
-def __getattr__(name):
-    module = _MODULE_OF.get(name)
-    if module is None:
-        raise AttributeError(f"module 'qmsr_oracle.router' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
