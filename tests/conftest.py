@@ -23,6 +23,16 @@ def small_cache(tmp_path):
     return write_h5_cache(tmp_path / "cache.h5", arrays), arrays
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    """The recorded deviations as plain Python numbers: a worker of ``pytest -n`` (xdist) sends its reports
+    to the controller through execnet, which refuses numpy scalars."""
+    report = yield
+    report.user_properties = [(name, value.item() if isinstance(value, np.generic) else value)
+                              for name, value in report.user_properties]
+    return report
+
+
 def pytest_terminal_summary(terminalreporter):
     """Print the largest deviations the cross-checks recorded (``record_property``)."""
     lines = []
