@@ -1,4 +1,4 @@
-"""The read-ahead of an in-process chunked solve (one job, issue 18).
+"""The read-ahead of an in-process chunked solve (one job).
 
 With ``--jobs 1`` the chunks run one after the other in the command's
 process; each chunk's samples are read (from a statistics file) or read and
