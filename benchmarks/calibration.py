@@ -18,6 +18,15 @@ then checks the calibration contracts of ``qmsr_oracle.synth``: Raw N@10 in
 within 1 % of Raw; unrestricted oracle in [0.75, 0.90]; coverage >= 95 %.
 The exit status is 1 when a check fails.
 
+With ``--router`` (generated caches written with ``--out``; the preset needs
+train and val samples, e.g. ``medium``) it also trains the default mask
+router and the image-query shared router (``qmsr-oracle train`` defaults,
+exact single-expert targets of the train split, seed 0) and checks the
+routing bands of generator version 2 (paper Table 1: the mask router takes
+39 % of the oracle's gain over Raw, the shared one 9 %): the mask router's
+share of the exact unrestricted oracle's gain in [0.30, 0.50], the shared
+router's at most half of it.
+
 The printed report, with the command and the load average at the start and
 the end, is also written to ``benchmarks/results/calibration-PRESET.md``
 (with ``--preset``; ``--results NAME`` writes ``NAME.md`` instead, and is
@@ -55,6 +64,8 @@ BEST_WITHIN = 0.03
 UNIFORM_WITHIN = 0.01
 ORACLE_RANGE = (0.75, 0.90)
 MIN_COVERAGE = 0.95
+ROUTER_SHARE = (0.30, 0.50)
+SHARED_AT_MOST = 0.5        # the shared router's share at most this fraction of the mask router's
 
 
 def table1(stats, split):
@@ -89,7 +100,42 @@ def describe(stats, split) -> str:
             f"{np.percentile(a0, 95):.3f}")
 
 
-def report(label, stats, split, *, oracle, n_jobs, timings) -> list[str]:
+def train_routers(path, stats, timings, *, quiet):
+    """Default mask and shared routers on `path`'s train split; their test evaluations by variant."""
+    import torch
+
+    from qmsr_oracle.oracle import distillation_targets
+    from qmsr_oracle.router import TrainConfig, evaluate_router, train_router
+    from qmsr_oracle.targets import write_targets
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    targets = write_targets(distillation_targets(stats, space="single", split="train"),
+                            path.with_name(path.stem + ".targets-train.h5"))
+    timings["train targets"] = time.perf_counter() - t0
+    out = {}
+    for variant in ("mask", "shared"):
+        t0 = time.perf_counter()
+        res = train_router(path, targets, config=TrainConfig(variant=variant), log=None, progress=not quiet)
+        timings[f"train {variant}"] = time.perf_counter() - t0
+        out[variant] = evaluate_router(path, res.router, split="test")
+    return out
+
+
+def router_checks(routers, timings) -> list:
+    print(f"   {'router (test split)':<26}{'N@10':>8}{'- Raw':>9}{'(SE)':>8}{'gain share':>12}")
+    for variant, ev in routers.items():
+        d = ev.paired["router-raw"]
+        print(f"   {variant:<26}{ev.rows['router']['ndcg@10']:8.4f}{d['mean']:+9.4f}{d['se']:8.4f}"
+              f"{100 * ev.oracle_gain_share:11.1f}%   (tau_rho {ev.tau_rho:g}, kept at Raw {100 * ev.raw_share:.1f}%)")
+    mask, shared = routers["mask"].oracle_gain_share, routers["shared"].oracle_gain_share
+    return [(f"mask router's share of the oracle's gain {100 * mask:.1f}% in "
+             f"[{100 * ROUTER_SHARE[0]:.0f}%, {100 * ROUTER_SHARE[1]:.0f}%]", ROUTER_SHARE[0] <= mask <= ROUTER_SHARE[1]),
+            (f"shared router's share {100 * shared:.1f}% at most {SHARED_AT_MOST:g} x the mask router's",
+             shared <= SHARED_AT_MOST * mask)]
+
+
+def report(label, stats, split, *, oracle, n_jobs, timings, routers=None) -> list[str]:
     """Print the tables of one cache; returns the failed checks."""
     print(f"\n== {label} ({split} split)")
     print("   " + describe(stats, split))
@@ -132,6 +178,8 @@ def report(label, stats, split, *, oracle, n_jobs, timings) -> list[str]:
              coverage >= MIN_COVERAGE),
             (f"realised weights reach the certified optimum (|diff| {gap:.1e})", gap < 1e-9),
         ]
+    if routers:
+        checks += router_checks(routers, timings)
     print("   timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     for text, ok in checks:
         print(f"   [{'ok' if ok else 'FAIL'}] {text}")
@@ -186,6 +234,10 @@ def _parser():
                                  "default: generate in memory")
     p.add_argument("--split", default="test", choices=["test", "train", "val", "all"])
     p.add_argument("--no-oracle", action="store_true", help="skip the exact-oracle rows")
+    p.add_argument("--generator-version", type=int, default=synth.GENERATOR_VERSION,
+                   choices=list(synth.GENERATOR_VERSIONS), help="latent model version of the generated caches")
+    p.add_argument("--router", action="store_true",
+                   help="also train the default mask and shared routers (needs --out) and check the routing bands")
     p.add_argument("--n-jobs", type=int, default=1)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--results", help="write the report to benchmarks/results/RESULTS.md "
@@ -195,7 +247,9 @@ def _parser():
 
 def _run(args) -> int:
     print(f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
-          f"Python {platform.python_version()}, numpy {np.__version__}; generator v{synth.GENERATOR_VERSION}")
+          f"Python {platform.python_version()}, numpy {np.__version__}; generator v{args.generator_version}")
+    if args.router and not args.out:
+        raise SystemExit("error: `--router` trains from the feature file: give `--out FOLDER`")
     failed = []
     if args.cache:
         for path in args.cache:
@@ -212,8 +266,9 @@ def _run(args) -> int:
                 folder = pathlib.Path(args.out)
                 folder.mkdir(parents=True, exist_ok=True)
                 path = synth.generate(args.preset, seed=seed, split_mode=args.split_mode,
-                                      out=folder / f"{args.preset}-seed{seed}-{args.split_mode}.h5",
-                                      progress=not args.quiet)
+                                      out=folder / f"{args.preset}-seed{seed}-{args.split_mode}"
+                                                   f"-v{args.generator_version}.h5",
+                                      progress=not args.quiet, generator_version=args.generator_version)
                 timings["generate"] = time.perf_counter() - t0
                 label += f", {path} {path.stat().st_size / 2 ** 30:.2f} GiB"
                 t0 = time.perf_counter()
@@ -222,10 +277,11 @@ def _run(args) -> int:
             else:
                 splits = None if args.split == "all" else (args.split,)
                 stats = synth.synth_stats(args.preset, seed=seed, split_mode=args.split_mode, splits=splits,
-                                          progress=not args.quiet)
+                                          progress=not args.quiet, generator_version=args.generator_version)
                 timings["generate + reduce in memory"] = time.perf_counter() - t0
+            routers = train_routers(path, stats, timings, quiet=args.quiet) if args.router else None
             failed += report(label, stats, args.split, oracle=not args.no_oracle, n_jobs=args.n_jobs,
-                             timings=timings)
+                             timings=timings, routers=routers)
     print("\nall checks passed" if not failed else "\nFAILED:\n  " + "\n  ".join(failed))
     return 1 if failed else 0
 

@@ -115,7 +115,8 @@ def test_full_report_numbers(disjoint, tmp_path, capsys):
     # Markdown numbers equal the JSON
     t1 = data["table1"]["rows"]
     labels = {"Raw": "raw", f"{t1['best_fixed']['name']} (best fixed)": "best_fixed", "Uniform": "uniform",
-              "Image-Query Shared": "shared", "Router (ours)": "router", "Oracle (exact unrestricted)": "oracle"}
+              "Image-Query Shared": "shared", "Router (ours)": "router", "Oracle (exact unrestricted)": "oracle",
+              "Visible rule (generator's ground truth)": "visible_rule"}
     seen_labels = set()
     for cells in _md_rows(md.split("## Table 2")[0], ""):
         if cells[0] in labels:
@@ -125,6 +126,27 @@ def test_full_report_numbers(disjoint, tmp_path, capsys):
     assert seen_labels == set(labels)
     share = re.search(r"Oracle gain share \(router − Raw\) / \(oracle − Raw\): ([-0-9.]+)\.", md).group(1)
     _close(share, data["table1"]["oracle_gain_share"], 4)
+    # the visible rule (a v2 cache's ground truth), recomputed from the cache's pairs: rho chosen on val
+    from qmsr_oracle import load_stats
+    from qmsr_oracle.analyses.learnable import GRID, rule_scores
+    from qmsr_oracle.metrics import ndcg_at_k
+    from qmsr_oracle.cache import open_cache
+    st = load_stats(cache)
+    with open_cache(cache) as c:
+        expert = c.visible_ground_truth()[0]
+
+    def rule_ndcg(split, rho):
+        rows, offsets = st.pairs_of(st.select(split))
+        return float(np.nanmean(ndcg_at_k(rule_scores(st, rows, expert, rho), st.iou[rows], offsets, k=10)))
+    rho = max(GRID, key=lambda g: (rule_ndcg("val", g), -g))
+    lr = data["learnable"]
+    assert lr["rho"] == rho
+    assert t1["visible_rule"]["ndcg@10"] == pytest.approx(rule_ndcg("test", rho), abs=1e-12)
+    assert lr["visible_part"] == pytest.approx((t1["visible_rule"]["ndcg@10"] - t1["raw"]["ndcg@10"])
+                                               / (t1["oracle"]["ndcg@10"] - t1["raw"]["ndcg@10"]), abs=1e-12)
+    m = re.search(r"takes ([-0-9.]+)% of the oracle's gain, .* the router takes ([-0-9.]+)% of that visible gain", md)
+    _close(m.group(1) + "%", lr["visible_part"], 2)
+    _close(m.group(2) + "%", lr["router_share_of_visible_gain"], 2)
     n2 = 0
     for part in ("seen", "unseen"):
         p = data["table2"][part]
@@ -225,3 +247,13 @@ def test_bad_arguments_one_line_exit_2(plain, tmp_path, capsys, argv, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and message in err[0], err
     assert not (tmp_path / "rep").exists()
+
+
+def test_a_version_1_cache_has_no_visible_rule(plain, tmp_path):
+    """Only a cache with the generator's ground truth gets the visible rule's row (none is made up)."""
+    from qmsr_oracle.reports.router import router_report_data
+
+    _, r = plain
+    v1 = synth.generate(PRESET, seed=0, out=tmp_path / "v1.h5", generator_version=1)
+    data, _ = router_report_data(v1, r["mask"])
+    assert data["learnable"] is None and "visible_rule" not in data["table1"]["rows"]

@@ -9,7 +9,7 @@ import pytest
 
 from qmsr_oracle.synth import PRESETS
 from qmsr_oracle.synth.generator import synth_stats
-from qmsr_oracle.synth.model import _MODEL
+from qmsr_oracle.synth.model import base_model
 from qmsr_oracle.synth.presets import STRESS_MODEL, Cell, Preset
 from solvers.surrogate import solve_surrogate
 from tests.test_surrogate import realistic, ref_ndcg, ref_scores
@@ -30,9 +30,9 @@ def test_calibrated_presets_use_the_calibrated_model_unchanged():
     # their output must not change: the generator gets the very same parameters object
     for name, preset in PRESETS.items():
         if name not in ("stress", "misrank"):          # the two worlds not calibrated to the paper
-            assert preset.model == () and preset.latent_model() is _MODEL
-    assert PRESETS["stress"].latent_model() != _MODEL
-    assert PRESETS["misrank"].latent_model() != _MODEL
+            assert preset.model == () and preset.latent_model() is base_model()
+    assert PRESETS["stress"].latent_model() != base_model()
+    assert PRESETS["misrank"].latent_model() != base_model()
 
 
 def test_stress_world_has_far_experts_and_negative_cosines(worlds):

@@ -243,10 +243,11 @@ def test_each_query_has_one_or_two_near_matches_and_partials(shapes):
 # ----------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def small_test_stats():
-    # the test split of `small`, seed 0: the same images as the file (cells are independent)
-    return synth_stats("small", seed=0, splits=("test",))
+@pytest.fixture(scope="module", params=synth.GENERATOR_VERSIONS, ids=lambda v: f"v{v}")
+def small_test_stats(request):
+    # the test split of `small`, seed 0: the same images as the file (cells are independent);
+    # every generator version keeps the calibration of Tables 1 and 4
+    return synth_stats("small", seed=0, splits=("test",), generator_version=request.param)
 
 
 def test_small_test_split_reproduces_table_1(small_test_stats):

@@ -391,6 +391,47 @@ class CacheReader:
         for a in (self.split, self.source):
             a.flags.writeable = False
 
+    # -- optional synthetic ground truth
+
+    @property
+    def generator_version(self) -> int | None:
+        """The root attribute ``generator_version`` of a synthetic cache (None where absent)."""
+        self._require_open()
+        with _reading(self.path):
+            value = self._file.attrs.get("generator_version")
+        if value is None:
+            return None
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise _invalid(self.path, f"expected a positive integer, found {_show(value)}",
+                           attribute="generator_version")
+        return int(value)
+
+    def visible_ground_truth(self):
+        """``samples/visible_expert`` (int64) and ``samples/visible_gain`` (float32), [n_pairs] each; None if absent.
+
+        A synthetic cache of generator version 2 (``docs/formats/cache.md``): per pair, the expert whose
+        visible effect on the sample's label is the largest, and that effect at full strength.
+        """
+        self._require_open()
+        f, p = self._file, self.path
+        names = ("samples/visible_expert", "samples/visible_gain")
+        with _reading(p):
+            present = [name in f for name in names]
+        if not any(present):
+            return None
+        if not all(present):
+            missing = names[present.index(False)]
+            raise _invalid(p, "missing: the visible ground truth needs both datasets", dataset=missing)
+        by_pairs = {0: (self.n_pairs, "`samples/iou`")}
+        expert = _read_array(p, names[0], _dataset(p, f, names[0], "index", ("n_pairs",), by_pairs), np.int64)
+        bad = _first_out_of_range(expert, self.K, "expert")
+        if bad is not None:
+            raise _invalid(p, bad[1], dataset=names[0], row=bad[0])
+        gain = _read_array(p, names[1], _dataset(p, f, names[1], "float", ("n_pairs",), by_pairs), np.float32)
+        if not np.isfinite(gain).all():
+            raise _invalid(p, "not finite", dataset=names[1], row=int(np.argmax(~np.isfinite(gain))))
+        return expert, gain
+
     # -- features
 
     @property

@@ -175,17 +175,47 @@ class CacheWriter:
             ds.resize(n + len(values), axis=0)
             ds[n:] = values
 
-    def _append_optional(self, name, values):
+    def _append_optional(self, name, values, dtype=_STR):
         """Append to an optional dataset: given in every call or in none (the first call decides)."""
         if name not in self._optional:
             self._optional[name] = values is not None
             if values is not None:
-                self._create(name, (), _STR)
+                self._create(name, (), dtype)
         if self._optional[name] != (values is not None):
             raise ValueError(f"`{name}` was {'given' if self._optional[name] else 'not given'} in "
                              "earlier calls; give it in every call or in none")
         if values is not None:
             self._append(name, values)
+
+    def _visible_iv(self, expert, gain, n_pairs):
+        if (expert is None) != (gain is None):
+            raise ValueError("`visible_expert` and `visible_gain` go together: give both or neither")
+        if expert is None:
+            return None, None
+        expert = _index_iv("visible_expert", expert)
+        if len(expert) != n_pairs:
+            raise ValueError(f"`visible_expert` must have one value per IoU ({n_pairs}), found {len(expert)}")
+        bad = _first_out_of_range(expert, self.K, "expert")
+        if bad is not None:
+            raise ValueError(f"`visible_expert` row {bad[0]}: {bad[1]}")
+        gain = np.asarray(gain)
+        if gain.dtype.kind not in "fiu" or gain.shape != (n_pairs,):
+            raise ValueError(f"`visible_gain` must be {n_pairs} floats (one per IoU), found {gain.dtype} "
+                             f"array of shape {gain.shape}")
+        gain = gain.astype(np.float32)
+        if not np.isfinite(gain).all():
+            raise ValueError(f"`visible_gain` row {int(np.argmax(~np.isfinite(gain)))}: not finite")
+        return expert, gain
+
+    def set_attributes(self, **attrs) -> None:
+        """Optional root attributes (ints, floats or strings), e.g. a synthetic cache's ``generator_version``."""
+        f = self._require_open()
+        for name, value in attrs.items():
+            if name in ("format", "version", "experts"):
+                raise ValueError(f"`{name}` is a required attribute the writer sets itself")
+            if isinstance(value, bool) or not isinstance(value, (int, float, str, np.integer, np.floating)):
+                raise TypeError(f"attribute `{name}` must be an int, a float or a str, found {type(value).__name__}")
+            f.attrs[name] = value
 
     @property
     def n_images(self) -> int:
@@ -251,7 +281,8 @@ class CacheWriter:
         self._append("queries/label", labels)
         return first
 
-    def add_samples(self, image, query, iou, split=None, source=None) -> int:
+    def add_samples(self, image, query, iou, split=None, source=None, *, visible_expert=None,
+                    visible_gain=None) -> int:
         """Append image--query samples; returns the index of the first one.
 
         Parameters
@@ -265,6 +296,10 @@ class CacheWriter:
             Given in every call or in none (none: every sample is ``test``).
         source : sequence of str, optional
             Given in every call or in none.
+        visible_expert, visible_gain : array_like, shape (n_pairs,), optional
+            A synthetic cache's ground truth (``samples/visible_expert``,
+            int64 expert indices, and ``samples/visible_gain``, float32), one
+            value per IoU; given together, in every call or in none.
         """
         f = self._require_open()
         image, query = _index_iv("image", image), _index_iv("query", query)
@@ -295,9 +330,12 @@ class CacheWriter:
             if bad is not None:
                 raise ValueError(f"`split` row {bad[0]}: {bad[1]}")
         source = _strings_iv("source", source, len(image))
+        vis_e, vis_g = self._visible_iv(visible_expert, visible_gain, len(iou))
         first = f["samples/image"].shape[0]
         self._append_optional("samples/split", split)
         self._append_optional("samples/source", source)
+        self._append_optional("samples/visible_expert", vis_e, np.int64)
+        self._append_optional("samples/visible_gain", vis_g, np.float32)
         self._append("samples/image", image)
         self._append("samples/query", query)
         self._append("samples/iou", iou)

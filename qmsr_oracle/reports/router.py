@@ -39,6 +39,8 @@ from qmsr_oracle import metrics
 from qmsr_oracle._util.jsonutil import clean_json
 from qmsr_oracle.stats import STATS_FORMAT, file_format, load_stats
 from qmsr_oracle.reports._render import METRIC_HEAD, METRIC_KEYS, fmt, pct, pyplot, write_report
+from qmsr_oracle.analyses.learnable import learnable_share, visible_rule
+from qmsr_oracle.cache import open_cache
 from qmsr_oracle.reports.analyses import table3_markdown
 from qmsr_oracle.router.data import load_split
 from qmsr_oracle.router.evaluate import category_parts, evaluate_router
@@ -124,7 +126,10 @@ def router_report_data(cache, router, *, shared=None, analysis=None, split="test
                        "trained with `train --variant shared`)")
     rows["router"] = table1["router"]
     rows["oracle"] = table1["oracle"]
-    out = {"split": split, "cache": str(cache),
+    learnable = _learnable(stats, cache_path or stats.cache_path, split, rows, ev.restricted)
+    if learnable is not None:
+        rows["visible_rule"] = learnable.pop("metrics")
+    out = {"split": split, "cache": str(cache), "learnable": learnable,
            "variant": table1["variant"], "n_samples": table1["n_samples"], "n_scored": table1["n_scored"],
            "table1": {"rows": rows, "oracle_gain_share": table1["oracle_gain_share"]},
            "table2": ({k: table1[k] for k in ("seen", "unseen", "best_fixed_chosen_on")} if by_category else None),
@@ -144,6 +149,20 @@ def router_report_data(cache, router, *, shared=None, analysis=None, split="test
     return out, rho
 
 
+def _learnable(stats, cache_path, split, rows, restricted):
+    """The visible rule's row and the learnable share, for a synthetic cache with its ground truth (else None)."""
+    if cache_path is None or restricted:
+        return None
+    with open_cache(cache_path) as c:
+        truth = c.visible_ground_truth()
+    if truth is None or stats.select("val").size == 0:
+        return None
+    rule = visible_rule(stats, truth[0], split=split)
+    n10 = lambda key: rows[key]["ndcg@10"]  # noqa: E731
+    return {"rho": rule.rho, "metrics": rule.metrics,
+            **learnable_share(n10("raw"), rule.metrics["ndcg@10"], n10("oracle"), n10("router"))}
+
+
 def router_markdown(data: dict, *, command: str | None = None) -> str:
     """The Markdown report of :func:`router_report_data`'s object (every number formatted from it)."""
     t1 = data["table1"]
@@ -154,12 +173,19 @@ def router_markdown(data: dict, *, command: str | None = None) -> str:
               f"({data['n_scored']} scored).", "", "## Table 1", "",
               "| Method | " + " | ".join(METRIC_HEAD) + " |", "|---|" + "---|" * len(METRIC_HEAD)]
     labels = [("raw", "Raw"), ("best_fixed", f"{t1['rows']['best_fixed']['name']} (best fixed)"),
-              ("uniform", "Uniform"), ("shared", "Image-Query Shared"), ("router", "Router (ours)"),
+              ("uniform", "Uniform"), ("shared", "Image-Query Shared"),
+              ("visible_rule", "Visible rule (generator's ground truth)"), ("router", "Router (ours)"),
               ("oracle", "Oracle (exact unrestricted)")]
     for key, label in labels:
         if key in t1["rows"]:
             lines.append(_metric_row(label, t1["rows"][key]))
     lines += ["", f"Oracle gain share (router − Raw) / (oracle − Raw): {fmt(t1['oracle_gain_share'])}."]
+    lr = data.get("learnable")
+    if lr is not None:
+        lines += ["", f"Learnable share (a synthetic cache's ground truth): the visible rule (every candidate to the "
+                  f"expert whose visible effect is the largest, rho {lr['rho']:g} chosen on val) takes "
+                  f"{_pct(lr['visible_part'])} of the oracle's gain, the part a router could learn from its inputs; "
+                  f"the router takes {_pct(lr['router_share_of_visible_gain'])} of that visible gain."]
     if data["table2"] is not None:
         t2 = data["table2"]
         lines += ["", "## Table 2: unseen categories", "",

@@ -24,7 +24,7 @@ Examples
 """
 
 from qmsr_oracle.synth.generator import (
-    GENERATOR_VERSION, SynthChunk, SynthQueries, count_images, generate, iter_synth_chunks,
+    GENERATOR_VERSION, GENERATOR_VERSIONS, SynthChunk, SynthQueries, count_images, generate, iter_synth_chunks,
     synth_queries, synth_stats,
 )
 from qmsr_oracle.synth.labels import (
@@ -40,6 +40,7 @@ __all__ = [
     "EFFICACY",
     "EXPERTS",
     "GENERATOR_VERSION",
+    "GENERATOR_VERSIONS",
     "HELD_OUT",
     "LABELS",
     "LABEL_MERGES",

@@ -77,6 +77,47 @@ of 0.95-0.99 (median 0.966; SLURPP, the low-noise one, is the closest to Raw),
 image--text cosines in the CLIP range (5 % to 95 %: about 0.13 to 0.34)
 and lets a router see each mask's degradation in its raw feature.
 
+*Version 2: a visible part (the default).* In version 1 every per-mask
+expert error :math:`\\varepsilon_{ce}` is invisible to a router (its inputs
+are Raw and the text), so no student can learn which expert helps which mask.
+Version 2 adds a visible part acting on the mask's content,
+
+.. math::
+
+    \\varepsilon^{(2)}_{ce,l} = \\varepsilon_{ce,l}
+        + \\sigma\\,\\sqrt{\\tfrac{v}{1 - v}}\\;\\frac{(1 - d_c)\\,z^0_{c,l}}{z_{ref}}\\; h_{ce,g(l)},
+    \\qquad
+    h_{ce,g} = \\sqrt{w_m}\\,\\frac{A_e \\cdot (\\delta_c - \\bar\\delta)}{s_m}
+        + \\sqrt{w_i}\\,\\frac{A_e \\cdot \\bar\\delta}{s_i}
+        + \\sqrt{w_q}\\,\\frac{B_{e,g}}{s_q},
+
+with :math:`\\sigma` the invisible error's scale (``eps_sd`` times the RMS of
+``NOISE``), :math:`A` and :math:`B` the restoration and fidelity tables
+(``EFFICACY`` and ``-DISTORTION``, each centred over experts and over types
+or categories, so no expert gains on average and the Uniform mix is
+unchanged), :math:`\\bar\\delta` the image's mean degradation over its masks,
+and :math:`s_m, s_i, s_q` the terms' standard deviations over the model's
+population. :math:`h` is a function of what the router sees: how the mask's
+degradation departs from its image's (the mask's signature is in its Raw
+feature, the image's in its neighbours'), the image's water type, and the
+query's super-category (in its text feature). So the preferred expert varies
+across the masks of one image and across the queries of one image (the
+paper's Fig. 1 and Table 3). **The one knob is** ``visible_share`` :math:`v \\in
+[0, 1)`: the share of the per-mask error's variance that is visible, at the
+reference content :math:`z_{ref}` (``visible_ref``, a typical attenuated
+near match); the invisible part keeps version 1's scale, and :math:`v = 0`
+gives version 1's arrays bit for bit. The weights :math:`w_m`
+(``visible_mask_weight``), :math:`w_q` (``visible_query_weight``) and
+:math:`w_i = 1 - w_m - w_q` say how much of the visible signal is per mask, per
+query category and per image (a shared router, one expert per sample, can
+use only the last two). A v2 cache records ``generator_version`` and
+``visible_share`` and, per pair, the visible part's best expert and its gain
+(``samples/visible_expert``, ``samples/visible_gain``: the ground truth of the
+learnable-share study, ``benchmarks/learnable_share.py``). The generator
+never reads the router, the oracle or the labels of any split; ``v`` and the
+weights were chosen with ``benchmarks/calibration.py --router`` against the
+paper's routing results (``docs/results/calibration.md``).
+
 The retrieval score of a fused feature is :math:`\\cos(F_c, T)` (paper
 Eq. 7-10). The parameters were calibrated with
 ``benchmarks/calibration.py``: on the test split, Raw NDCG@10 about 0.465,
@@ -87,6 +128,7 @@ of its gain.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,7 +137,8 @@ from qmsr_oracle.synth.labels import (
     _LABEL_GROUP, _LABEL_INDEX, _STUFF_GROUPS, LABELS, SOURCE_LABELS, SOURCES, SUPER_CATEGORIES,
 )
 
-__all__ = ["EXPERTS", "DEGRADATIONS", "EFFICACY", "DISTORTION", "COST", "NOISE"]
+__all__ = ["EXPERTS", "DEGRADATIONS", "EFFICACY", "DISTORTION", "COST", "NOISE", "GENERATOR_VERSION",
+           "GENERATOR_VERSIONS", "base_model"]
 
 EXPERTS = ("FUnIE-GAN", "U-Shape Transformer", "UColor", "Semi-UIR", "PUGAN", "WF-Diff",
            "WaterMamba", "SS-UIE", "SLURPP")
@@ -205,9 +248,42 @@ class _Model:
     shift_common: float = 0.15     # norm of the domain shift shared by the experts (relative)
     cast: float = 0.3              # norm of the degradation signature per unit of degradation
     text_sd: float = 0.4 / 32      # xi_l per coordinate
+    # generator version 2: part of each expert's per-mask error is visible to a router
+    version: int = 1               # 1: every per-mask error is invisible (the first calibration)
+    visible_share: float = 0.0     # v in [0, 1): share of the per-mask error's variance that is visible
+    visible_mask_weight: float = 0.6   # visible signal: the mask's departure from its image's degradation
+    visible_query_weight: float = 0.2  # visible signal: the query's super-category (the rest: the water type)
+    visible_ref: float = 0.35      # attenuated content at which the visible share is exactly v
+
+    def __post_init__(self):
+        if not 0.0 <= self.visible_share < 1.0:
+            raise ValueError(f"`visible_share` must be in [0, 1); found {self.visible_share!r}")
+        w = (self.visible_mask_weight, self.visible_query_weight)
+        if not (min(w) >= 0.0 and sum(w) <= 1.0):
+            raise ValueError(f"`visible_mask_weight` and `visible_query_weight` must be >= 0 with a sum <= 1; "
+                             f"found {w[0]!r} and {w[1]!r}")
+        if not self.visible_ref > 0.0:
+            raise ValueError(f"`visible_ref` must be > 0; found {self.visible_ref!r}")
 
 
 _MODEL = _Model()
+
+#: Generator versions :func:`base_model` knows; caches record theirs (root attribute ``generator_version``).
+GENERATOR_VERSIONS = (1, 2)
+#: The version written by default.
+GENERATOR_VERSION = 2
+
+#: Version 2's calibrated model (see the module docstring).
+_MODEL_V2 = _Model(version=2, visible_share=0.7)
+
+
+def base_model(version: int | None = None) -> _Model:
+    """The calibrated latent model of generator `version` (None: :data:`GENERATOR_VERSION`)."""
+    version = GENERATOR_VERSION if version is None else version
+    if isinstance(version, bool) or not isinstance(version, (int, np.integer)) or version not in GENERATOR_VERSIONS:
+        raise ValueError(f"`generator_version` must be one of {', '.join(map(str, GENERATOR_VERSIONS))}; "
+                         f"found {version!r}")
+    return _MODEL if version == 1 else _MODEL_V2
 
 
 # ----------------------------------------------------------------------------
@@ -288,9 +364,70 @@ def _zero_sum(x: np.ndarray, *, axis: int) -> np.ndarray:
     return x - w * x.sum(axis=axis, keepdims=True)
 
 
+def _doubly_centred(a: np.ndarray) -> np.ndarray:
+    """`a` minus its row and column means (plus the grand mean): zero-sum over both axes."""
+    return a - a.mean(axis=0, keepdims=True) - a.mean(axis=1, keepdims=True) + a.mean()
+
+
+#: The visible signal's tables: relative restoration strength of each expert per
+#: degradation type, and relative fidelity per super-category (both zero-sum over
+#: the experts and over the types or categories, so no expert gains on average).
+_VIS_RESTORE = _frozen(_doubly_centred(EFFICACY))
+_VIS_FIDELITY = _frozen(-_doubly_centred(DISTORTION))
+
+
+def _mask_degradation(rng, n_images: int, n_masks: int, model: _Model) -> np.ndarray:
+    """Degradation [n_images, n_masks, T] of masks under the model's law (as :func:`_image` draws it)."""
+    T = len(DEGRADATIONS)
+    severity = rng.beta(*model.severity_beta, size=n_images)
+    mix = rng.dirichlet(np.full(T, model.type_dirichlet), size=n_images)
+    delta = (severity[:, None, None] * mix[:, None, :]
+             * np.exp(model.mask_log_sd * rng.standard_normal((n_images, n_masks, T))))
+    d = delta.sum(-1, keepdims=True)
+    return delta * np.minimum(1.0, model.max_degradation / np.maximum(d, 1e-12))
+
+
+@functools.lru_cache(maxsize=16)
+def _visible_scales(model: _Model) -> tuple[float, float, float]:
+    """Standard deviations of the visible signal's three terms over the model's population.
+
+    The mask and image terms' are estimated from 2,000 images of 40 masks under the model's degradation
+    law (a fixed seed, so every world of one model shares them); the query term's is its table's.
+    """
+    delta = _mask_degradation(_seed_rng(0, 9), 2000, 40, model)
+    image = delta.mean(axis=1, keepdims=True)
+    return (float(np.std((delta - image) @ _VIS_RESTORE.T)), float(np.std(image @ _VIS_RESTORE.T)),
+            float(np.std(_VIS_FIDELITY)))
+
+
+def _visible_signal(delta: np.ndarray, groups: np.ndarray, model: _Model) -> np.ndarray:
+    """The visible part of each expert's effect, [C, K, P]: unit variance, zero-sum over the experts.
+
+    A function of what a router sees: how the mask's degradation departs from its image's (the mask's
+    signature is in its Raw feature, the image's in the others'), the image's water type, and the
+    super-category of the label (the query's, in its text feature), mixed with the weights
+    ``visible_mask_weight``, ``1 - visible_mask_weight - visible_query_weight`` and
+    ``visible_query_weight``. No expert gains on average over the population.
+    """
+    s_mask, s_image, s_query = _visible_scales(model)
+    w_mask, w_query = model.visible_mask_weight, model.visible_query_weight
+    w_image = max(0.0, 1.0 - w_mask - w_query)
+    image = delta.mean(axis=0, keepdims=True)
+    restore = (((delta - image) @ _VIS_RESTORE.T) * (np.sqrt(w_mask) / s_mask)
+               + (image @ _VIS_RESTORE.T) * (np.sqrt(w_image) / s_image))              # [C, K]
+    fidelity = _VIS_FIDELITY[:, groups] * (np.sqrt(w_query) / s_query)                  # [K, P]
+    return restore[:, :, None] + fidelity[None]
+
+
 def _image(world: _World, labels: np.ndarray, source_index: int, rng: np.random.Generator,
-           model: _Model):
-    """Candidates of one image: raw [C, D], experts [C, K, D] (float32), iou [k, C] (float32)."""
+           model: _Model, *, side: bool = False):
+    """Candidates of one image: raw [C, D], experts [C, K, D] (float32), iou [k, C] (float32).
+
+    With `side` (version 2), also the ground truth of the visible part: per object and candidate,
+    the expert whose visible signal on the object's label is the largest ([k, C] int64; a function
+    of what a router sees) and its effect at full strength ([k, C] float32: the change of the label's
+    evidence, zero where the mask shows none of the label).
+    """
     K, D = len(EXPERTS), world.dim
     k = labels.size
     C = _candidate_count(rng, model)
@@ -372,6 +509,16 @@ def _image(world: _World, labels: np.ndarray, source_index: int, rng: np.random.
     zeta = model.zeta_sd * rng.standard_normal((C, P.size))
     eps = _zero_sum(model.eps_sd * rng.standard_normal((C, K, P.size)), axis=1)
     eta = _zero_sum(model.eta_sd * rng.standard_normal((K, P.size)), axis=0)
+    visible = None
+    if model.version >= 2:
+        # the per-mask error splits into a visible part (a function of the mask's degradation and
+        # the label's super-category, acting on the mask's content) and the invisible rest
+        # (the invisible part keeps version 1's scale, so the share v sets the visible part's)
+        v = model.visible_share
+        h = _visible_signal(delta, _LABEL_GROUP[P], model)
+        scale = model.eps_sd * np.sqrt(np.mean(NOISE * NOISE) * v / (1.0 - v)) / model.visible_ref
+        visible = scale * base[:, None, :] * h                               # [C, K, P]
+        eps = eps + visible
     z = np.empty((C, K + 1, P.size), dtype=np.float64)
     z[:, 0] = base + zeta
     z[:, 1:] = (1.0 + model.consensus_gain) * base[:, None, :] * ratio + zeta[:, None, :] + eps + eta[None]
@@ -399,5 +546,13 @@ def _image(world: _World, labels: np.ndarray, source_index: int, rng: np.random.
     own += world.shifts
     own *= np.linalg.norm(feats[:, 0], axis=1)[:, None, None]
     feats[:, 1:] += own
-    return feats[:, 0], feats[:, 1:], iou.astype(np.float32)
+    if not side:
+        return feats[:, 0], feats[:, 1:], iou.astype(np.float32)
+    if visible is None:
+        raise ValueError("the visible ground truth needs generator version 2")
+    col = np.searchsorted(P, labels)                                       # each object's label among P
+    best = np.argmax(h[:, :, col], axis=1)                                 # [C, k]: a function of the visible
+    gain = np.take_along_axis(visible[:, :, col], best[:, None, :], axis=1)[:, 0]  # [C, k]: 0 without content
+    return (feats[:, 0], feats[:, 1:], iou.astype(np.float32),
+            (best.T.astype(np.int64), gain.T.astype(np.float32) + np.float32(0.0)))  # no signed zeros
 

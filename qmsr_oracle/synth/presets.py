@@ -134,11 +134,16 @@ class Preset:
             if name not in known:
                 raise ValueError(f"preset `{self.name}`: `model` overrides unknown parameter `{name}`")
 
-    def latent_model(self):
-        """The latent model's parameters of this preset (the calibrated ones, with ``model`` applied)."""
+    def latent_model(self, version: int | None = None):
+        """The latent model of this preset: the calibrated one of generator `version`, with ``model`` applied.
+
+        `version` None is the current :data:`~qmsr_oracle.synth.GENERATOR_VERSION`; a ``version``
+        entry of ``model`` wins over it.
+        """
         from dataclasses import replace
-        from qmsr_oracle.synth.model import _MODEL
-        return replace(_MODEL, **dict(self.model)) if self.model else _MODEL
+        from qmsr_oracle.synth.model import base_model
+        base = base_model(version)
+        return replace(base, **dict(self.model)) if self.model else base
 
     @property
     def n_samples(self) -> dict[str, dict[str, int]]:
