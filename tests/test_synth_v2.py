@@ -47,8 +47,9 @@ def test_version_1_is_reachable_bit_for_bit():
 
 
 def test_version_2_at_share_zero_is_version_1():
-    """The knob's zero is the first calibration: the visible part vanishes, bit for bit."""
-    p = dataclasses.replace(PRESETS["tiny"], model=(("visible_share", 0.0),))
+    """The knob's zero (at version 1's signature strength) is the first calibration, bit for bit."""
+    assert base_model(2).cast != _MODEL.cast
+    p = dataclasses.replace(PRESETS["tiny"], model=(("visible_share", 0.0), ("cast", _MODEL.cast)))
     assert _digest(iter_synth_chunks(p, seed=0, generator_version=2)) == TINY_V1_DIGEST
 
 

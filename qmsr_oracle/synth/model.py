@@ -105,8 +105,11 @@ across the masks of one image and across the queries of one image (the
 paper's Fig. 1 and Table 3). **The one knob is** ``visible_share`` :math:`v \\in
 [0, 1)`: the share of the per-mask error's variance that is visible, at the
 reference content :math:`z_{ref}` (``visible_ref``, a typical attenuated
-near match); the invisible part keeps version 1's scale, and :math:`v = 0`
-gives version 1's arrays bit for bit. The weights :math:`w_m`
+near match); the invisible part keeps version 1's scale. Version 2 also
+makes a mask's degradation signature in Raw stronger (``cast`` 1.0 instead
+of 0.3; Raw's ranking barely moves, the signature being orthogonal to the
+text), so that the router can read it; :math:`v = 0` with version 1's
+``cast`` gives version 1's arrays bit for bit. The weights :math:`w_m`
 (``visible_mask_weight``), :math:`w_q` (``visible_query_weight``) and
 :math:`w_i = 1 - w_m - w_q` say how much of the visible signal is per mask, per
 query category and per image (a shared router, one expert per sample, can
@@ -251,8 +254,8 @@ class _Model:
     # generator version 2: part of each expert's per-mask error is visible to a router
     version: int = 1               # 1: every per-mask error is invisible (the first calibration)
     visible_share: float = 0.0     # v in [0, 1): share of the per-mask error's variance that is visible
-    visible_mask_weight: float = 0.6   # visible signal: the mask's departure from its image's degradation
-    visible_query_weight: float = 0.2  # visible signal: the query's super-category (the rest: the water type)
+    visible_mask_weight: float = 0.8   # visible signal: the mask's departure from its image's degradation
+    visible_query_weight: float = 0.1  # visible signal: the query's super-category (the rest: the water type)
     visible_ref: float = 0.35      # attenuated content at which the visible share is exactly v
 
     def __post_init__(self):
@@ -273,8 +276,10 @@ GENERATOR_VERSIONS = (1, 2)
 #: The version written by default.
 GENERATOR_VERSION = 2
 
-#: Version 2's calibrated model (see the module docstring).
-_MODEL_V2 = _Model(version=2, visible_share=0.7)
+#: Version 2's calibrated model (see the module docstring): 85 % of the per-mask error visible, mostly per
+#: mask (its degradation's departure from its image's), and a degradation signature in Raw about three
+#: times version 1's, so that a router can read a mask's degradation from its Raw feature.
+_MODEL_V2 = _Model(version=2, visible_share=0.85, visible_mask_weight=0.8, visible_query_weight=0.1, cast=1.0)
 
 
 def base_model(version: int | None = None) -> _Model:
