@@ -33,6 +33,10 @@ EXAMPLES: dict[str, tuple[tuple[str, str], ...]] = {
         ("qmsr-oracle synth --preset medium --seed 0 --out medium.h5", "a calibrated synthetic cache"),
         ("qmsr-oracle synth --preset small --split-mode category-disjoint --out small-cd.h5",
          "held-out labels for the unseen-category protocol"),
+        ("qmsr-oracle synth --preset small --visible-share 0.5 --out small-v05.h5",
+         "less of the experts' effects visible to a router"),
+        ("qmsr-oracle synth --preset small --generator-version 1 --out small-v1.h5",
+         "the first model (every per-mask effect invisible)"),
     ),
     "report": (
         ("qmsr-oracle report all --out reports/", "the whole HTML page"),

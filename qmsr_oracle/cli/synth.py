@@ -1,4 +1,4 @@
-"""``qmsr-oracle synth``: a calibrated synthetic v1 cache of a size preset (generator version 1 or 2)."""
+"""``qmsr-oracle synth``: a calibrated synthetic cache (format version 1) of a size preset, generator version 1 or 2."""
 
 from __future__ import annotations
 
@@ -40,7 +40,8 @@ def cmd_synth(args) -> int:
 def add_parsers(parser) -> None:
     """Add ``synth`` with the command line's ``parser(name, help, description)`` factory."""
     q = parser("synth", "generate a calibrated synthetic cache",
-               "Generate a calibrated synthetic v1 cache.\n\npresets:\n" + "\n".join(
+               "Generate a calibrated synthetic cache (cache format version 1; latent model: generator version "
+               f"{synth.GENERATOR_VERSION} by default, see --generator-version).\n\npresets:\n" + "\n".join(
                    f"  {name:<12} {synth.PRESETS[name].description}" for name in sorted(synth.PRESETS)))
     q.add_argument("--preset", required=True, choices=sorted(synth.PRESETS), metavar="PRESET",
                    help=f"size preset, one of {', '.join(sorted(synth.PRESETS))} (see above)")
