@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-
+import itertools
 import time
 
 import numpy as np
@@ -143,18 +143,90 @@ def _tie_orders(listed, gain, lo, hi):
     return out
 
 
+#: At most this many lists of the same gains are tried for one short sample (:func:`_gain_assignments`).
+_MAX_ASSIGNMENTS = 5040
+
+
+def _gain_assignments(listed, gain, limit=_MAX_ASSIGNMENTS):
+    """Every list with the same gain at every position as ``listed``: equal-gain candidates permuted over their slots.
+
+    The slots are the listed positions and the unlisted rest (in index
+    order; a candidate of the same gain outside the list may take a listed
+    slot). Each such list has the DCG of ``listed``. The lists come in a
+    fixed order (``itertools`` over the gain groups in order of first
+    appearance), without repeats or ``listed`` itself, at most ``limit``.
+    """
+    listed = np.asarray(listed, dtype=np.int64)
+    m = listed.size
+    full = np.concatenate([listed, np.setdiff1d(np.arange(gain.size), listed)])
+    groups = {}
+    for p, j in enumerate(full.tolist()):
+        groups.setdefault(float(gain[j]), []).append(p)
+    slots = [np.array(v) for v in groups.values() if len(v) > 1 and min(v) < m]
+    seen = {listed.tobytes()}
+    out = []
+    for perms in itertools.product(*[itertools.permutations(full[v].tolist()) for v in slots]):
+        alt = full.copy()
+        for v, pm in zip(slots, perms):
+            alt[v] = pm
+        key = alt[:m].tobytes()
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append(alt[:m].copy())
+        if len(out) >= limit:
+            break
+    return out
+
+
+def _fragile_tie(G, a, lam, scores, gain, k):
+    """Whether the top-k ranking of ``scores`` rests on an exact tie that a re-scoring from the features may break.
+
+    A run of bitwise-equal scores reaching the top k, with two different
+    gains in it, is *robust* only when every member sits at one stored
+    feature (``lam`` a unit vector: Raw or one expert, whose fused feature
+    is that feature exactly in every re-scoring) with the same dot and Gram
+    diagonal: the shared-vector ties of bitwise-identical rows. A member
+    anywhere else (a point hit by bisection) ties only in this arithmetic:
+    ``verify``'s re-scoring from the features rounds differently, so such a
+    list cannot be certified.
+    """
+    n = scores.size
+    rank = np.lexsort((np.arange(n), -scores))
+    unit = (np.count_nonzero(lam, axis=1) == 1) & (lam.max(axis=1) == 1.0)
+    at = np.argmax(lam, axis=1)
+    start = 0
+    for p in range(1, n + 1):
+        if p == n or scores[rank[p]] != scores[rank[start]]:
+            run = rank[start:p]
+            if start < k and run.size > 1 and np.unique(gain[run]).size > 1:
+                if not np.all(unit[run]):
+                    return True
+                key = {(a[i, at[i]].tobytes(), G[i, at[i], at[i]].tobytes()) for i in run.tolist()}
+                if len(key) > 1:
+                    return True
+            start = p
+    return False
+
+
 def _retry_ties(short, G, a, lo, hi, lam_lo, lam_hi, raw, gain, offsets, order, order_offsets, vertex, idcg, bound,
                 weights, scores, realised, margin, k):
-    """Realise another order of equal gains for the proven samples whose realisation fell short (in place).
+    """Realise another list of the same gains for the proven samples whose realisation fell short (in place).
 
     For each sample of ``short`` (its list proven optimal, its realised
-    NDCG@k below the bound: a forced tie missed in floating point), the
-    orders of :func:`_tie_orders` are tried in turn: separation targets,
-    the realisation of :func:`solvers.realise.hit_points`, and re-scoring;
-    the first whose realised NDCG@k reaches the bound replaces the sample's
+    NDCG@k below the bound: a forced tie missed in floating point), other
+    lists with the same gains at the same places (so the same DCG) are tried
+    in turn: first the re-orderings of :func:`_tie_orders`, then every other
+    assignment of equal-gain candidates to the list's slots
+    (:func:`_gain_assignments`, at most ``_MAX_ASSIGNMENTS``). Each gets
+    separation targets, the realisation of :func:`solvers.realise.hit_points`
+    and re-scoring; the first whose realised NDCG@k reaches the bound
+    without a fragile tie (:func:`_fragile_tie`) replaces the sample's
     weights and scores (only a re-scored list that reaches the bound can
     certify it). Samples with a row at a vertex (degenerate) are left as
-    they are.
+    they are. A sample whose every optimal list needs a candidate moved onto
+    another's score exactly stays bounded: no floating-point realisation of
+    it survives re-scoring from the features.
     """
     for s in short:
         r0, r1 = int(offsets[s]), int(offsets[s + 1])
@@ -162,7 +234,10 @@ def _retry_ties(short, G, a, lo, hi, lam_lo, lam_hi, raw, gain, offsets, order, 
             continue
         listed = order[order_offsets[s]:order_offsets[s + 1]]
         sub = np.array([0, r1 - r0], dtype=np.int64)
-        for alt in _tie_orders(listed, gain[r0:r1], lo[r0:r1], hi[r0:r1]):
+        first = _tie_orders(listed, gain[r0:r1], lo[r0:r1], hi[r0:r1])
+        tried = {x.tobytes() for x in first}
+        rest = (x for x in _gain_assignments(listed, gain[r0:r1]) if x.tobytes() not in tried)
+        for alt in itertools.chain(first, rest):
             try:
                 sep = separation_targets(lo[r0:r1], hi[r0:r1], alt, preferred=raw[r0:r1], k=k)
             except ValueError:  # not reachable
@@ -178,7 +253,7 @@ def _retry_ties(short, G, a, lo, hi, lam_lo, lam_hi, raw, gain, offsets, order, 
                 lam[moved] = hit_points(G[r0:r1][moved], a[r0:r1][moved], lam[moved], lam_to[moved], t[moved])
             sc = score_rows(G[r0:r1], a[r0:r1], lam)
             value = metrics.dcg_at_k(sc, gain[r0:r1], sub, k=k)[0] / idcg[s]
-            if value >= bound[s] - CERTIFY_TOL:
+            if value >= bound[s] - CERTIFY_TOL and not _fragile_tie(G[r0:r1], a[r0:r1], lam, sc, gain[r0:r1], k):
                 w = lam[:, 1:].copy()
                 w[w < 0] = 0.0
                 weights[r0:r1], scores[r0:r1], realised[s], margin[s] = w, sc, value, sep.max_margin
