@@ -1,4 +1,4 @@
-"""The cost of the degenerate fallback (issue 20 §4) in the analyses' 9-expert subset game.
+"""The cost of the degenerate fallback in the analyses' 9-expert subset game.
 
 The exact solver gives every degenerate sample it cannot prove the best weights known (the inner list's
 realisation, the surrogate's with its default and its paper options on the sample alone, or Raw:
