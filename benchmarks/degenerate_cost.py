@@ -98,12 +98,55 @@ def _run(stats, space, permutations, fallback):
                      v_all=res.v_all, v_raw=res.v_raw, n_bounded=res.n_bounded, values=res.values)
 
 
+def _one_solve(args, plain, deg, n_deg, load0, work, argv):
+    """One solve of the 9 experts' space on each world (plain; degenerate with and without the fallback)."""
+    from qmsr_oracle import parse_space, solve_space
+
+    rows = {}
+    for name, stats, fallback in (("plain", plain, True), ("degenerate", deg, True), ("no fallback", deg, False)):
+        timed = _Timed(exact_mod._best_known if fallback else (lambda *a, **kw: None))
+        saved = exact_mod._best_known
+        exact_mod._best_known = timed
+        try:
+            t0 = time.perf_counter()
+            run = solve_space(stats, parse_space(args.space, stats.experts), split="test")
+            wall = time.perf_counter() - t0
+        finally:
+            exact_mod._best_known = saved
+        rows[name] = dict(seconds=round(wall, 2), fallback_samples=timed.samples,
+                          fallback_seconds=round(timed.seconds, 2) if fallback else 0.0,
+                          fallback_share=round(timed.seconds / wall, 4) if fallback else 0.0,
+                          n_samples=int(run.samples.size), n_certified=int(run.certified.sum()),
+                          n_degenerate=int(run.n_degenerate), mean_ndcg=float(np.nanmean(run.ndcg)))
+    assert rows["plain"]["fallback_samples"] == 0, rows["plain"]
+    assert rows["degenerate"]["mean_ndcg"] >= rows["no fallback"]["mean_ndcg"] - 1e-12, rows
+    report = dict(command="python -m benchmarks.degenerate_cost " + " ".join(sys.argv[1:] if argv is None else argv),
+                  machine=machine(), load_before=load0, load_after=load_average(), cache=pathlib.Path(args.cache).name,
+                  space=args.space, degenerate_candidates=n_deg, runs=rows)
+    lines = [f"# The degenerate fallback's cost in one solve of the 9 experts ({args.space})", "",
+             f"`{report['command']}` on {report['machine']}; load {load0} before, {report['load_after']} after.",
+             f"Cache `{report['cache']}`; the degenerate copy has one expert = -Raw on {n_deg} candidates (one per image).", "",
+             "| run | wall s | fallback samples | fallback s | share | certified | degenerate left | mean NDCG@10 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        lines.append(f"| {name} | {r['seconds']:.1f} | {r['fallback_samples']} | {r['fallback_seconds']:.1f} | "
+                     f"{100 * r['fallback_share']:.1f}% | {r['n_certified']}/{r['n_samples']} | {r['n_degenerate']} | "
+                     f"{r['mean_ndcg']:.4f} |")
+    js, md = write_results(f"degenerate-cost-one-solve-{args.space}", report, lines)
+    print("\n".join(lines))
+    print(f"wrote {js} and {md}", file=sys.stderr)
+    if args.work is None:
+        shutil.rmtree(work, ignore_errors=True)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", default=None, help="a cache (default: the built-in `small` data)")
     p.add_argument("--permutations", type=int, default=2)
     p.add_argument("--space", default="unrestricted", choices=["unrestricted", "single"])
     p.add_argument("--work", default=None, help="directory for the degenerate copy (default: a temporary one)")
+    p.add_argument("--one-solve", action="store_true",
+                   help="time one solve of all 9 experts (the game's largest subset) instead of the game")
     args = p.parse_args(argv)
     if args.cache is None:
         from qmsr_oracle.datasets import default_cache
@@ -116,6 +159,8 @@ def main(argv=None):
     plain = load_stats(args.cache, split="test")
     deg = load_stats(copy, split="test")  # reduced from the copy's features
     warm_file(args.cache)
+    if args.one_solve:
+        return _one_solve(args, plain, deg, n_deg, load0, work, argv)
     rows = {}
     results = {}
     for name, stats, fallback in (("plain", plain, True), ("degenerate", deg, True), ("no fallback", deg, False)):
