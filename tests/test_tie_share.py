@@ -189,6 +189,12 @@ def test_gain_assignments_keep_every_gain_in_place():
     assert any(4 in a for a in alts) and any(5 in a for a in alts)
     assert len(exact_mod._gain_assignments(listed, gain, limit=5)) == 5
     assert exact_mod._gain_assignments(np.array([3, 0]), np.array([0.5, 0.0, 0.2, 0.9])) == []
+    # many candidates of one gain outside the list: lazily generated, capped, no repeats (was a hang)
+    many = np.zeros(400)
+    many[:3] = [1.0, 0.9, 0.8]
+    alts = exact_mod._gain_assignments(np.arange(10), many)
+    assert len(alts) == exact_mod._MAX_ASSIGNMENTS and len({a.tobytes() for a in alts}) == len(alts)
+    assert all(np.array_equal(a[:3], [0, 1, 2]) for a in alts)
 
 
 def test_fragile_tie_is_only_a_tie_off_the_stored_features():

@@ -144,38 +144,44 @@ def _tie_orders(listed, gain, lo, hi):
 
 
 #: At most this many lists of the same gains are tried for one short sample (:func:`_gain_assignments`).
-_MAX_ASSIGNMENTS = 5040
+_MAX_ASSIGNMENTS = 720
 
 
 def _gain_assignments(listed, gain, limit=_MAX_ASSIGNMENTS):
-    """Every list with the same gain at every position as ``listed``: equal-gain candidates permuted over their slots.
+    """Other lists with the same gain at every position as ``listed``: equal-gain candidates permuted over its slots.
 
-    The slots are the listed positions and the unlisted rest (in index
-    order; a candidate of the same gain outside the list may take a listed
-    slot). Each such list has the DCG of ``listed``. The lists come in a
-    fixed order (``itertools`` over the gain groups in order of first
-    appearance), without repeats or ``listed`` itself, at most ``limit``.
+    Each gain's listed slots take an ordered pick of that gain's candidates,
+    listed or not (a candidate of the same gain outside the list may take a
+    listed slot); each such list has the DCG of ``listed``. The lists are
+    generated lazily in a fixed order (``itertools.permutations`` per gain,
+    gains in order of first appearance), distinct, without ``listed``
+    itself, at most ``limit``: a sample with many candidates of one gain
+    costs at most ``limit`` lists.
     """
     listed = np.asarray(listed, dtype=np.int64)
-    m = listed.size
-    full = np.concatenate([listed, np.setdiff1d(np.arange(gain.size), listed)])
-    groups = {}
-    for p, j in enumerate(full.tolist()):
-        groups.setdefault(float(gain[j]), []).append(p)
-    slots = [np.array(v) for v in groups.values() if len(v) > 1 and min(v) < m]
-    seen = {listed.tobytes()}
+    by_gain = {}
+    for p, j in enumerate(listed.tolist()):
+        by_gain.setdefault(float(gain[j]), ([], []))[0].append(p)
+    for j in np.setdiff1d(np.arange(gain.size), listed).tolist():
+        if float(gain[j]) in by_gain:
+            by_gain[float(gain[j])][1].append(j)
+    slots = [(np.array(pos), listed[pos].tolist() + extra) for pos, extra in by_gain.values() if len(pos) + len(extra) > 1]
     out = []
-    for perms in itertools.product(*[itertools.permutations(full[v].tolist()) for v in slots]):
-        alt = full.copy()
-        for v, pm in zip(slots, perms):
-            alt[v] = pm
-        key = alt[:m].tobytes()
-        if key in seen:
-            continue
-        seen.add(key)
-        out.append(alt[:m].copy())
-        if len(out) >= limit:
-            break
+
+    def pick(i, alt):
+        if i == len(slots):
+            if not np.array_equal(alt, listed):
+                out.append(alt.copy())
+            return
+        pos, cands = slots[i]
+        for chosen in itertools.permutations(cands, pos.size):
+            alt[pos] = chosen
+            pick(i + 1, alt)
+            if len(out) >= limit:
+                return
+        alt[pos] = listed[pos]
+
+    pick(0, listed.copy())
     return out
 
 
