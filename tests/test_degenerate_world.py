@@ -127,3 +127,24 @@ def test_bounded_samples_take_the_best_value_over_subsets(small, monkeypatch, sp
     for m in _subsets(K):
         for e in range(K):
             assert values[m | 1 << e] >= values[m] - CERTIFY_TOL, (m, e)
+
+
+def test_the_fallback_gives_the_same_bits_whatever_the_torch_threads(small):
+    """The degenerate fallback's surrogate runs on one torch thread, as every surrogate solve: the caller's
+    thread count (the machine's default) changes no bit of the weights."""
+    import torch
+
+    _, stats = small
+    sp = parse_space("unrestricted", stats.experts)
+    before = torch.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            runs.append(solve_space(stats, sp, split="all"))
+            assert torch.get_num_threads() == threads          # restored after the solve
+    finally:
+        torch.set_num_threads(before)
+    assert runs[0].n_degenerate > 0
+    assert np.array_equal(runs[0].weights, runs[1].weights) and np.array_equal(runs[0].ndcg, runs[1].ndcg,
+                                                                               equal_nan=True)

@@ -91,9 +91,16 @@ def _best_known(space, G, a, iou, gain, offsets, idcg, samples, weights, scores,
     exact to ~2.5e-11 and ``verify`` reproduces it; the inner list's
     realisation is safe by construction.
     """
-    from qmsr_oracle.oracle._surrogate import solve_group  # torch, only on these samples
+    from qmsr_oracle.oracle._surrogate import one_torch_thread, solve_group  # torch, only on these samples
     from solvers.surrogate.options import SURROGATE_PRESETS
 
+    with one_torch_thread():   # as every surrogate solve: one path, the same bits whatever the threads
+        _best_known_samples(space, G, a, iou, gain, offsets, idcg, samples, weights, scores, realised, k,
+                            solve_group, SURROGATE_PRESETS)
+
+
+def _best_known_samples(space, G, a, iou, gain, offsets, idcg, samples, weights, scores, realised, k,
+                        solve_group, presets):
     K1 = a.shape[1]
     for s in samples:
         r0, r1 = int(offsets[s]), int(offsets[s + 1])
@@ -101,7 +108,7 @@ def _best_known(space, G, a, iou, gain, offsets, idcg, samples, weights, scores,
         options = [(weights[r0:r1], scores[r0:r1], realised[s])]
         for preset in ("default", "paper"):
             w = solve_group(space, Gs, as_, np.asarray(iou[r0:r1], dtype=np.float64), sub, np.array([0]),
-                            np.random.SeedSequence(_SURROGATE_SEED), **SURROGATE_PRESETS[preset].as_dict())
+                            np.random.SeedSequence(_SURROGATE_SEED), **presets[preset].as_dict())
             w = np.array(w, dtype=np.float64)
             w[w < 0] = 0.0
             lam = np.concatenate([(1.0 - w.sum(axis=1))[:, None], w], axis=1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import time
 
 import numpy as np
@@ -25,17 +27,28 @@ def _solve_surrogate(space, G, a, iou, offsets, *, timings, rng=None, progress=F
 GROUP = 512
 
 
-def run_surrogate(space, G, a, iou, offsets, *, rng=None, progress=False, device="cpu", **options):
-    import torch
+@contextlib.contextmanager
+def one_torch_thread(device="cpu"):
+    """Torch on one intra-op thread inside (on the CPU), restored after.
+
+    The surrogate's many small element-wise ops run faster on one thread than on two on a shared
+    2-core machine, and its kernels take one path whatever the machine's thread count (the same
+    bits on every machine).
+    """
+    import torch  # start-up: torch loads with the first surrogate solve only
 
     threads = torch.get_num_threads()
     if device == "cpu":
-        # many small element-wise ops: one thread is faster than two on a shared 2-core machine
         torch.set_num_threads(1)
     try:
-        return _run(space, G, a, iou, offsets, rng=rng, progress=progress, device=device, **options)
+        yield
     finally:
         torch.set_num_threads(threads)
+
+
+def run_surrogate(space, G, a, iou, offsets, *, rng=None, progress=False, device="cpu", **options):
+    with one_torch_thread(device):
+        return _run(space, G, a, iou, offsets, rng=rng, progress=progress, device=device, **options)
 
 
 def surrogate_groups(counts: np.ndarray) -> list[np.ndarray]:
