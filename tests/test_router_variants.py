@@ -30,7 +30,8 @@ MAIN_TORCH = "2.13.0+cpu"
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("variants")
-    cache = synth.generate(PRESET, seed=0, out=d / "cache.h5")
+    # generator version 1: the data the reference weights were trained on
+    cache = synth.generate(PRESET, seed=0, out=d / "cache.h5", generator_version=1)
     targets = write_targets(distillation_targets(cache, space="single", split="train"), d / "train.h5")
     return d, cache, targets
 
