@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 
-import h5py
 import numpy as np
 import pytest
 
@@ -25,7 +24,7 @@ from qmsr_oracle.verify import verify_targets
 from tests._tie_reference import best_ndcg
 from tests._tie_world import dense_tie_arrays
 from tests.cachegen import write_h5_cache
-from tests.test_ties import NDCG_TOL, _cos, _funit, _interval, tie_world
+from tests.test_ties import NDCG_TOL, _cos, _interval, stored_samples, tie_world
 
 WORLDS = [("dense", 0, 16, "float32"), ("dense", 1, 64, "float16"), ("dense", 2, 16, "float32"),
           ("ties", 0, 16, "float32"), ("ties", 1, 16, "float32"), ("ties", 2, 64, "float16")]
@@ -106,21 +105,13 @@ def test_tie_worlds_certify_more_and_every_certificate_rescores(worlds, tmp_path
 def _pieces(path, space):
     """Per sample, from the stored features: ``(pieces, iou)`` for :func:`tests._tie_reference.best_ndcg` (each
     candidate's interval from ``tests.test_ties._interval`` and its robust points: Raw and every expert alone)."""
-    with h5py.File(path, "r") as f:
-        raw = f["candidates/raw"][()].astype(np.float64)
-        ex = f["candidates/experts"][()].astype(np.float64)
-        text = f["queries/text"][()].astype(np.float64)
-        off, img, qry = f["images/candidate_offsets"][()], f["samples/image"][()], f["samples/query"][()]
-        ioff, y = f["samples/iou_offsets"][()], f["samples/iou"][()].astype(np.float64)
     out = []
-    for s, (i, q) in enumerate(zip(img, qry)):
-        t = _funit(text[q])
+    for t, Vs, y in stored_samples(path):
         pieces = []
-        for c in range(off[i], off[i + 1]):
-            V = np.stack([_funit(raw[c])] + [_funit(e) for e in ex[c]])
+        for V in Vs:
             lo, hi = _interval(V, t, space)
             pieces.append((lo, hi, [(_cos(v, t), v.tobytes()) for v in V]))
-        out.append((pieces, y[ioff[s]:ioff[s + 1]]))
+        out.append((pieces, y))
     return out
 
 

@@ -172,8 +172,8 @@ def _interval(V, t, space):
     return _snap(min(lo, c.min()), c0), _snap(max(hi, c.max()), c0)
 
 
-def reference(path, space, *, k=10, iou=None):
-    """Per sample: the brute-force optimum NDCG@k (NaN when unscored)."""
+def stored_samples(path, *, iou=None):
+    """Per sample, from the stored features: the unit text, each candidate's unit features [K+1, D] and the IoUs."""
     with h5py.File(path, "r") as f:
         raw = f["candidates/raw"][()].astype(np.float64)
         ex = f["candidates/experts"][()].astype(np.float64)
@@ -181,15 +181,15 @@ def reference(path, space, *, k=10, iou=None):
         off, img, qry = f["images/candidate_offsets"][()], f["samples/image"][()], f["samples/query"][()]
         ioff = f["samples/iou_offsets"][()]
         y = f["samples/iou"][()].astype(np.float64) if iou is None else np.asarray(iou, np.float64)
-    out = []
     for s, (i, q) in enumerate(zip(img, qry)):
-        t = _funit(text[q])
-        pieces = []
-        for c in range(off[i], off[i + 1]):
-            V = np.stack([_funit(raw[c])] + [_funit(e) for e in ex[c]])
-            pieces.append([_interval(V, t, space)])
-        out.append(_best_ndcg(pieces, y[ioff[s]:ioff[s + 1]], k=k))
-    return np.array(out)
+        V = [np.stack([_funit(raw[c])] + [_funit(e) for e in ex[c]]) for c in range(off[i], off[i + 1])]
+        yield _funit(text[q]), V, y[ioff[s]:ioff[s + 1]]
+
+
+def reference(path, space, *, k=10, iou=None):
+    """Per sample: the brute-force optimum NDCG@k (NaN when unscored)."""
+    return np.array([_best_ndcg([[_interval(V, t, space)] for V in Vs], y, k=k)
+                     for t, Vs, y in stored_samples(path, iou=iou)])
 
 
 # --------------------------------------------------------------------------
