@@ -6,10 +6,16 @@ given visible share and visible-signal weights, exact single-expert targets of i
 then the default training (``TrainConfig(variant=...)``, seed 0, one torch thread) of the mask
 router and of the image-query shared router, each evaluated on the test split. One JSON line per
 probe is appended to ``--results`` (``.jsonl``); ``--table`` prints the Markdown table of a file.
+Every probe also records the test split's Raw, best fixed expert, Uniform, the exact unrestricted
+oracle and the visible part of its gain (``benchmarks/learnable_share.py``). ``--routers none`` trains
+nothing (seconds instead of minutes: the search's cheap first pass), and ``--eps-sd`` sets the scale of
+the invisible per-mask error (the visible term's scale is ``eps_sd * sqrt(v / (1 - v))``).
 
     python -m benchmarks.routing_probe --v 0.85 --mask-weight 0.8 --query-weight 0.1 --cast 1.0 \\
         --results benchmarks/results/routing_probe.jsonl
     python -m benchmarks.routing_probe --table benchmarks/results/routing_probe.jsonl
+    python -m benchmarks.routing_probe --v 0.96 --eps-sd 0.03 --routers none --n 200,400,800 \
+        --results benchmarks/results/routing_proxy.jsonl
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ def probe(args) -> dict:
     cells = _cells({split: {s: (k // len(SOURCES), 0) for s in SOURCES} for split, k in n.items()})
     model = (("version", 2), ("visible_share", args.v), ("visible_mask_weight", args.mask_weight),
              ("visible_query_weight", args.query_weight), ("cast", args.cast))
+    if args.eps_sd is not None:
+        model += (("eps_sd", args.eps_sd),)
     preset = synth.Preset("routing-probe", args.dim, "float16", cells, "routing probe", model=model)
     work = pathlib.Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -46,9 +54,10 @@ def probe(args) -> dict:
     cache = synth.generate(preset, seed=args.seed, out=work / "probe.h5")
     targets = write_targets(distillation_targets(cache, space="single", split="train"), work / "probe-targets.h5")
     out = {"v": args.v, "mask_weight": args.mask_weight, "query_weight": args.query_weight, "cast": args.cast,
-           "n": args.n, "dim": args.dim, "seed": args.seed, "prepare_seconds": round(time.perf_counter() - t0, 1),
+           "eps_sd": preset.latent_model(2).eps_sd, "n": args.n, "dim": args.dim, "seed": args.seed, "prepare_seconds": round(time.perf_counter() - t0, 1),
            "load_start": [round(x, 2) for x in os.getloadavg()]}
-    for variant in ("mask", "shared"):
+    out["baselines"], out["visible"] = _baselines(cache)
+    for variant in args.routers:
         t0 = time.perf_counter()
         res = train_router(cache, targets, config=TrainConfig(variant=variant), log=None)
         ev = evaluate_router(cache, res.router, split="test")
@@ -59,8 +68,41 @@ def probe(args) -> dict:
     return out
 
 
+def _baselines(cache):
+    """Test-split Raw, best fixed, Uniform and the exact unrestricted oracle; the visible part of its gain."""
+    from benchmarks.learnable_share import study
+    from qmsr_oracle import load_stats, parse_space, solve_space
+
+    stats = load_stats(cache)
+    fixed = {e: solve_space(stats, parse_space(f"fixed:{e}", stats.experts), split="test").summary.metrics["ndcg@10"]
+             for e in stats.experts}
+    best = max(fixed, key=fixed.get)
+    uniform = solve_space(stats, parse_space("uniform", stats.experts), split="test").summary.metrics["ndcg@10"]
+    s = study(cache)
+    base = {"raw": s["test"]["raw"], "best_fixed": fixed[best], "best_fixed_expert": best, "uniform": uniform,
+            "oracle": s["test"]["oracle_unrestricted"]}
+    return base, {"rule": s["test"]["visible_rule"], "rho": s["rho_chosen_on_val"], "part": s["visible_part"]}
+
+
+def proxy_table(rows) -> str:
+    """The Markdown table of probes without routers (``--routers none``): baselines, oracle, visible part."""
+    head = ("| eps_sd | v | visible scale | mask weight | query weight | cast | seed | Raw | best fixed (vs Raw) "
+            "| Uniform (vs Raw) | oracle | visible rule | visible part |")
+    lines = [head, "|" + "---|" * 13]
+    for r in rows:
+        b, v = r["baselines"], r["visible"]
+        scale = r["eps_sd"] * (r["v"] / (1.0 - r["v"])) ** 0.5
+        lines.append(f"| {r['eps_sd']} | {r['v']} | {scale:.3f} | {r['mask_weight']} | {r['query_weight']} | {r['cast']} "
+                     f"| {r['seed']} | {b['raw']:.4f} | {b['best_fixed']:.4f} {b['best_fixed_expert']} "
+                     f"({b['best_fixed'] / b['raw'] - 1:+.2%}) | {b['uniform']:.4f} ({b['uniform'] / b['raw'] - 1:+.2%}) "
+                     f"| {b['oracle']:.4f} | {v['rule']:.4f} | {v['part']:.1%} |")
+    return "\n".join(lines) + "\n"
+
+
 def table(path) -> str:
     rows = [json.loads(line) for line in pathlib.Path(path).read_text().splitlines() if line.strip()]
+    if rows and "mask" not in rows[0]:
+        return proxy_table(rows)
     lines = ["| v | mask weight | query weight | cast | samples | Raw | best fixed | Uniform | oracle | mask router "
              "| share | shared router | share | shared / mask |", "|" + "---|" * 14]
     for r in rows:
@@ -79,6 +121,9 @@ def main(argv=None) -> int:
     ap.add_argument("--mask-weight", type=float, default=0.8)
     ap.add_argument("--query-weight", type=float, default=0.1)
     ap.add_argument("--cast", type=float, default=1.0)
+    ap.add_argument("--eps-sd", type=float, default=None, help="scale of the per-mask expert error (default: version 2's)")
+    ap.add_argument("--routers", default="mask,shared",
+                    help="routers trained, comma-separated (`none`: only the baselines, the oracle and the visible part)")
     ap.add_argument("--n", default="2000,400,600", help="train, val and test samples")
     ap.add_argument("--dim", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
@@ -91,6 +136,7 @@ def main(argv=None) -> int:
         return 0
     if args.v is None:
         ap.error("--v is required (or --table)")
+    args.routers = () if args.routers == "none" else tuple(args.routers.split(","))
     out = probe(args)
     line = json.dumps(out)
     print(line)

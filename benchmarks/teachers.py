@@ -77,23 +77,30 @@ def teacher_profile(stats, tg) -> dict:
             "top_expert_use": {e: float(u) for e, u in zip(stats.experts, use)}}
 
 
-def targets_path(stats, tdir, space, solver, n_train, *, solve=False):
+def targets_path(stats, tdir, space, solver, n_train, *, solve=False, surrogate="paper"):
     """The teacher's targets: ``targets-SPACE-SOLVER-train.h5`` (the whole train split), else
     ``targets-SPACE-SOLVER-train-first{n_train}.h5`` (the first ``n_train`` train samples, seed 0),
-    solved and written when ``solve`` and absent; None when neither exists and ``solve`` is off."""
+    solved and written when ``solve`` and absent; None when neither exists and ``solve`` is off.
+
+    A surrogate teacher solved here uses the options preset `surrogate` (``SURROGATE_PRESETS``;
+    ``paper``, the paper's plain method, by default: Table 5 compares with the paper); a preset other
+    than ``paper`` is named in the file (``targets-SPACE-surrogate-PRESET-train...``)."""
     from qmsr_oracle.oracle import solve_space
     from qmsr_oracle.spaces import parse_space
     from qmsr_oracle.targets import targets_of_run, write_targets
+    from solvers.surrogate import surrogate_preset
 
-    full = tdir / f"targets-{space}-{solver}-train.h5"
+    tag = solver if solver != "surrogate" or surrogate == "paper" else f"{solver}-{surrogate}"
+    full = tdir / f"targets-{space}-{tag}-train.h5"
     if full.is_file():
         return full
-    part = tdir / f"targets-{space}-{solver}-train-first{n_train}.h5"
+    part = tdir / f"targets-{space}-{tag}-train-first{n_train}.h5"
     if part.is_file() or not solve:
         return part if part.is_file() else None
     rows = stats.select("train")[:n_train]
+    options = surrogate_preset(surrogate).as_dict() if solver == "surrogate" else {}
     run = solve_space(stats, parse_space(space, stats.experts), solver=solver, split="train", samples=rows,
-                      rng=0)
+                      rng=0, **options)
     write_targets(targets_of_run(run, cache_path=stats.cache_path), part)
     return part
 
@@ -122,6 +129,9 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="students side by side (one torch thread each)")
     ap.add_argument("--solve-missing", action="store_true",
                     help="solve a missing teacher on the first --n-train train samples only (seed 0)")
+    ap.add_argument("--surrogate", default="paper", choices=("paper", "default"),
+                    help="options preset of the surrogate teachers solved by --solve-missing (default: %(default)s, "
+                         "the paper's method)")
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (at least 2, for the spread)")
     ap.add_argument("--out", default=str(RESULTS / "teachers"))
     ap.add_argument("--render", metavar="JSON", help="only re-write the Markdown of an earlier results JSON")
@@ -152,7 +162,8 @@ def main(argv=None) -> int:
     if not tdir.is_dir():
         print(f"benchmarks.teachers: `--targets-dir` {tdir} is not a folder", file=sys.stderr)
         return 2
-    paths = {t: targets_path(st, tdir, *t, args.n_train, solve=args.solve_missing) for t in TEACHERS}
+    paths = {t: targets_path(st, tdir, *t, args.n_train, solve=args.solve_missing, surrogate=args.surrogate)
+             for t in TEACHERS}
     missing = [str(tdir / f"targets-{t[0]}-{t[1]}-train.h5") for t, p in paths.items() if p is None]
     if missing:
         print(f"benchmarks.teachers: `--targets-dir` lacks {', '.join(missing)} (or pass --solve-missing)",
