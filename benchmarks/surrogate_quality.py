@@ -49,11 +49,16 @@ def _gap(exact, sur):
             "max_excess_over_bound": float(max(0.0, -gap.min())) if gap.size else 0.0}
 
 
-def ablation_settings() -> list[tuple[str, dict]]:
-    """(label, options of ``solve_surrogate``) of the ablation table: the paper's method (``paper`` preset) with one change each, and the defaults."""
+def paper_options() -> dict:
+    """The ``paper`` preset's options (keyword arguments of ``solve_space``), ``track_loss`` left to the solver."""
     from solvers.surrogate import SURROGATE_PRESETS
 
-    paper = {k: v for k, v in SURROGATE_PRESETS["paper"].as_dict().items() if k != "track_loss"}
+    return {k: v for k, v in SURROGATE_PRESETS["paper"].as_dict().items() if k != "track_loss"}
+
+
+def ablation_settings() -> list[tuple[str, dict]]:
+    """(label, options of ``solve_surrogate``) of the ablation table: the paper's method (``paper`` preset) with one change each, and the defaults."""
+    paper = paper_options()
     d = surrogate_defaults()
     g, it = d["gamma"], d["max_iter"]
     return [
@@ -127,7 +132,7 @@ def main(argv=None):
         b_nd, b_s = baseline_runs(features, bsub)
         space = parse_space("unrestricted", stats.experts)
         t0 = time.perf_counter()
-        su_b = solve_space(stats, space, solver="surrogate", samples=bsub, rng=args.seed)
+        su_b = solve_space(stats, space, solver="surrogate", samples=bsub, rng=args.seed, **paper_options())
         t_sub = (time.perf_counter() - t0) / bsub.size
         ex_b = solve_space(stats, space, samples=bsub)
         checks["baseline samples, surrogate"] = check_surrogate_below_bound(ex_b, su_b)
@@ -154,7 +159,8 @@ def main(argv=None):
               "load_average_start": load_start, "load_average_end": load_average()}
     md = [f"# Surrogate oracle ({machine()})", "", f"`{report['command']}`", "",
           f"cache `{cache}`, split `{args.split}`, {rows.size} samples; Raw NDCG@10 {report['raw_ndcg@10']:.4f}; "
-          f"surrogate defaults: gamma {d['gamma']:g}, lr {d['lr']:g}, {d['max_iter']} iterations; one torch thread", ""]
+          f"paper preset (`--surrogate paper`): gamma {d['gamma']:g}, lr {d['lr']:g}, {d['max_iter']} iterations, "
+          "one run from Raw; one torch thread", ""]
     if full:
         md += ["| space | surrogate NDCG@10 | exact | ratio | share optimal | mean gap | surrogate s | peak RSS (surrogate run) | exact s |",
                "|---|---|---|---|---|---|---|---|---|"]
@@ -174,8 +180,8 @@ def main(argv=None):
     b = report["baseline"]
     worst = max(c["max_excess_over_bound"] for c in checks.values())
     md += ["", f"plain baseline ({b['n']} seeded scored samples; `torch.optim.Adam` on the D-dimensional features "
-               f"with the surrogate's defaults, {d['max_iter']} steps): {b['seconds_per_sample']:.3f} s/sample, "
-               f"NDCG@10 {b['ndcg@10']:.4f}; batched surrogate (`unrestricted`) on the same samples "
+               f"with the paper preset's settings, {d['max_iter']} steps): {b['seconds_per_sample']:.3f} s/sample, "
+               f"NDCG@10 {b['ndcg@10']:.4f}; batched surrogate (`unrestricted`, paper preset) on the same samples "
                f"{b['batched_surrogate_seconds_per_sample_same_samples'] * 1e3:.1f} ms/sample, NDCG@10 "
                f"{b['batched_surrogate_ndcg@10_same_samples']:.4f}; exact optimum {b['exact_ndcg@10_same_samples']:.4f}",
            "", f"check: the surrogate never exceeds the exact bound ({len(checks)} runs compared sample by sample, "

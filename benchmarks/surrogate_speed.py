@@ -20,7 +20,10 @@ with that tree first on ``PYTHONPATH``; REV checked out by ``git archive``
 into a temporary folder), alternating old and new, and compares their
 weights, scores and NDCG@10 bit for bit: the run fails, naming the space,
 the array and the first sample that differs, unless every byte is equal
-(``--against-only`` skips the rest of the benchmark). ``--cli-jobs 1,2`` also
+(``--against-only`` skips the rest of the benchmark). Both trees run the
+options of the preset ``--against-surrogate`` (``default``, or ``paper``
+for a revision before issue 20: its defaults were the paper preset), passed
+explicitly. ``--cli-jobs 1,2`` also
 times ``qmsr-oracle solve --solver surrogate --split SPLIT --jobs N`` of each
 space as whole processes (as a user runs it; wall and CPU seconds of the
 process tree) and checks that the job counts' targets files are equal
@@ -51,7 +54,7 @@ from benchmarks.oracle_speed import baseline_runs
 from qmsr_oracle.stats import load_stats
 from qmsr_oracle.oracle import solve_space
 from qmsr_oracle.spaces import parse_space
-from solvers.surrogate import SURROGATE_PRESETS, SurrogateOptions
+from solvers.surrogate import SURROGATE_PRESETS, TUNABLE, SurrogateOptions
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -78,6 +81,9 @@ def main(argv=None):
     p.add_argument("--against", default=None, metavar="REV",
                    help="git revision whose surrogate must give the same bits (timed in the same run)")
     p.add_argument("--against-only", action="store_true", help="with --against: only the before/after comparison")
+    p.add_argument("--against-surrogate", default="default", choices=tuple(SURROGATE_PRESETS),
+                   help="with --against: the preset both trees run, its tunable options passed to each explicitly "
+                        "(`paper` for a revision before issue 20, whose defaults it equals)")
     p.add_argument("--spaces", default="single,unrestricted", help="comma-separated spaces")
     p.add_argument("--cli-jobs", default=None, help="comma-separated --jobs values: time whole CLI solves of the split")
     p.add_argument("--cli-only", action="store_true", help="with --cli-jobs: only the CLI timings")
@@ -99,11 +105,16 @@ def main(argv=None):
     names = [sp for sp in args.spaces.split(",") if sp]
     against = None
     if args.against:
-        against = {"rev": args.against, "commit": _commit(args.against), "runs": []}
-        against["runs"] += _against(against["commit"], args.cache, rows, names, args.seed, "benchmark samples")
+        preset = SURROGATE_PRESETS[args.against_surrogate]
+        options = {name: getattr(preset, name) for name in TUNABLE}
+        against = {"rev": args.against, "commit": _commit(args.against), "surrogate": args.against_surrogate,
+                   "options": options, "runs": []}
+        against["runs"] += _against(against["commit"], args.cache, rows, names, args.seed, "benchmark samples",
+                                    options)
         if args.stress_cache:
             srows = _stress_rows(args, np.random.default_rng(args.seed))
-            against["runs"] += _against(against["commit"], args.stress_cache, srows, names, args.seed, "stress samples")
+            against["runs"] += _against(against["commit"], args.stress_cache, srows, names, args.seed,
+                                        "stress samples", options)
     cli = _cli_runs(args, names) if args.cli_jobs else None
     if args.cli_only or args.against_only:
         _write(args, {"machine": machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
@@ -154,8 +165,9 @@ def main(argv=None):
     if excess_b > BOUND_SLACK:
         raise SystemExit(f"plain baseline above the exact bound by {excess_b:.3g}")
     t0 = time.perf_counter()
+    paper = {k: v for k, v in SURROGATE_PRESETS["paper"].as_dict().items() if k != "track_loss"}
     su_b = solve_space(stats, parse_space("unrestricted", stats.experts), solver="surrogate", samples=bsub,
-                       rng=args.seed)
+                       rng=args.seed, **paper)  # the plain loop's settings
     t_b = time.perf_counter() - t0
     baseline = {"n": int(bsub.size), "steps": args.baseline_steps, "seconds_per_sample": float(b_s.mean()),
                 "seconds_per_sample_step": float(b_s.mean() / args.baseline_steps),
@@ -184,7 +196,7 @@ def main(argv=None):
     b = baseline
     lines += ["", f"plain per-sample Adam loop ({b['n']} samples, {b['steps']} steps, autograd on D-dim features): "
               f"{b['seconds_per_sample']:.3f} s/sample, {b['seconds_per_sample_step'] * 1e6:.0f} µs/sample-step, "
-              f"NDCG@10 {b['ndcg@10']:.4f}; batched surrogate on the same samples "
+              f"NDCG@10 {b['ndcg@10']:.4f}; batched surrogate (paper preset, the same settings) on the same samples "
               f"{b['surrogate_seconds_per_sample_same_samples'] * 1e3:.1f} ms/sample, NDCG@10 "
               f"{b['surrogate_ndcg@10_same_samples']:.4f} (tiny batches: little of the batching pays off)", ""]
     if stress:
@@ -265,12 +277,13 @@ def _commit(rev: str) -> str:
     return proc.stdout.strip()
 
 
-def _dump(tree, stats_path, rows_file, space, seed, out) -> tuple[float, float]:
-    """Wall and CPU seconds of a surrogate run of ``space`` by the code in ``tree`` (a fresh process) into ``out``."""
+def _dump(tree, stats_path, rows_file, space, seed, out, options=None) -> tuple[float, float]:
+    """Wall and CPU seconds of a surrogate run of ``space`` (``options``) by the code in ``tree`` (a fresh process) into ``out``."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "_surrogate_dump.py"),
                            "--stats", str(pathlib.Path(stats_path).resolve()),
-                           "--rows", str(rows_file), "--space", space, "--seed", str(seed), "--out", str(out)],
+                           "--rows", str(rows_file), "--space", space, "--seed", str(seed), "--out", str(out),
+                           "--options", json.dumps(options or {})],
                           env=env, capture_output=True, text=True, cwd=str(tree))
     if proc.returncode != 0:
         raise SystemExit(f"surrogate run of `{space}` in {tree} failed ({proc.returncode}):\n{proc.stderr}")
@@ -296,8 +309,8 @@ def _first_difference(old, new):
     return None
 
 
-def _against(commit, stats_path, rows, names, seed, label):
-    """Old (``commit``) against new (this tree) on ``rows`` of ``stats_path``: seconds and bitwise equality."""
+def _against(commit, stats_path, rows, names, seed, label, options=None):
+    """Old (``commit``) against new (this tree) on ``rows`` of ``stats_path``, both with ``options`` (None: each tree's defaults): seconds and bitwise equality."""
     out = []
     with tempfile.TemporaryDirectory(prefix="surrogate-against-") as tmp:
         tmp = pathlib.Path(tmp)
@@ -310,8 +323,8 @@ def _against(commit, stats_path, rows, names, seed, label):
         rows_file = tmp / "rows.npy"
         np.save(rows_file, np.asarray(rows, dtype=np.int64))
         for sp in names:
-            t_old, c_old = _dump(old_tree, stats_path, rows_file, sp, seed, tmp / "old.npz")
-            t_new, c_new = _dump(ROOT, stats_path, rows_file, sp, seed, tmp / "new.npz")
+            t_old, c_old = _dump(old_tree, stats_path, rows_file, sp, seed, tmp / "old.npz", options)
+            t_new, c_new = _dump(ROOT, stats_path, rows_file, sp, seed, tmp / "new.npz", options)
             with np.load(tmp / "old.npz") as o, np.load(tmp / "new.npz") as n:
                 diff = _first_difference(dict(o), dict(n))
             if diff is not None:
@@ -333,8 +346,9 @@ def _against_lines(against, load_before):
     else:
         lines += ["", ""]
     lines += [f"before: `{against['rev']}` ({against['commit'][:10]}), after: this tree; each a fresh process "
-              "(one torch thread, a warm-up first), same samples and seed; weights, scores and NDCG@10 compared "
-              "byte for byte", "",
+              "(one torch thread, a warm-up first), same samples and seed, both with the "
+              f"`{against.get('surrogate', 'default')}` preset's options ({_options_text(against.get('options'))}); "
+              "weights, scores and NDCG@10 compared byte for byte", "",
               "| samples | space | n | before s | after s | speed-up | before CPU s | after CPU s | CPU speed-up "
               "| same bits | load after |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -347,10 +361,14 @@ def _against_lines(against, load_before):
     return lines
 
 
+def _options_text(options) -> str:
+    return "each tree's defaults" if not options else ", ".join(f"{k} {v}" for k, v in options.items())
+
+
 #: Surrogate settings compared on the stress world (keyword options of ``solve_space``).
-STRESS_SETTINGS = (("default (from Raw)", {}),
-                   ("anneal gamma 50 -> 2000", {"gamma": 50.0, "gamma_final": 2000.0}),
-                   ("vertex starts", {"vertex_starts": True}))
+STRESS_SETTINGS = (("default", {}),
+                   ("default + anneal gamma 50 -> 2000", {"gamma": 50.0, "gamma_final": 2000.0}),
+                   ("default + vertex starts", {"vertex_starts": True}))
 
 
 def _stress_rows(args, rng):

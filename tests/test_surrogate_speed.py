@@ -452,5 +452,12 @@ def test_benchmark_against_a_revision_runs_both_trees(tmp_path):
     path = write_h5_cache(tmp_path / "cache.h5", arrays)
     runs = _against(_commit("HEAD"), path, np.arange(3), ["single"], 0, "tiny")
     assert len(runs) == 1 and runs[0]["same_bits"] and runs[0]["seconds_before"] > 0
+    # with a preset's options passed explicitly (as --against-surrogate paper does; gamma_final None in JSON)
+    from solvers.surrogate import SURROGATE_PRESETS, TUNABLE
+
+    paper = {name: getattr(SURROGATE_PRESETS["paper"], name) for name in TUNABLE}
+    assert paper["gamma_final"] is None
+    runs = _against(_commit("HEAD"), path, np.arange(3), ["unrestricted"], 0, "tiny", paper)
+    assert len(runs) == 1 and runs[0]["same_bits"]
     with pytest.raises(SystemExit, match="not a git revision"):
         _commit("no-such-revision-xyz")
