@@ -11,7 +11,8 @@ batched kernel has (``load_stats``, ``parse_space``, ``solve_space``):
 
 Writes ``weights``, ``scores`` and ``ndcg`` (float64) to ``--out`` and prints
 one JSON line: the wall and CPU seconds of the timed run (after a short warm-up) and the
-files the ``solvers`` and ``qmsr_oracle`` packages were imported from (proof of which tree ran).
+files the ``solvers`` and ``qmsr_oracle`` packages were imported from and any of their modules
+loaded from outside that tree (proof of which tree ran).
 """
 
 from __future__ import annotations
@@ -32,11 +33,15 @@ def main(argv=None):
     p.add_argument("--options", default="{}", help="JSON of extra surrogate options")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
+    import pathlib
+    import sys
+
     import qmsr_oracle
     import solvers
-    from qmsr_oracle.stats import load_stats
-    from qmsr_oracle.oracle import solve_space
-    from qmsr_oracle.spaces import parse_space
+    # the top package's public names: every revision since the batched kernel exports them there (its
+    # submodules moved: `qmsr_oracle._stats` became `qmsr_oracle.stats`), and a submodule that a tree
+    # lacks would be found in another install of the package instead
+    load_stats, solve_space, parse_space = qmsr_oracle.load_stats, qmsr_oracle.solve_space, qmsr_oracle.parse_space
 
     stats = load_stats(args.stats)
     rows = np.load(args.rows)
@@ -47,8 +52,12 @@ def main(argv=None):
     run = solve_space(stats, space, solver="surrogate", samples=rows, rng=args.seed, **options)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     np.savez(args.out, weights=run.weights, scores=run.scores, ndcg=run.ndcg, pair_offsets=run.pair_offsets)
+    tree = pathlib.Path(qmsr_oracle.__file__).resolve().parent.parent
+    foreign = sorted(name for name, mod in list(sys.modules.items())
+                     if name.split(".")[0] in ("qmsr_oracle", "solvers") and getattr(mod, "__file__", None)
+                     and not pathlib.Path(mod.__file__).resolve().is_relative_to(tree))
     print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "solvers": str(solvers.__file__),
-                      "qmsr_oracle": str(qmsr_oracle.__file__)}))
+                      "qmsr_oracle": str(qmsr_oracle.__file__), "foreign_modules": foreign}))
 
 
 if __name__ == "__main__":

@@ -291,6 +291,8 @@ def _dump(tree, stats_path, rows_file, space, seed, out, options=None) -> tuple[
     for pkg in ("solvers", "qmsr_oracle"):
         if not pathlib.Path(info[pkg]).resolve().is_relative_to(pathlib.Path(tree).resolve()):
             raise SystemExit(f"the run meant for {tree} imported `{pkg}` from {info[pkg]}")
+    if info.get("foreign_modules"):
+        raise SystemExit(f"the run meant for {tree} loaded modules from elsewhere: {', '.join(info['foreign_modules'])}")
     return float(info["seconds"]), float(info["cpu_seconds"])
 
 
