@@ -22,7 +22,7 @@ weights, scores and NDCG@10 bit for bit: the run fails, naming the space,
 the array and the first sample that differs, unless every byte is equal
 (``--against-only`` skips the rest of the benchmark). Both trees run the
 options of the preset ``--against-surrogate`` (``default``, or ``paper``
-for a revision before issue 20: its defaults were the paper preset), passed
+for a revision before the default change: its defaults were the paper preset), passed
 explicitly. ``--cli-jobs 1,2`` also
 times ``qmsr-oracle solve --solver surrogate --split SPLIT --jobs N`` of each
 space as whole processes (as a user runs it; wall and CPU seconds of the
@@ -83,7 +83,7 @@ def main(argv=None):
     p.add_argument("--against-only", action="store_true", help="with --against: only the before/after comparison")
     p.add_argument("--against-surrogate", default="default", choices=tuple(SURROGATE_PRESETS),
                    help="with --against: the preset both trees run, its tunable options passed to each explicitly "
-                        "(`paper` for a revision before issue 20, whose defaults it equals)")
+                        "(`paper` for a revision before the default change to 2 restarts of 40 steps, whose defaults it equals)")
     p.add_argument("--spaces", default="single,unrestricted", help="comma-separated spaces")
     p.add_argument("--cli-jobs", default=None, help="comma-separated --jobs values: time whole CLI solves of the split")
     p.add_argument("--cli-only", action="store_true", help="with --cli-jobs: only the CLI timings")
