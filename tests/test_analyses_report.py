@@ -235,3 +235,22 @@ def test_report_all_takes_earlier_removal_and_coverage_results(capsys, tmp_path)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "v(all)" in err[0], err
     assert not (tmp_path / "x" / "report.html").exists() and not (tmp_path / "y" / "report.html").exists()
+
+
+def _summary_data(harmful, rescued):
+    comp = {"events": 40, "harmful_alone": harmful, "rescued": rescued,
+            "rate": rescued / harmful if harmful else float("nan"), "per_expert": {}}
+    return {"coverage": {"raw": {"ndcg@10": 0.4}, "solvers": {"exact": {
+                "coverage": 0.98, "single": {"ndcg@10": 0.79}, "unrestricted": {"ndcg@10": 0.8}}}},
+            "shapley": {"values": {"A": 0.1, "B": 0.3}}, "complementarity": {"exact": comp}}
+
+
+def test_summary_sentence_on_rescue_with_and_without_harmful_events():
+    from qmsr_oracle.reports.full import summary
+
+    text = summary(_summary_data(4, 1))["text"]
+    assert text[-1] == "Of the 4 expert events harmful alone, 1 (25.0%) are rescued in combination (exact targets)."
+    assert "most valuable expert is B" in text[1]
+    # no harmful event: say so, instead of "Of the 0 ... 0 (—) are rescued"
+    text = summary(_summary_data(0, 0))["text"]
+    assert text[-1] == "No expert event is harmful alone at its weight (40 events, exact targets), so there is nothing to rescue."

@@ -23,7 +23,7 @@ EXAMPLES: dict[str, tuple[tuple[str, str], ...]] = {
          "distillation targets of the train split"),
         ("qmsr-oracle solve --cache my.stats.h5 --space single,unrestricted --out targets/",
          "two spaces, one load: targets/targets-single.h5, targets/targets-unrestricted.h5"),
-        ("qmsr-oracle solve --space single --solver surrogate", "the paper's LambdaNDCG@10 method"),
+        ("qmsr-oracle solve --space single --solver surrogate", "the LambdaNDCG@10 surrogate (`--surrogate paper`: the paper's options)"),
     ),
     "reduce": (
         ("qmsr-oracle reduce --cache my.h5 --out my.stats.h5", "statistics that every other command accepts"),

@@ -211,7 +211,8 @@ def add_parsers(parser) -> None:
                    + "; or several, comma-separated (e.g. single,unrestricted: one statistics load, "
                    "one targets file per space)")
     q.add_argument("--solver", default="exact", choices=sorted(SOLVERS),
-                   help="exact (certified optimum) or surrogate (the paper's LambdaNDCG method)")
+                   help="exact (certified optimum) or surrogate (the LambdaNDCG@10 surrogate, a lower bound; "
+                        "`--surrogate paper`: the paper's options)")
     q.add_argument("--experts", help="comma-separated subset of experts that single, unrestricted or uniform "
                    "may use; not allowed with raw or fixed:NAME (default: all experts)")
     q.add_argument("--split", default="test", choices=SPLITS, help="samples to solve (`all`: every sample)")

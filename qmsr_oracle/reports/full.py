@@ -391,7 +391,8 @@ GLOSSARY = (
     ("single, unrestricted", "action spaces: Raw plus one expert with a strength rho (single), or plus all "
      "experts with weights W in the capped simplex (unrestricted)."),
     ("exact, surrogate", "oracles: exact is the proven best NDCG@10 of the space with weights reaching it; "
-     "surrogate is the paper's LambdaNDCG@10 method, a lower bound of it."),
+     "surrogate minimises the paper's LambdaNDCG@10 loss (by default from Raw plus 2 restarts; "
+     "`--surrogate paper`: the paper's own options), a lower bound of it."),
     ("certified, bounded", "a sample is certified when its weights, re-scored from the features, reach the "
      "proven optimum; otherwise it is bounded (upper and lower bound, with the gap)."),
     ("gain coverage", "(single - Raw) / (unrestricted - Raw) of the mean NDCG@10: the share of the unrestricted "
@@ -424,8 +425,12 @@ def summary(data) -> dict:
         text.append(f"By Shapley value the most valuable expert is {_name(order[0])} "
                     f"({fmt(values[order[0]])} NDCG@10) and the least valuable {_name(order[-1])} "
                     f"({fmt(values[order[-1]])}).")
-    text.append(f"Of the {comp['harmful_alone']} expert events harmful alone, {comp['rescued']} "
-                f"({pct(comp['rate'])}) are rescued in combination ({solver} targets).")
+    if comp["harmful_alone"]:
+        text.append(f"Of the {comp['harmful_alone']} expert events harmful alone, {comp['rescued']} "
+                    f"({pct(comp['rate'])}) are rescued in combination ({solver} targets).")
+    else:
+        text.append(f"No expert event is harmful alone at its weight ({comp['events']} events, {solver} targets), "
+                    "so there is nothing to rescue.")
     out["text"] = text
     return out
 
