@@ -79,9 +79,10 @@ NJIT_FUSED = {**NJIT_ROWS, "fastmath": {"reassoc", "contract"}}
 NJIT_FUSED_INLINE = {**NJIT_ROWS, "inline": "always"}
 
 #: :mod:`solvers.topk._compiled` (the top-k search: comparisons and sums of a
-#: few products in the Python search's order; no fast-math). Its kernels keep
-#: the GIL, as they always have.
-NJIT_SEARCH = dict(_CACHE)
+#: few products in the Python search's order; no fast-math), the GIL released
+#: while it runs (it touches no Python object): a one-job solve reads and
+#: reduces its next chunk in another thread meanwhile (``qmsr_oracle/oracle/_chunked.py``).
+NJIT_SEARCH = {**_CACHE, "nogil": True}
 
 #: The search's small helpers, inlined into their callers.
 NJIT_SEARCH_INLINE = {**_CACHE, "inline": "always"}

@@ -49,9 +49,11 @@ True
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
-__all__ = ["fused_gram_dots", "pair_rows"]
+__all__ = ["fused_gram_dots", "pair_rows", "kernel_ready", "load_kernel"]
 
 #: float64 value of every float16 bit pattern (index = the pattern as uint16).
 _F16_TABLE = np.arange(1 << 16, dtype=np.uint16).view(np.float16).astype(np.float64)
@@ -62,6 +64,49 @@ def _kernel():
     from solvers.fused_gram_compiled import fused  # numba: imported when a reduction first runs it
 
     return fused
+
+
+#: Set once the compiled kernel has run in this process (its machine code loaded, or compiled, for the one
+#: signature every call has), or once a background load (:func:`load_kernel`) has ended, well or not.
+_READY = threading.Event()
+_LOADER: list = []  # the background loader thread, once started
+_LOADER_LOCK = threading.Lock()
+
+
+def kernel_ready() -> bool:
+    """Whether :func:`fused_gram_dots` runs without start-up cost now (its kernel loaded in this process)."""
+    return _READY.is_set()
+
+
+def _warm() -> None:
+    try:
+        # the docstring's example, as a call: every call has this one signature (uint16 and float32 views,
+        # int64 offsets, float64 text), so its machine code is the one later calls use
+        rng = np.random.default_rng(0)
+        raw = (0.03 * rng.standard_normal((2, 8))).astype(np.float16)
+        ex = (0.03 * rng.standard_normal((2, 1, 8))).astype(np.float16)
+        fused_gram_dots(raw, ex, np.array([0, 2]), np.array([0]), np.array([0]), np.ones((1, 8)))
+    finally:
+        _READY.set()  # a failed load: the next call raises its error in the caller's thread
+
+
+def load_kernel() -> threading.Event:
+    """Start loading the compiled kernel in a background thread (once per process); the event it sets.
+
+    Importing numba and loading the kernel's cached machine code takes
+    0.6-0.8 s in a fresh process, almost all of it in the importing thread
+    while the GIL is free for others. A caller with slabs to reduce meanwhile
+    runs them on the batched-BLAS reference (``slab_statistics(compiled=False)``,
+    the same numbers, bit for bit) until the event is set, and then on the
+    compiled pass: the start-up no longer waits in front of the first slab.
+    """
+    with _LOADER_LOCK:
+        if not _LOADER and not _READY.is_set():
+            # not a daemon: a process that ends first waits for it (no interpreter shutdown under a compile)
+            t = threading.Thread(target=_warm, name="solvers-fused-gram-load")
+            _LOADER.append(t)
+            t.start()
+    return _READY
 
 
 def pair_rows(image_start: np.ndarray, pair_image: np.ndarray) -> np.ndarray:
@@ -152,4 +197,5 @@ def fused_gram_dots(raw, experts, image_start, pair_image, pair_query, text):
         text = np.zeros((0, D))
     _kernel()(r16, e16, r32, e32, is16, _F16_TABLE, image_start, pair_image, pair_query, starts,
               image_pairs, text, gram, dots)
+    _READY.set()
     return gram, dots

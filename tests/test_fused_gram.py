@@ -19,6 +19,7 @@ from qmsr_oracle.execution import Execution
 
 from qmsr_oracle.stats import read_slab, reduce_cache, reduce_slab
 from qmsr_oracle.cache import open_cache
+from solvers import fused_gram
 from solvers.fused_gram import fused_gram_dots, pair_rows
 from solvers.rowsum import row_dots
 from tests.cachegen import build_arrays, write_h5_cache
@@ -34,6 +35,9 @@ def _compiled_always(monkeypatch):
     """Small caches take the compiled pass too (``reduce_cache`` uses it from the table's "reduce" size on)."""
 
     monkeypatch.setitem(COMPILED_MIN_SIZE, "reduce", MinSize(0, 0, "candidates"))
+    # the kernel loaded first: a reduction that starts while it loads takes the BLAS path for its first slabs
+    # (test_slabs_take_the_blas_path_while_the_kernel_loads), and these tests are about the compiled one
+    assert fused_gram.load_kernel().wait(600)
 
 
 def test_kernel_equals_exact_products_where_the_rows_are_certified():
@@ -154,3 +158,41 @@ def test_the_threshold_picks_the_path_and_not_the_numbers(tmp_path, monkeypatch)
     without = reduce_cache(path)
     assert calls and set(calls[:len(calls) // 2]) == {True} and set(calls[len(calls) // 2:]) == {False}
     assert _bits(with_compiled.gram) == _bits(without.gram) and _bits(with_compiled.a) == _bits(without.a)
+
+
+def test_slabs_take_the_blas_path_while_the_kernel_loads(tmp_path, monkeypatch):
+    """A process's first compiled reduction does not wait for numba: slabs run on BLAS until the kernel is in."""
+    import threading
+
+    import qmsr_oracle.stats._reduce as stats_mod
+
+    path = _hostile_cache(tmp_path, "float16", 1.0, zeros=True, name="load")
+    g_ref, a_ref, _ = _reference_stats(path)
+    # a process where the kernel is not loaded yet, and whose load ends after the second slab
+    ready, release = threading.Event(), threading.Event()
+    monkeypatch.setattr(fused_gram, "_READY", ready)
+    monkeypatch.setattr(fused_gram, "_LOADER", [])
+    monkeypatch.setattr(fused_gram, "_warm", lambda: release.wait(60) and ready.set())
+    assert not fused_gram.kernel_ready()
+    calls = []
+    real = stats_mod.reduce_slab
+
+    def spy(*a, **kw):
+        calls.append(kw["compiled"])
+        if len(calls) == 2:
+            release.set()
+            assert ready.wait(60)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(stats_mod, "reduce_slab", spy)
+    st = reduce_cache(path, max_candidates=4)
+    assert len(calls) > 3 and calls[:2] == [False, False] and set(calls[2:]) == {True}, calls
+    assert len(fused_gram._LOADER) == 1  # one loader thread started
+    fused_gram._LOADER[0].join(60)
+    assert _bits(st.gram) == _bits(g_ref) and _bits(st.a) == _bits(a_ref)
+    # loaded: the next reduction starts no loader and runs every slab compiled
+    calls.clear()
+    monkeypatch.setattr(fused_gram, "_LOADER", [])
+    st = reduce_cache(path, max_candidates=4)
+    assert calls and set(calls) == {True} and fused_gram._LOADER == []
+    assert _bits(st.gram) == _bits(g_ref) and _bits(st.a) == _bits(a_ref)

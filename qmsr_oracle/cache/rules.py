@@ -26,10 +26,12 @@ def _first_bad_vector(x):
     both, +-inf shows in one of them, and a vector is zero iff both are zero.
     float16 (whose reductions numpy emulates slowly): the largest magnitude bit
     pattern ``bits & 0x7FFF`` is 0 iff the vector is zero and at least 0x7C00
-    (all-ones exponent) iff some entry is inf or NaN.
+    (all-ones exponent) iff some entry is inf or NaN; the masked bits are
+    formed a block of vectors at a time in one small buffer (no array as large
+    as ``x``: a read of a slab validates it at about twice the speed).
     """
     if x.dtype == np.float16:
-        top = (x.view(np.uint16) & np.uint16(0x7FFF)).max(axis=-1)
+        top = _float16_top(x)
         bad = (top == 0) | (top >= 0x7C00)
     else:
         hi, lo = x.max(axis=-1), x.min(axis=-1)
@@ -38,6 +40,26 @@ def _first_bad_vector(x):
         return None
     index = np.unravel_index(int(np.argmax(bad)), bad.shape)
     return index, ("non-finite value" if not np.isfinite(x[index]).all() else "zero vector")
+
+
+#: Values per block of :func:`_float16_top` (256 KiB of uint16: the buffer stays in the CPU's caches).
+_TOP_BLOCK = 1 << 17
+
+
+def _float16_top(x):
+    """``(x.view(uint16) & 0x7FFF).max(axis=-1)``, one block of vectors at a time."""
+    D = x.shape[-1]
+    if x.size == 0 or D == 0:
+        return (x.view(np.uint16) & np.uint16(0x7FFF)).max(axis=-1)
+    flat = np.ascontiguousarray(x).view(np.uint16).reshape(-1, D)
+    step = max(1, _TOP_BLOCK // D)
+    buf = np.empty((min(step, flat.shape[0]), D), dtype=np.uint16)
+    top = np.empty(flat.shape[0], dtype=np.uint16)
+    for r in range(0, flat.shape[0], step):
+        b = buf[:min(step, flat.shape[0] - r)]
+        np.bitwise_and(flat[r:r + b.shape[0]], np.uint16(0x7FFF), out=b)
+        np.max(b, axis=-1, out=top[r:r + b.shape[0]])
+    return top.reshape(x.shape[:-1])
 
 
 def _first_bad_iou(iou):

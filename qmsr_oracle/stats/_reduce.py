@@ -13,6 +13,7 @@ from qmsr_oracle.cache import open_cache
 from qmsr_oracle.execution import Execution, current, map_chunks
 from qmsr_oracle.stats._identity import cache_identity, features_digest
 from qmsr_oracle.stats._model import Stats, _split_iv, _Subset, _subset, _subset_index
+from solvers import fused_gram
 from solvers._jit import use_compiled
 from solvers.reduction import BLOCK, slab_statistics
 from solvers.ragged import ragged_rows
@@ -188,6 +189,9 @@ def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates:
         pos = by_image[lo:hi]  # positions in `samples` of this slab's samples, sorted by image
         return bounds, pos, read_slab(cache, images[j0:j1], samples[pos]), time.perf_counter() - t0
 
+    # a process's first compiled reduction: the kernel loads in a thread while the first slabs take the
+    # batched-BLAS reference (the same numbers, bit for bit), so no slab waits for numba's start-up
+    loaded = fused_gram.load_kernel() if compiled and slabs and not fused_gram.kernel_ready() else None
     t_read = t_reduce = 0.0
     with ThreadPoolExecutor(max_workers=1) as reader, threadpool_limits(limits=1, user_api="blas"):
         ahead = reader.submit(read, slabs[0]) if slabs else None
@@ -196,7 +200,8 @@ def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates:
             t_read += t
             ahead = reader.submit(read, slabs[i + 1]) if i + 1 < len(slabs) else None
             t0 = time.perf_counter()
-            gram[int(cand_off[j0]):int(cand_off[j1])], a_rows = reduce_slab(cache, slab, compiled=compiled)
+            path = compiled and (loaded is None or loaded.is_set())
+            gram[int(cand_off[j0]):int(cand_off[j1])], a_rows = reduce_slab(cache, slab, compiled=path)
             a[ragged_rows(pair_off, pos)[0]] = a_rows
             del slab
             t_reduce += time.perf_counter() - t0

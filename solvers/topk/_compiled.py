@@ -3,9 +3,9 @@
 Issue 12 §2 (the floor): the pure-Python branch and bound spends some 10 us
 of interpreter time per node. This module runs the same search as machine
 code (numba, a well-kept JIT for numerical Python; :data:`solvers._jit.NJIT_SEARCH`,
-no ``fastmath``, no threads), with the same rules in the same order, so every
-sample gets the same ``order``, the same ``n_nodes`` and the same status,
-and the values, summed in the same order, the same bits:
+no ``fastmath``, no threads, the GIL released), with the same rules in the
+same order, so every sample gets the same ``order``, the same ``n_nodes``
+and the same status, and the values, summed in the same order, the same bits:
 
 * :func:`search` is :meth:`_Search.run` (pruning by :func:`_bound`, memo and
   memo-last, the exchange rule, pull-up with ``_STRICT``, zero gains,
