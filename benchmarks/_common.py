@@ -14,7 +14,7 @@ import torch
 
 from solvers.dcg import discount_torch
 from solvers.projections import project_capped_simplex_torch
-import solvers.surrogate.iterate as _adam
+from solvers.surrogate.iterate import ADAM_BETAS, ADAM_EPS
 from solvers.surrogate import SURROGATE_PRESETS, lambda_ndcg_loss
 
 
@@ -94,7 +94,7 @@ def surrogate_defaults() -> dict:
     """
     d = SURROGATE_PRESETS["paper"]
     out = {name: getattr(d, name) for name in ("gamma", "lr", "max_iter", "k", "truncate")}
-    out.update(betas=(_adam._BETA1, _adam._BETA2_BOUNDED_STEP), eps=_adam._ADAM_EPS)
+    out.update(betas=ADAM_BETAS, eps=ADAM_EPS)
     return out
 
 

@@ -10,12 +10,12 @@ single,unrestricted``:
 * ``segment_intervals`` (``single``) and ``hull_intervals`` (``unrestricted``)
   on validated rows,
 
-each with ``compiled=False`` (the reference in ``solvers.intervals._reference``) and
-``compiled=True`` (``solvers.intervals._compiled``), best of
+each with ``compiled=False`` (the numpy reference) and ``compiled=True``
+(the numba twin), best of
 ``--repeats`` after a warm-up. The answer is checked: every field of the two
 results must be equal byte for byte (exit 1 otherwise). The intervals of the
 arithmetic before the compiled kernels (``einsum`` and numpy's pairwise sums
-in the NNLS, patched back into the reference) are compared too: max
+in the NNLS, put back into the reference by ``solvers.intervals.reference_sums``) are compared too: max
 ``|delta lo|``, ``|delta hi|`` and the rows whose status or degenerate flag
 changes. Fresh-process costs are measured in subprocesses: importing numba
 and the first call with the on-disk cache, and the compile time with an
@@ -102,15 +102,10 @@ def check_same(got, ref, name: str) -> None:
 
 def _former_arithmetic(fn):
     """``fn()`` with the NNLS sums of the reference before this change (einsum, numpy's pairwise sums)."""
-    import solvers.intervals._reference as ref
+    from solvers.intervals import reference_sums
 
-    saved = ref._matvec, ref._rowsum
-    ref._matvec = lambda G, x: np.einsum("nij,nj->ni", G, x)
-    ref._rowsum = lambda x: x.sum(axis=-1)
-    try:
+    with reference_sums(matvec=lambda G, x: np.einsum("nij,nj->ni", G, x), rowsum=lambda x: x.sum(axis=-1)):
         return fn()
-    finally:
-        ref._matvec, ref._rowsum = saved
 
 
 def _delta(new, old) -> dict:
@@ -135,7 +130,7 @@ def main(argv=None) -> int:
     from qmsr_oracle.oracle import DEGENERATE_TOL
     from qmsr_oracle.spaces import parse_space
     import solvers.intervals as iv
-    from solvers._jit import COMPILED_MIN_SIZE
+    from solvers import COMPILED_MIN_SIZE
     from solvers.intervals import validate_gram_batch
 
     load_before = load_average()

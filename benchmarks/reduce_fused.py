@@ -27,7 +27,7 @@ import contextlib
 
 from qmsr_oracle.cache import open_cache
 from qmsr_oracle.stats import read_slab, reduce_cache, reduce_slab
-from solvers._jit import COMPILED_MIN_SIZE, MinSize
+from solvers import COMPILED_MIN_SIZE, MinSize
 from benchmarks._common import load_average, machine, warm_file, write_results
 from qmsr_oracle.datasets import default_cache
 

@@ -29,7 +29,7 @@ import numpy as np
 from benchmarks._common import load_average, machine, warm_file
 import solvers.reduction as reduction
 from qmsr_oracle.stats import reduce_cache
-from solvers._jit import COMPILED_MIN_SIZE, MinSize
+from solvers import COMPILED_MIN_SIZE, MinSize
 from qmsr_oracle.datasets import default_cache
 from solvers.exact_dots import upper_gram
 from solvers.rowsum import row_dots
@@ -67,14 +67,14 @@ def main(argv=None) -> int:
     load_before = load_average()
     warm_file(path)  # warm-up: the file in the page cache for both
     new_t, new = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
-    saved = reduction._gram_of, reduction.image_dots, COMPILED_MIN_SIZE["reduce"]
+    saved = reduction.stacked_gram, reduction.image_dots, COMPILED_MIN_SIZE["reduce"]
     # the former arithmetic runs through the batched path's structure (the compiled pass off)
-    reduction._gram_of, reduction.image_dots = _former_gram_of, _former_image_dots
+    reduction.stacked_gram, reduction.image_dots = _former_gram_of, _former_image_dots
     COMPILED_MIN_SIZE["reduce"] = MinSize(1 << 62, 1 << 62, saved[2].unit)
     try:
         old_t, old = min((_timed(path) for _ in range(args.repeats)), key=lambda x: x[0])
     finally:
-        reduction._gram_of, reduction.image_dots, COMPILED_MIN_SIZE["reduce"] = saved
+        reduction.stacked_gram, reduction.image_dots, COMPILED_MIN_SIZE["reduce"] = saved
     if new.gram.tobytes() != old.gram.tobytes():
         raise SystemExit("reduce_speed: the Grams differ from the element-wise fixed order's bits")
     err_a = float(np.abs(new.a - old.a).max())

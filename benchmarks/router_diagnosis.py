@@ -36,7 +36,7 @@ from qmsr_oracle.router import RouterConfig
 from qmsr_oracle.router.data import batch, load_split
 from qmsr_oracle.router.losses import rank_loss
 from qmsr_oracle.router.model import Router
-from qmsr_oracle.router.train import _schedule
+from qmsr_oracle.router.train import lr_schedule
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     model = _Probe(RouterConfig(dim=int(train.raw.shape[1]), experts=tuple(st.experts)))
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=0.01)
     total = math.ceil(n / 16) * args.epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _schedule(s, total, 0.05))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_schedule(s, total, 0.05))
     gen = torch.Generator().manual_seed(0)
     hist = []
     for epoch in range(args.epochs):

@@ -29,9 +29,9 @@ import time
 
 def _world(name, n_train, n_val, n_test, dim):
     from qmsr_oracle import synth
-    from qmsr_oracle.synth.presets import MISRANK_MODEL, _cells
+    from qmsr_oracle.synth.presets import MISRANK_MODEL, cells as preset_cells
     split = lambda n: {"COU": (n // 4, 0), "TrashCan": (n // 4, 0), "UIIS10K": (n // 4, 0), "USIS10K": (n - 3 * (n // 4), 0)}
-    cells = _cells({"train": split(n_train), "val": split(n_val),
+    cells = preset_cells({"train": split(n_train), "val": split(n_val),
                     "test": {"COU": (n_test // 3, 0), "UIIS10K": (n_test // 3, 0), "USIS10K": (n_test - 2 * (n_test // 3), 0)}})
     model = MISRANK_MODEL if name.startswith("misrank") else ()
     return synth.Preset(name, dim, "float32", cells, f"issue 19 loss study: {name}", model=model)

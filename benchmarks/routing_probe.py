@@ -31,12 +31,12 @@ def probe(args) -> dict:
     from qmsr_oracle.oracle import distillation_targets
     from qmsr_oracle.router import TrainConfig, evaluate_router, train_router
     from qmsr_oracle.synth.labels import SOURCES
-    from qmsr_oracle.synth.presets import _cells
+    from qmsr_oracle.synth.presets import cells as preset_cells
     from qmsr_oracle.targets import write_targets
 
     torch.set_num_threads(1)
     n = dict(zip(("train", "val", "test"), (int(x) for x in args.n.split(","))))
-    cells = _cells({split: {s: (k // len(SOURCES), 0) for s in SOURCES} for split, k in n.items()})
+    cells = preset_cells({split: {s: (k // len(SOURCES), 0) for s in SOURCES} for split, k in n.items()})
     model = (("version", 2), ("visible_share", args.v), ("visible_mask_weight", args.mask_weight),
              ("visible_query_weight", args.query_weight), ("cast", args.cast))
     preset = synth.Preset("routing-probe", args.dim, "float16", cells, "routing probe", model=model)

@@ -2,9 +2,8 @@
 
 On a statistics file (``reduce``'s output) the exact solver's searches are
 captured as the oracle makes them (``solve_space`` of both spaces with
-``solve_top_k_batch`` wrapped: the score intervals of
-:func:`qmsr_oracle.oracle._exact.space_intervals`, inner intervals of degenerate
-rows, normalised gains), then each batch is searched by the Python code
+the public ``solvers.topk.solve_top_k_batch`` wrapped: the exact solver's
+score intervals, inner intervals of degenerate rows, normalised gains), then each batch is searched by the Python code
 (``compiled=False``, the reference) and by the compiled code
 (``compiled=True``), interleaved ``--repeat`` times after a warm-up, the
 fastest of each reported. The answer is checked: status, lists, node
@@ -59,25 +58,25 @@ print(t1 - t0, t2 - t1)
 
 def capture(stats_path, split):
     """The oracle's search batches of both spaces: [(space, lo, hi, gain, offsets), ...]."""
-    import qmsr_oracle.oracle._exact as oracle  # the search's inputs are captured where the exact solver calls it
+    import solvers.topk as topk  # the search's inputs are captured where the exact solver calls it
     from qmsr_oracle.oracle import solve_space
     from qmsr_oracle.stats import load_stats
     from qmsr_oracle.spaces import parse_space
 
     stats = load_stats(stats_path)
     calls = []
-    real = oracle.solve_top_k_batch
+    real = topk.solve_top_k_batch
 
     def record(lo, hi, gain, offsets, **kw):
         calls.append((space_name, np.array(lo), np.array(hi), np.array(gain), np.array(offsets)))
         return real(lo, hi, gain, offsets, **kw)
 
-    oracle.solve_top_k_batch = record
+    topk.solve_top_k_batch = record
     try:
         for space_name in SPACES:
             solve_space(stats, parse_space(space_name, stats.experts), solver="exact", split=split)
     finally:
-        oracle.solve_top_k_batch = real
+        topk.solve_top_k_batch = real
     return calls
 
 

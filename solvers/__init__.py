@@ -50,8 +50,12 @@ sizes from which ``compiled=None`` runs them).
 Compiled twins: ``X_compiled.py`` beside its reference ``X.py``, or
 ``_compiled.py`` inside a family package; each entry point takes
 ``compiled: bool | None = None`` (True/False force a path, None chooses by
-size from ``_jit.COMPILED_MIN_SIZE``), and both paths give the same bits.
+size from ``COMPILED_MIN_SIZE``), and both paths give the same bits.
 Compiled modules import numba at their top and are imported inside
 functions, when a compiled path first runs. Nothing here starts a pool of
 workers: ``topk.solve_top_k_batch`` takes the caller's ``map_chunks``.
 """
+
+from solvers._jit import COMPILED_MIN_SIZE, MinSize, use_compiled  # the one table of sizes (no numba: light)
+
+__all__ = ["COMPILED_MIN_SIZE", "MinSize", "use_compiled"]

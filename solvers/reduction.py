@@ -28,8 +28,8 @@ from solvers.exact_dots import certify_rows, certify_vectors, dtype_granule, exa
 from solvers.ragged import ragged_rows
 from solvers.rowsum import row_dots
 
-__all__ = ["CandidateRows", "TextRows", "candidate_gram", "text_rows", "image_dots", "granule_hint", "image_chunks",
-           "slab_statistics", "BLOCK"]
+__all__ = ["CandidateRows", "TextRows", "candidate_gram", "stacked_gram", "text_rows", "image_dots", "granule_hint",
+           "image_chunks", "slab_statistics", "BLOCK"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,7 +80,7 @@ def candidate_gram(raw: np.ndarray, experts: np.ndarray) -> tuple[np.ndarray, Ca
     Returns ``(gram [n, K+1, K+1], rows)`` (:class:`CandidateRows`, for
     :func:`image_dots`).
     """
-    return _gram_of(_stack_features(raw, experts), granule_hint(raw, experts))
+    return stacked_gram(_stack_features(raw, experts), granule_hint(raw, experts))
 
 
 def granule_hint(raw, experts) -> float:
@@ -88,8 +88,12 @@ def granule_hint(raw, experts) -> float:
     return min(dtype_granule(raw.dtype), dtype_granule(experts.dtype))
 
 
-def _gram_of(stacked: np.ndarray, hint: float) -> tuple[np.ndarray, CandidateRows]:
-    """:func:`candidate_gram` of features already stacked in float64, every value a multiple of ``hint``."""
+def stacked_gram(stacked: np.ndarray, hint: float) -> tuple[np.ndarray, CandidateRows]:
+    """:func:`candidate_gram` of features already stacked in float64 [n, K+1, D], every value a multiple of ``hint``.
+
+    The batched-BLAS path of :func:`slab_statistics` calls it (by this name, at
+    call time) for every block of candidates.
+    """
     res = exact_gram(stacked, granule_hint=hint)
     g = res.gram
     norm = np.sqrt(np.diagonal(g, axis1=1, axis2=2))
@@ -264,7 +268,7 @@ def _blas(raw, experts, text, local, pair_counts, img, qpos, *, block: int = BLO
         x = buf[:r1 - r0]
         x[:, 0] = raw[r0:r1]
         x[:, 1:] = experts[r0:r1]
-        gram[r0:r1], rows = _gram_of(x, hint)
+        gram[r0:r1], rows = stacked_gram(x, hint)
         for j in range(j0, j1):
             grp = order[first[j]:first[j + 1]]
             if not grp.size:

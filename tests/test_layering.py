@@ -156,3 +156,97 @@ def test_lower_layers_import_nothing_above_them(low):
            for t, _, line in edges if t.startswith("qmsr_oracle") and not t.startswith(allowed)
            and t != "qmsr_oracle"]
     assert bad == []
+
+
+# ---------------------------------------------------------------------------
+# benchmarks use the public API only
+
+#: Benchmarks not yet on the public API, each with what it still reaches (remove an entry once it is).
+BENCHMARK_EXCEPTIONS = {
+    # times the exact solver's degenerate fallback and runs it switched off, by replacing
+    # qmsr_oracle.oracle._exact._best_known: no public switch for the fallback exists yet
+    "benchmarks/degenerate_cost.py",
+}
+
+
+def _private(dotted: str) -> bool:
+    return any(part.startswith("_") and not part.startswith("__") for part in dotted.split("."))
+
+
+def benchmark_private_uses(path: pathlib.Path) -> list[str]:
+    """``"line: what"`` for every private name of ``qmsr_oracle``, ``solvers`` or another benchmark ``path`` reaches.
+
+    Private: a module path with a ``_x`` part (``solvers._jit``,
+    ``qmsr_oracle.oracle._exact``), a ``_x`` name imported from a module, or
+    an attribute ``_x`` read or set on a name bound by such an import
+    (``mod._helper``, ``setattr`` on a module aside). Imports inside
+    functions count. The benchmarks' own helper modules (``benchmarks._common``
+    and friends) are the package's and may be imported; their ``_x`` names may not.
+    """
+    tree = ast.parse(path.read_text(), str(path))
+    bound, out = set(), []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            top = node.module.split(".")[0]
+            if top in TOPS:
+                if _private(node.module):
+                    out.append(f"{node.lineno}: from {node.module} import ...")
+            elif top != "benchmarks":
+                continue
+            for a in node.names:
+                if a.name.startswith("_") and not a.name.startswith("__"):
+                    out.append(f"{node.lineno}: from {node.module} import {a.name}")
+                bound.add(a.asname or a.name)
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] in TOPS:
+                    if _private(a.name):
+                        out.append(f"{node.lineno}: import {a.name}")
+                    bound.add(a.asname or a.name.split(".")[0])
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+            base = node.value
+            while isinstance(base, ast.Attribute):
+                base = base.value
+            if isinstance(base, ast.Name) and base.id in bound:
+                out.append(f"{node.lineno}: {ast.unparse(node)}")
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("setattr", "getattr")
+              and len(node.args) >= 2 and isinstance(node.args[0], ast.Name) and node.args[0].id in bound
+              and isinstance(node.args[1], ast.Constant) and str(node.args[1].value).startswith("_")):
+            out.append(f"{node.lineno}: {ast.unparse(node)}")
+    return sorted(set(out), key=lambda s: int(s.split(":")[0]))
+
+
+def test_benchmarks_use_the_public_api_only():
+    files = sorted((ROOT / "benchmarks").glob("*.py"))
+    assert len(files) > 20  # a scan that found nothing would pass
+    bad = [f"{p.relative_to(ROOT)}:{use}" for p in files if str(p.relative_to(ROOT)) not in BENCHMARK_EXCEPTIONS
+           for use in benchmark_private_uses(p)]
+    assert bad == []
+    # an exception that no longer reaches anything private is stale
+    assert all(benchmark_private_uses(ROOT / name) for name in BENCHMARK_EXCEPTIONS)
+
+
+def test_the_benchmark_scan_finds_every_kind_of_private_use(tmp_path):
+    p = tmp_path / "bench.py"
+    p.write_text("import solvers._jit as jit\n"
+                 "from qmsr_oracle.oracle._exact import space_intervals\n"
+                 "from solvers.topk import _discount_array, solve_top_k\n"
+                 "import qmsr_oracle.router.train as train\n"
+                 "from benchmarks.floor import _slabs\n"
+                 "from benchmarks._common import machine\n"
+                 "def f():\n"
+                 "    import solvers.intervals._reference as ref\n"
+                 "    train._schedule(1, 2, 0.1)\n"
+                 "    setattr(train, '_x', 1)\n"
+                 "    class C:\n"
+                 "        def g(self):\n"
+                 "            return self._h, machine._y\n")
+    assert benchmark_private_uses(p) == [
+        "1: import solvers._jit", "2: from qmsr_oracle.oracle._exact import ...",
+        "3: from solvers.topk import _discount_array", "5: from benchmarks.floor import _slabs",
+        "8: import solvers.intervals._reference", "9: train._schedule", "10: setattr(train, '_x', 1)",
+        "13: machine._y"]
+    p.write_text("import solvers.topk as topk\nfrom solvers import COMPILED_MIN_SIZE\n"
+                 "from benchmarks._common import machine\nx = topk.solve_top_k_batch\n")
+    assert benchmark_private_uses(p) == []

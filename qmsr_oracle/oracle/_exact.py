@@ -16,10 +16,20 @@ from qmsr_oracle.oracle._result import CERTIFY_TOL, SEPARATION_TOL, _tick
 from solvers.intervals import STATUS_OPTIMAL, bilinear_rows, score_rows
 from solvers.ragged import ragged_rows
 from solvers.realise import hit_points
-from solvers.topk import separation_targets, solve_top_k_batch
+from solvers import topk
+from solvers.topk import separation_targets
 from solvers.topk.separation_batch import separation_batch
 
 __all__ = ["space_intervals"]
+
+
+def solve_top_k_batch(lo, hi, gain, offsets, **kw):
+    """:func:`solvers.topk.solve_top_k_batch`, looked up when called: the one search the exact solver runs.
+
+    A benchmark that records the search's batches (``benchmarks/search_speed.py``) wraps the public
+    ``solvers.topk.solve_top_k_batch``; the answer is that function's.
+    """
+    return topk.solve_top_k_batch(lo, hi, gain, offsets, **kw)
 
 
 def _normalised_gains(iou, offsets):

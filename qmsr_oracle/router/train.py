@@ -43,7 +43,8 @@ from qmsr_oracle.targets import Targets, read_targets
 from solvers.intervals import score_of
 
 __all__ = ["TrainConfig", "LossWeights", "TrainResult", "train_router", "DEFAULT_EPOCHS", "DEFAULT_PATIENCE",
-           "TAU_GRID", "RAW_EVERYWHERE", "calibrate_tau_rho", "route_split", "route_pairs", "action_scores"]
+           "TAU_GRID", "RAW_EVERYWHERE", "calibrate_tau_rho", "route_split", "route_pairs", "action_scores",
+           "lr_schedule"]
 
 #: The ``tau_rho`` of "Raw everywhere": above every strength (rho <= 1), so every candidate is kept at Raw.
 RAW_EVERYWHERE = 2.0
@@ -150,7 +151,8 @@ class TrainResult:
     history: list
 
 
-def _schedule(step, total, warmup):
+def lr_schedule(step, total, warmup):
+    """The learning-rate factor at ``step`` of ``total``: a linear warm-up (share ``warmup``), then a cosine to 0."""
     n_warm = max(1, int(round(warmup * total)))
     if step < n_warm:
         return (step + 1) / n_warm
@@ -390,7 +392,7 @@ def _train_router(cache, targets, *, config, val_split, progress, log, cache_pat
     gen = torch.Generator().manual_seed(cfg.seed)
     steps_per_epoch = math.ceil(train.n / cfg.batch_size)
     total = steps_per_epoch * cfg.epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _schedule(s, total, cfg.warmup))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_schedule(s, total, cfg.warmup))
     history, best, best_state, bad, step = [], -math.inf, None, 0, 0
     for epoch in range(1, cfg.epochs + 1):
         t0 = time.perf_counter()

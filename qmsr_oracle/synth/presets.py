@@ -58,7 +58,7 @@ import numpy as np
 
 from qmsr_oracle.synth.labels import HELD_OUT, SOURCE_LABELS, SOURCES, SPLITS
 
-__all__ = ["SPLIT_MODES", "Cell", "Preset", "PRESETS", "STRESS_MODEL", "MISRANK_MODEL"]
+__all__ = ["SPLIT_MODES", "Cell", "Preset", "PRESETS", "STRESS_MODEL", "MISRANK_MODEL", "cells"]
 
 SPLIT_MODES = ("random", "category-disjoint")
 
@@ -177,9 +177,18 @@ class Preset:
         return sum(sum(v.values()) for s, v in counts.items() if split is None or s == split)
 
 
-def _cells(table: Mapping[str, Mapping[str, tuple[int, int]]]) -> tuple[Cell, ...]:
+def cells(table: Mapping[str, Mapping[str, tuple[int, int]]]) -> tuple[Cell, ...]:
+    """The cells of a preset from ``{split: {source: (n_samples, n_held_out)}}``, in the splits' and sources' order.
+
+    Cells with no samples are left out; a split or source missing from
+    ``table`` has none. A custom :class:`Preset` (a benchmark's or a test's
+    world) is built from them.
+    """
     return tuple(Cell(split, source, n, h) for split in SPLITS for source in SOURCES
                  for (n, h) in [table.get(split, {}).get(source, (0, 0))] if n > 0)
+
+
+_cells = cells  # the name the presets below and some tests use
 
 
 # The paper's counts (Sec. 4.1 and 4.3): test 1,382 COU + 3,115 UIIS10K +

@@ -65,7 +65,7 @@ Examples
 
 from solvers.intervals._api import (bilinear_rows, hull_intervals, nnls_gram_batch, score_of, score_rows, segment_intervals,
                                     validate_gram_batch)
-from solvers.intervals._reference import segment_origin_dist2
+from solvers.intervals._reference import reference_sums, segment_origin_dist2
 from solvers.intervals._rows import _dot as dot_rows
 from solvers.intervals._result import STATUS_MAX_ITER, STATUS_OPTIMAL, IntervalResult, NNLSResult
 
@@ -83,4 +83,5 @@ __all__ = [
     "validate_gram_batch",
     "segment_intervals",
     "segment_origin_dist2",
+    "reference_sums",
 ]

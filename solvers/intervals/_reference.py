@@ -12,6 +12,8 @@ float64 / bool arrays; the checks and the choice of path are
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 from solvers.intervals._result import (
@@ -24,7 +26,27 @@ from solvers.intervals._result import (
 )
 from solvers.intervals._rows import _BLOCK, _dot, _matvec, _quad, _rowsum, _score
 
-__all__ = ["hull_intervals_of", "segment_intervals_of", "segment_origin_dist2", "segment_raw_only"]
+__all__ = ["hull_intervals_of", "segment_intervals_of", "segment_origin_dist2", "segment_raw_only", "reference_sums"]
+
+
+@contextlib.contextmanager
+def reference_sums(matvec=None, rowsum=None):
+    """The numpy reference with other row sums while the block runs: ``matvec(G, x)`` and ``rowsum(x)``.
+
+    ``matvec`` [n, m, m] x [n, m] -> [n, m] and ``rowsum`` [n, m] -> [n]
+    replace the fixed-order sums (:mod:`solvers.intervals._rows`) the
+    reference's NNLS uses (None: keep that one). For comparing the intervals
+    with another summation order (``benchmarks/intervals_speed.py``: numpy's
+    einsum and pairwise sums, the arithmetic before the fixed order); the
+    compiled path is not affected. Not thread-safe: it swaps module globals.
+    """
+    global _matvec, _rowsum
+    saved = _matvec, _rowsum
+    _matvec, _rowsum = matvec or _matvec, rowsum or _rowsum
+    try:
+        yield
+    finally:
+        _matvec, _rowsum = saved
 
 def _passive_solve(G: np.ndarray, idx: np.ndarray, b: np.ndarray, P: np.ndarray):
     """Solve ``G[i][P, P] s[P] = b[P]``, ``s[~P] = 0`` for the rows ``i = idx``.

@@ -16,7 +16,7 @@ import torch
 from solvers.dcg import discount_torch
 from solvers.surrogate.loss import _pair_loss_grad, _pair_weights, _ranks_order, _true_ndcg
 
-__all__ = []
+__all__ = ["ADAM_BETAS", "ADAM_EPS"]
 
 #: Adam's first-moment decay: Kingma and Ba's default.
 _BETA1 = 0.9
@@ -47,6 +47,11 @@ _BETA2_BOUNDED_STEP = _BETA1
 
 #: Adam's epsilon, far below the gradients of scores that are cosines.
 _ADAM_EPS = 1e-12
+
+#: The surrogate's Adam ``(beta1, beta2)`` and epsilon, for a plain re-implementation to compare with
+#: (``benchmarks/_common.py``'s baseline takes them from here, so it cannot drift).
+ADAM_BETAS = (_BETA1, _BETA2_BOUNDED_STEP)
+ADAM_EPS = _ADAM_EPS
 
 
 class _Adam:
