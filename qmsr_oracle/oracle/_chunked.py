@@ -151,12 +151,38 @@ def _task_function(tasks, ex: Execution):
 
     # one BLAS/OpenMP thread for the whole run (each task's own limits, entered and left in two threads,
     # then never restore the process's setting while the other thread still computes)
-    with threadpool_limits(limits=1):
+    with threadpool_limits(limits=1), _short_switch_interval():
         ahead = _Ahead(tasks)
         try:
             yield ahead
         finally:
             ahead.close()
+
+
+#: The interpreter's switch interval while a read-ahead runs (seconds; CPython's default is 0.005).
+READ_AHEAD_SWITCH_INTERVAL = 0.0005
+
+
+@contextlib.contextmanager
+def _short_switch_interval():
+    """A shorter GIL switch interval for the block (:data:`READ_AHEAD_SWITCH_INTERVAL`), restored after it.
+
+    A thread that comes back from a kernel run without the GIL (the
+    reduction's compiled pass, numpy's large copies, an h5py read) waits for
+    the thread holding it to let go, which a thread running Python does at the
+    end of a switch interval. The read-ahead thread comes back hundreds of times
+    per chunk while this thread solves the previous chunk in Python, so with the
+    default 5 ms much of its chunk went by waiting. Scheduling only: no number
+    depends on it.
+    """
+    import sys
+
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(min(before, READ_AHEAD_SWITCH_INTERVAL))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(before)
 
 
 def _shared_timings(timings: dict, res: dict) -> None:
