@@ -178,7 +178,10 @@ def _short_switch_interval():
     import sys
 
     before = sys.getswitchinterval()
-    sys.setswitchinterval(min(before, READ_AHEAD_SWITCH_INTERVAL))
+    if before <= READ_AHEAD_SWITCH_INTERVAL:  # short enough already: left alone (a set rounds it down)
+        yield
+        return
+    sys.setswitchinterval(READ_AHEAD_SWITCH_INTERVAL)
     try:
         yield
     finally:
