@@ -86,19 +86,23 @@ def _warm() -> None:
         raw = (0.03 * rng.standard_normal((2, 8))).astype(np.float16)
         ex = (0.03 * rng.standard_normal((2, 1, 8))).astype(np.float16)
         fused_gram_dots(raw, ex, np.array([0, 2]), np.array([0]), np.array([0]), np.ones((1, 8)))
+    except Exception:  # noqa: BLE001 - no numba, or a compile error: the next compiled call raises it in its caller
+        pass
     finally:
-        _READY.set()  # a failed load: the next call raises its error in the caller's thread
+        _READY.set()
 
 
 def load_kernel() -> threading.Event:
     """Start loading the compiled kernel in a background thread (once per process); the event it sets.
 
-    Importing numba and loading the kernel's cached machine code takes
-    0.6-0.8 s in a fresh process, almost all of it in the importing thread
-    while the GIL is free for others. A caller with slabs to reduce meanwhile
-    runs them on the batched-BLAS reference (``slab_statistics(compiled=False)``,
-    the same numbers, bit for bit) until the event is set, and then on the
-    compiled pass: the start-up no longer waits in front of the first slab.
+    Importing numba (with the ``scipy.linalg`` it imports) and loading the
+    kernel's cached machine code takes 0.6-0.8 s in a fresh process. A caller
+    with slabs to reduce meanwhile runs them on the batched-BLAS reference
+    (``slab_statistics(compiled=False)``, the same numbers, bit for bit), whose
+    products run beside the import without the GIL, until the event is set,
+    and then on the compiled pass: the first slabs no longer wait for the
+    start-up. A load that fails sets the event too; the next compiled call
+    then raises its error in its own thread.
     """
     with _LOADER_LOCK:
         if not _LOADER and not _READY.is_set():
