@@ -196,3 +196,20 @@ def test_slabs_take_the_blas_path_while_the_kernel_loads(tmp_path, monkeypatch):
     st = reduce_cache(path, max_candidates=4)
     assert calls and set(calls) == {True} and fused_gram._LOADER == []
     assert _bits(st.gram) == _bits(g_ref) and _bits(st.a) == _bits(a_ref)
+
+
+def test_a_failed_background_load_is_raised_by_the_next_compiled_call(monkeypatch):
+    import threading
+
+    def broken():
+        raise ImportError("no numba here")
+
+    monkeypatch.setattr(fused_gram, "_READY", threading.Event())
+    monkeypatch.setattr(fused_gram, "_LOADER", [])
+    monkeypatch.setattr(fused_gram, "_kernel", broken)
+    assert fused_gram.load_kernel().wait(60) and fused_gram.kernel_ready()  # ended: the slabs go compiled now
+    fused_gram._LOADER[0].join(60)
+    raw = np.ones((2, 8), np.float16)
+    with pytest.raises(ImportError, match="no numba here"):
+        fused_gram_dots(raw, np.ones((2, 1, 8), np.float16), np.array([0, 2]), np.array([0]), np.array([0]),
+                        np.ones((1, 8)))
