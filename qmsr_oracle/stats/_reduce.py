@@ -160,7 +160,9 @@ def _reduce_part(cache, images: np.ndarray, samples: np.ndarray, max_candidates:
     alone) are read by one reader thread, one slab ahead of the reduction,
     which runs with one BLAS thread: the same threads whatever ``--jobs``,
     and the same numbers whatever the slabs (every value depends on its own
-    candidate and text only).
+    candidate and text only). In a process whose compiled kernel is not
+    loaded yet, slabs take the BLAS path until it is
+    (:func:`solvers.fused_gram.load_kernel`): the same numbers again.
     """
     from concurrent.futures import ThreadPoolExecutor
 
