@@ -4,10 +4,25 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
+# One BLAS thread in the test process and in every process it starts (the command lines in subprocesses, the
+# workers), set before numpy loads its BLAS. The suite's matrices are small: OpenBLAS's second thread only
+# costs there, and on a busy machine (or with a second pytest-xdist worker) its spinning threads cost much
+# more (a 256 x 130 QR of the generator's world: 0.15 s with two threads at load 12 against 5 ms with one).
+# No number depends on it: every chunk of the oracle runs with one BLAS thread anyway
+# (qmsr_oracle/execution/_pinned.py). The tests that check a default thread count or a thread limit restore
+# the default themselves: tests/test_router_threads.py (fresh processes with no thread variable) and
+# tests/test_read_ahead.py (the machine's BLAS threads around its read-ahead).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402  (after the BLAS thread count)
 import pytest
 
-from tests.cachegen import build_arrays, write_h5_cache
+from tests.cachegen import build_arrays, write_h5_cache  # noqa: E402
+
+if os.environ["OPENBLAS_NUM_THREADS"] == "1":  # numpy was loaded before this file (by a plugin): limit it now
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
 
 # the command line starts the kernels' one-time compilation in the background on an install that lacks
 # it (qmsr_oracle/warmup.py); the tests run the command line in-process and in subprocesses, and check

@@ -13,6 +13,8 @@ candidates with equal IoUs (exact ties), and all-zero samples.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -59,7 +61,9 @@ def _orders(K, rng):
     return down, ups
 
 
-def _check_game(stats, space, masks):
+def _check_game(stats, space, masks, fresh_runs):
+    """``fresh_runs``: ``{mask: solve_space run over mask}``, filled here, shared by the orders of one test (the
+    reference run of a subset is the same whichever order asks for it: it is computed once)."""
     game = SubsetGame(stats, space=space, split="all")
     seen = {0}
     for mask in masks:
@@ -69,7 +73,9 @@ def _check_game(stats, space, masks):
             continue
         seen.add(mask)
         sp = parse_space(space, stats.experts, experts=names)
-        run = solve_space(stats, sp, split="all")
+        if mask not in fresh_runs:
+            fresh_runs[mask] = solve_space(stats, sp, split="all")
+        run = fresh_runs[mask]
         assert v == run.summary.metrics["ndcg@10"], (space, names)
         src = next(s for s in game._sources + [game._full_source] if s.mask == mask)
         assert np.array_equal(src.ndcg, run.ndcg, equal_nan=True), (space, names)
@@ -90,8 +96,9 @@ def test_reused_intervals_and_values_equal_fresh_runs_on_hostile_caches(hostile,
     full = parse_space(space, stats.experts)
     assert space_intervals(full, stats.gram[stats.pair_candidate[pairs]], stats.a[pairs]).degenerate.any()
     down, ups = _orders(len(stats.experts), np.random.default_rng(5))
+    fresh_runs = {}
     for masks in (down, ups):
-        game = _check_game(stats, space, masks)
+        game = _check_game(stats, space, masks, fresh_runs)
         fresh = SubsetGame(stats, space=space, split="all", reuse=False)
         for m in masks:
             assert fresh.value(m) == game.value(m)
@@ -109,9 +116,14 @@ def test_counts_are_the_rows_and_samples_solved_again(hostile, space):
     pairs, offsets = stats.pairs_of(game.rows)
     assert game.interval_solves == pairs.size and game.search_solves == game.rows.size
     src = game._full_source
+    # each leave-one-out subset is asked of a game that has solved only the full set: a copy of ``game`` as
+    # constructed (the same state as a new SubsetGame of the same arguments, without solving the full set again)
     for i in range(game.K):
         mask = game._full & ~(1 << i)
-        g = SubsetGame(stats, space=space, split="all")
+        g = copy.deepcopy(game, {id(stats): stats})  # ``game`` itself is asked nothing more
+        assert g._full_source is not src and np.array_equal(g._full_source.need, src.need)
+        assert (g.search_solves, g.interval_solves, g.known_masks()) == (game.search_solves, game.interval_solves,
+                                                                        game.known_masks())
         lost = ~g._full_source.reusable(mask)
         sample_of = np.repeat(np.arange(game.rows.size), np.diff(offsets))
         changed = np.bincount(sample_of, weights=lost, minlength=game.rows.size) > 0

@@ -63,21 +63,26 @@ def _subsets(K):
 def test_the_game_is_monotone_and_says_which_values_are_bounds(small, space):
     """Per subset, v(S | {e}) >= v(S); backward and forward curves are monotone; values do not depend on the
     order subsets are asked in (nor on reuse); each subset says how many of its samples are bounded, the same
-    with reuse (a bounded sample's value is never reused as its optimum)."""
+    with reuse (a bounded sample's value is never reused as its optimum).
+
+    Two orders on two games: the reused game is asked in the removal curves' order (the full set, the
+    leave-one-out pairs, then the greedy walks: with K = 3 they ask every subset), the fresh one
+    (``reuse=False``) from the smallest subset up. (The largest-first order of exact Shapley is checked
+    against fresh runs on the hostile caches of ``tests/test_analyses_reuse.py``.)"""
     _, stats = small
-    down = SubsetGame(stats, space=space, split="all")
-    K = down.K
-    values = {m: down.value(m) for m in sorted(_subsets(K), reverse=True)}
+    game = SubsetGame(stats, space=space, split="all")
+    K = game.K
+    curves = removal_curves(game)
+    assert sorted(game.known_masks()) == list(_subsets(K))  # the curves asked every subset
+    values = {m: game.value(m) for m in _subsets(K)}  # memoised: the values the curves were built from
     up = SubsetGame(stats, space=space, split="all", reuse=False)
     assert {m: up.value(m) for m in _subsets(K)} == values
-    assert {m: up.n_bounded(m) for m in _subsets(K)} == {m: down.n_bounded(m) for m in _subsets(K)}
+    assert {m: up.n_bounded(m) for m in _subsets(K)} == {m: game.n_bounded(m) for m in _subsets(K)}
     for m in _subsets(K):
         for e in range(K):
             assert values[m | 1 << e] >= values[m] - CERTIFY_TOL, (m, e)
-    assert down.n_bounded(0) == 0 and down.n_bounded((1 << K) - 1) > 0
-    assert down.closure_solves > 0
-    game = SubsetGame(stats, space=space, split="all")
-    curves = removal_curves(game)
+    assert game.n_bounded(0) == 0 and game.n_bounded((1 << K) - 1) > 0
+    assert game.closure_solves > 0
     seq = [curves.full] + [v for _, v in curves.backward]
     assert all(b <= a + CERTIFY_TOL for a, b in zip(seq, seq[1:]))
     seq = [curves.raw] + [v for _, v in curves.forward]

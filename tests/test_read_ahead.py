@@ -14,11 +14,12 @@ restored after the run.
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_info
+from threadpoolctl import threadpool_info, threadpool_limits
 
 import qmsr_oracle.oracle._chunked as chunked
 import qmsr_oracle.stats as stats_pkg
@@ -27,6 +28,15 @@ from qmsr_oracle.execution import Execution
 from qmsr_oracle.spaces import parse_space
 from qmsr_oracle.stats import reduce_cache, resolve_source, write_stats
 from tests.cachegen import build_arrays, write_h5_cache
+
+
+@pytest.fixture(autouse=True)
+def several_blas_threads():
+    """More than one BLAS thread around each test (tests/conftest.py gives the suite one): a read that ran
+    without its one-thread limit shows here as more than one."""
+    with threadpool_limits(limits=max(2, os.cpu_count() or 1), user_api="blas"):
+        assert {lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"} - {1}
+        yield
 
 
 @pytest.fixture(scope="module")

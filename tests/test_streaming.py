@@ -171,12 +171,13 @@ def big_cache(tmp_path_factory):
 def test_streamed_reduce_peak_memory_is_far_below_the_statistics(big_cache, tmp_path):
     K1 = 10
     stats_bytes = 1500 * 16 * K1 * K1 * 8 + 3000 * 16 * K1 * 8  # gram + a, float64
-    assembled = _peak(lambda: reduce_cache(big_cache, execution=Execution(chunk_size=16)))
+    held = []  # the assembled statistics measured are the reference file's (one reduction, not two)
+    assembled = _peak(lambda: held.append(reduce_cache(big_cache, execution=Execution(chunk_size=16))))
+    ref = tmp_path / "ref.h5"
+    write_stats(held.pop(), ref)  # written and let go before the streamed measurement
     streamed = _peak(lambda: reduce_to_file(big_cache, tmp_path / "s.h5", execution=Execution(chunk_size=16)))
     assert assembled >= stats_bytes  # the in-memory statistics are held (the measurement sees them)
     assert streamed < 0.25 * stats_bytes, (streamed, stats_bytes)
-    ref = tmp_path / "ref.h5"
-    write_stats(reduce_cache(big_cache, execution=Execution(chunk_size=16)), ref)
     assert_same_h5(ref, tmp_path / "s.h5")
 
 
