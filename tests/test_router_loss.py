@@ -91,3 +91,38 @@ def test_cli_loss_option_recorded_and_changes_training(tmp_path):
         assert json.loads((out / "config.json").read_text())["training"]["loss"] == loss
         w[loss] = load_file(str(out / "router.safetensors"))
     assert not all(bool((w["paper"][k] == w["raw-normalised"][k]).all()) for k in w["paper"])
+
+
+def test_cli_gamma_option_recorded_changes_training_and_refuses_bad_values(tmp_path, capsys):
+    import json
+
+    import numpy as np
+    from safetensors.torch import load_file
+
+    from qmsr_oracle.cli import main
+    from qmsr_oracle.oracle import distillation_targets
+    from qmsr_oracle.router import DEFAULT_GAMMA
+    from qmsr_oracle.targets import write_targets
+    from tests.cachegen import build_arrays, write_h5_cache
+
+    cache = write_h5_cache(tmp_path / "c.h5", build_arrays(np.random.default_rng(3), n_images=24, K=2, dim=8,
+                                                           samples_per_image=3))
+    t = write_targets(distillation_targets(cache, space="single", split="train"), tmp_path / "t.h5")
+    base = ["train", "--cache", str(cache), "--targets", str(t), "--epochs", "1", "--quiet"]
+    w = {}
+    for name, extra in (("default", []), ("g100", ["--gamma", "100"]), ("g10", ["--gamma", "10"])):
+        out = tmp_path / name
+        assert main(base + ["--out", str(out)] + extra) == 0
+        gamma = json.loads((out / "config.json").read_text())["training"]["gamma"]
+        assert gamma == (10.0 if name == "g10" else DEFAULT_GAMMA)
+        w[name] = load_file(str(out / "router.safetensors"))
+    # the default is gamma 100 bit for bit; gamma 10 trains other weights
+    assert all(bool((w["default"][k] == w["g100"][k]).all()) for k in w["default"])
+    assert not all(bool((w["default"][k] == w["g10"][k]).all()) for k in w["default"])
+    for bad in ("0", "-1", "nan", "inf", "x"):
+        with pytest.raises(SystemExit) as e:
+            main(base + ["--out", str(tmp_path / "bad"), "--gamma", bad])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert "`--gamma` must be a finite number > 0" in err and "Traceback" not in err
+    assert not (tmp_path / "bad").exists()

@@ -16,8 +16,8 @@ import time
 
 from qmsr_oracle._util.atomic import check_out_dir
 from qmsr_oracle._util.jsonutil import clean_json
-from qmsr_oracle.cli._common import SEED, SPLITS, UserError, check_device, int_at_least, progress
-from qmsr_oracle.router import (DEFAULT_EPOCHS, DEFAULT_PATIENCE,  # torch-free (qmsr_oracle.router._defaults)
+from qmsr_oracle.cli._common import SEED, SPLITS, UserError, check_device, int_at_least, positive, progress
+from qmsr_oracle.router import (DEFAULT_EPOCHS, DEFAULT_GAMMA, DEFAULT_PATIENCE,  # torch-free (router._defaults)
                                 DEFAULT_RANK_LOSS, RANK_LOSSES)
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, VARIANTS
 
@@ -37,7 +37,7 @@ def cmd_train(args) -> int:
     check_device(args.device)
     cfg = TrainConfig(epochs=args.epochs, patience=args.patience, seed=args.seed, device=args.device,
                       soft_rank=not args.no_soft_rank, variant=args.variant,
-                      category_disjoint=args.category_disjoint, loss=args.loss)
+                      category_disjoint=args.category_disjoint, loss=args.loss, gamma=args.gamma)
     t0 = time.perf_counter()
     res = train_router(args.cache, args.targets, config=cfg, val_split=args.val_split, progress=progress(args),
                        log=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
@@ -91,6 +91,8 @@ def add_parsers(parser) -> None:
     q.add_argument("--loss", default=DEFAULT_RANK_LOSS, choices=list(RANK_LOSSES),
                    help="form of the rank term: paper (Eq. 15 as written, the mean LambdaNDCG@10) or "
                         "raw-normalised (each sample's term divided by its value at Raw); see docs/router.md")
+    q.add_argument("--gamma", type=positive("`--gamma`"), default=DEFAULT_GAMMA,
+                   help="pairwise scale of the LambdaNDCG@10 rank term (paper Eq. 15); see docs/router.md")
     q.add_argument("--quiet", action="store_true", help="no progress bars and no per-epoch lines")
     q.set_defaults(func=cmd_train)
 

@@ -22,7 +22,7 @@ _EXPORTS = {
     "qmsr_oracle.router.io": ("save_router", "load_router"),
     "qmsr_oracle.router.evaluate": ("RouterEvaluation", "evaluate_router", "oracle_gain_share"),
     "qmsr_oracle.router.variants": ("VARIANTS", "Variant"),
-    "qmsr_oracle.router._defaults": ("DEFAULT_EPOCHS", "DEFAULT_PATIENCE", "RANK_LOSSES", "DEFAULT_RANK_LOSS"),
+    "qmsr_oracle.router._defaults": ("DEFAULT_EPOCHS", "DEFAULT_GAMMA", "DEFAULT_PATIENCE", "RANK_LOSSES", "DEFAULT_RANK_LOSS"),
     "qmsr_oracle.router.transfer": ("TransferResult", "routing_transfer", "transfer_of_router"),
 }
 __all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

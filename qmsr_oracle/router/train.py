@@ -36,7 +36,7 @@ from qmsr_oracle.stats import STATS_FORMAT, Stats, file_format, load_stats
 from qmsr_oracle.router import losses as L
 from qmsr_oracle.router.data import batch, check_no_held_out, check_targets, fingerprint, held_out_samples, load_split
 from qmsr_oracle.router.model import Router, RouterConfig, one_thread
-from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_PATIENCE, DEFAULT_RANK_LOSS, RANK_LOSSES
+from qmsr_oracle.router._defaults import DEFAULT_EPOCHS, DEFAULT_GAMMA, DEFAULT_PATIENCE, DEFAULT_RANK_LOSS, RANK_LOSSES
 from qmsr_oracle.router.scoring import fused_scores
 from qmsr_oracle.router.variants import DEFAULT_VARIANT, get_variant
 from qmsr_oracle.targets import Targets, read_targets
@@ -90,7 +90,7 @@ class TrainConfig:
     lr: float = 2e-4
     weight_decay: float = 0.01
     warmup: float = 0.05
-    gamma: float = 100.0
+    gamma: float = DEFAULT_GAMMA
     tau_start: float = 1.0
     tau_end: float = 0.1
     soft_fraction: float = 0.5
