@@ -301,7 +301,11 @@ def test_streamed_solve_peak_memory_is_far_below_its_pairs(big_cache, tmp_path):
     peak_streamed = _peak(lambda: solve_streamed(source.task_source, source.rows, space, outs=[tmp_path / "s.h5"],
                                                  cache_path=source.cache_path, **kw))
     assert peak_assembled >= out_bytes
-    assert peak_streamed < 0.3 * out_bytes, (peak_streamed, out_bytes)
+    # A sink that kept the chunks, or a writer that assembled the arrays, needs at least the output
+    # (the assembling path: 3.4x it). The streamed peak is about 0.3x at rest; it varies with
+    # scheduling (loky's thread in this process receives the workers' results while the sink writes:
+    # 0.31x and 0.39x seen at load 4-5), hence the bound at half the output.
+    assert peak_streamed < 0.5 * out_bytes, (peak_streamed, out_bytes)
     assert_same_h5(tmp_path / "a.h5", tmp_path / "s.h5")
 
 
