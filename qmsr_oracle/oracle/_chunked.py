@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
 
 import numpy as np
@@ -175,8 +176,6 @@ def _short_switch_interval():
     default 5 ms much of its chunk went by waiting. Scheduling only: no number
     depends on it.
     """
-    import sys
-
     before = sys.getswitchinterval()
     if before <= READ_AHEAD_SWITCH_INTERVAL:  # short enough already: left alone (a set rounds it down)
         yield
