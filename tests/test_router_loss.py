@@ -110,15 +110,16 @@ def test_cli_gamma_option_recorded_changes_training_and_refuses_bad_values(tmp_p
     t = write_targets(distillation_targets(cache, space="single", split="train"), tmp_path / "t.h5")
     base = ["train", "--cache", str(cache), "--targets", str(t), "--epochs", "1", "--quiet"]
     w = {}
-    for name, extra in (("default", []), ("g100", ["--gamma", "100"]), ("g10", ["--gamma", "10"])):
+    assert DEFAULT_GAMMA == 10.0
+    for name, extra in (("default", []), ("g10", ["--gamma", "10"]), ("g100", ["--gamma", "100"])):
         out = tmp_path / name
         assert main(base + ["--out", str(out)] + extra) == 0
         gamma = json.loads((out / "config.json").read_text())["training"]["gamma"]
-        assert gamma == (10.0 if name == "g10" else DEFAULT_GAMMA)
+        assert gamma == (100.0 if name == "g100" else 10.0)
         w[name] = load_file(str(out / "router.safetensors"))
-    # the default is gamma 100 bit for bit; gamma 10 trains other weights
-    assert all(bool((w["default"][k] == w["g100"][k]).all()) for k in w["default"])
-    assert not all(bool((w["default"][k] == w["g10"][k]).all()) for k in w["default"])
+    # the default is gamma 10 bit for bit; gamma 100 (the default before) trains other weights
+    assert all(bool((w["default"][k] == w["g10"][k]).all()) for k in w["default"])
+    assert not all(bool((w["default"][k] == w["g100"][k]).all()) for k in w["default"])
     for bad in ("0", "-1", "nan", "inf", "x"):
         with pytest.raises(SystemExit) as e:
             main(base + ["--out", str(tmp_path / "bad"), "--gamma", bad])

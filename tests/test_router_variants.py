@@ -22,8 +22,11 @@ from tests.test_router_train import FAST, PRESET
 torch.set_num_threads(1)
 
 # sha256 of the state dict (sorted keys, raw bytes) of the router that main's code (commit cb0f11f, before
-# the variants existed) trains with `_train(cache, targets)` below; torch 2.13.0+cpu, one thread
+# the variants existed) trains with `_train(cache, targets)` below at gamma 100 (that code's only scale);
+# torch 2.13.0+cpu, one thread
 MAIN_WEIGHTS_SHA256 = "67e78ccc3b9eaf9fb83ede2ca5402ab4caaa808c309dcba80ef669b6c714f548"
+# the same at today's default scale, gamma 10, recorded when the default moved from 100 to 10
+DEFAULT_WEIGHTS_SHA256 = "c0f91252b6d65c03a4114a17877c813dd4d303f7989bec2e9a0e8a75af701aa1"
 MAIN_TORCH = "2.13.0+cpu"
 
 
@@ -53,11 +56,13 @@ def _sha(router):
 
 
 def test_default_training_unchanged_bit_for_bit(data):
-    """The default router (variant mask, soft rank on) has the very weights main's code trained before."""
+    """The router (variant mask, soft rank on) at gamma 100 has the very weights main's code trained before,
+    and the default (gamma 10) the weights recorded when the default moved."""
     if torch.__version__ != MAIN_TORCH:
         pytest.skip(f"reference weights recorded with torch {MAIN_TORCH}; this is {torch.__version__}")
     _, cache, targets = data
-    assert _sha(_train(cache, targets).router) == MAIN_WEIGHTS_SHA256
+    assert _sha(_train(cache, targets, gamma=100.0).router) == MAIN_WEIGHTS_SHA256
+    assert _sha(_train(cache, targets).router) == DEFAULT_WEIGHTS_SHA256
 
 
 def _first_batch(cache, targets):

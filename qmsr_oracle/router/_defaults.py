@@ -5,7 +5,7 @@ __all__ = ["DEFAULT_EPOCHS", "DEFAULT_GAMMA", "DEFAULT_PATIENCE", "RANK_LOSSES",
 DEFAULT_EPOCHS = 6
 DEFAULT_PATIENCE = 2
 #: The pairwise scale gamma of the LambdaNDCG@10 rank term (paper Eq. 15; `train --gamma`).
-DEFAULT_GAMMA = 100.0
+DEFAULT_GAMMA = 10.0
 
 #: The forms of the rank term: ``paper`` (Eq. 15 as written: the mean of the samples' LambdaNDCG@10)
 #: and ``raw-normalised`` (each sample's LambdaNDCG@10 divided by its value at Raw, a constant of the
