@@ -8,7 +8,8 @@ Worlds (generated here, seeded; small stand-ins, sized for a 2-core machine):
   Raw misranks most weighted pairs), the same sizes.
 
 For each world, exact single-expert targets of the train split; for each loss form and seed the
-default training (``TrainConfig(loss=..., seed=...)``, one thread), then ``evaluate`` on val and
+default training at gamma :data:`STUDY_GAMMA` or the form's ``:gG`` (``TrainConfig(loss=..., gamma=..., seed=...)``,
+one thread), then ``evaluate`` on val and
 test: NDCG@10 of the router and of Raw, the paired difference router - Raw on test with its SE,
 the oracle gain share, the chosen ``tau_rho``. The default form is the one with the higher mean
 val NDCG@10 over seeds and worlds (val only: test never picks).
@@ -26,6 +27,10 @@ import statistics
 import sys
 import time
 
+
+#: The gamma of a form given without ``:gG`` (``paper``, ``raw-normalised``): 100, the training's
+#: default when the study ran, so that its committed command reproduces its committed rows.
+STUDY_GAMMA = 100.0
 
 def _world(name, n_train, n_val, n_test, dim):
     from qmsr_oracle import synth
@@ -49,7 +54,8 @@ def main(argv=None) -> int:
     ap.add_argument("--dim", type=int, default=128)
     ap.add_argument("--worlds", default="medium-standin,misrank-standin")
     ap.add_argument("--losses", default="paper,raw-normalised",
-                    help="comma-separated forms; FORM:gG trains FORM at gamma G (default gamma 100)")
+                    help="comma-separated forms; FORM:gG trains FORM at gamma G; a FORM alone trains at "
+                         f"the study's baseline gamma {STUDY_GAMMA:g} (the training's default before the study chose 10)")
     ap.add_argument("--merge", default=None, help="a JSON of an earlier run whose runs are kept (other forms)")
     args = ap.parse_args(argv)
     import torch
@@ -71,12 +77,12 @@ def main(argv=None) -> int:
             for seed in range(args.seeds):
                 t0 = time.perf_counter()
                 form, _, g = loss.partition(":g")         # "paper:g10": the paper's form at gamma 10
-                kw = {"gamma": float(g)} if g else {}
+                kw = {"gamma": float(g) if g else STUDY_GAMMA}
                 res = train_router(cache, tg, config=TrainConfig(loss=form, seed=seed, **kw), log=None)
                 secs = time.perf_counter() - t0
                 val = evaluate_router(cache, res.router, split="val")
                 test = evaluate_router(cache, res.router, split="test")
-                rec = {"world": wname, "loss": loss, "seed": seed, "train_seconds": secs,
+                rec = {"world": wname, "loss": loss, "gamma": kw["gamma"], "seed": seed, "train_seconds": secs,
                        "tau_rho": res.meta["tau_rho"], "raw_fallback": res.meta["raw_fallback"],
                        "val_router": val.rows["router"]["ndcg@10"], "val_raw": val.rows["raw"]["ndcg@10"],
                        "test_router": test.rows["router"]["ndcg@10"], "test_raw": test.rows["raw"]["ndcg@10"],
