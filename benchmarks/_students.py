@@ -10,8 +10,9 @@ side by side (``--jobs``).
 
 Training is deterministic bit for bit on CPU (tested in
 ``tests/test_router_train.py``), so a run whose training identity (the
-training samples and their targets, the val samples, epochs, seed, lambdas,
-and the router code) was already trained can reuse that router: with
+training samples and their targets, the val samples, the whole training
+configuration (epochs, seed, lambdas, gamma, ...), and the router code with its
+defaults) was already trained can reuse that router: with
 ``runs_dir`` set, each trained router is stored there (safetensors + JSON,
 :func:`~qmsr_oracle.router.save_router`) under the SHA-256 of that identity,
 and found again by it. Only the training is reused; every split is scored
@@ -61,7 +62,7 @@ def with_val_subset(stats, n_val):
     return dataclasses.replace(stats, split=split.astype(str), _pair_candidate=[])
 
 
-_CODE = ("model.py", "train.py", "losses.py", "scoring.py", "data.py")
+_CODE = ("model.py", "train.py", "losses.py", "scoring.py", "data.py", "_defaults.py")
 
 
 def training_identity(stats, tg, *, epochs, seed, lambdas, extra=None) -> str:
@@ -143,7 +144,10 @@ def run_student(*, cache, stats, targets, n_train, epochs, seed, lambdas=None, t
     tg = subset_targets(_targets(str(targets)), n_train)
     lam = LossWeights(**(lambdas or {}))
     cfg = TrainConfig(epochs=epochs, patience=epochs, seed=seed, lambdas=lam)
-    key = training_identity(st, tg, epochs=epochs, seed=seed, lambdas=asdict(lam))
+    # the whole configuration (gamma, loss form, lr, ...), not only what the budget varies: a default
+    # that changes (gamma 100 -> 10) is another identity, never a stored twin
+    key = training_identity(st, tg, epochs=epochs, seed=seed, lambdas=asdict(lam),
+                            extra={"config": asdict(cfg)})
     store = pathlib.Path(runs_dir) / key if runs_dir else None
     reused = store is not None and (store / "record.json").is_file()
     if reused:

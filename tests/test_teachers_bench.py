@@ -175,6 +175,21 @@ def test_run_student_records_a_reproducible_student_and_reuses_it(world, tmp_pat
     assert len(list(store.iterdir())) == 4
 
 
+def test_a_changed_training_default_is_another_identity(world, tmp_path, monkeypatch):
+    """A stored student of another default (gamma 100 before the switch to 10) is never reused."""
+    import functools
+    import qmsr_oracle.router as rpkg
+    d, cache, st = world
+    kw = dict(cache=cache, stats=cache, targets=d / "targets-single-surrogate-train.h5", n_train=6, epochs=1,
+              splits=("val",), n_val=3, seed=0, runs_dir=tmp_path / "runs")
+    a = run_student(**kw)
+    assert not a["reused"] and run_student(**kw)["reused"]
+    monkeypatch.setattr(rpkg, "TrainConfig", functools.partial(rpkg.TrainConfig, gamma=100.0))
+    b = run_student(**kw)
+    assert not b["reused"] and b["identity"] != a["identity"]
+    assert len(list((tmp_path / "runs").iterdir())) == 2
+
+
 def test_teachers_main_end_to_end(world, tmp_path, capsys):
     d, cache, st = world
     out = tmp_path / "teachers"
