@@ -881,14 +881,14 @@ def _oracle_cache(tmp_path):
 def test_node_limit_is_not_reported_as_certified(tmp_path, monkeypatch, max_nodes):
     """A search stopped at its node limit returned a reachable list whose value went
     into `bound` as if certified; now it is NaN and counted in `n_uncertified`."""
-    import qmsr_oracle.oracle._exact as oracle
+    import solvers.topk as topk
 
     path, stats = _oracle_cache(tmp_path)
     space = parse_space("unrestricted", stats.experts)
     full = solve_space(stats, space, split="all")
     assert full.status == "optimal"
-    real = oracle.solve_top_k_batch
-    monkeypatch.setattr(oracle, "solve_top_k_batch", lambda *a, **kw: real(*a, **dict(kw, max_nodes=max_nodes)))
+    real = topk.solve_top_k_batch
+    monkeypatch.setattr(topk, "solve_top_k_batch", lambda *a, **kw: real(*a, **dict(kw, max_nodes=max_nodes)))
     cut = solve_space(stats, space, split="all")
     scored = np.isfinite(full.bound)
     lost = scored & ~cut.certified

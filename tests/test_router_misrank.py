@@ -9,12 +9,12 @@ import torch
 from qmsr_oracle import load_stats, parse_space, solve_space, synth
 from qmsr_oracle.oracle import distillation_targets
 from qmsr_oracle.router import TrainConfig, train_router
-from qmsr_oracle.synth.presets import MISRANK_MODEL, PRESETS, _cells
+from qmsr_oracle.synth.presets import MISRANK_MODEL, PRESETS, cells
 from qmsr_oracle.targets import write_targets
 
 torch.set_num_threads(1)
 
-_CELLS = _cells({"train": {"COU": (15, 0), "UIIS10K": (15, 0)}, "val": {"COU": (10, 0), "UIIS10K": (10, 0)},
+_CELLS = cells({"train": {"COU": (15, 0), "UIIS10K": (15, 0)}, "val": {"COU": (10, 0), "UIIS10K": (10, 0)},
                  "test": {"COU": (30, 0), "UIIS10K": (30, 0)}})
 
 

@@ -17,13 +17,13 @@ import torch
 
 from qmsr_oracle import synth
 from qmsr_oracle.cli import main
-from qmsr_oracle.synth.presets import _cells
+from qmsr_oracle.synth.presets import cells as preset_cells
 from tests.test_router_train import FAST, PRESET
 
 torch.set_num_threads(1)
 
 # the router tests' preset with held-out labels in test only (train and val carry none)
-_DISJOINT = synth.Preset("router-report-test", 32, "float32", _cells({
+_DISJOINT = synth.Preset("router-report-test", 32, "float32", preset_cells({
     "train": {"COU": (5, 0), "TrashCan": (5, 0), "UIIS10K": (5, 0), "USIS10K": (5, 0)},
     "val": {"COU": (2, 0), "TrashCan": (2, 0), "UIIS10K": (2, 0), "USIS10K": (2, 0)},
     "test": {"COU": (4, 2), "UIIS10K": (4, 2), "USIS10K": (4, 1)},

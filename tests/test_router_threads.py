@@ -12,10 +12,10 @@ import pytest
 
 from qmsr_oracle import synth
 from qmsr_oracle.oracle import distillation_targets
-from qmsr_oracle.synth.presets import _cells
+from qmsr_oracle.synth.presets import cells
 from qmsr_oracle.targets import write_targets
 
-_CELLS = _cells({
+_CELLS = cells({
     "train": {"COU": (12, 0), "TrashCan": (12, 0), "UIIS10K": (12, 0), "USIS10K": (12, 0)},
     "val": {"COU": (3, 0), "TrashCan": (3, 0), "UIIS10K": (3, 0), "USIS10K": (3, 0)},
     "test": {"COU": (1, 0)},

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from qmsr_oracle import synth
-from qmsr_oracle.synth.presets import _cells
+from qmsr_oracle.synth.presets import cells
 from qmsr_oracle.cli import main
 from qmsr_oracle.router import (LossWeights, TrainConfig, evaluate_router, load_router, save_router,
                                 train_router)
@@ -22,7 +22,7 @@ from qmsr_oracle.targets import read_targets, write_targets
 torch.set_num_threads(1)
 
 # 20 train samples (the overfit test's size), 8 val, 8 test; D = 32
-_CELLS = _cells({
+_CELLS = cells({
     "train": {"COU": (5, 0), "TrashCan": (5, 0), "UIIS10K": (5, 0), "USIS10K": (5, 0)},
     "val": {"COU": (2, 0), "TrashCan": (2, 0), "UIIS10K": (2, 0), "USIS10K": (2, 0)},
     "test": {"COU": (3, 0), "UIIS10K": (3, 0), "USIS10K": (2, 0)},

@@ -11,7 +11,7 @@ import torch
 
 from qmsr_oracle import synth
 from qmsr_oracle.cli import main
-from qmsr_oracle.synth.presets import _cells
+from qmsr_oracle.synth.presets import cells
 from qmsr_oracle.router import TrainConfig, load_router, train_router
 from qmsr_oracle.router.data import batch, load_split
 from qmsr_oracle.router.train import _soft_state, step_losses
@@ -356,7 +356,7 @@ def test_mask_config_without_variant_loads_as_mask(data, tmp_path):
 # unseen categories (paper Table 2)
 # ---------------------------------------------------------------------------
 
-_CAT_CELLS = _cells({
+_CAT_CELLS = cells({
     "train": {"COU": (6, 2), "TrashCan": (4, 0), "UIIS10K": (6, 2), "USIS10K": (6, 2)},
     "val": {"COU": (3, 1), "UIIS10K": (3, 1), "USIS10K": (3, 1)},
     "test": {"COU": (5, 2), "UIIS10K": (5, 2), "USIS10K": (4, 2)},

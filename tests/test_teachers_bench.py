@@ -16,13 +16,13 @@ from benchmarks._students import run_student, seed_spread, subset_targets, with_
 from qmsr_oracle import load_stats, metrics, synth
 from qmsr_oracle.router import LossWeights, TrainConfig, train_router
 from qmsr_oracle.router.data import check_targets, fingerprint
-from qmsr_oracle.synth.presets import _cells
+from qmsr_oracle.synth.presets import cells
 from qmsr_oracle.oracle import distillation_targets
 from qmsr_oracle.targets import read_targets, write_targets
 
 torch.set_num_threads(1)
 
-_CELLS = _cells({
+_CELLS = cells({
     "train": {"COU": (3, 0), "TrashCan": (3, 0), "UIIS10K": (3, 0)},
     "val": {"COU": (2, 0), "UIIS10K": (2, 0)},
     "test": {"COU": (2, 0), "USIS10K": (2, 0)},

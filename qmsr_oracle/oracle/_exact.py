@@ -23,15 +23,6 @@ from solvers.topk.separation_batch import separation_batch
 __all__ = ["space_intervals"]
 
 
-def solve_top_k_batch(lo, hi, gain, offsets, **kw):
-    """:func:`solvers.topk.solve_top_k_batch`, looked up when called: the one search the exact solver runs.
-
-    A benchmark that records the search's batches (``benchmarks/search_speed.py``) wraps the public
-    ``solvers.topk.solve_top_k_batch``; the answer is that function's.
-    """
-    return topk.solve_top_k_batch(lo, hi, gain, offsets, **kw)
-
-
 def _normalised_gains(iou, offsets):
     """Gains divided by their sample's largest IoU (float64; 0 for an all-zero sample).
 
@@ -328,7 +319,8 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
         inner = inner_intervals(G, a, gain, sample_of, mask, rows)
         lo[rows], hi[rows], lam_lo[rows], lam_hi[rows] = inner.lo, inner.hi, inner.lam_lo, inner.lam_hi
     t0 = _tick(timings, "intervals", t0)
-    top = solve_top_k_batch(lo, hi, gain, offsets, k=k, progress=progress, map_chunks=_search_map(execution))
+    # looked up when called (`topk.` prefix): a benchmark or test that wraps the public function sees these calls
+    top = topk.solve_top_k_batch(lo, hi, gain, offsets, k=k, progress=progress, map_chunks=_search_map(execution))
     value, order = top.value.copy(), top.order.copy()
     if rows.size and inner.points.any():
         chosen = best_points(lo, hi, gain, offsets, sample_of, rows, inner.points, inner.vcos, value, order,
@@ -344,7 +336,7 @@ def _solve_exact(space, G, a, iou, offsets, *, timings, k=10, progress=False, ch
     if check.size:
         sub_rows, sub = ragged_rows(offsets, check)
         u = unsure[sub_rows]
-        outer = solve_top_k_batch(np.where(u, np.minimum(lo[sub_rows], -1.0), lo[sub_rows]),
+        outer = topk.solve_top_k_batch(np.where(u, np.minimum(lo[sub_rows], -1.0), lo[sub_rows]),
                                   np.where(u, np.maximum(hi[sub_rows], 1.0), hi[sub_rows]),
                                   gain[sub_rows], sub, k=k, map_chunks=_search_map(execution))
         # the inner list is reachable whatever its search status: the outer

@@ -188,9 +188,6 @@ def cells(table: Mapping[str, Mapping[str, tuple[int, int]]]) -> tuple[Cell, ...
                  for (n, h) in [table.get(split, {}).get(source, (0, 0))] if n > 0)
 
 
-_cells = cells  # the name the presets below and some tests use
-
-
 # The paper's counts (Sec. 4.1 and 4.3): test 1,382 COU + 3,115 UIIS10K +
 # 1,880 USIS10K; train 39,390 and val 6,835 in all (our per-source choice
 # below, TrashCan only in train/val like the public TrashCan splits); the
@@ -215,32 +212,32 @@ MISRANK_MODEL = (("distractor_mean", 12.0), ("p_same_label", 0.9), ("distractor_
                  ("zeta_sd", 0.35))
 
 PRESETS: dict[str, Preset] = {p.name: p for p in [
-    Preset("tiny", 32, "float32", _cells({
+    Preset("tiny", 32, "float32", cells({
         "train": {"COU": (4, 1), "TrashCan": (4, 0), "UIIS10K": (4, 1), "USIS10K": (4, 0)},
         "val": {"COU": (2, 1), "TrashCan": (2, 0), "UIIS10K": (2, 0), "USIS10K": (2, 0)},
         "test": {"COU": (4, 1), "UIIS10K": (4, 1), "USIS10K": (4, 1)},
     }), "a few dozen samples in every split, D = 32, for tests (seconds)"),
-    Preset("small", 1024, "float16", _cells({
+    Preset("small", 1024, "float16", cells({
         "train": {"COU": (35, 7), "TrashCan": (37, 0), "UIIS10K": (48, 8), "USIS10K": (30, 3)},
         "val": {"COU": (15, 4), "TrashCan": (21, 0), "UIIS10K": (24, 5), "USIS10K": (15, 3)},
         "test": {"COU": (217, 47), "UIIS10K": (488, 50), "USIS10K": (295, 24)},
     }), "the built-in default data: 1,000 test, 150 train, 75 val samples, D = 1024 (about 0.65 GB)"),
-    Preset("medium", 1024, "float16", _cells({
+    Preset("medium", 1024, "float16", cells({
         "train": {"COU": (1852, 372), "TrashCan": (2005, 0), "UIIS10K": (2547, 435),
                   "USIS10K": (1596, 172)},
         "val": {"COU": (287, 75), "TrashCan": (418, 0), "UIIS10K": (496, 103),
                 "USIS10K": (299, 56)},
         "test": {"COU": (325, 71), "UIIS10K": (733, 75), "USIS10K": (442, 36)},
     }), "about 8,000 train, 1,500 val and 1,500 test samples, D = 1024"),
-    Preset("paper-test", 1024, "float16", _cells({"test": _PAPER_TEST}),
+    Preset("paper-test", 1024, "float16", cells({"test": _PAPER_TEST}),
            "the paper's test split only: 6,377 samples, D = 1024 (about 3.6 GB)"),
-    Preset("paper", 1024, "float16", _cells(_PAPER),
+    Preset("paper", 1024, "float16", cells(_PAPER),
            "the paper's train/val/test sizes 39,390 / 6,835 / 6,377, D = 1024 (about 30 GB)"),
-    Preset("stress", 256, "float32", _cells({
+    Preset("stress", 256, "float32", cells({
         "test": {"COU": (150, 30), "UIIS10K": (300, 30), "USIS10K": (150, 15)},
     }), "a hard world, not calibrated: experts far from Raw, wide score intervals, negative cosines; "
         "600 test samples, D = 256", model=STRESS_MODEL),
-    Preset("misrank", 256, "float32", _cells({
+    Preset("misrank", 256, "float32", cells({
         "train": {"COU": (300, 0), "TrashCan": (300, 0), "UIIS10K": (300, 0), "USIS10K": (300, 0)},
         "val": {"COU": (75, 0), "TrashCan": (75, 0), "UIIS10K": (75, 0), "USIS10K": (75, 0)},
         "test": {"COU": (100, 0), "UIIS10K": (100, 0), "USIS10K": (100, 0)},
